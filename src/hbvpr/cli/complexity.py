@@ -1,15 +1,51 @@
-"""`hbvpr complexity`: placeholder until its issue lands (prints that it is not available yet)."""
+"""`hbvpr complexity [MODEL ...] [--json FILE] [--head]`: per-layer params and MACs, 32-bit vs 1-bit."""
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 from ..errors import HbvprError
+
+PAPER_MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
 
 
 def add_parser(sub):
-    p = sub.add_parser("complexity", help="(not available yet)")
+    p = sub.add_parser("complexity", help="parameters and MACs per layer, 32-bit vs 1-bit "
+                       "(first stage = the paper's Table II)")
+    p.add_argument("models", nargs="*", metavar="MODEL",
+                   help="registered model names, e.g. HB12-FN, HB6-FN, FloppyNet "
+                        "(default: the paper's seven)")
+    p.add_argument("--json", metavar="FILE", type=Path,
+                   help="also write {model: {layers, first_stage, total}} as JSON")
+    p.add_argument("--head", action="store_true",
+                   help="include the Places365 classification head (default: up to pool5)")
     p.set_defaults(func=run)
     return p
 
 
+def complexity_report(models: list[str], include_head: bool = False) -> tuple[str, dict]:
+    """Return the printable tables and the JSON dict ``{model: {layers, first_stage, total}}``."""
+    from ..models.complexity import complexity_of, format_layer_table, format_summary_table
+
+    results = [complexity_of(name, include_head=include_head) for name in models]
+    text = "\n\n".join([*(format_layer_table(r) for r in results), format_summary_table(results)])
+    data = {}
+    for r in results:
+        entry = r.to_dict()
+        entry.pop("model")
+        data[r.model] = entry
+    return text, data
+
+
 def run(args) -> int:
-    raise HbvprError("'hbvpr complexity' is not implemented yet")
+    models = args.models or PAPER_MODELS
+    text, data = complexity_report(models, include_head=args.head)
+    print(text)
+    if args.json is not None:
+        try:
+            args.json.write_text(json.dumps(data, indent=2) + "\n")
+        except OSError as exc:
+            raise HbvprError(f"cannot write --json file {str(args.json)!r}: {exc.strerror}") from None
+        print(f"\nwrote {args.json}")
+    return 0

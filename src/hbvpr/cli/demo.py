@@ -1,15 +1,22 @@
-"""`hbvpr demo`: placeholder until its issue lands (prints that it is not available yet)."""
+"""`hbvpr demo`: the main job of `make demo` -- for now, the complexity table of the seven models."""
 
 from __future__ import annotations
 
-from ..errors import HbvprError
+from .complexity import PAPER_MODELS, complexity_report
 
 
 def add_parser(sub):
-    p = sub.add_parser("demo", help="(not available yet)")
+    p = sub.add_parser("demo", help="show the paper's models: complexity (Table II)")
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    raise HbvprError("'hbvpr demo' is not implemented yet")
+    from ..models.complexity import complexity_of, format_summary_table
+
+    print("hbvpr demo: HB-DS binary networks (Ferrarini et al., IROS 2022)\n")
+    text, _ = complexity_report(["HB12-FN"])
+    print(text.split("\n\n")[0])
+    print()
+    print(format_summary_table([complexity_of(name) for name in PAPER_MODELS]))
+    return 0

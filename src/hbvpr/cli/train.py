@@ -1,15 +1,93 @@
-"""`hbvpr train`: placeholder until its issue lands (prints that it is not available yet)."""
+"""`hbvpr train`: train (or fine-tune with ``--init``) an HB{d}-FN / FloppyNet network on Places365-style data.
+
+Settings: the paper's recipe (:mod:`hbvpr.train.config`), then ``--config FILE`` (.json/.toml), then flags.
+With ``--resume CKPT`` the checkpoint's own settings are the base instead of the defaults, so
+``hbvpr train --resume runs/x/last.pt`` continues the same run (add ``--epochs N`` to extend it).
+Multi-process/GPU: launch with ``torchrun`` (see :mod:`hbvpr.train.ddp`).
+"""
 
 from __future__ import annotations
 
+import argparse
+
 from ..errors import HbvprError
+
+_HELP = {
+    "model": "network: HB{d}-FN or FloppyNet (default HB12-FN, or the --init model's)",
+    "data": "dataset root (train/<class>/..., or Places365 file lists) or a train file list",
+    "val_data": "validation root/file list (default: DATA's val split)",
+    "out": "output folder for checkpoints and log.csv (default runs/train)",
+    "num_classes": "number of classes (default: as found in the data)",
+    "epochs": "epochs (default 150)",
+    "batch_size": "global batch size (default 24; split across DDP processes)",
+    "lr": "Adam learning rate (default 5e-4)",
+    "weight_decay": "Adam weight decay (default 0)",
+    "plateau_factor": "ReduceLROnPlateau factor (default 0.1)",
+    "plateau_patience": "ReduceLROnPlateau patience in epochs (default 10)",
+    "min_lr": "ReduceLROnPlateau minimum learning rate (default 0)",
+    "clip_latent": "clip binary latent weights to [-1, 1] after each step (default on)",
+    "augment": "random crop + horizontal flip for training (default on)",
+    "crop_margin": "training resize is 227+MARGIN before the random 227 crop (default 13)",
+    "num_workers": "DataLoader decoding processes (default 4)",
+    "seed": "random seed (default 0)",
+    "amp": "mixed precision on CUDA (default on; never on CPU)",
+    "sync_bn": "batch-norm statistics over the global batch under DDP (default on)",
+    "device": "auto | cpu | cuda | cuda:N (default auto)",
+    "init": "start from these weights (.tflite / .hbvpr / checkpoint); the head is trained afresh",
+    "skip_bad_images": "skip (with a warning) files that are not decodable images",
+    "keep_every": "also keep epoch_NNN.pt every N epochs (default 0: last.pt and best.pt only)",
+    "max_train_batches": "at most N batches per epoch (smoke runs; default 0 = all)",
+    "tensorboard": "also log to TensorBoard (if installed)",
+    "progress": "tqdm progress bars (default on)",
+    "deterministic": "torch.use_deterministic_algorithms(True)",
+}
 
 
 def add_parser(sub):
-    p = sub.add_parser("train", help="(not available yet)")
+    from ..train.config import FIELDS, TrainConfig
+
+    p = sub.add_parser("train", help="train or fine-tune an HB-DS network (Places365 recipe)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings (keys as the flags)")
+    p.add_argument("--resume", metavar="CKPT", help="continue from this checkpoint (or output folder)")
+    defaults = TrainConfig()
+    for name in FIELDS:
+        flag = "--" + name.replace("_", "-")
+        kind = type(getattr(defaults, name))
+        help_text = _HELP.get(name, name)
+        if kind is bool:
+            p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            p.add_argument(flag, dest=name, type=kind, default=None, help=help_text,
+                           metavar=name.upper())
     p.set_defaults(func=run)
     return p
 
 
+def build_config(args):
+    """Return the TrainConfig from defaults / checkpoint, ``--config`` and explicit flags (in that order)."""
+    from ..train.checkpoint import load_checkpoint
+    from ..train.config import FIELDS, TrainConfig, apply_overrides, load_config_file
+
+    config = TrainConfig()
+    if args.resume:
+        stored = load_checkpoint(args.resume).get("config", {})
+        config = apply_overrides(config, {k: v for k, v in stored.items() if k in FIELDS},
+                                 f"checkpoint {args.resume}")
+    if args.config:
+        config = load_config_file(args.config, config)
+    flags = {name: getattr(args, name) for name in FIELDS if getattr(args, name, None) is not None}
+    return apply_overrides(config, flags, "command line")
+
+
 def run(args) -> int:
-    raise HbvprError("'hbvpr train' is not implemented yet")
+    from ..train.loop import train
+
+    config = build_config(args)
+    if not config.data:
+        raise HbvprError("--data is required (a Places365-style dataset root or file list)")
+    result = train(config, resume=args.resume)
+    if result.last_checkpoint is not None:
+        print(f"checkpoints: {result.last_checkpoint}" + (f", {result.best_checkpoint}"
+                                                          if result.best_checkpoint else ""))
+    return 0

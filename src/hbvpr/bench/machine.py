@@ -1,0 +1,82 @@
+"""Describe the machine a benchmark ran on: CPU model, core counts, OS, Python and library versions.
+
+Nothing here imports torch or numba: versions come from package metadata
+(``importlib.metadata``), so describing the machine costs milliseconds and changes no state.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from importlib import metadata
+from pathlib import Path
+
+# Distribution names whose versions a benchmark result should carry.
+LIBRARIES = (
+    "hbvpr",
+    "numpy",
+    "numba",
+    "llvmlite",
+    "torch",
+    "opencv-python-headless",
+    "scikit-image",
+    "flatbuffers",
+    "tflite",
+    "larq-compute-engine",
+)
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """Return the CPU model string ("Intel(R) Xeon(R) ...") from /proc/cpuinfo, or platform's guess."""
+    try:
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() in ("model name", "Model", "Hardware") and value.strip():
+                return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def library_versions(names: tuple[str, ...] = LIBRARIES) -> dict[str, str | None]:
+    """Return {distribution name: installed version or None when not installed}."""
+    versions: dict[str, str | None] = {}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def usable_cores() -> int:
+    """Return the number of CPU cores this process may run on (sched affinity, else os.cpu_count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def describe_machine() -> dict:
+    """Return a JSON-able description of this machine: cpu_model, logical/usable cores, os, python, libraries."""
+    return {
+        "cpu_model": cpu_model(),
+        "architecture": platform.machine(),
+        "logical_cores": os.cpu_count(),
+        "usable_cores": usable_cores(),
+        "os": f"{platform.system()} {platform.release()}",
+        "python": sys.version.split()[0],
+        "libraries": library_versions(),
+    }
+
+
+def machine_summary(machine: dict) -> str:
+    """Return a one-line human summary of a describe_machine() dict."""
+    libs = machine.get("libraries", {})
+    shown = ", ".join(f"{k} {v}" for k, v in libs.items() if v is not None)
+    return (
+        f"{machine.get('cpu_model')} ({machine.get('usable_cores')} usable of "
+        f"{machine.get('logical_cores')} logical cores, {machine.get('architecture')}), "
+        f"{machine.get('os')}, Python {machine.get('python')}; {shown}"
+    )

@@ -1,0 +1,239 @@
+"""The efficiency study (``hbvpr study``): paper Table II and Figs. 6-7 measured on this machine.
+
+For each model (default: HB1/4/8/12/24/48-FN and FloppyNet, the authors' weights) the study calls
+the very functions behind the other commands -- no second implementation:
+
+- ``hbvpr.models.complexity.complexity_of`` (``hbvpr complexity``): first-stage params/MACs;
+- ``hbvpr.bench.timing.run_benchmark`` (``hbvpr benchmark``), engine backend, batch 1, 1 thread and
+  all usable threads: T_i first stage and total, energy per image E_i = P_w x T_i (Eq. 9);
+- ``hbvpr.vpr.evaluate.evaluate`` (``hbvpr evaluate``, descriptor cache on): EP, AUC, TP%, PR curves.
+
+Outputs in ``out_dir``: ``report.md``, ``study.json`` (every number), ``ep_vs_time.png``,
+``layer_time.png``, ``pr_curves.png``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from ..errors import HbvprError
+from .machine import describe_machine, usable_cores
+from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
+from .runners import model_label
+from .timing import BenchmarkResult, run_benchmark
+
+PAPER_DEPTHS = (1, 4, 8, 12, 24, 48)
+DEFAULT_MODELS = [f"HB{d}-FN" for d in PAPER_DEPTHS] + ["FloppyNet"]
+REFERENCE_MODEL = "FloppyNet"
+_HB = re.compile(r"^HB(\d+)-FN$")
+
+
+@dataclass
+class StudyResult:
+    """Every number of one study: machine, energy source, per-model rows, and the raw parts.
+
+    ``complexity[model]`` is ``complexity_of(model).to_dict()`` (None for unknown architectures),
+    ``benchmark`` the BenchmarkResult, ``evaluation`` the list returned by ``evaluate``.
+    """
+
+    dataset: str
+    models: list[str]
+    threads: list[int]
+    machine: dict
+    energy: dict
+    complexity: dict
+    benchmark: BenchmarkResult
+    evaluation: list[dict]
+    rows: list[dict] = field(default_factory=list)
+    summary: dict = field(default_factory=dict)
+    elapsed_s: float = 0.0
+
+    def to_json(self) -> dict:
+        """Return the JSON layout of study.json."""
+        return {
+            "dataset": self.dataset,
+            "models": self.models,
+            "threads": self.threads,
+            "machine": self.machine,
+            "energy": self.energy,
+            "published": {"source": PUBLISHED_SOURCE, "values": PUBLISHED,
+                          "hb12_floppynet_time_ratio": PUBLISHED_HB12_FLOPPYNET_RATIO},
+            "rows": self.rows,
+            "summary": self.summary,
+            "complexity": self.complexity,
+            "benchmark": self.benchmark.to_json(),
+            "evaluation": self.evaluation,
+            "elapsed_s": self.elapsed_s,
+        }
+
+
+def structure_of(model: str) -> tuple[str, int | None]:
+    """Return (first-stage structure, depth multiplier d or None) from a model name."""
+    m = _HB.match(model)
+    if m:
+        return "HB-DS", int(m.group(1))
+    if model == "FloppyNet":
+        return "Conv 11x11/4", None
+    return "?", None
+
+
+def study_complexity(model: str) -> dict | None:
+    """Return ``complexity_of(model).to_dict()`` for a known architecture name, else None."""
+    from ..models.complexity import complexity_of
+    from ..models.registry import is_bnn_family
+
+    if not is_bnn_family(model):
+        return None
+    return complexity_of(model).to_dict()
+
+
+def _metric_row(evaluation: list[dict], model: str) -> dict | None:
+    for res in evaluation:
+        if res["method"] == model:
+            return res
+    return None
+
+
+def build_rows(models_labels: list[str], threads: list[int], complexity: dict,
+               bench: BenchmarkResult, evaluation: list[dict]) -> list[dict]:
+    """Return one Table II row per model, every value copied from the three results (nothing recomputed).
+
+    Keys: model, structure, d, params_32, params_1, macs_32, macs_1 (first stage), first_ms_1t,
+    total_ms_1t, first_share_1t, energy_mj_1t, total_ms_<N>t / first_ms_<N>t for each thread count N,
+    ep, auc, tp_pct, p_r0, r_p100, published (the paper's values for this model, or {}).
+    """
+    rows = []
+    for model in models_labels:
+        structure, d = structure_of(model)
+        row: dict = {"model": model, "structure": structure, "d": d}
+        cx = complexity.get(model)
+        fs = cx["first_stage"] if cx else {}
+        for key in ("params_32", "params_1", "macs_32", "macs_1"):
+            row[key] = fs.get(key)
+        for t in threads:
+            b = bench.find(model, "engine", t, 1)
+            row[f"first_ms_{t}t"] = b["first_stage_ms"] if b else None
+            row[f"total_ms_{t}t"] = b["median_ms"] if b else None
+            row[f"first_share_{t}t"] = b["first_stage_share"] if b else None
+            row[f"energy_mj_{t}t"] = b["energy_mj_per_image"] if b else None
+            row[f"power_w_{t}t"] = b["power_w"] if b else None
+        ev = _metric_row(evaluation, model)
+        for key in ("ep", "auc", "tp_pct", "p_r0", "r_p100", "describe_ms"):
+            row[key] = ev[key] if ev else None
+        row["published"] = dict(PUBLISHED.get(model, {}))
+        rows.append(row)
+    return rows
+
+
+def summarize_study(rows: list[dict], threads: list[int]) -> dict:
+    """Return first-stage shares of every model vs FloppyNet's and HB12-FN/FloppyNet time ratios.
+
+    ``time_ratio_<N>t[model] = total_ms_<N>t(model) / total_ms_<N>t(FloppyNet)`` and
+    ``share_below_floppynet_1t[model] = first_share_1t(model) < first_share_1t(FloppyNet)``.
+    """
+    by_model = {r["model"]: r for r in rows}
+    ref = by_model.get(REFERENCE_MODEL)
+    summary: dict = {"reference": REFERENCE_MODEL, "first_share_1t": {}, "time_ratio": {},
+                     "share_below_reference_1t": {}}
+    for r in rows:
+        summary["first_share_1t"][r["model"]] = r.get("first_share_1t")
+    if ref is None:
+        return summary
+    for t in threads:
+        ratios = {}
+        for r in rows:
+            if r["model"] != REFERENCE_MODEL and r.get(f"total_ms_{t}t") and ref.get(f"total_ms_{t}t"):
+                ratios[r["model"]] = r[f"total_ms_{t}t"] / ref[f"total_ms_{t}t"]
+        summary["time_ratio"][f"{t}t"] = ratios
+    ref_share = ref.get("first_share_1t")
+    for r in rows:
+        if r["model"] != REFERENCE_MODEL and r.get("first_share_1t") is not None and ref_share is not None:
+            summary["share_below_reference_1t"][r["model"]] = r["first_share_1t"] < ref_share
+    return summary
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if hasattr(value, "tolist"):
+        return _json_safe(value.tolist())
+    return value
+
+
+def run_study(
+    dataset: str = "nordland_sample",
+    out_dir: Path | str = "report",
+    models: list[str] | None = None,
+    threads: list[int] | None = None,
+    power_watts: float | None = None,
+    repeats: int = 30,
+    warmup: int = 5,
+    max_seconds: float = 1.5,
+    log: Callable[[str], None] | None = None,
+) -> StudyResult:
+    """Run complexity, benchmark and evaluate for every model and write the report files to ``out_dir``.
+
+    ``models``: names or .tflite/.hbvpr paths (default: the paper's seven). ``threads``: thread counts
+    for the benchmark (default 1 and all usable cores).
+    """
+    from ..vpr.evaluate import evaluate
+    from .study_report import write_plots, write_report
+
+    start = time.perf_counter()
+    sources = list(models) if models else list(DEFAULT_MODELS)
+    labels = [model_label(s) for s in sources]
+    if len(set(labels)) != len(labels):
+        raise HbvprError(f"study: two --model entries have the same name: {labels}")
+    threads = sorted(set(threads)) if threads else sorted({1, usable_cores()})
+    if any(t < 1 for t in threads):
+        raise HbvprError(f"--threads needs positive integers, got {threads}")
+    if 1 not in threads:
+        threads = [1] + threads
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HbvprError(f"cannot create --out folder {out}: {exc.strerror or exc}") from None
+
+    def say(text: str) -> None:
+        if log is not None:
+            log(text)
+
+    say("complexity ...")
+    complexity = {label: study_complexity(label) for label in labels}
+    say("benchmark ...")
+    bench = run_benchmark(sources, threads=threads, batches=[1], backends=["engine"], repeats=repeats,
+                          warmup=warmup, max_seconds=max_seconds, cold_start=False, power_watts=power_watts,
+                          log=log)
+    say("evaluate ...")
+    with tempfile.TemporaryDirectory(prefix="hbvpr-study-") as tmp:
+        evaluation = evaluate(methods=sources, dataset=dataset, plot_dir=tmp, progress=False)
+        pr_files = sorted(Path(tmp).glob("*.png"))
+        if pr_files:
+            shutil.copyfile(pr_files[0], out / "pr_curves.png")
+    for res in evaluation:  # the engine names file sources by their stem; keep the study's labels
+        res["method"] = model_label(str(res["method"]))
+    rows = build_rows(labels, threads, complexity, bench, evaluation)
+    result = StudyResult(dataset=dataset, models=labels, threads=threads, machine=describe_machine(),
+                         energy=bench.energy, complexity=complexity, benchmark=bench, evaluation=evaluation,
+                         rows=rows, summary=summarize_study(rows, threads))
+    result.elapsed_s = time.perf_counter() - start
+    write_plots(result, out)
+    write_report(result, out)
+    try:
+        (out / "study.json").write_text(json.dumps(_json_safe(result.to_json()), indent=2) + "\n")
+    except OSError as exc:
+        raise HbvprError(f"cannot write {out / 'study.json'}: {exc.strerror or exc}") from None
+    return result

@@ -1,0 +1,267 @@
+"""Render a StudyResult: ``report.md`` (paper Table II layout + published figures) and the PNG figures.
+
+Every number printed comes from ``StudyResult.rows`` / ``summary`` (which copy the complexity,
+benchmark and evaluate results); formatting is the only processing here.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import HbvprError
+from .machine import machine_summary
+from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
+
+
+def fmt(value, spec: str) -> str:
+    """Format a number with ``spec`` ("n/a" for None)."""
+    return "n/a" if value is None else format(value, spec)
+
+
+def fmt_pub(value, spec: str) -> str:
+    """Format a published value ("--" where the paper's figure is not available to us)."""
+    return "--" if value is None else format(value, spec)
+
+
+def fmt_pct(share) -> str:
+    """Format a share in [0, 1] as a percentage with one decimal."""
+    return "n/a" if share is None else f"{100 * share:.1f}%"
+
+
+def millions(macs) -> str:
+    """Format a MAC count in millions with one decimal (paper style)."""
+    return "n/a" if macs is None else f"{macs / 1e6:.1f}"
+
+
+def table_ii(result) -> list[str]:
+    """Return the markdown lines of Table II measured here."""
+    many = [t for t in result.threads if t != 1]
+    head = ["structure", "d", "model", "params 32-bit", "params 1-bit", "MAC 32-bit (M)", "MAC 1-bit (M)",
+            "T_i first [ms] 1 thr", "T_i total [ms] 1 thr"]
+    for t in many:
+        head += [f"T_i first [ms] {t} thr", f"T_i total [ms] {t} thr"]
+    head += ["first-stage share 1 thr", "E_i [mJ] 1 thr", "EP", "AUC", "TP%"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in result.rows:
+        cells = [r["structure"], "-" if r["d"] is None else str(r["d"]), r["model"], fmt(r["params_32"], "d"),
+                 fmt(r["params_1"], "d"), millions(r["macs_32"]), millions(r["macs_1"]),
+                 fmt(r["first_ms_1t"], ".3f"), fmt(r["total_ms_1t"], ".3f")]
+        for t in many:
+            cells += [fmt(r[f"first_ms_{t}t"], ".3f"), fmt(r[f"total_ms_{t}t"], ".3f")]
+        cells += [fmt_pct(r["first_share_1t"]), fmt(r["energy_mj_1t"], ".3f"), fmt(r["ep"], ".3f"),
+                  fmt(r["auc"], ".3f"), fmt(r["tp_pct"], ".1f")]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
+def published_table(models: list[str]) -> list[str]:
+    """Return the markdown lines of the paper's published figures for the study's models."""
+    head = ["model", "params 32-bit", "params 1-bit", "MAC 32-bit (M)", "MAC 1-bit (M)",
+            "T_i total [ms] Raspberry Pi 4", "first-layer share of time"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for model in models:
+        p = PUBLISHED.get(model)
+        if p is None:
+            continue
+        share = p.get("first_stage_share")
+        lines.append("| " + " | ".join([
+            model, fmt_pub(p.get("params_32"), "d"), fmt_pub(p.get("params_1"), "d"),
+            fmt_pub(p.get("macs_32_m"), ".1f"), fmt_pub(p.get("macs_1_m"), ".1f"),
+            fmt_pub(p.get("total_ms_rpi4"), ".1f"), "--" if share is None else f"{100 * share:.0f}%",
+        ]) + " |")
+    return lines
+
+
+def share_lines(result) -> list[str]:
+    """Return the sentences comparing each HB model's first-stage share with FloppyNet's (1 thread)."""
+    ref = result.summary.get("reference", "FloppyNet")
+    shares = result.summary.get("first_share_1t", {})
+    below = result.summary.get("share_below_reference_1t", {})
+    if shares.get(ref) is None:
+        return [f"- {ref} was not part of this study (or has no per-layer times): no share comparison."]
+    lines = [f"- {ref}: first stage takes {fmt_pct(shares[ref])} of its time."]
+    for model, share in shares.items():
+        if model == ref:
+            continue
+        verdict = "smaller than" if below.get(model) else "NOT smaller than"
+        lines.append(f"- {model}: first stage takes {fmt_pct(share)} of its time, {verdict} {ref}'s "
+                     f"{fmt_pct(shares[ref])}.")
+    if below:
+        ok = all(below.values())
+        lines.append(f"- Every HB model's first-stage share is below {ref}'s: **{'yes' if ok else 'no'}**.")
+    return lines
+
+
+def ratio_lines(result) -> list[str]:
+    """Return the HB12-FN / FloppyNet time-ratio sentences (and every other model's ratio)."""
+    ref = result.summary.get("reference", "FloppyNet")
+    lines = []
+    for key, ratios in result.summary.get("time_ratio", {}).items():
+        thr = key.rstrip("t")
+        if "HB12-FN" in ratios:
+            lines.append(f"- Measured HB12-FN / {ref} time, {thr} thread(s), batch 1: "
+                         f"**{ratios['HB12-FN']:.3f}** ({100 * ratios['HB12-FN']:.1f}%).")
+        others = ", ".join(f"{m} {v:.3f}" for m, v in ratios.items() if m != "HB12-FN")
+        if others:
+            lines.append(f"- Other models / {ref}, {thr} thread(s): {others}.")
+    if not lines:
+        lines.append(f"- HB12-FN and {ref} were not both measured: no time ratio.")
+    p12, pfn = PUBLISHED["HB12-FN"]["total_ms_rpi4"], PUBLISHED["FloppyNet"]["total_ms_rpi4"]
+    lines.append(f"- Paper (Raspberry Pi 4, LCE): HB12-FN {p12} ms / FloppyNet {pfn} ms = "
+                 f"{PUBLISHED_HB12_FLOPPYNET_RATIO:.0%}.")
+    return lines
+
+
+def write_report(result, out_dir: Path) -> Path:
+    """Write ``report.md`` for a StudyResult into ``out_dir``; return its path."""
+    bench = result.benchmark
+    settings = bench.settings
+    energy = result.energy
+    lines = [
+        f"# hbvpr efficiency study: {result.dataset}",
+        "",
+        "Paper: Ferrarini, Milford, McDonald-Maier, Ehsan, *Highly-Efficient Binary Neural Networks for Visual "
+        "Place Recognition*, IROS 2022 (Table II, Figs. 6-7), reproduced on this machine.",
+        "",
+        "## Machine",
+        "",
+        f"- {machine_summary(result.machine)}",
+        f"- Energy: source **{energy['source']}**: {energy['note']}. RAPL: {energy.get('rapl') or 'n/a'}.",
+        "",
+        "## Table II, measured here",
+        "",
+        *table_ii(result),
+        "",
+        "First-stage params/MACs from `hbvpr complexity` (counted from the module structure); T_i from "
+        "`hbvpr benchmark` (engine, batch 1, median of the timed calls; first = HB-DS depthwise + quantize + "
+        "1x1 binary conv, or FloppyNet's first conv); E_i = P_w x T_i (Eq. 9, 1 thread); EP/AUC/TP% from "
+        f"`hbvpr evaluate` on {result.dataset}.",
+        "",
+        f"## Published figures ({PUBLISHED_SOURCE})",
+        "",
+        *published_table(result.models),
+        "",
+        "\"--\": no published figure available to this project for that cell.",
+        "",
+        "## First stage vs the rest (Fig. 7), 1 thread",
+        "",
+        *share_lines(result),
+        "",
+        "## Time ratio",
+        "",
+        *ratio_lines(result),
+        "",
+        "## Figures",
+        "",
+        "- `ep_vs_time.png`: EP vs T_i (circle area proportional to E_i when energy is available; Fig. 6).",
+        "- `layer_time.png`: first stage vs rest of the network per model (Fig. 7).",
+        "- `pr_curves.png`: precision-recall curves on the dataset.",
+        "",
+        "![EP vs time](ep_vs_time.png)",
+        "",
+        "![first layer vs rest](layer_time.png)",
+        "",
+        "![PR curves](pr_curves.png)",
+        "",
+        "## Settings",
+        "",
+        f"- Benchmark: threads {result.threads}, batch 1, up to {settings['repeats']} timed calls after "
+        f"{settings['warmup']} warm-up calls, at most {settings['max_seconds']} s per configuration "
+        f"(min {settings['min_repeats']}); {settings['timer']}; {settings['statistics']}.",
+        f"- Study wall time: {result.elapsed_s:.1f} s. All numbers: `study.json`.",
+    ]
+    if bench.notes:
+        lines += ["", "Notes:", *[f"- {n}" for n in bench.notes]]
+    path = out_dir / "report.md"
+    try:
+        path.write_text("\n".join(lines) + "\n")
+    except OSError as exc:
+        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
+    return path
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise HbvprError("hbvpr study needs matplotlib for its figures: pip install matplotlib") from None
+    return plt
+
+
+def _save(fig, path: Path, plt) -> None:
+    try:
+        fig.savefig(path, bbox_inches="tight")
+    except OSError as exc:
+        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
+
+
+def plot_ep_vs_time(result, path: Path) -> None:
+    """Write EP vs T_i total (1 thread), circle area proportional to E_i (paper Fig. 6)."""
+    plt = _pyplot()
+    rows = [r for r in result.rows if r["ep"] is not None and r["total_ms_1t"] is not None]
+    energies = [r["energy_mj_1t"] for r in rows]
+    have_energy = bool(rows) and all(e is not None for e in energies)
+    fig, ax = plt.subplots(figsize=(7, 5), dpi=120)
+    cmap = plt.get_cmap("tab10")
+    e_max = max(energies) if have_energy else None
+    for i, r in enumerate(rows):
+        area = 60 + 900 * r["energy_mj_1t"] / e_max if have_energy and e_max > 0 else 150
+        label = r["model"] + (f" ({r['energy_mj_1t']:.2f} mJ)" if have_energy else "")
+        ax.scatter(r["total_ms_1t"], r["ep"], s=area, color=cmap(i % 10), alpha=0.6, edgecolors="black",
+                   label=label)
+        ax.annotate(r["model"], (r["total_ms_1t"], r["ep"]), textcoords="offset points", xytext=(8, 6),
+                    fontsize=8)
+    ax.set_xlabel("T_i: descriptor time per image [ms] (engine, batch 1, 1 thread)")
+    ax.set_ylabel("EP (extended precision) on " + result.dataset)
+    title = "EP vs time per image"
+    title += ("; circle area proportional to energy per image E_i [mJ]" if have_energy
+              else "; energy unavailable: equal circles")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    if rows:
+        ax.legend(fontsize=8, loc="best", title="model" + (" (E_i)" if have_energy else ""),
+                  title_fontsize=8, markerscale=0.5)
+        ys = [r["ep"] for r in rows]
+        pad = max(0.02, (max(ys) - min(ys)) * 0.2)
+        ax.set_ylim(min(ys) - pad, max(ys) + pad)
+        ax.set_xlim(0, max(r["total_ms_1t"] for r in rows) * 1.25)
+    _save(fig, path, plt)
+
+
+def plot_layer_time(result, path: Path) -> None:
+    """Write stacked bars of first-stage vs rest-of-network time per model (paper Fig. 7)."""
+    plt = _pyplot()
+    threads = [1] + [t for t in result.threads if t != 1][-1:]
+    fig, axes = plt.subplots(1, len(threads), figsize=(6 * len(threads), 4.5), dpi=120, squeeze=False)
+    for ax, t in zip(axes[0], threads):
+        rows = [r for r in result.rows if r[f"first_ms_{t}t"] is not None]
+        names = [r["model"] for r in rows]
+        first = [r[f"first_ms_{t}t"] for r in rows]
+        rest = [r[f"total_ms_{t}t"] - r[f"first_ms_{t}t"] for r in rows]
+        x = range(len(rows))
+        ax.bar(x, first, color="tab:red", label="first stage (HB-DS / first conv)")
+        ax.bar(x, rest, bottom=first, color="tab:blue", label="rest of the network")
+        for i, r in enumerate(rows):
+            ax.text(i, r[f"total_ms_{t}t"], fmt_pct(r[f"first_share_{t}t"]), ha="center", va="bottom",
+                    fontsize=8)
+        ax.set_xticks(list(x))
+        ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
+        ax.set_ylabel("time per image [ms] (engine, batch 1)")
+        ax.set_title(f"{t} thread{'s' if t > 1 else ''}: first stage vs rest (label: first-stage share)",
+                     fontsize=9)
+        ax.grid(axis="y", alpha=0.3)
+        if rows:
+            ax.set_ylim(0, max(r[f"total_ms_{t}t"] for r in rows) * 1.15)
+        ax.legend(fontsize=8, loc="upper left")
+    _save(fig, path, plt)
+
+
+def write_plots(result, out_dir: Path) -> None:
+    """Write ``ep_vs_time.png`` and ``layer_time.png`` (``pr_curves.png`` comes from evaluate's plotting)."""
+    plot_ep_vs_time(result, out_dir / "ep_vs_time.png")
+    plot_layer_time(result, out_dir / "layer_time.png")

@@ -1,0 +1,348 @@
+"""The benchmark behind ``hbvpr benchmark``: latency per model x backend x threads x batch, in one run.
+
+For every configuration: warm-up calls, then up to ``repeats`` timed calls (``time.perf_counter_ns``
+around the call only; inputs are made before), stopping early once ``max_seconds`` of timed calls
+are spent (never fewer than ``MIN_REPEATS``). Reported per row:
+
+- ``median_ms``, ``p90_ms``: median and 90th percentile (numpy linear interpolation) of the call times.
+- ``per_image_ms = median_ms / batch``; ``images_per_s = 1000 * batch / median_ms``.
+- ``per_layer_ms``: per op ``{name, kind, stage, ms}``, the median over the repeats of that op's time
+  (engine ``layer_times()``; torch_fp32 forward hooks in separate, untimed-for-latency passes).
+- ``first_stage_ms``: median over the repeats of the summed first-stage ops (HB-DS depthwise + quantize
+  + 1x1 binary conv, or FloppyNet's float conv); ``first_stage_share = first_stage_ms / median_ms``
+  (the paper's Fig. 7); ``rest_ms = median_ms - first_stage_ms``.
+- energy: ``power_w`` and ``energy_mj_per_image = power_w * per_image_ms`` (Eq. 9) when a source exists.
+
+Ratios (``ratios``) are computed from rows of this same run only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..errors import HbvprError
+from .coldstart import measure_cold_start
+from .energy import EnergySource, choose_energy_source, energy_per_image_mj
+from .machine import describe_machine
+from .runners import BACKENDS, Runner, make_runners
+
+MIN_REPEATS = 3
+DEFAULT_BACKENDS = ("engine", "torch_fp32", "lce")
+
+
+@dataclass
+class Timing:
+    """Raw result of timing one callable: call times in ms, per-call layer times, energy reading."""
+
+    samples_ms: list[float]
+    layer_samples: list[list[dict]]
+    power_w: float | None
+
+
+def time_calls(
+    call: Callable[[], object],
+    warmup: int,
+    repeats: int,
+    max_seconds: float,
+    layer_times: Callable[[], list[dict] | None] | None = None,
+    energy: EnergySource | None = None,
+) -> Timing:
+    """Time ``call()``: ``warmup`` untimed calls, then up to ``repeats`` timed ones within ``max_seconds``.
+
+    Warm-up stops early after ``max_seconds / 2`` (at least one call). Timed loop: at least
+    ``MIN_REPEATS`` (or ``repeats`` if smaller) calls. ``layer_times()`` is read after each timed call.
+    The energy meter, when given, brackets the timed loop; ``power_w`` is its mean power.
+    """
+    if repeats < 1:
+        raise HbvprError(f"--repeats must be >= 1, got {repeats}")
+    if warmup < 0:
+        raise HbvprError(f"--warmup must be >= 0, got {warmup}")
+    begin = time.perf_counter_ns()
+    for i in range(warmup):
+        call()
+        if (time.perf_counter_ns() - begin) / 1e9 > max_seconds / 2:
+            break
+    samples: list[float] = []
+    layers: list[list[dict]] = []
+    meter = energy.meter if energy is not None else None
+    if meter is not None:
+        meter.start()
+    begin = time.perf_counter_ns()
+    min_repeats = min(MIN_REPEATS, repeats)
+    for _ in range(repeats):
+        t0 = time.perf_counter_ns()
+        call()
+        t1 = time.perf_counter_ns()
+        samples.append((t1 - t0) / 1e6)
+        if layer_times is not None:
+            lt = layer_times()
+            if lt:
+                layers.append(lt)
+        if len(samples) >= min_repeats and (t1 - begin) / 1e9 > max_seconds:
+            break
+    power_w = meter.stop().power_w if meter is not None else None
+    return Timing(samples, layers, power_w)
+
+
+def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], float | None]:
+    """Return (per-op medians [{name, kind, stage, ms}], median over calls of the first-stage sum in ms).
+
+    Ops are matched by position; every call must report the same op names in the same order.
+    """
+    if not layer_samples:
+        return [], None
+    first = layer_samples[0]
+    names = [op["name"] for op in first]
+    for sample in layer_samples:
+        if [op["name"] for op in sample] != names:
+            raise HbvprError("layer_times() changed its op list between calls; cannot take medians")
+    ms = np.array([[float(op["ms"]) for op in sample] for sample in layer_samples])
+    medians = np.median(ms, axis=0)
+    per_layer = [
+        {"name": op["name"], "kind": op.get("kind"), "stage": op.get("stage"), "ms": float(m)}
+        for op, m in zip(first, medians)
+    ]
+    is_first = np.array([op.get("stage") == "first" for op in first])
+    first_ms = float(np.median(ms[:, is_first].sum(axis=1))) if is_first.any() else None
+    return per_layer, first_ms
+
+
+def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
+    """Return one result row (see module docstring) from a runner's identity and its Timing."""
+    samples = np.asarray(timing.samples_ms, dtype=np.float64)
+    median_ms = float(np.median(samples))
+    p90_ms = float(np.percentile(samples, 90))
+    per_layer, first_ms = median_layers(timing.layer_samples)
+    per_image_ms = median_ms / batch
+    row = {
+        "model": runner.model,
+        "backend": runner.backend,
+        "type": runner.type,
+        "weights": runner.weights,
+        "threads": threads,
+        "batch": batch,
+        "repeats": int(samples.size),
+        "median_ms": median_ms,
+        "p90_ms": p90_ms,
+        "min_ms": float(samples.min()),
+        "per_image_ms": per_image_ms,
+        "images_per_s": 1000.0 * batch / median_ms if median_ms > 0 else math.inf,
+        "first_stage_ms": first_ms,
+        "rest_ms": (median_ms - first_ms) if first_ms is not None else None,
+        "first_stage_share": (first_ms / median_ms) if first_ms is not None and median_ms > 0 else None,
+        "per_layer_ms": per_layer,
+        "power_w": timing.power_w,
+        "energy_mj_per_image": energy_per_image_mj(timing.power_w, per_image_ms),
+    }
+    row.update(runner.extra_fields(threads, batch))
+    return row
+
+
+@dataclass
+class BenchmarkResult:
+    """Everything one benchmark run measured; ``to_json()`` is the documented JSON layout."""
+
+    machine: dict
+    settings: dict
+    energy: dict
+    results: list[dict] = field(default_factory=list)
+    cold_start: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    ratios: list[dict] = field(default_factory=list)
+
+    def find(self, model: str, backend: str, threads: int, batch: int) -> dict | None:
+        """Return the row for (model, backend, threads, batch), or None."""
+        for row in self.results:
+            if (row["model"], row["backend"], row["threads"], row["batch"]) == (model, backend, threads, batch):
+                return row
+        return None
+
+    def to_json(self) -> dict:
+        """Return {"machine", "settings", "energy", "results", "cold_start", "ratios", "notes"}."""
+        return {
+            "machine": self.machine,
+            "settings": self.settings,
+            "energy": self.energy,
+            "results": self.results,
+            "cold_start": self.cold_start,
+            "ratios": self.ratios,
+            "notes": self.notes,
+        }
+
+
+def _ratio(description: str, num: dict, den: dict) -> dict:
+    return {
+        "description": description,
+        "numerator": {k: num[k] for k in ("model", "backend", "threads", "batch")},
+        "denominator": {k: den[k] for k in ("model", "backend", "threads", "batch")},
+        "numerator_ms": num["median_ms"],
+        "denominator_ms": den["median_ms"],
+        "ratio": num["median_ms"] / den["median_ms"],
+    }
+
+
+def compute_ratios(result: BenchmarkResult, reference_model: str = "FloppyNet") -> list[dict]:
+    """Return time ratios (numerator median_ms / denominator median_ms) between rows of this run.
+
+    - every other BNN model vs ``reference_model``, same backend/threads/batch;
+    - ``torch_fp32`` and ``lce`` vs ``engine``, same model/threads/batch (> 1: the engine is faster);
+    - 1 thread vs the most threads, same model/backend/batch (> 1: threads help).
+    """
+    rows = result.results
+    ratios: list[dict] = []
+    for row in rows:
+        if row["type"] != "BNN" or row["model"] == reference_model:
+            continue
+        ref = result.find(reference_model, row["backend"], row["threads"], row["batch"])
+        if ref is not None:
+            ratios.append(_ratio(f"{row['model']} / {reference_model} time ({row['backend']})", row, ref))
+    for row in rows:
+        if row["backend"] in ("torch_fp32", "lce"):
+            eng = result.find(row["model"], "engine", row["threads"], row["batch"])
+            if eng is not None:
+                ratios.append(_ratio(f"{row['backend']} / engine time ({row['model']})", row, eng))
+    max_threads = max((r["threads"] for r in rows), default=1)
+    if max_threads > 1:
+        for row in rows:
+            if row["threads"] != 1:
+                continue
+            many = result.find(row["model"], row["backend"], max_threads, row["batch"])
+            if many is not None:
+                ratios.append(
+                    _ratio(f"1 / {max_threads} threads time ({row['model']}, {row['backend']})", row, many)
+                )
+    return ratios
+
+
+def run_benchmark(
+    models: list[str],
+    threads: list[int] = (1,),
+    batches: list[int] = (1,),
+    backends: list[str] = DEFAULT_BACKENDS,
+    repeats: int = 20,
+    warmup: int = 3,
+    max_seconds: float = 2.0,
+    cold_start: bool = True,
+    power_watts: float | None = None,
+    map_size: int = 100,
+    log: Callable[[str], None] | None = None,
+) -> BenchmarkResult:
+    """Benchmark every model x backend x threads x batch and return one BenchmarkResult.
+
+    ``models``: registered BNN names ("HB12-FN"), model file paths (.tflite/.hbvpr), or baseline
+    describer names (HOG, HOG-vprbench, CoHOG, CoHOG-vprbench, VGG16, AlexNet, CALC).
+    ``backends`` applies to BNNs: "engine", "torch_fp32" (same architecture, float32 convs, random
+    weights), "lce" (skipped with a note when larq_compute_engine is not importable).
+    """
+    if not models:
+        raise HbvprError("benchmark needs at least one --model")
+    threads = _check_positive(threads, "--threads")
+    batches = _check_positive(batches, "--batch")
+    unknown = [b for b in backends if b not in BACKENDS]
+    if unknown:
+        raise HbvprError(f"unknown --backend {', '.join(unknown)} (choose from {', '.join(BACKENDS)})")
+    if max_seconds <= 0:
+        raise HbvprError(f"--max-seconds must be > 0, got {max_seconds}")
+    energy = choose_energy_source(power_watts)
+    result = BenchmarkResult(
+        machine=describe_machine(),
+        settings={
+            "models": list(models),
+            "threads": threads,
+            "batches": batches,
+            "backends": list(backends),
+            "repeats": repeats,
+            "warmup": warmup,
+            "max_seconds": max_seconds,
+            "min_repeats": MIN_REPEATS,
+            "map_size": map_size,
+            "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
+            "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
+        },
+        energy=energy.to_json(),
+    )
+    runners, notes = make_runners(models, backends, map_size=map_size, batches=batches)
+    result.notes.extend(notes)
+    for runner in runners:
+        for t in threads:
+            for b in batches:
+                call = runner.prepare(t, b)
+                timing = time_calls(call, warmup, repeats, max_seconds, runner.layer_times, energy)
+                row = summarize(runner, t, b, timing)
+                result.results.append(row)
+                if log is not None:
+                    log(format_row(row))
+        result.notes.extend(runner.notes)
+        runner.close()
+    if cold_start:
+        for runner in runners:
+            if runner.backend == "engine":
+                result.cold_start[runner.model] = measure_cold_start(runner.source)
+    result.ratios = compute_ratios(result)
+    return result
+
+
+def _check_positive(values, option: str) -> list[int]:
+    values = [int(v) for v in values]
+    if not values or any(v < 1 for v in values):
+        raise HbvprError(f"{option} needs positive integers, got {values}")
+    return sorted(set(values))
+
+
+def _fmt(value, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def format_row(row: dict) -> str:
+    """Return one table line for a result row."""
+    share = row.get("first_stage_share")
+    return (
+        f"{row['model']:<15} {row['backend']:<10} {row['type']:<9} {row['threads']:>3} {row['batch']:>5} "
+        f"{row['median_ms']:>10.3f} {row['p90_ms']:>10.3f} {row['per_image_ms']:>9.3f} "
+        f"{row['images_per_s']:>9.1f} {_fmt(row.get('first_stage_ms'), '>9.3f'):>9} "
+        f"{_fmt(None if share is None else 100 * share, '>6.1f'):>6} {_fmt(row.get('energy_mj_per_image'), '>8.2f'):>8}"
+    )
+
+
+TABLE_HEADER = (
+    f"{'model':<15} {'backend':<10} {'type':<9} {'thr':>3} {'batch':>5} {'median ms':>10} {'p90 ms':>10} "
+    f"{'ms/img':>9} {'img/s':>9} {'first ms':>9} {'first%':>6} {'mJ/img':>8}"
+)
+
+
+def format_report(result: BenchmarkResult) -> str:
+    """Return the readable multi-section text report of a BenchmarkResult."""
+    lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)]
+    lines += [format_row(row) for row in result.results]
+    matches = [r for r in result.results if r.get("match_ms_per_query") is not None]
+    if matches:
+        lines += ["", "Matching time (separate from descriptor time):"]
+        for r in matches:
+            lines.append(
+                f"  {r['model']} threads {r['threads']}: {r['match_ms_per_query']:.3f} ms per query against "
+                f"a map of {r['map_size']} ({r['match_ms_per_pair'] * 1000:.3f} us per query-reference pair)"
+            )
+    if result.cold_start:
+        lines += ["", "Cold start (fresh process: import + load + first call, numba cache warm):"]
+        for model, cs in result.cold_start.items():
+            if cs.get("cold_start_s") is None:
+                lines.append(f"  {model}: n/a ({cs.get('error')})")
+            else:
+                lines.append(
+                    f"  {model}: {cs['cold_start_s']:.2f} s (import {cs['import_s']:.2f}, load {cs['load_s']:.2f}, "
+                    f"first call {cs['first_call_s']:.2f}); whole process {cs['process_s']:.2f} s"
+                )
+    if result.ratios:
+        lines += ["", "Ratios (from this run; numerator median / denominator median):"]
+        for r in result.ratios:
+            n, d = r["numerator"], r["denominator"]
+            lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}")
+    lines += ["", f"Energy: {result.energy['note']}"]
+    if result.notes:
+        lines += ["", "Notes:"] + [f"  - {n}" for n in result.notes]
+    return "\n".join(lines)

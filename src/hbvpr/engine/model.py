@@ -1,0 +1,215 @@
+"""``EngineModel`` and ``load_model``: run a bit-packed BNN (LCE .tflite, .hbvpr file or registered name).
+
+>>> model = load_model("HB12-FN", threads=1)          # $HBVPR_MODELS/lce/HB12-FN.tflite
+>>> y = model.forward(x)                               # float32 [N, 227, 227, 3] -> [N, 6, 6, 256]
+>>> d = model.describe(["a.jpg", rgb_uint8])           # float32 [N, 9216], L2-normalized
+>>> model.layer_times()                                # per-step times of the last call
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HbvprError
+from ..paths import models_dir
+from .graph import EngineGraph
+
+_MAX_PLANS = 3
+
+
+def _max_threads() -> int:
+    import numba
+
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+class EngineModel:
+    """A compiled engine graph: ``forward``, ``describe``, ``layer_times``; ``threads`` numba threads per call."""
+
+    kind = "BNN"
+
+    def __init__(self, graph: EngineGraph, threads: int = 1, name: str | None = None):
+        self.shapes = graph.validate()
+        self.graph = graph
+        self.name = name or graph.name
+        self.threads = threads
+        self.input_shape = tuple(int(v) for v in graph.input_shape)
+        self.output_shape = tuple(int(v) for v in self.shapes[-1])
+        self._plans: OrderedDict = OrderedDict()
+        self._last = None
+
+    # ---- configuration ---------------------------------------------------------------------
+    @property
+    def threads(self) -> int:
+        """Number of numba threads used by each call (1 .. NUMBA_NUM_THREADS)."""
+        return self._threads
+
+    @threads.setter
+    def threads(self, value: int) -> None:
+        limit = _max_threads()
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= limit:
+            raise HbvprError(f"threads must be an integer in 1..{limit} (NUMBA_NUM_THREADS), got {value!r}")
+        self._threads = int(value)
+
+    @property
+    def descriptor_dim(self) -> int:
+        """Length of the flattened descriptor (6*6*256 = 9216 for the paper's networks)."""
+        return int(np.prod(self.output_shape))
+
+    def cache_key(self) -> dict:
+        """Return a JSON-able key: method name, weights hash and preprocessing."""
+        return {"method": self.name, "backend": "hbvpr-engine",
+                "weights_sha256": self.graph.metadata.get("sha256"),
+                "preprocess": f"cv2.INTER_LINEAR {self.input_shape[0]}x{self.input_shape[1]} RGB /255"}
+
+    # ---- running -----------------------------------------------------------------------------
+    def _plan(self, batch: int):
+        from .runner import Plan
+
+        plan = self._plans.get(batch)
+        if plan is None:
+            plan = Plan(self.graph, batch)
+            self._plans[batch] = plan
+            while len(self._plans) > _MAX_PLANS:
+                self._plans.popitem(last=False)
+        else:
+            self._plans.move_to_end(batch)
+        return plan
+
+    def _check_input(self, x) -> np.ndarray:
+        if not isinstance(x, np.ndarray):
+            raise HbvprError(f"{self.name}: forward expects a numpy array, got {type(x).__name__}")
+        if x.dtype != np.float32:
+            raise HbvprError(f"{self.name}: forward expects float32 input in [0, 1], got dtype {x.dtype} "
+                             "(use .astype(np.float32) / 255 for uint8 images, or describe())")
+        if x.ndim == 3:
+            x = x[None]
+        if x.ndim != 4 or tuple(x.shape[1:]) != self.input_shape or x.shape[0] < 1:
+            raise HbvprError(f"{self.name}: forward expects float32 [N, {', '.join(map(str, self.input_shape))}] "
+                             f"(NHWC), got shape {list(x.shape)}")
+        return x
+
+    def forward(self, x: np.ndarray) -> np.ndarray:
+        """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5)."""
+        import numba
+
+        x = self._check_input(x)
+        plan = self._plan(x.shape[0])
+        previous = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            out = plan.run(x)
+        finally:
+            numba.set_num_threads(previous)
+        self._last = plan
+        return out
+
+    def forward_intermediates(self, x: np.ndarray) -> list:
+        """Run op by op with the unfused kernels; return every op's output (for checks against LCE)."""
+        import numba
+
+        from .ops import run_op
+
+        x = self._check_input(x)
+        previous = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            outs = []
+            for op in self.graph.ops:
+                x = run_op(op, x)
+                outs.append(x)
+        finally:
+            numba.set_num_threads(previous)
+        return outs
+
+    def prepare(self, image) -> np.ndarray:
+        """Turn an image path or uint8 RGB array [H, W, 3] into the model input float32 [227, 227, 3]."""
+        from .preprocess import load_image_rgb, prepare_image
+
+        if isinstance(image, (str, os.PathLike)):
+            image = load_image_rgb(image)
+        return prepare_image(image, self.input_shape[:2])
+
+    def describe(self, images) -> np.ndarray:
+        """Compute L2-normalized descriptors float32 [N, 9216] for images.
+
+        ``images``: a list of paths / uint8 RGB arrays of any size, one uint8 image [H, W, 3], a uint8
+        batch [N, H, W, 3], or an already prepared float32 batch [N, 227, 227, 3] (``prepare`` outputs).
+        d = flatten(forward(x)) / ||flatten(forward(x))||_2 (a zero vector stays zero).
+        """
+        if isinstance(images, np.ndarray) and images.dtype == np.float32:
+            batch = images
+        else:
+            if isinstance(images, np.ndarray) and images.dtype == np.uint8 and images.ndim == 3:
+                images = [images]
+            if isinstance(images, (str, os.PathLike)):
+                images = [images]
+            try:
+                items = list(images)
+            except TypeError:
+                raise HbvprError(f"{self.name}: describe expects image paths or uint8 RGB arrays, "
+                                 f"got {type(images).__name__}") from None
+            if not items:
+                raise HbvprError(f"{self.name}: describe got no images")
+            batch = np.stack([self.prepare(img) for img in items])
+        out = self.forward(batch).reshape(batch.shape[0], -1)
+        norms = np.sqrt(np.sum(out.astype(np.float64) ** 2, axis=1, keepdims=True))
+        return (out / np.where(norms > 0, norms, 1.0)).astype(np.float32)
+
+    # ---- timing -------------------------------------------------------------------------------
+    def layer_times(self) -> list:
+        """Per-step times of the last ``forward``: [{name, kind, stage ("first"/"rest"), ms}]."""
+        if self._last is None:
+            return []
+        return [{"name": s.name, "kind": s.kind, "stage": s.stage, "ms": float(t)}
+                for s, t in zip(self._last.steps, self._last.times_ms)]
+
+    @property
+    def first_stage_ms(self) -> float:
+        """Time of the first-stage steps in the last ``forward`` (ms)."""
+        return float(sum(t["ms"] for t in self.layer_times() if t["stage"] == "first"))
+
+    def __repr__(self) -> str:
+        return f"EngineModel({self.name!r}, ops={len(self.graph.ops)}, threads={self._threads})"
+
+
+def resolve_model_path(source) -> Path:
+    """Return the model file for a path or a registered name (``$HBVPR_MODELS/lce/<name>.tflite``, ...)."""
+    path = Path(source).expanduser()
+    if path.suffix.lower() in (".tflite", ".hbvpr") or os.sep in str(source) or path.exists():
+        if not path.is_file():
+            raise HbvprError(f"model file not found: {path}")
+        return path
+    root = models_dir()
+    candidates = [root / "lce" / f"{source}.tflite", root / f"{source}.tflite",
+                  root / f"{source}.hbvpr", root / "hbvpr" / f"{source}.hbvpr"]
+    for cand in candidates:
+        if cand.is_file():
+            return cand
+    raise HbvprError(f"unknown model {source!r}: looked for " + ", ".join(str(c) for c in candidates)
+                     + " (set HBVPR_MODELS to the directory holding the models)")
+
+
+def load_model(source, threads: int = 1) -> EngineModel:
+    """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``."""
+    if isinstance(source, EngineGraph):
+        return EngineModel(source, threads=threads)
+    if not isinstance(source, (str, os.PathLike)):
+        raise HbvprError(f"load_model expects a path or a model name, got {type(source).__name__}")
+    path = resolve_model_path(source)
+    if path.suffix.lower() == ".hbvpr":
+        from ..formats.hbvpr_file import read_hbvpr
+
+        graph = read_hbvpr(path)
+    elif path.suffix.lower() == ".tflite":
+        from ..formats.tflite_read import read_tflite
+
+        graph = read_tflite(path)
+    else:
+        raise HbvprError(f"unsupported model file type {path.suffix!r} ({path}); expected .tflite or .hbvpr")
+    name = path.stem if path.suffix.lower() == ".tflite" else (graph.name or path.stem)
+    return EngineModel(graph, threads=threads, name=name)

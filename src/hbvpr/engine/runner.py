@@ -1,0 +1,288 @@
+"""Compile an ``EngineGraph`` into a fused execution plan for one batch size and run it.
+
+A ``Plan`` preallocates every buffer once (activations, bit-packed buffers with their zero-word
+padding border for the next binary conv, the phase-split input of the depthwise conv) and turns the
+op list into a few fused steps. Fusion never crosses a stage boundary (``"first"``/``"rest"``), so
+per-step times add up to the per-stage times. Fused patterns (all exact, see kernels.py):
+
+- ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage)
+- ``bconv2d -> max_pool2d [-> mul] [-> add] [-> quantize]``  (only the pooled pixels are computed)
+- ``max_pool2d [-> mul] [-> add] [-> quantize]``
+- ``mul [-> add]``
+Everything else runs as single ops.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import kernels as K
+from .graph import EngineGraph
+from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, pad_amounts
+from .packing import packed_words
+
+_DUMMY_F = np.zeros(1, np.float32)
+_DUMMY_BITS = np.zeros((1, 1, 1, 1), np.int32)
+_DUMMY_F4 = np.zeros((1, 1, 1, 1), np.float32)
+
+
+@dataclass
+class Step:
+    """One executed kernel call: ``name`` (op names joined by '+'), ``kind``, ``stage``, ``run()``."""
+
+    name: str
+    kind: str
+    stage: str
+    run: object
+
+
+class _Tensor:
+    """The running tensor: a float32 buffer or a bit-packed buffer with a zero border for padding."""
+
+    def __init__(self, array, h, w, c, packed=False, top=0, left=0):
+        self.array, self.h, self.w, self.c = array, h, w, c
+        self.packed, self.top, self.left = packed, top, left
+
+
+class Plan:
+    """Fused kernels with preallocated buffers for ``graph`` at batch size ``batch``."""
+
+    def __init__(self, graph: EngineGraph, batch: int):
+        self.graph = graph
+        self.batch = batch
+        self.ops = graph.ops
+        self.shapes = graph.validate()
+        h, w, c = graph.input_shape
+        self.input = np.empty((batch, h, w, c), np.float32)
+        self.steps: list[Step] = []
+        cur = _Tensor(self.input, h, w, c)
+        i = 0
+        while i < len(self.ops):
+            i, cur = self._compile(i, cur)
+        self.output = cur.array
+        self.times_ms = [0.0] * len(self.steps)
+
+    # ---- helpers --------------------------------------------------------------------------
+    def _chain(self, i: int, kinds: tuple) -> list:
+        """Return the ops following i (same stage) whose kinds match ``kinds`` in order (prefix)."""
+        stage = self.ops[i].stage
+        got = []
+        for k, kind in enumerate(kinds):
+            j = i + 1 + k
+            if j >= len(self.ops) or self.ops[j].kind != kind or self.ops[j].stage != stage:
+                break
+            got.append(self.ops[j])
+        return got
+
+    def _bits_buffer(self, after: int, h: int, w: int, c: int):
+        """Allocate the packed buffer for the tensor produced by op ``after``: padded for its consumer."""
+        pt = pb = pl = pr = 0
+        nxt = self.ops[after + 1] if after + 1 < len(self.ops) else None
+        if nxt is not None and nxt.kind == "bconv2d":
+            kh, kw = nxt.arrays["filter_bits"].shape[1:3]
+            _, _, pt, pb, pl, pr = pad_amounts(h, w, kh, kw, nxt.params["stride"], nxt.params["padding"])
+        buf = np.zeros((self.batch, h + pt + pb, w + pl + pr, packed_words(c)), np.int32)
+        return _Tensor(buf, h, w, c, packed=True, top=pt, left=pl)
+
+    def _float_buffer(self, h: int, w: int, c: int) -> _Tensor:
+        return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
+
+    def _add(self, ops: list, run) -> None:
+        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), ops[0].stage, run))
+
+    # ---- compilation ------------------------------------------------------------------------
+    def _compile(self, i: int, cur: _Tensor):
+        op = self.ops[i]
+        if op.kind == "depthwise_conv2d":
+            return self._depthwise(i, cur)
+        if op.kind == "conv2d":
+            return self._conv2d(i, cur)
+        if op.kind == "bconv2d":
+            return self._bconv(i, cur)
+        if op.kind == "max_pool2d":
+            return self._pool(i, cur)
+        if op.kind == "quantize":
+            out = self._bits_buffer(i, cur.h, cur.w, cur.c)
+            x, d = cur.array, out.array
+            self._add([op], lambda: K._quantize(x, d, out.top, out.left))
+            return i + 1, out
+        # mul / add (+ add)
+        ops = [op] + (self._chain(i, ("add",)) if op.kind == "mul" else [])
+        do_mul = op.kind == "mul"
+        scale = op.arrays["constant"] if do_mul else _DUMMY_F
+        shift = ops[-1].arrays["constant"] if ops[-1].kind == "add" else _DUMMY_F
+        scale = np.ascontiguousarray(scale, np.float32)
+        shift = np.ascontiguousarray(shift, np.float32)
+        out = self._float_buffer(cur.h, cur.w, cur.c)
+        x, d, do_add = cur.array, out.array, ops[-1].kind == "add"
+        self._add(ops, lambda: K._scale_shift(x, scale, shift, do_mul, do_add, d))
+        return i + len(ops), out
+
+    def _depthwise(self, i: int, cur: _Tensor):
+        op = self.ops[i]
+        p = op.params
+        wts = np.ascontiguousarray(op.arrays["weights"], np.float32)
+        bias = np.ascontiguousarray(op.arrays["bias"], np.float32)
+        kh, kw, cm = wts.shape
+        sh, sw = p["stride"]
+        mult = int(p["depth_multiplier"])
+        oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
+        wq = max(-(-(cur.w + pl + pr) // sw), (kw - 1) // sw + ow)
+        xph = np.empty((self.batch, cur.c, cur.h + pt + pb, sw, wq), np.float32)
+        x = cur.array
+
+        def split():
+            K._phase_split(x, pt, pl, sw, xph)
+
+        tail = self._chain(i, ("quantize", "bconv2d"))
+        if len(tail) == 2:
+            b = tail[1]
+            fb = b.arrays["filter_bits"]
+            if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1]:
+                tail = tail[:1]
+        if len(tail) == 2:
+            b = tail[1]
+            fb = b.arrays["filter_bits"]
+            filt = np.ascontiguousarray(fb[:, 0, 0, :].T, np.int32)  # [words, O]
+            m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
+                                                    b.params["channels_in"], b.params["activation"])
+            out = self._float_buffer(oh, ow, fb.shape[0])
+            d = out.array
+
+            def run():
+                split()
+                K._depthwise_quantize_bconv1x1(xph, wts, bias, sh, sw, mult, oh, ow, filt, m2, b2,
+                                               b.params["channels_in"], lo, hi, d)
+            self._add([op, *tail], run)
+            return i + 3, out
+        if len(tail) == 1:
+            out = self._bits_buffer(i + 1, oh, ow, cm)
+            d = out.array
+
+            def run():
+                split()
+                K._depthwise_quantize(xph, wts, bias, sh, sw, mult, oh, ow, d, out.top, out.left)
+            self._add([op, tail[0]], run)
+            return i + 2, out
+        out = self._float_buffer(oh, ow, cm)
+        d = out.array
+
+        def run():
+            split()
+            K._depthwise(xph, wts, bias, sh, sw, mult, d)
+        self._add([op], run)
+        return i + 1, out
+
+    def _conv2d(self, i: int, cur: _Tensor):
+        op = self.ops[i]
+        wts = op.arrays["weights"]
+        o, kh, kw, _ = wts.shape
+        oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, op.params["stride"], op.params["padding"])
+        wt = conv_weights_t(wts)
+        bias = np.ascontiguousarray(op.arrays["bias"], np.float32)
+        sh, sw = op.params["stride"]
+        x = cur.array
+        padded = (pt, pb, pl, pr) != (0, 0, 0, 0)
+        xpad = np.zeros((self.batch, cur.h + pt + pb, cur.w + pl + pr, cur.c), np.float32) if padded else x
+        out = self._float_buffer(oh, ow, o)
+        d = out.array
+
+        def run():
+            if padded:
+                K._pad_nhwc(x, pt, pl, xpad)
+            K._conv2d(xpad, wt, bias, sh, sw, d)
+        self._add([op], run)
+        return i + 1, out
+
+    def _bn_tail(self, i: int):
+        """Return (ops, scale, shift, do_mul, do_add, quantize?) for [mul] [add] [quantize] after op i."""
+        ops = []
+        j = i
+        scale, shift = _DUMMY_F, _DUMMY_F
+        do_mul = do_add = do_quant = False
+        for kind in ("mul", "add", "quantize"):
+            nxt = self.ops[j + 1] if j + 1 < len(self.ops) else None
+            if nxt is None or nxt.kind != kind or nxt.stage != self.ops[i].stage:
+                continue
+            ops.append(nxt)
+            j += 1
+            if kind == "mul":
+                do_mul, scale = True, np.ascontiguousarray(nxt.arrays["constant"], np.float32)
+            elif kind == "add":
+                do_add, shift = True, np.ascontiguousarray(nxt.arrays["constant"], np.float32)
+            else:
+                do_quant = True
+        return ops, scale, shift, do_mul, do_add, do_quant
+
+    def _bconv(self, i: int, cur: _Tensor):
+        op = self.ops[i]
+        p = op.params
+        fb = op.arrays["filter_bits"]
+        o, kh, kw, _ = fb.shape
+        oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
+        if not (cur.packed and cur.top == pt and cur.left == pl):  # pragma: no cover - plan invariant
+            raise AssertionError("bconv input buffer is not padded for it")
+        filt = bconv_filter_t(fb)
+        m2, b2, lo, hi = bconv_output_transform(op.arrays["post_multiplier"], op.arrays["post_bias"],
+                                                kh * kw * p["channels_in"], p["activation"])
+        sh, sw = p["stride"]
+        x = cur.array
+        pool = self._chain(i, ("max_pool2d",))
+        if not pool:
+            out = self._float_buffer(oh, ow, o)
+            d = out.array
+            self._add([op], lambda: K._bconv(x, filt, sh, sw, m2, b2, lo, hi, d))
+            return i + 1, out
+        pop = pool[0]
+        fh, fw = pop.params["filter"]
+        ph, pw = pop.params["stride"]
+        qh, qw, qt, _, ql, _ = pad_amounts(oh, ow, fh, fw, pop.params["stride"], pop.params["padding"])
+        tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i + 1)
+        if do_quant:
+            out = self._bits_buffer(i + 1 + len(tail), qh, qw, o)
+            dst, fout = out.array, _DUMMY_F4
+        else:
+            out = self._float_buffer(qh, qw, o)
+            dst, fout = _DUMMY_BITS, out.array
+        top, left = out.top, out.left
+
+        def run():
+            K._bconv_pool(x, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
+                          scale, shift, do_mul, do_add, do_quant, fout, dst, top, left)
+        self._add([op, pop, *tail], run)
+        return i + 2 + len(tail), out
+
+    def _pool(self, i: int, cur: _Tensor):
+        op = self.ops[i]
+        fh, fw = op.params["filter"]
+        sh, sw = op.params["stride"]
+        oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, fh, fw, op.params["stride"], op.params["padding"])
+        tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i)
+        x = cur.array
+        if do_quant:
+            out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
+            d = out.array
+
+            def run():
+                K._pool_bn_quantize(x, fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
+                                    d, out.top, out.left)
+            self._add([op, *tail], run)
+            return i + 1 + len(tail), out
+        out = self._float_buffer(oh, ow, cur.c)
+        d = out.array
+        self._add([op], lambda: K._max_pool(x, fh, fw, sh, sw, pt, pl, d))
+        return i + 1, out
+
+    # ---- execution --------------------------------------------------------------------------
+    def run(self, x: np.ndarray) -> np.ndarray:
+        """Run the plan on x float32 [batch, H, W, C]; return a fresh copy of the output."""
+        np.copyto(self.input, x)
+        clock = time.perf_counter
+        for k, step in enumerate(self.steps):
+            t0 = clock()
+            step.run()
+            self.times_ms[k] = (clock() - t0) * 1e3
+        return self.output.copy()

@@ -1,0 +1,111 @@
+"""Training checkpoints: atomic writes, safe loading (``torch.load(weights_only=True)``), RNG capture.
+
+A checkpoint is a dict of tensors and plain Python values only, so it loads with ``weights_only=True``
+(no arbitrary unpickling):
+
+- ``format``: ``"hbvpr-train-checkpoint"``, ``format_version``: 1
+- ``model``, ``optimizer``, ``scheduler`` (and ``scaler`` for CUDA mixed precision): ``state_dict()`` s
+- ``epoch``: number of completed epochs; ``best_acc``: best validation top-1 so far; ``history``: list of
+  per-epoch log rows (dicts of floats)
+- ``config``: the :class:`~hbvpr.train.config.TrainConfig` as a dict; ``model_name``, ``classes``
+- ``rng``: ``torch`` (ByteTensor), ``cuda`` (list of ByteTensors), ``numpy`` (keys/pos/gauss as tensors
+  and floats), ``python`` (``random.getstate()`` as lists), ``sampler_seed`` (the DataLoader order is
+  ``DistributedSampler(seed=sampler_seed)`` with ``set_epoch(epoch)``, so it is restored by the epoch).
+
+Writes go to a temporary file in the same folder, are flushed and fsync'ed, then ``os.replace``-d over the
+target: a crash mid-write leaves the previous checkpoint intact (and no half-written file under its name).
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import random
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import HbvprError
+
+FORMAT = "hbvpr-train-checkpoint"
+FORMAT_VERSION = 1
+
+
+def capture_rng_state(sampler_seed: int) -> dict:
+    """Return the torch / CUDA / numpy / python RNG states as tensors and plain values."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, py_state, gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        "numpy": {"kind": str(kind), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)),
+                  "pos": int(pos), "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": int(version), "state": [int(v) for v in py_state],
+                   "gauss": None if gauss is None else float(gauss)},
+        "sampler_seed": int(sampler_seed),
+    }
+
+
+def restore_rng_state(state: dict) -> int:
+    """Restore the RNG states captured by :func:`capture_rng_state`; return the sampler seed."""
+    try:
+        torch.set_rng_state(state["torch"])
+        if state["cuda"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda"])
+        n = state["numpy"]
+        np.random.set_state((n["kind"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                             n["cached_gaussian"]))
+        p = state["python"]
+        random.setstate((p["version"], tuple(p["state"]), p["gauss"]))
+        return int(state["sampler_seed"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise HbvprError(f"checkpoint has an invalid RNG state: {exc}") from None
+
+
+def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
+    """Write ``state`` to ``path`` atomically (temp file in the same folder, fsync, ``os.replace``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state}
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(payload, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        raise HbvprError(f"cannot write checkpoint {path}: {exc.strerror or exc}") from None
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict:
+    """Load a checkpoint written by :func:`save_checkpoint` (``weights_only=True``).
+
+    Raises ``HbvprError`` naming the file when it is missing, truncated/corrupt, or not an hbvpr
+    training checkpoint.
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "last.pt"
+    if not path.is_file():
+        raise HbvprError(f"checkpoint not found: {path}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile,
+            AttributeError, KeyError, IndexError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise HbvprError(f"checkpoint {path} is corrupt or not a checkpoint ({first})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise HbvprError(f"{path} is not an hbvpr training checkpoint")
+    if state.get("format_version") != FORMAT_VERSION:
+        raise HbvprError(f"checkpoint {path} has unsupported format version {state.get('format_version')!r}")
+    for key in ("model", "epoch", "config"):
+        if key not in state:
+            raise HbvprError(f"checkpoint {path} lacks '{key}'")
+    return state

@@ -1,0 +1,198 @@
+"""``hbvpr.evaluate``: describe a dataset with each method, match, and compute VPR-Bench metrics.
+
+Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``type``, ``dataset``,
+``n_ref``, ``n_query``, ``tp_pct``, ``ep``, ``p_r0``, ``r_p100``, ``auc``, ``recall_at`` {"1", "5", "10",
+"20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
+scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
+("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
+``gt_rule``, ``skipped_images``, ``cache_hit``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HbvprError
+from . import datasets as dsmod
+from . import groundtruth as gtmod
+from .cache import DescriptorCache
+from .extract import extract, measure_describe_ms
+from .matching import MATCHERS, match, matches_from_similarity, pack_signs
+from .metrics import RECALL_DENOMINATORS, RECALL_NS, compute_metrics
+
+
+def _split(values) -> list:
+    if values is None:
+        return []
+    if isinstance(values, (str, Path)) or not isinstance(values, (list, tuple)):
+        values = [values]
+    out = []
+    for v in values:
+        if isinstance(v, str):
+            out.extend(s.strip() for s in v.split(",") if s.strip())
+        else:
+            out.append(v)
+    return out
+
+
+def load_similarity(path) -> np.ndarray:
+    """Load a precomputed similarity [n_query, n_ref] from .npy, .npz (key ``similarity`` or sole array) or .csv."""
+    path = Path(path)
+    if not path.is_file():
+        raise HbvprError(f"similarity file not found: {path}")
+    try:
+        if path.suffix.lower() == ".npy":
+            s = np.load(path, allow_pickle=False)
+        elif path.suffix.lower() == ".npz":
+            with np.load(path, allow_pickle=False) as z:
+                if "similarity" in z.files:
+                    s = z["similarity"]
+                elif len(z.files) == 1:
+                    s = z[z.files[0]]
+                else:
+                    raise HbvprError(f"similarity {path}: no 'similarity' array (found {', '.join(z.files)})")
+        elif path.suffix.lower() in (".csv", ".txt"):
+            s = np.loadtxt(path, delimiter=",", ndmin=2)
+        else:
+            raise HbvprError(f"similarity {path}: unknown format (use .npy, .npz or .csv)")
+    except (OSError, ValueError) as exc:
+        raise HbvprError(f"cannot read similarity {path}: {exc}") from None
+    if s.ndim != 2 or s.dtype.kind not in "fiu":
+        raise HbvprError(f"similarity {path} must be a numeric 2-D array [n_query, n_ref], got {s.dtype} {s.shape}")
+    return s
+
+
+def _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench) -> list[dsmod.Dataset]:
+    names = _split(dataset)
+    sources = sum([bool(names), ref is not None or query is not None, vprbench is not None])
+    if sources != 1:
+        raise HbvprError("give exactly one image source: --dataset NAME, --ref DIR --query DIR, or --vprbench DIR")
+    if names:
+        if gt is not None or tolerance is not None:
+            raise HbvprError("--gt/--tolerance apply to --ref/--query (built-in datasets carry their ground truth)")
+        return [dsmod.load_dataset(n) for n in names]
+    if vprbench is not None:
+        return [dsmod.vprbench_dataset(vprbench)]
+    if ref is None or query is None:
+        raise HbvprError("--ref and --query must be given together")
+    return [dsmod.custom_dataset(ref, query, tolerance=tolerance, gt=gt)]
+
+
+def _result(method: str, kind: str, dataset: str, n_ref: int, n_query: int, metrics, **extra) -> dict:
+    out = {"method": method, "type": kind, "dataset": dataset, "n_ref": n_ref, "n_query": n_query}
+    out.update(metrics.as_dict())
+    out.update(extra)
+    return out
+
+
+def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
+    t0 = time.perf_counter()
+    s = load_similarity(similarity)
+    if gt is None:
+        raise HbvprError("--similarity needs --gt FILE (ground truth for its [n_query, n_ref] scores)")
+    n_q, n_r = s.shape
+    truth = gtmod.load_gt_file(gt, [str(i) for i in range(n_q)], [str(i) for i in range(n_r)])
+    truth.check_shape(n_q, n_r, str(gt))
+    m = matches_from_similarity(s)
+    metrics = compute_metrics(m.best_index, m.best_score, truth, similarity=s, recall_denominator=recall_denominator)
+    name = method or Path(similarity).stem
+    res = _result(name, "precomputed", dataset or Path(similarity).parent.name or "custom", n_r, n_q, metrics,
+                  describe_ms=None, total_s=time.perf_counter() - t0, match_s=0.0, similarity="precomputed",
+                  gt_rule=f"ground truth {gt}")
+    return res, metrics
+
+
+def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_size, skip_bad_images, cache,
+                  matcher, recall_denominator, progress):
+    t0 = time.perf_counter()
+    common = dict(batch_size=batch_size, threads=threads, skip_bad_images=skip_bad_images, cache=cache,
+                  progress=progress)
+    ref = extract(describer, ds.ref_paths, label=f"{describer.name} {ds.name} ref", **common)
+    qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query", **common)
+    skipped = ref.bad_files + qry.bad_files
+    gt = ds.gt.subset(qry.keep, ref.keep) if skipped else ds.gt
+    own = getattr(describer, "similarity", None)
+    if callable(own):
+        metric, n_bits, mode = own, None, "describer"
+        q_desc, r_desc = qry.descriptors, ref.descriptors
+        bytes_per_image = int(r_desc[0].nbytes)
+    elif binary:
+        n_bits = ref.descriptors.shape[1]
+        q_desc, r_desc = pack_signs(qry.descriptors), pack_signs(ref.descriptors)
+        metric, mode = "hamming", "hamming"
+        bytes_per_image = int(r_desc.shape[1])
+    else:
+        metric, n_bits, mode = "cosine", None, "cosine"
+        q_desc, r_desc = qry.descriptors, ref.descriptors
+        bytes_per_image = int(ref.descriptors.shape[1] * 4)
+    m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=matcher, k=max(RECALL_NS))
+    metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=m.similarity, topk_index=m.topk_index,
+                              recall_denominator=recall_denominator)
+    describe_ms = measure_describe_ms(describer, [p for p, k in zip(ds.query_paths, qry.keep) if k])
+    res = _result(describer.name, kind, ds.name, int(ref.keep.sum()), int(qry.keep.sum()), metrics,
+                  describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
+                  bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
+                  gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit))
+    return res, metrics
+
+
+def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int | None = None, gt=None,
+             vprbench=None, similarity=None, binary: bool = False, threads: int | None = None, batch_size: int = 32,
+             skip_bad_images: bool = False, weights=None, allow_random_weights: bool = False, use_cache: bool = True,
+             plot_dir=None, matcher: str = "auto", recall_denominator: str = "correct",
+             progress: bool = True) -> list[dict]:
+    """Evaluate methods on datasets (or precomputed scores); return one result dict per (dataset, method).
+
+    ``methods``: names (``"HB12-FN"``, comma-separated allowed), model paths, or Describer objects.
+    Image source: ``dataset`` (built-in names), ``ref``/``query`` with ``tolerance`` or ``gt``, or
+    ``vprbench``; or ``similarity`` (a [n_query, n_ref] score file) with ``gt``.
+    """
+    if matcher not in MATCHERS:
+        raise HbvprError(f"unknown --matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
+    if recall_denominator not in RECALL_DENOMINATORS:
+        raise HbvprError(f"unknown recall denominator {recall_denominator!r} ({', '.join(RECALL_DENOMINATORS)})")
+    method_list = _split(methods)
+    curves: dict[str, list] = {}
+    results: list[dict] = []
+    if similarity is not None:
+        if ref is not None or query is not None or vprbench is not None:
+            raise HbvprError("--similarity replaces the images: do not combine it with --ref/--query/--vprbench")
+        if len(method_list) > 1 or (method_list and not isinstance(method_list[0], str)):
+            raise HbvprError("--similarity takes at most one --method (the name to report)")
+        names = _split(dataset)
+        if len(names) > 1:
+            raise HbvprError("--similarity takes at most one --dataset (the name to report)")
+        res, met = _evaluate_precomputed(similarity, gt, method_list[0] if method_list else None,
+                                         names[0] if names else None, recall_denominator)
+        results.append(res)
+        curves.setdefault(res["dataset"], []).append((res["method"], met.curve, met.auc))
+    else:
+        if not method_list:
+            raise HbvprError("give at least one --method (e.g. --method HB12-FN)")
+        data = _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench)
+        cache = DescriptorCache() if use_cache else None
+        from .methods import get_describer, method_kind
+
+        describers = []
+        for m in method_list:
+            if isinstance(m, (str, Path)):
+                d = get_describer(str(m), weights=weights, allow_random_weights=allow_random_weights,
+                                  threads=threads)
+                describers.append((d, method_kind(str(m))))
+            else:
+                describers.append((m, getattr(m, "kind", "custom")))
+        for ds in data:
+            for d, kind in describers:
+                res, met = _evaluate_one(d, kind, ds, binary=binary, threads=threads, batch_size=batch_size,
+                                         skip_bad_images=skip_bad_images, cache=cache, matcher=matcher,
+                                         recall_denominator=recall_denominator, progress=progress)
+                results.append(res)
+                curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
+    if plot_dir is not None:
+        from .plots import plot_pr_curves
+
+        plot_pr_curves(curves, plot_dir)
+    return results

@@ -1,0 +1,177 @@
+"""Descriptor extraction: threaded decode + ``prepare``, batched ``describe``, cache, T_i timing.
+
+Images are decoded (OpenCV releases the GIL) and passed through ``describer.prepare`` in a thread pool,
+at most ``LOOKAHEAD_BATCHES`` batches ahead of the batched ``describer.describe`` calls in the calling
+thread, so memory stays O(batch_size * prepared image size).
+
+``describe_ms`` (the paper's T_i) = median wall time of ``describer.describe`` on *one* prepared image
+(batch 1), decoding and resizing excluded, over up to ``TIMING_SAMPLES`` images spread evenly over the
+list, after one untimed warm-up call. It is measured on every run, also when the descriptors come from
+the cache, so a cached run still reports the describer's speed on this machine.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import sys
+import time
+import warnings
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HbvprError
+from .cache import CacheEntry, DescriptorCache
+from .images import BadImageError, read_rgb
+
+LOOKAHEAD_BATCHES = 2
+TIMING_SAMPLES = 20
+
+
+@dataclass
+class Extraction:
+    """Descriptors of the readable images of a list, in list order.
+
+    ``descriptors`` [n_kept, D]; ``keep`` bool [n_files]; ``bad_files`` the skipped paths;
+    ``extract_s`` wall seconds (decode + describe, or cache load); ``cache_hit``.
+    """
+
+    descriptors: np.ndarray
+    keep: np.ndarray
+    bad_files: list[str] = field(default_factory=list)
+    extract_s: float = 0.0
+    cache_hit: bool = False
+
+
+def default_threads() -> int:
+    """Return the default decode thread count (the CPUs this process may use)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _prepare(describer, path: Path):
+    return describer.prepare(read_rgb(path))
+
+
+def _check_output(describer, out, n: int) -> np.ndarray:
+    out = np.asarray(out)
+    if out.ndim != 2 or out.shape[0] != n:
+        raise HbvprError(f"describer {describer.name} returned shape {out.shape} for a batch of {n}; expected [{n}, D]")
+    return out
+
+
+def _progress(total: int, label: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=label, unit="img", file=sys.stderr, delay=1.0, leave=False,
+                disable=not (enabled and sys.stderr.isatty()))
+
+
+def _extract_files(describer, files: list[Path], *, batch_size: int, threads: int, skip_bad_images: bool,
+                   progress: bool, label: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    n = len(files)
+    keep = np.ones(n, dtype=bool)
+    bad: list[str] = []
+    chunks: list[np.ndarray] = []
+    starts = list(range(0, n, batch_size))
+    with ThreadPoolExecutor(max_workers=threads) as pool, _progress(n, label, progress) as bar:
+        pending: deque = deque()
+
+        def submit(i: int) -> None:
+            a = starts[i]
+            pending.append((a, [pool.submit(_prepare, describer, p) for p in files[a : a + batch_size]]))
+
+        for i in range(min(LOOKAHEAD_BATCHES, len(starts))):
+            submit(i)
+        next_batch = len(pending)
+        try:
+            while pending:
+                a, futures = pending.popleft()
+                if next_batch < len(starts):
+                    submit(next_batch)
+                    next_batch += 1
+                items = []
+                for j, fut in enumerate(futures):
+                    try:
+                        items.append(fut.result())
+                    except BadImageError as exc:
+                        if not skip_bad_images:
+                            raise
+                        keep[a + j] = False
+                        bad.append(str(exc.path))
+                        warnings.warn(f"hbvpr: skipping unreadable image {exc.path}", stacklevel=2)
+                if items:
+                    chunks.append(_check_output(describer, describer.describe(np.stack(items)), len(items)))
+                bar.update(len(futures))
+        except BaseException:
+            for _, futures in pending:
+                for fut in futures:
+                    fut.cancel()
+            raise
+    if not chunks:
+        raise HbvprError(f"no readable images in {label or 'the image list'} ({len(bad)} skipped)")
+    return np.concatenate(chunks), keep, bad
+
+
+def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int | None = None,
+            skip_bad_images: bool = False, cache: DescriptorCache | None = None, progress: bool = True,
+            label: str = "") -> Extraction:
+    """Return the descriptors [n_kept, D] of ``files`` (cache first; computed and stored on a miss).
+
+    Unreadable images raise :class:`~hbvpr.vpr.images.BadImageError` naming the file, or are skipped
+    (``keep[i] = False``) with ``skip_bad_images``.
+    """
+    if batch_size < 1:
+        raise HbvprError(f"--batch-size must be >= 1, got {batch_size}")
+    threads = default_threads() if threads is None else int(threads)
+    if threads < 1:
+        raise HbvprError(f"--threads must be >= 1, got {threads}")
+    files = [Path(f) for f in files]
+    t0 = time.perf_counter()
+    key = None
+    if cache is not None:
+        key = cache.key(describer.cache_key(), files)
+        entry = cache.load(key)
+        if entry is not None and len(entry.keep) == len(files):
+            if entry.bad_files and not skip_bad_images:
+                raise BadImageError(entry.bad_files[0], "not a decodable image (recorded in the descriptor cache)")
+            return Extraction(entry.descriptors, entry.keep, entry.bad_files, time.perf_counter() - t0, True)
+    desc, keep, bad = _extract_files(describer, files, batch_size=batch_size, threads=threads,
+                                     skip_bad_images=skip_bad_images, progress=progress, label=label)
+    if cache is not None:
+        try:
+            cache.store(key, CacheEntry(desc, keep, bad))
+        except OSError as exc:
+            warnings.warn(f"hbvpr: could not write the descriptor cache under {cache.root}: {exc}", stacklevel=2)
+    return Extraction(desc, keep, bad, time.perf_counter() - t0, False)
+
+
+def measure_describe_ms(describer, files: list[Path], samples: int = TIMING_SAMPLES) -> float:
+    """Return the median ms of ``describer.describe`` on one prepared image (batch 1), decode excluded.
+
+    Uses up to ``samples`` readable images spread evenly over ``files``; one untimed warm-up call first.
+    """
+    files = [Path(f) for f in files]
+    idx = np.unique(np.linspace(0, len(files) - 1, num=min(samples, len(files))).round().astype(int))
+    prepared = []
+    for i in idx:
+        try:
+            prepared.append(_prepare(describer, files[i]))
+        except BadImageError:
+            continue
+    if not prepared:
+        raise HbvprError("no readable image to time the describer on")
+    describer.describe(prepared[0][None])
+    times_ms = []
+    for x in prepared:
+        batch = x[None]
+        t = time.perf_counter()
+        describer.describe(batch)
+        times_ms.append((time.perf_counter() - t) * 1e3)
+    return float(statistics.median(times_ms))

@@ -1,0 +1,310 @@
+"""Ground truth: for each query, the set of correct reference indices, and the file formats it comes in.
+
+A :class:`GroundTruth` is stored as CSR (``indptr`` int64 [n_query + 1], ``indices`` int64, sorted per
+query), so membership tests for millions of (query, ref) pairs are one ``searchsorted``.
+Queries with no correct reference are allowed (VPR-Bench ``[-1]`` rows): their best match is always wrong.
+
+Loaders (all return a ``GroundTruth`` of shape [n_query, n_ref] checked against the folders):
+
+- :func:`from_tolerance`: ``|key_q - key_r| <= tolerance`` (inclusive, clipped to the references; keys are
+  frame numbers or sorted file positions).
+- :func:`load_vprbench_npy`: VPR-Bench ``ground_truth_new.npy``, an object array of rows
+  ``[query_index, [ref indices]]`` (``-1`` = no match), read with a restricted unpickler that only builds
+  numpy arrays, dtypes and integer scalars: any other global (``os.system``, ...) is refused *before* it is
+  called.
+- :func:`load_tutorial_npz`: VPR_Tutorial ``GT.npz``; ``GThard`` [n_ref, n_query] is used, ``GTsoft`` is
+  ignored (soft-only pairs are neither rewarded nor penalised in single-match VPR).
+- :func:`load_csv`: ``query,ref`` pairs, one per line, as integer positions or file names; optional header.
+- a plain ``.npy`` bool matrix [n_query, n_ref].
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HbvprError
+
+# VPR-Bench's GT files list windows that are not clipped at the top of the reference range
+# (GardensPoint q=199 lists refs 200, 201). Indices up to this far past the end are dropped silently;
+# anything further means the file belongs to another dataset.
+TOP_OVERFLOW_SLACK = 10
+
+
+class GroundTruth:
+    """Per-query sorted arrays of correct reference indices, stored as CSR.
+
+    ``indptr`` int64 [n_query + 1], ``indices`` int64 [nnz]; query q's refs are
+    ``indices[indptr[q]:indptr[q+1]]`` (sorted, unique, in ``[0, n_ref)``).
+    """
+
+    def __init__(self, indptr: np.ndarray, indices: np.ndarray, n_ref: int):
+        self.indptr = np.asarray(indptr, dtype=np.int64)
+        self.indices = np.asarray(indices, dtype=np.int64)
+        self.n_ref = int(n_ref)
+        self.n_query = len(self.indptr) - 1
+        rows = np.repeat(np.arange(self.n_query, dtype=np.int64), np.diff(self.indptr))
+        self._keys = rows * max(self.n_ref, 1) + self.indices  # globally sorted
+
+    @classmethod
+    def from_lists(cls, lists, n_ref: int) -> "GroundTruth":
+        """Build from one iterable of ref indices per query (negative indices = no match are dropped)."""
+        indptr = [0]
+        chunks = []
+        for refs in lists:
+            arr = np.unique(np.asarray(list(refs), dtype=np.int64))
+            arr = arr[arr >= 0]
+            chunks.append(arr)
+            indptr.append(indptr[-1] + len(arr))
+        indices = np.concatenate(chunks) if chunks else np.zeros(0, np.int64)
+        if len(indices) and indices.max() >= n_ref:
+            raise HbvprError(f"ground truth refers to reference {int(indices.max())} but there are {n_ref}")
+        return cls(np.asarray(indptr, np.int64), indices, n_ref)
+
+    @classmethod
+    def from_dense(cls, matrix: np.ndarray) -> "GroundTruth":
+        """Build from a bool matrix [n_query, n_ref] (True = correct pair)."""
+        m = np.asarray(matrix, dtype=bool)
+        if m.ndim != 2:
+            raise HbvprError(f"dense ground truth must be 2-D [n_query, n_ref], got shape {m.shape}")
+        rows, cols = np.nonzero(m)
+        indptr = np.zeros(m.shape[0] + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=m.shape[0]), out=indptr[1:])
+        return cls(indptr, cols.astype(np.int64), m.shape[1])
+
+    def to_dense(self) -> np.ndarray:
+        """Return the bool matrix [n_query, n_ref]."""
+        m = np.zeros((self.n_query, self.n_ref), dtype=bool)
+        rows = np.repeat(np.arange(self.n_query), np.diff(self.indptr))
+        m[rows, self.indices] = True
+        return m
+
+    def refs(self, q: int) -> np.ndarray:
+        """Return the sorted correct reference indices of query ``q``."""
+        return self.indices[self.indptr[q] : self.indptr[q + 1]]
+
+    def has_match(self) -> np.ndarray:
+        """Return bool [n_query]: the query has at least one correct reference."""
+        return np.diff(self.indptr) > 0
+
+    def contains(self, query_index: np.ndarray, ref_index: np.ndarray) -> np.ndarray:
+        """Return bool (broadcast shape): ``ref_index`` is a correct reference of ``query_index``."""
+        q, r = np.broadcast_arrays(np.asarray(query_index, np.int64), np.asarray(ref_index, np.int64))
+        keys = q * max(self.n_ref, 1) + r
+        if len(self._keys) == 0:
+            return np.zeros(keys.shape, dtype=bool)
+        pos = np.searchsorted(self._keys, keys)
+        pos = np.minimum(pos, len(self._keys) - 1)
+        return (self._keys[pos] == keys) & (r >= 0) & (r < self.n_ref)
+
+    def subset(self, query_keep: np.ndarray, ref_keep: np.ndarray) -> "GroundTruth":
+        """Return the ground truth restricted to kept queries/refs (bool masks), re-indexed."""
+        query_keep = np.asarray(query_keep, bool)
+        ref_keep = np.asarray(ref_keep, bool)
+        new_ref = np.cumsum(ref_keep) - 1
+        lists = []
+        for q in np.flatnonzero(query_keep):
+            r = self.refs(q)
+            lists.append(new_ref[r[ref_keep[r]]])
+        return GroundTruth.from_lists(lists, int(ref_keep.sum()))
+
+    def check_shape(self, n_query: int, n_ref: int, source: str) -> "GroundTruth":
+        """Raise HbvprError naming ``source`` unless the shape is [n_query, n_ref]; return self."""
+        if (self.n_query, self.n_ref) != (n_query, n_ref):
+            raise HbvprError(
+                f"ground truth {source} is for {self.n_query} queries x {self.n_ref} references, "
+                f"but the folders hold {n_query} queries and {n_ref} references"
+            )
+        return self
+
+
+def from_tolerance(query_keys, ref_keys, tolerance: int) -> GroundTruth:
+    """Return GT with ref r correct for query q when ``|query_keys[q] - ref_keys[r]| <= tolerance``.
+
+    ``query_keys`` int [n_query], ``ref_keys`` int [n_ref] (frame numbers or sorted positions).
+    """
+    if tolerance < 0:
+        raise HbvprError(f"--tolerance must be >= 0, got {tolerance}")
+    rk = np.asarray(ref_keys, np.int64)
+    qk = np.asarray(query_keys, np.int64)
+    order = np.argsort(rk, kind="stable")
+    sorted_keys = rk[order]
+    lo = np.searchsorted(sorted_keys, qk - tolerance, side="left")
+    hi = np.searchsorted(sorted_keys, qk + tolerance, side="right")
+    return GroundTruth.from_lists((order[a:b] for a, b in zip(lo, hi)), len(rk))
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    """Unpickler that builds only numpy arrays, dtypes and scalars; every other global is refused."""
+
+    _ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("builtins", "list"),
+    }
+
+    def find_class(self, module, name):
+        if (module, name) in self._ALLOWED:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
+
+
+def _read_object_npy(path: Path) -> np.ndarray:
+    """Read a .npy file; object arrays go through the restricted unpickler."""
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+            if not dtype.hasobject:
+                fh.seek(0)
+                return np.load(fh, allow_pickle=False)
+            payload = fh.read()
+    except OSError as exc:
+        raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
+    except ValueError as exc:
+        raise HbvprError(f"ground truth {path} is not a .npy file: {exc}") from None
+    try:
+        arr = _RestrictedUnpickler(io.BytesIO(payload), encoding="latin1").load()
+    except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ValueError, IndexError) as exc:
+        raise HbvprError(
+            f"ground truth {path} was refused: it may contain only numpy arrays, lists and integers ({exc})"
+        ) from None
+    if not isinstance(arr, np.ndarray):
+        raise HbvprError(f"ground truth {path} does not hold an array")
+    return arr
+
+
+def _as_int_list(value, path: Path) -> list[int]:
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        return [int(value)]
+    if isinstance(value, np.ndarray) and value.dtype.kind in "iu":
+        return [int(v) for v in value.ravel()]
+    if isinstance(value, (list, tuple, np.ndarray)):
+        out = []
+        for v in value:
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool):
+                raise HbvprError(f"ground truth {path}: reference entries must be integers, got {type(v).__name__}")
+            out.append(int(v))
+        return out
+    raise HbvprError(f"ground truth {path}: unexpected entry of type {type(value).__name__}")
+
+
+def load_vprbench_npy(path: Path, n_query: int, n_ref: int) -> GroundTruth:
+    """Load VPR-Bench ``ground_truth_new.npy`` (rows ``[query_index, refs]``) as GT [n_query, n_ref].
+
+    A non-object .npy is taken as a dense bool matrix [n_query, n_ref].
+    """
+    path = Path(path)
+    arr = _read_object_npy(path)
+    if not arr.dtype.hasobject:
+        return GroundTruth.from_dense(arr.astype(bool)).check_shape(n_query, n_ref, str(path))
+    if arr.ndim != 2 or arr.shape[1] < 2:
+        raise HbvprError(f"ground truth {path}: expected rows [query_index, refs], got shape {arr.shape}")
+    if arr.shape[0] != n_query:
+        raise HbvprError(
+            f"ground truth {path} has {arr.shape[0]} query rows but the query folder holds {n_query} images"
+        )
+    lists: list[list[int]] = [[] for _ in range(n_query)]
+    for row in arr:
+        q = _as_int_list(row[0], path)
+        if len(q) != 1 or not 0 <= q[0] < n_query:
+            raise HbvprError(f"ground truth {path}: query index {row[0]!r} outside 0..{n_query - 1}")
+        refs = [r for r in _as_int_list(row[1], path) if r >= 0]
+        too_far = [r for r in refs if r >= n_ref + TOP_OVERFLOW_SLACK]
+        if too_far:
+            raise HbvprError(
+                f"ground truth {path} refers to reference {max(too_far)} but the reference folder holds "
+                f"{n_ref} images"
+            )
+        lists[q[0]].extend(r for r in refs if r < n_ref)
+    return GroundTruth.from_lists(lists, n_ref)
+
+
+def load_tutorial_npz(path: Path, n_query: int, n_ref: int) -> GroundTruth:
+    """Load VPR_Tutorial ``GT.npz`` (``GThard`` bool [n_ref, n_query]) as GT [n_query, n_ref]."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "GThard" not in z.files:
+                raise HbvprError(f"ground truth {path} has no 'GThard' array (found: {', '.join(z.files)})")
+            hard = np.asarray(z["GThard"]).astype(bool)
+    except (OSError, ValueError) as exc:
+        raise HbvprError(f"cannot read ground truth {path}: {exc}") from None
+    if hard.ndim != 2:
+        raise HbvprError(f"ground truth {path}: GThard must be 2-D [n_ref, n_query], got {hard.shape}")
+    if hard.shape != (n_ref, n_query):
+        raise HbvprError(
+            f"ground truth {path}: GThard is {hard.shape[0]} refs x {hard.shape[1]} queries, but the folders "
+            f"hold {n_ref} references and {n_query} queries"
+        )
+    return GroundTruth.from_dense(hard.T)
+
+
+def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> GroundTruth:
+    """Load ``query,ref`` pairs (integer positions or file names) as GT [len(query_names), len(ref_names)]."""
+    path = Path(path)
+    n_query, n_ref = len(query_names), len(ref_names)
+    qpos = {n: i for i, n in enumerate(query_names)}
+    rpos = {n: i for i, n in enumerate(ref_names)}
+    lists: list[list[int]] = [[] for _ in range(n_query)]
+
+    def index(token: str, names: dict, n: int, what: str, lineno: int) -> int:
+        token = token.strip()
+        try:
+            i = int(token)
+        except ValueError:
+            if token not in names:
+                raise HbvprError(f"ground truth {path} line {lineno}: unknown {what} {token!r}") from None
+            return names[token]
+        if not -1 <= i < n:
+            raise HbvprError(f"ground truth {path} line {lineno}: {what} index {i} outside 0..{n - 1}")
+        return i
+
+    try:
+        with open(path, newline="") as fh:
+            for lineno, row in enumerate(csv.reader(fh), start=1):
+                if not row or row[0].strip().startswith("#"):
+                    continue
+                if len(row) < 2:
+                    raise HbvprError(f"ground truth {path} line {lineno}: expected 'query,ref'")
+                if lineno == 1 and row[0].strip().lower() in ("query", "query_index", "q"):
+                    continue
+                q = index(row[0], qpos, n_query, "query", lineno)
+                r = index(row[1], rpos, n_ref, "reference", lineno)
+                if q >= 0 and r >= 0:
+                    lists[q].append(r)
+    except OSError as exc:
+        raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise HbvprError(f"ground truth {path} is not a text CSV file") from None
+    return GroundTruth.from_lists(lists, n_ref)
+
+
+def load_gt_file(path, query_names: list[str], ref_names: list[str]) -> GroundTruth:
+    """Load a GT file by its extension (.npy VPR-Bench/dense, .npz VPR_Tutorial, .csv pairs).
+
+    ``query_names``/``ref_names``: file names in sorted order (their counts fix the expected shape).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise HbvprError(f"ground truth file not found: {path}")
+    n_query, n_ref = len(query_names), len(ref_names)
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        return load_vprbench_npy(path, n_query, n_ref)
+    if suffix == ".npz":
+        return load_tutorial_npz(path, n_query, n_ref)
+    if suffix in (".csv", ".txt"):
+        return load_csv(path, query_names, ref_names)
+    raise HbvprError(f"ground truth {path}: unknown format (use .npy, .npz or .csv)")

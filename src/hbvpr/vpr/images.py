@@ -1,0 +1,73 @@
+"""Image folders and decoding (OpenCV; cv2 releases the GIL, so decoding runs in a thread pool).
+
+Folder listing: files whose extension is an image extension (``IMAGE_EXTENSIONS``, case-insensitive),
+hidden files excluded, in *natural* order (digit runs compare as numbers: ``2.jpg`` < ``10.jpg``), which
+equals the numerically sorted order VPR-Bench uses. Other files (``README.txt``, ``.DS_Store``) are ignored.
+The content decides the format, not the name (Nordland sample PNGs are named ``.jpg``).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import HbvprError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+
+_DIGITS = re.compile(r"(\d+)")
+
+
+def natural_key(name: str) -> tuple:
+    """Return a sort key comparing digit runs numerically (``img2`` < ``img10``)."""
+    return tuple(int(t) if t.isdigit() else t.lower() for t in _DIGITS.split(name))
+
+
+def list_images(folder, what: str = "image folder") -> list[Path]:
+    """Return the image files of ``folder`` in natural order; HbvprError if missing or empty."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise HbvprError(f"{what} not found: {folder}")
+    files = [
+        p
+        for p in folder.iterdir()
+        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
+    ]
+    if not files:
+        raise HbvprError(f"{what} {folder} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+class BadImageError(HbvprError):
+    """An image file that cannot be read or decoded (carries ``path``)."""
+
+    def __init__(self, path, reason: str):
+        super().__init__(f"cannot read image {path}: {reason} (use --skip-bad-images to skip such files)")
+        self.path = Path(path)
+
+
+def read_rgb(path) -> np.ndarray:
+    """Decode an image file to RGB uint8 [H, W, 3] (grayscale is replicated); BadImageError on failure."""
+    import cv2
+
+    try:
+        data = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise BadImageError(path, exc.strerror or str(exc)) from None
+    if data.size == 0:
+        raise BadImageError(path, "empty file")
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if bgr is None or bgr.size == 0:
+        raise BadImageError(path, "not a decodable image (corrupt, truncated or not an image)")
+    if _truncated_png(data):
+        raise BadImageError(path, "truncated PNG (no IEND chunk)")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _truncated_png(data: np.ndarray) -> bool:
+    """Return True for PNG data without its closing IEND chunk (OpenCV may decode such files partly)."""
+    if data[:8].tobytes() != b"\x89PNG\r\n\x1a\n":
+        return False
+    return data[-12:].tobytes()[4:8] != b"IEND"

@@ -1,0 +1,235 @@
+"""Matching queries to references: cosine, exact Hamming on packed sign bits, blocked top-k, optional faiss.
+
+Similarities are [n_query, n_ref], higher = more similar; the best match is the argmax with ties broken
+toward the lowest reference index, top-k lists are ordered by (score descending, index ascending).
+
+- **cosine**: ``S = normalize(Q) @ normalize(R).T`` in float32 (BLAS), ``normalize(x) = x / ||x||_2``.
+- **hamming** (``--binary``): descriptors are reduced to sign bits, bit 1 = negative (the ``_bits``
+  convention of engine/packing.py; LSB first, so 32 bytes read as little-endian int32 words put channel c
+  at word c//32, bit c%32). 9216 bits = 1152 bytes per image instead of 36,864 for float32.
+  ``S = 1 - 2 * hamming / D`` in [-1, 1]. Computed exactly as ``x . y / D`` with x, y in {-1, +1}^D
+  unpacked per block (integer dot products below 2**24 are exact in float32), since
+  ``hamming = (D - x . y) / 2``.
+- **blocked**: the map is processed in [block_rows x block_cols] tiles; only the best index/score and a
+  running top-k per query are kept, so memory is O(block_rows * block_cols + n_query * k), never the
+  dense matrix.
+- **faiss** (``pip install faiss-cpu``): ``IndexFlatIP``/``IndexHNSWFlat`` on normalized floats or
+  ``IndexBinaryFlat``/``IndexBinaryHNSW`` on the bits; faiss orders ties its own way, HNSW is approximate.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from ..errors import HbvprError
+
+DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
+DEFAULT_TOPK = 20
+MATCHERS = ("auto", "dense", "blocked", "faiss-flat", "faiss-hnsw")
+
+
+@dataclass
+class Matches:
+    """Matching output: best match per query, optional top-k and (small maps) the dense matrix.
+
+    ``best_index`` int64 [n_q]; ``best_score`` float64 [n_q]; ``topk_index`` int64 [n_q, k] or None;
+    ``topk_score`` float64 [n_q, k] or None; ``similarity`` [n_q, n_ref] or None; ``match_s`` seconds.
+    """
+
+    best_index: np.ndarray
+    best_score: np.ndarray
+    topk_index: np.ndarray | None = None
+    topk_score: np.ndarray | None = None
+    similarity: np.ndarray | None = None
+    match_s: float = 0.0
+
+
+def l2_normalize(x: np.ndarray) -> np.ndarray:
+    """Return float32 [N, D] rows divided by their L2 norm (zero rows stay zero)."""
+    x = np.asarray(x, dtype=np.float32)
+    if x.ndim != 2:
+        raise HbvprError(f"descriptors must be 2-D [N, D], got shape {x.shape}")
+    norm = np.linalg.norm(x, axis=1, keepdims=True)
+    return x / np.where(norm > 0, norm, 1.0).astype(np.float32)
+
+
+def cosine_similarity(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Return float32 [n_q, n_r] cosine similarity ``normalize(query) @ normalize(ref).T``."""
+    return l2_normalize(query) @ l2_normalize(ref).T
+
+
+def pack_signs(desc: np.ndarray) -> np.ndarray:
+    """Return uint8 [N, ceil(D/8)] sign bits of float [N, D] (bit 1 = negative, LSB first, pad bits 0)."""
+    desc = np.asarray(desc)
+    if desc.ndim != 2:
+        raise HbvprError(f"descriptors must be 2-D [N, D], got shape {desc.shape}")
+    return np.packbits(desc < 0, axis=1, bitorder="little")
+
+
+def unpack_signs(bits: np.ndarray, n_bits: int) -> np.ndarray:
+    """Return float32 [N, n_bits] in {-1, +1} from packed sign bits uint8 [N, ceil(n_bits/8)]."""
+    b = np.unpackbits(bits, axis=1, count=n_bits, bitorder="little").astype(np.float32)
+    return 1.0 - 2.0 * b
+
+
+def hamming_distance(query_bits: np.ndarray, ref_bits: np.ndarray, n_bits: int) -> np.ndarray:
+    """Return int64 [n_q, n_r] exact Hamming distances between packed sign descriptors."""
+    dot = unpack_signs(query_bits, n_bits) @ unpack_signs(ref_bits, n_bits).T
+    return np.rint((n_bits - dot) * 0.5).astype(np.int64)
+
+
+class _Similarity:
+    """A block similarity function over prepared query/ref arrays: ``block(qi, ri) -> [len(qi), len(ri)]``."""
+
+    def __init__(self, query, ref, metric: str | Callable, n_bits: int | None = None):
+        self.metric = metric
+        if callable(metric):
+            self.query, self.ref = query, ref
+        elif metric == "cosine":
+            self.query, self.ref = l2_normalize(query), l2_normalize(ref)
+        elif metric == "hamming":
+            if n_bits is None:
+                raise HbvprError("hamming matching needs the number of bits")
+            self.query, self.ref, self.n_bits = query, ref, int(n_bits)
+        else:
+            raise HbvprError(f"unknown similarity {metric!r} (cosine, hamming or a describer's similarity)")
+        self.n_query, self.n_ref = len(query), len(ref)
+
+    def block(self, qa: int, qb: int, ra: int, rb: int, ref_block=None) -> np.ndarray:
+        r = self.ref[ra:rb] if ref_block is None else ref_block
+        if callable(self.metric):
+            out = np.asarray(self.metric(self.query[qa:qb], r), dtype=np.float64)
+            if out.shape != (qb - qa, rb - ra):
+                raise HbvprError(f"describer similarity returned shape {out.shape}, expected {(qb - qa, rb - ra)}")
+            return out
+        if self.metric == "cosine":
+            return self.query[qa:qb] @ r.T
+        return (unpack_signs(self.query[qa:qb], self.n_bits) @ r.T) / np.float32(self.n_bits)
+
+    def ref_block(self, ra: int, rb: int):
+        """Return the ref block prepared once per column tile (unpacked bits for hamming)."""
+        if self.metric == "hamming":
+            return unpack_signs(self.ref[ra:rb], self.n_bits)
+        return self.ref[ra:rb]
+
+
+def _merge_topk(idx_a, score_a, idx_b, score_b, k: int):
+    idx = np.concatenate([idx_a, idx_b], axis=1)
+    score = np.concatenate([score_a, score_b], axis=1)
+    order = np.lexsort((idx, -score), axis=-1)[:, :k]
+    return np.take_along_axis(idx, order, 1), np.take_along_axis(score, order, 1)
+
+
+def topk_from_similarity(sim: np.ndarray, k: int, base: int = 0):
+    """Return (index int64 [n, k'], score float64 [n, k']) of the k largest per row, k' = min(k, n_cols)."""
+    n_cols = sim.shape[1]
+    kk = min(k, n_cols)
+    if kk < n_cols:
+        part = np.argpartition(-sim, kk - 1, axis=1)[:, :kk]
+    else:
+        part = np.broadcast_to(np.arange(n_cols), sim.shape).copy()
+    score = np.take_along_axis(sim, part, 1).astype(np.float64)
+    idx = part.astype(np.int64) + base
+    order = np.lexsort((idx, -score), axis=-1)
+    return np.take_along_axis(idx, order, 1), np.take_along_axis(score, order, 1)
+
+
+def match_blocked(sim: _Similarity, *, k: int = DEFAULT_TOPK, block_rows: int = 1024,
+                  block_cols: int = 4096) -> Matches:
+    """Return best matches and top-k by tiles, memory O(block_rows * block_cols + n_query * k)."""
+    n_q, n_r = sim.n_query, sim.n_ref
+    kk = min(k, n_r)
+    best_index = np.zeros(n_q, np.int64)
+    best_score = np.full(n_q, -np.inf)
+    topk_index = np.full((n_q, kk), n_r, np.int64)
+    topk_score = np.full((n_q, kk), -np.inf)
+    for ra in range(0, n_r, block_cols):
+        rb = min(ra + block_cols, n_r)
+        rblock = sim.ref_block(ra, rb)
+        for qa in range(0, n_q, block_rows):
+            qb = min(qa + block_rows, n_q)
+            blk = sim.block(qa, qb, ra, rb, rblock)
+            _check_finite(blk)
+            arg = np.argmax(blk, axis=1)
+            val = blk[np.arange(qb - qa), arg].astype(np.float64)
+            better = val > best_score[qa:qb]  # strict: earlier (lower-index) blocks win ties
+            best_score[qa:qb] = np.where(better, val, best_score[qa:qb])
+            best_index[qa:qb] = np.where(better, arg + ra, best_index[qa:qb])
+            bi, bs = topk_from_similarity(blk, kk, ra)
+            topk_index[qa:qb], topk_score[qa:qb] = _merge_topk(topk_index[qa:qb], topk_score[qa:qb], bi, bs, kk)
+    return Matches(best_index, best_score, topk_index, topk_score)
+
+
+def _check_finite(block: np.ndarray) -> None:
+    if not np.all(np.isfinite(block)):
+        raise HbvprError("similarity contains NaN or infinite values")
+
+
+def matches_from_similarity(similarity: np.ndarray) -> Matches:
+    """Return best matches of a dense [n_q, n_ref] similarity (argmax, ties to the lowest index)."""
+    s = np.asarray(similarity)
+    if s.ndim != 2 or s.shape[0] == 0 or s.shape[1] == 0:
+        raise HbvprError(f"similarity must be a non-empty 2-D array [n_query, n_ref], got shape {s.shape}")
+    if s.dtype.kind not in "fiub":
+        raise HbvprError(f"similarity must be numeric, got dtype {s.dtype}")
+    _check_finite(s)
+    best = np.argmax(s, axis=1).astype(np.int64)
+    return Matches(best, s[np.arange(len(s)), best].astype(np.float64), similarity=s)
+
+
+def _faiss_match(query, ref, *, binary: bool, n_bits: int | None, hnsw: bool, k: int) -> Matches:
+    try:
+        import faiss
+    except ImportError:
+        raise HbvprError("the faiss matcher needs faiss: pip install faiss-cpu") from None
+    kk = min(k, len(ref))
+    if binary:
+        d_bits = ref.shape[1] * 8
+        index = faiss.IndexBinaryHNSW(d_bits, 32) if hnsw else faiss.IndexBinaryFlat(d_bits)
+        index.add(np.ascontiguousarray(ref))
+        dist, idx = index.search(np.ascontiguousarray(query), kk)
+        score = 1.0 - 2.0 * dist.astype(np.float64) / float(n_bits)
+    else:
+        q, r = l2_normalize(query), l2_normalize(ref)
+        if hnsw:
+            index = faiss.IndexHNSWFlat(r.shape[1], 32, faiss.METRIC_INNER_PRODUCT)
+        else:
+            index = faiss.IndexFlatIP(r.shape[1])
+        index.add(r)
+        score, idx = index.search(q, kk)
+        score = score.astype(np.float64)
+    idx = idx.astype(np.int64)
+    return Matches(idx[:, 0].copy(), score[:, 0].copy(), idx, score)
+
+
+def match(query, ref, *, metric: str | Callable = "cosine", n_bits: int | None = None,
+          matcher: str = "auto", k: int = DEFAULT_TOPK, block_rows: int = 1024, block_cols: int = 4096) -> Matches:
+    """Match query descriptors [n_q, D] against ref descriptors [n_r, D]; return :class:`Matches`.
+
+    ``metric``: "cosine" (float descriptors), "hamming" (uint8 packed bits from :func:`pack_signs`,
+    ``n_bits`` = D) or a callable ``f(query [b, D], ref [c, D]) -> [b, c]`` (e.g. CoHOG's matcher).
+    ``matcher``: "auto" (dense up to ``DENSE_LIMIT_ELEMENTS`` entries, else blocked), "dense", "blocked",
+    "faiss-flat", "faiss-hnsw".
+    """
+    if matcher not in MATCHERS:
+        raise HbvprError(f"unknown matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
+    if len(query) == 0 or len(ref) == 0:
+        raise HbvprError("nothing to match: no query or no reference descriptors")
+    t0 = time.perf_counter()
+    if matcher.startswith("faiss"):
+        if callable(metric):
+            raise HbvprError("faiss cannot run a describer's own similarity (use --matcher auto)")
+        out = _faiss_match(query, ref, binary=metric == "hamming", n_bits=n_bits, hnsw=matcher == "faiss-hnsw", k=k)
+    else:
+        sim = _Similarity(query, ref, metric, n_bits)
+        dense = matcher == "dense" or (matcher == "auto" and len(query) * len(ref) <= DENSE_LIMIT_ELEMENTS)
+        if dense:
+            out = matches_from_similarity(sim.block(0, len(query), 0, len(ref), sim.ref_block(0, len(ref))))
+        else:
+            out = match_blocked(sim, k=k, block_rows=block_rows, block_cols=block_cols)
+    out.match_s = time.perf_counter() - t0
+    return out

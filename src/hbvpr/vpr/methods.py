@@ -1,0 +1,159 @@
+"""Method name -> describer (the Describer protocol of docs/ARCHITECTURE.md); one table, ``METHODS``.
+
+- BNNs (``HB1-FN`` ... ``HB48-FN``, ``FloppyNet``, or a path to a ``.tflite``/``.hbvpr`` file) run on the
+  bit-packed engine (``hbvpr.engine.load_model``); descriptor = L2-normalized flattened ``pool5``
+  [6, 6, 256] = 9216-D; input ``hbvpr.engine.preprocess.prepare_image`` (RGB, cv2 INTER_LINEAR to
+  227x227, / 255).
+- Baselines and CNN references are created by the factories named in the table, imported only when used
+  (so ``import hbvpr.vpr`` pulls in neither torch nor the engine).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from importlib import import_module
+from pathlib import Path
+
+import numpy as np
+
+from .. import paths
+from ..errors import HbvprError
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """A built-in method: kind, factory (``"module:function"`` or ``"engine"``) and its argument."""
+
+    kind: str
+    factory: str
+    arg: str | None = None
+
+
+_BNN = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
+_HOG = "hbvpr.vpr.baselines.hog:create"
+_COHOG = "hbvpr.vpr.baselines.cohog:create"
+_REFS = "hbvpr.models.references:create_describer"
+
+METHODS: dict[str, MethodSpec] = {
+    **{name: MethodSpec("BNN", "engine") for name in _BNN},
+    "HOG": MethodSpec("trainless", _HOG, "paper"),
+    "HOG-vprbench": MethodSpec("trainless", _HOG, "vprbench"),
+    "CoHOG": MethodSpec("trainless", _COHOG, "authors"),
+    "CoHOG-vprbench": MethodSpec("trainless", _COHOG, "vprbench"),
+    "VGG16": MethodSpec("CNN", _REFS, "VGG16"),
+    "AlexNet": MethodSpec("CNN", _REFS, "AlexNet"),
+    "CALC": MethodSpec("CNN", _REFS, "CALC"),
+}
+
+MODEL_SUFFIXES = (".tflite", ".hbvpr")
+
+
+def list_methods() -> list[str]:
+    """Return the built-in method names (a ``.tflite``/``.hbvpr`` path is accepted too)."""
+    return list(METHODS)
+
+
+def _file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _model_file(source: str) -> Path | None:
+    p = Path(source)
+    if p.suffix.lower() in MODEL_SUFFIXES:
+        return p if p.is_file() else None
+    root = paths.models_dir()
+    for cand in (root / "lce" / f"{source}.tflite", root / f"{source}.tflite", root / f"{source}.hbvpr"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+class EngineDescriber:
+    """Adapter: engine model -> Describer (kind "BNN"); descriptor = L2-normalized flattened pool5."""
+
+    kind = "BNN"
+
+    def __init__(self, name: str, model, model_file: Path | None):
+        from hbvpr.engine.preprocess import prepare_image
+
+        self.name = name
+        self.model = model
+        self._prepare_image = prepare_image
+        self._weights_sha256 = _file_sha256(model_file) if model_file is not None else None
+
+    def cache_key(self) -> dict:
+        """Return the method, weights hash and preprocessing parameters."""
+        return {"method": self.name, "kind": "BNN", "weights_sha256": self._weights_sha256,
+                "model": getattr(self.model, "name", self.name),
+                "preprocess": "rgb cv2.INTER_LINEAR 227x227 /255 float32", "descriptor": "pool5 flatten l2"}
+
+    def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
+        """Return float32 [227, 227, 3] in [0, 1] from RGB uint8 [H, W, 3]."""
+        return self._prepare_image(image_rgb)
+
+    def describe(self, batch: np.ndarray) -> np.ndarray:
+        """Return float32 [N, 9216]: ``normalize(forward(batch).reshape(N, -1))``."""
+        out = np.asarray(self.model.forward(np.ascontiguousarray(batch, dtype=np.float32)), dtype=np.float32)
+        out = out.reshape(len(batch), -1)
+        norm = np.linalg.norm(out, axis=1, keepdims=True)
+        return out / np.where(norm > 0, norm, 1.0).astype(np.float32)
+
+
+def _engine_describer(name: str, source: str, threads: int | None) -> EngineDescriber:
+    try:
+        engine_model = import_module("hbvpr.engine.model")
+    except ImportError as exc:
+        raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
+    model = engine_model.load_model(source, threads=threads)
+    return EngineDescriber(name, model, _model_file(source))
+
+
+def _lookup(name: str) -> tuple[str, MethodSpec] | None:
+    if name in METHODS:
+        return name, METHODS[name]
+    folded = {k.lower(): k for k in METHODS}
+    key = folded.get(name.lower())
+    return (key, METHODS[key]) if key else None
+
+
+def get_describer(name: str, *, weights=None, allow_random_weights: bool = False, threads: int | None = None):
+    """Return the describer for a method name or a ``.tflite``/``.hbvpr`` path.
+
+    ``weights``: a model file for a BNN name, or the weights of a CNN reference; ``threads`` the engine's
+    thread count (BNNs only).
+    """
+    if Path(str(name)).suffix.lower() in MODEL_SUFFIXES:
+        if not Path(name).is_file():
+            raise HbvprError(f"model file not found: {name}")
+        return _engine_describer(Path(name).stem, str(name), threads)
+    found = _lookup(str(name))
+    if found is None:
+        raise HbvprError(f"unknown method '{name}' (built-in: {', '.join(METHODS)}; or a .tflite/.hbvpr path)")
+    key, spec = found
+    if spec.factory == "engine":
+        return _engine_describer(key, str(weights) if weights is not None else key, threads)
+    module_name, func_name = spec.factory.split(":")
+    try:
+        factory = getattr(import_module(module_name), func_name)
+    except (ImportError, AttributeError) as exc:
+        raise HbvprError(f"method {key} is not available ({exc})") from None
+    if spec.factory == _REFS:
+        return factory(spec.arg, weights=weights, allow_random_weights=allow_random_weights)
+    if weights is not None:
+        raise HbvprError(f"method {key} has no weights (--weights applies to BNN and CNN methods)")
+    return factory(spec.arg)
+
+
+def method_kind(name: str) -> str:
+    """Return the kind ("BNN" | "CNN" | "trainless") of a method name or model path."""
+    if Path(str(name)).suffix.lower() in MODEL_SUFFIXES:
+        return "BNN"
+    found = _lookup(str(name))
+    if found is None:
+        raise HbvprError(f"unknown method '{name}'")
+    return found[1].kind

@@ -1,0 +1,168 @@
+"""End-to-end training on generated data: loss falls, checkpoints, bit-exact resume, 2-process DDP (gloo)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from hbvpr.cli import main
+from hbvpr.errors import HbvprError
+from hbvpr.train import checkpoint as ckpt_mod
+from hbvpr.train.checkpoint import load_checkpoint, save_checkpoint
+from hbvpr.train.config import TrainConfig
+from hbvpr.train.loop import train
+
+from .conftest import TRAIN_ARGS
+
+
+def _states_equal(a: dict, b: dict) -> list[str]:
+    return [k for k in a if not torch.equal(a[k], b[k])]
+
+
+def test_loss_falls_and_checkpoints_written(trained_run):
+    rows = list(csv.DictReader(open(trained_run / "log.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert float(rows[1]["train_loss"]) < float(rows[0]["train_loss"])
+    assert float(rows[1]["val_loss"]) < float(rows[0]["val_loss"])
+    # the synthetic classes are separable: the network must beat chance (0.25) clearly
+    assert float(rows[1]["val_acc"]) > 0.6
+    assert float(rows[0]["lr"]) == pytest.approx(5e-4)
+    for name in ("last.pt", "best.pt", "epoch_001.pt", "epoch_002.pt"):
+        assert (trained_run / name).is_file(), name
+    last = load_checkpoint(trained_run / "last.pt")
+    assert last["epoch"] == 2 and last["model_name"] == "HB1-FN" and last["num_classes"] == 4
+    assert last["classes"] == [f"class_{k}" for k in range(4)]
+    assert set(last["rng"]) >= {"torch", "numpy", "python", "sampler_seed"}
+    # latent weights of the binary layers are clipped to [-1, 1]
+    for key in ("conv2.weight", "conv3.weight", "first_stage.pointwise.weight", "head.fc6.weight"):
+        assert last["model"][key].abs().max() <= 1.0
+    assert not list(trained_run.glob(".*tmp*")), "temporary checkpoint files left behind"
+
+
+def test_resume_reproduces_uninterrupted_run(trained_run, tmp_path):
+    out = tmp_path / "resumed"
+    assert main(["train", "--resume", str(trained_run / "epoch_001.pt"), "--out", str(out)]) == 0
+    resumed = load_checkpoint(out / "last.pt")
+    full = load_checkpoint(trained_run / "last.pt")
+    assert resumed["epoch"] == 2
+    assert _states_equal(full["model"], resumed["model"]) == []
+    exp_avg = [s["exp_avg"] for s in full["optimizer"]["state"].values()]
+    exp_avg_r = [s["exp_avg"] for s in resumed["optimizer"]["state"].values()]
+    assert all(torch.equal(a, b) for a, b in zip(exp_avg, exp_avg_r))
+    assert [r["train_loss"] for r in resumed["history"]] == [r["train_loss"] for r in full["history"]]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_processes_agree_with_single_process(synthetic_dataset, trained_run, tmp_path):
+    out = tmp_path / "ddp"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
+           "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
+           "-m", "hbvpr.cli", "train", "--data", str(synthetic_dataset), "--out", str(out),
+           "--device", "cpu", *TRAIN_ARGS]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    ddp_state = load_checkpoint(out / "last.pt")
+    single = load_checkpoint(trained_run / "last.pt")
+    assert ddp_state["world_size"] == 2
+    # same global batches (DistributedSampler order), synchronised batch norm: same maths, only the
+    # float summation order differs
+    for row_d, row_s in zip(ddp_state["history"], single["history"]):
+        assert row_d["train_loss"] == pytest.approx(row_s["train_loss"], rel=2e-3)
+        assert row_d["val_acc"] == pytest.approx(row_s["val_acc"], abs=1 / 48 + 1e-9)
+    for key, value in single["model"].items():
+        if value.is_floating_point():
+            diff = (ddp_state["model"][key] - value).abs().max().item()
+            assert diff <= 2e-3 * max(1.0, value.abs().max().item()), (key, diff)
+    # binary layers: the signs (what the deployed network uses) agree almost everywhere
+    for key in ("conv2.weight", "conv3.weight"):
+        agree = (torch.sign(ddp_state["model"][key]) == torch.sign(single["model"][key])).float().mean()
+        assert agree > 0.999, (key, float(agree))
+
+
+def test_interrupted_checkpoint_write_keeps_last_good(trained_run, tmp_path, monkeypatch):
+    target = tmp_path / "last.pt"
+    good = load_checkpoint(trained_run / "epoch_001.pt")
+    save_checkpoint({k: v for k, v in good.items() if k not in ("format", "format_version")}, target)
+    before = target.read_bytes()
+
+    def crash(obj, fh, *args, **kwargs):
+        fh.write(b"PK\x03\x04 half a checkpoint")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ckpt_mod.torch, "save", crash)
+    with pytest.raises(HbvprError, match="cannot write checkpoint .*last.pt"):
+        save_checkpoint({"model": {}, "epoch": 5, "config": {}}, target)
+    assert target.read_bytes() == before
+    assert load_checkpoint(target)["epoch"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]
+
+
+def test_corrupt_checkpoint_is_a_clear_error(trained_run, tmp_path):
+    data = (trained_run / "last.pt").read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(data[: len(data) // 2])
+    with pytest.raises(HbvprError, match="truncated.pt is corrupt"):
+        load_checkpoint(truncated)
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(os.urandom(4096))
+    with pytest.raises(HbvprError, match="garbage.pt is corrupt"):
+        load_checkpoint(garbage)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {}}, foreign)
+    with pytest.raises(HbvprError, match="not an hbvpr training checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(HbvprError, match="checkpoint not found"):
+        load_checkpoint(tmp_path / "missing.pt")
+    # through the CLI: exit status 2 and a one-line message, no traceback
+    assert main(["train", "--resume", str(truncated)]) == 2
+
+
+def test_pickled_code_is_not_executed(tmp_path):
+    evil = tmp_path / "evil.pt"
+
+    class Boom:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    torch.save({"format": "hbvpr-train-checkpoint", "payload": Boom()}, evil)
+    with pytest.raises(HbvprError, match="evil.pt is corrupt"):
+        load_checkpoint(evil)
+
+
+def test_bad_options_are_clear_errors(synthetic_dataset, tmp_path, capsys):
+    assert main(["train", "--data", str(synthetic_dataset), "--batch-size", "0"]) == 2
+    assert "batch_size must be >= 1" in capsys.readouterr().err
+    bad = tmp_path / "cfg.toml"
+    bad.write_text("epochs = 3\nlearning_rate = 0.1\n")
+    assert main(["train", "--data", str(synthetic_dataset), "--config", str(bad)]) == 2
+    assert "unknown training option 'learning_rate'" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "nowhere")]) == 2
+    assert "nowhere" in capsys.readouterr().err
+
+
+def test_bad_image_reported_or_skipped(tmp_path):
+    from .synthetic import make_dataset
+
+    root = make_dataset(tmp_path / "ds", n_classes=2, n_train=12, n_val=2)
+    broken = root / "train" / "class_1" / "broken.jpg"
+    broken.write_bytes(b"this is not a jpeg")
+    common = ["--model", "HB1-FN", "--epochs", "1", "--batch-size", "25", "--num-workers", "0",
+              "--no-progress", "--out", str(tmp_path / "out"), "--max-train-batches", "1"]
+    # 25 images, batch 25: the broken file is in the (only) batch
+    with pytest.raises(HbvprError, match="cannot decode image .*broken.jpg"):
+        train(TrainConfig(model="HB1-FN", data=str(root), out=str(tmp_path / "out"), epochs=1,
+                          batch_size=25, num_workers=0, progress=False))
+    with pytest.warns(UserWarning, match="skipping undecodable image .*broken.jpg"):
+        assert main(["train", "--data", str(root), "--skip-bad-images", *common]) == 0
