@@ -150,3 +150,16 @@ def test_bridge_errors_name_the_problem(lce_model_path):
     model.conv2.pad_value = 0.0
     with pytest.raises(HbvprError, match="pad_value"):
         torch_to_graph(model)
+
+
+def test_file_helpers(tmp_path, lce_model_path, golden):
+    from hbvpr.formats.torch_bridge import export_hbvpr, load_torch_model
+
+    model = load_torch_model(lce_model_path("HB8-FN"), num_classes=None)
+    assert model.name == "HB8-FN" and model.head is None
+    path = export_hbvpr(model, tmp_path / "hb8.hbvpr")
+    again = load_torch_model(path, "HB8-FN")
+    x = golden["x"][:2]
+    np.testing.assert_array_equal(_torch_pool5_nhwc(again, x), _torch_pool5_nhwc(model, x))
+    with pytest.raises(HbvprError, match="expected a .tflite or .hbvpr"):
+        load_torch_model(tmp_path / "model.onnx")

@@ -127,3 +127,20 @@ def test_read_rgb_bad_files(tmp_path, data_dir):
     for path in (text, trunc, empty, tmp_path / "gone.png"):
         with pytest.raises(BadImageError, match=path.name):
             read_rgb(path)
+
+
+def test_vprbench_folder(tmp_path, small_folders):
+    ref, query = small_folders
+    root = tmp_path / "corridor"
+    root.mkdir()
+    ref.rename(root / "ref")
+    query.rename(root / "query")
+    with pytest.raises(HbvprError, match="ground_truth_new.npy"):
+        d.vprbench_dataset(root)
+    arr = np.empty((6, 2), dtype=object)
+    for q in range(6):
+        arr[q, 0], arr[q, 1] = q, [max(0, 2 * q - 1), 2 * q, 2 * q + 1]
+    np.save(root / "ground_truth_new.npy", arr, allow_pickle=True)
+    ds = d.vprbench_dataset(root)
+    assert (ds.n_ref, ds.n_query, ds.name) == (12, 6, "corridor")
+    assert ds.gt.refs(5).tolist() == [9, 10, 11]

@@ -39,6 +39,22 @@ def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vpopcntdq", "neon", "asimd")
+
+
+def cpu_simd_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> list[str]:
+    """Return the SIMD feature flags of interest (popcount/vector width) listed in /proc/cpuinfo."""
+    try:
+        for line in cpuinfo.read_text(errors="replace").splitlines():
+            key, _, value = line.partition(":")
+            if key.strip() in ("flags", "Features"):
+                present = set(value.split())
+                return [f for f in SIMD_FLAGS if f in present]
+    except OSError:
+        pass
+    return []
+
+
 def library_versions(names: tuple[str, ...] = LIBRARIES) -> dict[str, str | None]:
     """Return {distribution name: installed version or None when not installed}."""
     versions: dict[str, str | None] = {}
@@ -63,10 +79,12 @@ def describe_machine() -> dict:
     return {
         "cpu_model": cpu_model(),
         "architecture": platform.machine(),
+        "simd_flags": cpu_simd_flags(),
         "logical_cores": os.cpu_count(),
         "usable_cores": usable_cores(),
         "os": f"{platform.system()} {platform.release()}",
         "python": sys.version.split()[0],
+        "numba_num_threads_env": os.environ.get("NUMBA_NUM_THREADS"),
         "libraries": library_versions(),
     }
 

@@ -19,6 +19,8 @@ var = 1 - eps). A graph the torch architecture cannot represent raises ``HbvprEr
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import torch
 from torch import nn
@@ -237,3 +239,31 @@ def graph_to_torch(graph: EngineGraph, name: str | None = None,
             _load_bconv(graph, bconv, conv, kernel, "SAME")
             _check_pool(graph, pool)
     return model.eval()
+
+
+# ---- file-level helpers -------------------------------------------------------------------------
+def export_hbvpr(model: nn.Module, path: str | Path) -> Path:
+    """Export a torch HB{d}-FN/FloppyNet model to the engine's ``.hbvpr`` file; return its path."""
+    from .hbvpr_file import write_hbvpr
+
+    return write_hbvpr(torch_to_graph(model), path)
+
+
+def load_torch_model(path: str | Path, name: str | None = None,
+                     num_classes: int | None = PLACES365_CLASSES) -> FNNetwork:
+    """Load a ``.tflite`` (e.g. the authors' ``HB12-FN.tflite``) or ``.hbvpr`` file into torch.
+
+    Returns the eval-mode torch network (see :func:`graph_to_torch`), ready to fine-tune.
+    """
+    from .hbvpr_file import read_hbvpr
+    from .tflite_read import read_tflite
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".tflite":
+        graph = read_tflite(path)
+    elif suffix == ".hbvpr":
+        graph = read_hbvpr(path)
+    else:
+        raise HbvprError(f"model file {str(path)!r}: expected a .tflite or .hbvpr file")
+    return graph_to_torch(graph, name=name, num_classes=num_classes)

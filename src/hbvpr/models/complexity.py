@@ -63,9 +63,14 @@ class ModelComplexity:
                 "first_stage": dict(self.first_stage), "total": dict(self.total)}
 
 
-def _snake(name: str) -> str:
-    out = "".join("_" + c.lower() if c.isupper() else c for c in name).lstrip("_")
-    return out.replace("2_d", "2d").replace("1_d", "1d")
+_KIND_NAMES = {"MaxPool2d": "max_pool2d", "AvgPool2d": "avg_pool2d",
+               "AdaptiveAvgPool2d": "adaptive_avg_pool2d", "AdaptiveMaxPool2d": "adaptive_max_pool2d",
+               "LocalResponseNorm": "lrn", "LeakyReLU": "leaky_relu"}
+
+
+def _kind_name(module: nn.Module) -> str:
+    name = type(module).__name__
+    return _KIND_NAMES.get(name, name.lower())
 
 
 def _conv_macs(out_shape: torch.Size, out_channels: int, per_output: int) -> int:
@@ -104,7 +109,7 @@ def _layer_cost(name: str, module: nn.Module, out: torch.Tensor) -> LayerComplex
         return LayerComplexity(name, "batch_norm", shape,
                                params_32=BN_VALUES_PER_CHANNEL * module.num_features)
     if isinstance(module, _FREE_MODULES) or not any(True for _ in module.parameters(recurse=False)):
-        return LayerComplexity(name, _snake(type(module).__name__), shape)
+        return LayerComplexity(name, _kind_name(module), shape)
     raise HbvprError(f"complexity: no counting rule for layer {name!r} ({type(module).__name__})")
 
 
@@ -188,7 +193,7 @@ def format_summary_table(results: list[ModelComplexity]) -> str:
     """Render the paper's Table II layout: first-stage params and MACs per model."""
     header = (f"{'model':<12} {'params 32-bit':>13} {'params 1-bit':>12} "
               f"{'MAC 32-bit (M)':>14} {'MAC 1-bit (M)':>13}")
-    lines = ["First stage (paper Table II)", header, "-" * len(header)]
+    lines = ["First stage (the layout of the paper's Table II)", header, "-" * len(header)]
     for r in results:
         f = r.first_stage
         lines.append(f"{r.model:<12} {f['params_32']:>13} {f['params_1']:>12} "

@@ -12,8 +12,8 @@ Launch (``hbvpr train`` reads ``RANK``, ``WORLD_SIZE``, ``LOCAL_RANK``, ``MASTER
     torchrun --standalone --nproc_per_node 2 -m hbvpr.cli train --data places365 --device cpu
 
 The global batch (``--batch-size``) is split evenly across processes. Batch-norm statistics are computed
-over the global batch (``sync_bn``, default on): ``torch.nn.SyncBatchNorm`` on CUDA, :class:`CpuSyncBatchNorm`
-(differentiable all-reduce of the per-channel sums) on CPU, so an N-process run follows the same maths as
+over the global batch (``sync_bn``, default on): ``torch.nn.SyncBatchNorm`` on CUDA, :class:`GlobalBatchNorm`
+(float64 sums, differentiable all-reduce) on CPU, so an N-process run follows the same maths as
 a single-process run with the same global batch.
 """
 
@@ -108,14 +108,24 @@ def barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
-class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
-    """Batch norm whose training statistics span all DDP processes; works on CPU (gloo) and any dims.
+class GlobalBatchNorm(nn.modules.batchnorm._BatchNorm):
+    """Batch norm with float64 training statistics, optionally over all DDP processes (CPU/gloo or CUDA).
 
-    Training, input ``[N, C, ...]``: per-channel ``S1 = Σx``, ``S2 = Σx²``, ``n`` summed over processes with
-    a differentiable all-reduce; ``mean = S1/n``, ``var = S2/n − mean²`` (biased, as BatchNorm normalises);
-    ``y = (x − mean)/sqrt(var + eps)·γ + β``; running stats updated with the unbiased ``var·n/(n−1)``.
-    Evaluation: the running statistics, as ``nn.BatchNorm``. Same parameters/buffers (state_dict keys).
+    Training, input ``[N, C, ...]``: per-channel ``S1 = Σx``, ``S2 = Σx²``, ``n`` in float64 (exact for the
+    integer-valued outputs of binary layers), summed over processes with a differentiable all-reduce when
+    ``sync``; ``mean = S1/n``, ``var = S2/n − mean²`` (biased, as BatchNorm normalises), both rounded to the
+    input dtype; ``y = (x − mean)·rsqrt(var + eps)·γ + β``; running stats updated with ``var·n/(n−1)``.
+    Evaluation: the running statistics, exactly as ``nn.BatchNorm``. Same parameters and buffers.
+
+    Why not ``nn.BatchNorm``: binary layers give integer activations, so ``x == mean`` ties are common
+    (e.g. the head's ``BatchNorm1d`` over 24 samples) and the next ``ste_sign`` flips on the last bit of
+    ``mean``. Exact float64 sums make a 1-process and an N-process run compute the same ``mean``.
     """
+
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float | None = 0.1,
+                 affine: bool = True, track_running_stats: bool = True, sync: bool = True):
+        super().__init__(num_features, eps, momentum, affine, track_running_stats)
+        self.sync = bool(sync)
 
     def _check_input_dim(self, input: torch.Tensor) -> None:
         if input.dim() < 2:
@@ -123,15 +133,17 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         self._check_input_dim(x)
-        if not (self.training and dist.is_available() and dist.is_initialized()):
+        if not self.training:
             return F.batch_norm(x, self.running_mean, self.running_var, self.weight, self.bias,
-                                self.training or not self.track_running_stats, self.momentum or 0.0, self.eps)
-        from torch.distributed.nn.functional import all_reduce
-
+                                not self.track_running_stats, 0.0, self.eps)
         dims = [0, *range(2, x.dim())]
-        count = torch.tensor([x.numel() // x.shape[1]], dtype=x.dtype, device=x.device)
-        stats = torch.cat([x.sum(dims), (x * x).sum(dims), count])
-        stats = all_reduce(stats)
+        xd = x.double()
+        count = torch.tensor([x.numel() // x.shape[1]], dtype=torch.float64, device=x.device)
+        stats = torch.cat([xd.sum(dims), (xd * xd).sum(dims), count])
+        if self.sync and dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+            from torch.distributed.nn.functional import all_reduce
+
+            stats = all_reduce(stats)
         c = x.shape[1]
         n = stats[-1]
         mean = stats[:c] / n
@@ -140,27 +152,33 @@ class CpuSyncBatchNorm(nn.modules.batchnorm._BatchNorm):
             with torch.no_grad():
                 self.num_batches_tracked.add_(1)
                 m = self.momentum if self.momentum is not None else 1.0 / float(self.num_batches_tracked)
-                unbiased = var * (n / (n - 1).clamp_min(1))
-                self.running_mean.mul_(1 - m).add_(mean.detach(), alpha=m)
+                unbiased = (var * (n / (n - 1).clamp_min(1))).to(self.running_var.dtype)
+                self.running_mean.mul_(1 - m).add_(mean.detach().to(self.running_mean.dtype), alpha=m)
                 self.running_var.mul_(1 - m).add_(unbiased.detach(), alpha=m)
         shape = [1, c] + [1] * (x.dim() - 2)
+        mean, var = mean.to(x.dtype), var.to(x.dtype)
         y = (x - mean.view(shape)) * torch.rsqrt(var + self.eps).view(shape)
         if self.affine:
             y = y * self.weight.view(shape) + self.bias.view(shape)
         return y
 
 
-def convert_sync_batchnorm(model: nn.Module, device: torch.device) -> nn.Module:
-    """Return ``model`` with every BatchNorm replaced by a cross-process one (CUDA: torch's; CPU: ours)."""
+def prepare_batchnorm(model: nn.Module, device: torch.device, *, distributed: bool, sync: bool) -> nn.Module:
+    """Return ``model`` with the batch norms used for training on ``device``.
+
+    CPU: every BatchNorm becomes a :class:`GlobalBatchNorm` (synchronised across processes when
+    ``distributed and sync``), so 1-process and N-process runs agree. CUDA: ``torch.nn.SyncBatchNorm``
+    when ``distributed and sync``, else unchanged. The state_dict keys do not change.
+    """
     if device.type == "cuda":
-        return nn.SyncBatchNorm.convert_sync_batchnorm(model)
-    return _convert_cpu(model)
+        return nn.SyncBatchNorm.convert_sync_batchnorm(model) if (distributed and sync) else model
+    return _convert_cpu(model, sync=distributed and sync)
 
 
-def _convert_cpu(module: nn.Module) -> nn.Module:
-    if isinstance(module, nn.modules.batchnorm._BatchNorm) and not isinstance(module, CpuSyncBatchNorm):
-        new = CpuSyncBatchNorm(module.num_features, module.eps, module.momentum, module.affine,
-                               module.track_running_stats)
+def _convert_cpu(module: nn.Module, sync: bool) -> nn.Module:
+    if isinstance(module, nn.modules.batchnorm._BatchNorm) and not isinstance(module, GlobalBatchNorm):
+        new = GlobalBatchNorm(module.num_features, module.eps, module.momentum, module.affine,
+                              module.track_running_stats, sync=sync)
         if module.affine:
             with torch.no_grad():
                 new.weight.copy_(module.weight)
@@ -172,5 +190,5 @@ def _convert_cpu(module: nn.Module) -> nn.Module:
         new.train(module.training)
         return new
     for name, child in list(module.named_children()):
-        setattr(module, name, _convert_cpu(child))
+        setattr(module, name, _convert_cpu(child, sync))
     return module

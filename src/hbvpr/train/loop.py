@@ -293,8 +293,7 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
         except RuntimeError as exc:
             raise HbvprError(f"checkpoint {resume} does not fit {model_name} with {num_classes} classes: "
                              f"{str(exc).splitlines()[0]}") from None
-    if info.distributed and config.sync_bn:
-        net = ddp.convert_sync_batchnorm(net, device)
+    net = ddp.prepare_batchnorm(net, device, distributed=info.distributed, sync=config.sync_bn)
     net.to(device)
     module: nn.Module = _Classify(net)
     if info.distributed:

@@ -100,8 +100,8 @@ class EngineDescriber:
         """Return float32 [N, 9216]: ``normalize(forward(batch).reshape(N, -1))``."""
         out = np.asarray(self.model.forward(np.ascontiguousarray(batch, dtype=np.float32)), dtype=np.float32)
         out = out.reshape(len(batch), -1)
-        norm = np.linalg.norm(out, axis=1, keepdims=True)
-        return out / np.where(norm > 0, norm, 1.0).astype(np.float32)
+        norm = np.sqrt(np.sum(out.astype(np.float64) ** 2, axis=1, keepdims=True))
+        return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)
 
 
 def _engine_describer(name: str, source: str, threads: int | None) -> EngineDescriber:
@@ -109,7 +109,9 @@ def _engine_describer(name: str, source: str, threads: int | None) -> EngineDesc
         engine_model = import_module("hbvpr.engine.model")
     except ImportError as exc:
         raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
-    model = engine_model.load_model(source, threads=threads)
+    from .extract import default_threads
+
+    model = engine_model.load_model(source, threads=int(threads) if threads else default_threads())
     return EngineDescriber(name, model, _model_file(source))
 
 

@@ -151,6 +151,7 @@ def test_self_similarity_is_one_and_matcher_matches_slow_reference(monkeypatch):
     np.testing.assert_allclose(got, want, atol=2e-6)
     np.testing.assert_allclose(np.diag(got)[:3], 1.0, atol=1e-6)
     monkeypatch.setattr(cohog, "_MATCH_BLOCK_FLOATS", 1)  # one reference per block
+    monkeypatch.setattr(cohog, "_MATCH_ROWS", 5)  # several row blocks per query
     np.testing.assert_allclose(describer.similarity(desc[:2], desc), got[:2], atol=1e-7)
 
 

@@ -41,7 +41,8 @@ from hbvpr.errors import HbvprError
 VARIANTS = ("authors", "vprbench")
 _ENTROPY_SIZE_PX = 100
 _ENTROPY_DISK_RADIUS = 5
-_MATCH_BLOCK_FLOATS = 4 * 1024 * 1024  # bound on one similarity block: 16 MiB of float32
+_MATCH_ROWS = 256  # query regions per product block
+_MATCH_BLOCK_FLOATS = 256 * 1024  # one product block: at most 1 MiB of float32 (stays in L2)
 
 
 @dataclass(frozen=True)
@@ -255,7 +256,8 @@ class CohogDescriber:
 
         ``S[q, r] = sum_i g_qi max_j <Q_qi, P_rj> / sum_i g_qi``; only the query's mask is used, and a query
         with sum g = 0 uses all its regions. Computed as ``Q_kept [K, 32] @ P_block [32, b R]`` per block of
-        b references, then a max over each reference's R regions; blocks hold at most 4 Mi float32 values.
+        b references for up to 256 kept query regions at a time, then a max over each reference's R regions;
+        a block holds at most 256 Ki float32 values (1 MiB, cache-resident).
         """
         q_regions, q_mask = self.split(query, "query")
         r_regions, _ = self.split(ref, "reference")
@@ -266,12 +268,16 @@ class CohogDescriber:
         for qi in range(n_q):
             keep = q_mask[qi] > 0
             kept = q_regions[qi][keep] if keep.any() else q_regions[qi]
-            block_refs = max(1, _MATCH_BLOCK_FLOATS // (kept.shape[0] * r))
-            for start in range(0, n_r, block_refs):
-                stop = min(n_r, start + block_refs)
-                products = kept @ ref_t[:, start * r: stop * r]  # [K, b R]
-                best = products.reshape(kept.shape[0], stop - start, r).max(axis=2)  # [K, b]
-                out[qi, start:stop] = best.mean(axis=0, dtype=np.float64)
+            best_sum = np.zeros(n_r, dtype=np.float64)
+            for row in range(0, kept.shape[0], _MATCH_ROWS):
+                rows = kept[row: row + _MATCH_ROWS]
+                block_refs = max(1, _MATCH_BLOCK_FLOATS // (rows.shape[0] * r))
+                for start in range(0, n_r, block_refs):
+                    stop = min(n_r, start + block_refs)
+                    products = rows @ ref_t[:, start * r: stop * r]  # [k, b R]
+                    best = products.reshape(rows.shape[0], stop - start, r).max(axis=2)  # [k, b]
+                    best_sum[start:stop] += best.sum(axis=0, dtype=np.float64)
+            out[qi] = best_sum / kept.shape[0]
         return out
 
 

@@ -1,0 +1,192 @@
+"""The benchmark: timing loop, statistics, per-layer medians, ratios, and a tiny real run (no speed asserts)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hbvpr.bench import timing
+from hbvpr.bench.runners import Runner
+from hbvpr.cli import main
+from hbvpr.errors import HbvprError
+
+
+class FakeRunner(Runner):
+    backend = "engine"
+
+    def __init__(self, model="M", type_="BNN"):
+        super().__init__(model)
+        self.type = type_
+
+
+def test_time_calls_counts_warmup_and_repeats():
+    calls = []
+    layers = iter(range(1000))
+    t = timing.time_calls(lambda: calls.append(1), warmup=2, repeats=5, max_seconds=60,
+                          layer_times=lambda: [{"name": "a", "stage": "first", "ms": float(next(layers))}])
+    assert len(calls) == 7
+    assert len(t.samples_ms) == 5 and all(s >= 0 for s in t.samples_ms)
+    assert [lt[0]["ms"] for lt in t.layer_samples] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert t.power_w is None
+
+
+def test_time_calls_stops_at_budget_but_keeps_min_repeats():
+    import time
+
+    calls = []
+
+    def slow():
+        calls.append(1)
+        time.sleep(0.02)
+
+    t = timing.time_calls(slow, warmup=0, repeats=100, max_seconds=0.001)
+    assert len(t.samples_ms) == timing.MIN_REPEATS
+    with pytest.raises(HbvprError, match="--repeats"):
+        timing.time_calls(slow, warmup=0, repeats=0, max_seconds=1)
+
+
+def test_median_layers_by_hand():
+    samples = [
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 1.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 5.0}],
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 3.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 1.0}],
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 2.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 9.0}],
+    ]
+    per_layer, first_ms = timing.median_layers(samples)
+    assert [(p["name"], p["stage"], p["ms"]) for p in per_layer] == [("dw", "first", 2.0), ("b", "rest", 5.0)]
+    assert first_ms == 2.0
+    samples[1] = samples[1][::-1]
+    with pytest.raises(HbvprError, match="op list"):
+        timing.median_layers(samples)
+
+
+def test_summarize_statistics_by_hand():
+    layer = lambda ms: [{"name": "c1", "kind": "conv2d", "stage": "first", "ms": ms},
+                        {"name": "r", "kind": "x", "stage": "rest", "ms": 0.5}]
+    t = timing.Timing([5.0, 1.0, 4.0, 2.0, 3.0], [layer(v) for v in (1.0, 0.5, 1.5, 1.0, 2.0)], power_w=10.0)
+    row = timing.summarize(FakeRunner(), threads=1, batch=2, timing=t)
+    assert row["median_ms"] == 3.0
+    assert row["p90_ms"] == pytest.approx(4.6)  # linear interpolation between 4 and 5
+    assert row["per_image_ms"] == 1.5
+    assert row["images_per_s"] == pytest.approx(2000 / 3)
+    assert row["first_stage_ms"] == 1.0 and row["rest_ms"] == 2.0
+    assert row["first_stage_share"] == pytest.approx(1 / 3)
+    assert row["energy_mj_per_image"] == pytest.approx(15.0)  # 10 W x 1.5 ms
+    assert row["repeats"] == 5
+
+
+def _row(model, backend, threads, batch, median_ms, type_="BNN"):
+    return {"model": model, "backend": backend, "threads": threads, "batch": batch, "median_ms": median_ms,
+            "type": type_}
+
+
+def test_ratios_come_from_rows_of_the_run():
+    res = timing.BenchmarkResult(machine={}, settings={}, energy={})
+    res.results = [_row("HB12-FN", "engine", 1, 1, 2.0), _row("FloppyNet", "engine", 1, 1, 4.0),
+                   _row("HB12-FN", "torch_fp32", 1, 1, 12.0), _row("HB12-FN", "engine", 2, 1, 1.25),
+                   _row("HOG", "describe", 1, 1, 1.0, "trainless")]
+    got = {(r["description"], r["numerator"]["threads"]): r["ratio"] for r in timing.compute_ratios(res)}
+    assert got == {
+        ("HB12-FN / FloppyNet time (engine)", 1): 0.5,
+        ("torch_fp32 / engine time (HB12-FN)", 1): 6.0,
+        ("1 / 2 threads time (HB12-FN, engine)", 1): 1.6,
+    }
+
+
+def test_bad_options_are_clear_errors():
+    with pytest.raises(HbvprError, match="--model"):
+        timing.run_benchmark([])
+    with pytest.raises(HbvprError, match="--backend"):
+        timing.run_benchmark(["HB1-FN"], backends=["tensorrt"])
+    with pytest.raises(HbvprError, match="--threads"):
+        timing.run_benchmark(["HB1-FN"], threads=[0])
+
+
+@pytest.fixture(scope="module")
+def tiny_run(models_dir):
+    return timing.run_benchmark(["HB1-FN", "FloppyNet"], threads=[1], batches=[1, 2],
+                                backends=["engine", "torch_fp32", "lce"], repeats=3, warmup=1,
+                                max_seconds=0.5, cold_start=False)
+
+
+def test_tiny_run_rows_are_consistent(tiny_run):
+    data = tiny_run.to_json()
+    assert set(data) >= {"machine", "results", "cold_start", "ratios", "notes", "energy", "settings"}
+    combos = {(r["model"], r["backend"], r["batch"]) for r in data["results"]}
+    assert combos == {(m, b, n) for m in ("HB1-FN", "FloppyNet") for b in ("engine", "torch_fp32") for n in (1, 2)}
+    for r in data["results"]:
+        assert set(r) >= {"model", "backend", "threads", "batch", "median_ms", "p90_ms", "images_per_s",
+                          "first_stage_ms", "per_layer_ms"}
+        assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"]
+        assert r["images_per_s"] == pytest.approx(1000 * r["batch"] / r["median_ms"])
+        assert 0 < r["first_stage_ms"] <= r["median_ms"]
+        assert r["per_layer_ms"] and all(p["ms"] >= 0 for p in r["per_layer_ms"])
+        assert {p["stage"] for p in r["per_layer_ms"]} == {"first", "rest"}
+        assert r["energy_mj_per_image"] is None or r["energy_mj_per_image"] > 0
+    torch_rows = [r for r in data["results"] if r["backend"] == "torch_fp32"]
+    assert all("random" in r["weights"] for r in torch_rows)
+    assert any("larq_compute_engine" in n for n in data["notes"])  # lce skipped with a note, not failed
+    json.dumps(data, allow_nan=False)
+
+
+def test_tiny_run_ratios_match_its_rows(tiny_run):
+    ratios = [r for r in tiny_run.ratios if r["description"] == "HB1-FN / FloppyNet time (engine)"]
+    assert len(ratios) == 2
+    for r in ratios:
+        a = tiny_run.find("HB1-FN", "engine", 1, r["numerator"]["batch"])
+        b = tiny_run.find("FloppyNet", "engine", 1, r["denominator"]["batch"])
+        assert r["ratio"] == a["median_ms"] / b["median_ms"]
+    speedups = [r for r in tiny_run.ratios if r["description"].startswith("torch_fp32 / engine")]
+    assert len(speedups) == 4
+    text = timing.format_report(tiny_run)
+    assert "HB1-FN / FloppyNet time (engine), threads 1, batch 1" in text
+
+
+def test_torch_fp32_twin_has_no_binary_layer():
+    import torch
+
+    from hbvpr.bench.runners import float_twin
+    from hbvpr.models import create_model
+    from hbvpr.nn import BinaryConv2d
+
+    original = create_model("HB12-FN", num_classes=None).eval()
+    n_binary = sum(isinstance(m, BinaryConv2d) for m in original.modules())
+    twin = float_twin(create_model("HB12-FN", num_classes=None)).eval()
+    assert not any(isinstance(m, BinaryConv2d) for m in twin.modules())
+    convs = [m for m in twin.modules() if type(m) is torch.nn.Conv2d]
+    assert len(convs) == n_binary + 1  # + the depthwise conv
+    x = torch.rand(2, 3, 227, 227)
+    with torch.inference_mode():
+        y = twin(x)
+    assert tuple(y.shape) == (2, 256, 6, 6)
+    # float weights, float activations: the output is not made of small integers as a BNN's would be
+    assert not torch.equal(y, y.round())
+
+
+def test_cli_benchmark_writes_json(tmp_path, models_dir, capsys):
+    out = tmp_path / "b.json"
+    rc = main(["benchmark", "--model", "HB1-FN", "--backend", "engine", "--repeats", "2", "--warmup", "1",
+               "--no-cold-start", "--json", str(out)])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert [r["model"] for r in data["results"]] == ["HB1-FN"]
+    assert data["machine"]["cpu_model"]
+    assert "median ms" in capsys.readouterr().out
+
+
+def test_cli_benchmark_bad_model_is_a_clear_error(capsys, models_dir):
+    assert main(["benchmark", "--model", "NoSuchNet", "--no-cold-start"]) == 2
+    assert "hbvpr: error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["benchmark", "--model", "HB1-FN", "--threads", "0"])
+
+
+def test_baselines_tiny_run(models_dir, data_dir):
+    res = timing.run_benchmark(["HOG", "CoHOG"], threads=[1], batches=[1, 2], repeats=2, warmup=1,
+                               max_seconds=0.5, cold_start=False, map_size=3)
+    rows = {(r["model"], r["batch"]): r for r in res.results}
+    assert set(rows) == {("HOG", 1), ("HOG", 2), ("CoHOG", 1), ("CoHOG", 2)}
+    assert all(r["backend"] == "describe" and r["type"] == "trainless" for r in rows.values())
+    cohog = rows[("CoHOG", 1)]
+    assert cohog["map_size"] == 3 and cohog["match_ms_per_query"] > 0
+    assert cohog["match_ms_per_pair"] == pytest.approx(cohog["match_ms_per_query"] / 3)
+    assert "match_ms_per_query" not in rows[("HOG", 1)]

@@ -1,0 +1,127 @@
+"""`hbvpr evaluate` and hbvpr.evaluate: precomputed scores, custom folders, errors, plots, JSON."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+import hbvpr
+from hbvpr.cli import main
+from hbvpr.vpr.evaluate import evaluate
+
+CORRIDOR = {  # spec section 1.5: TP%, AUC, EP, R@1, R@5
+    "HOG": (47.7, 0.697, 0.519, 0.477, 0.721),
+    "CoHOG": (62.2, 0.687, 0.522, 0.622, 0.892),
+    "CALC": (32.4, 0.788, 0.611, 0.324, 0.486),
+    "NetVLAD": (67.6, 0.822, 0.553, 0.676, 0.937),
+}
+
+
+@pytest.mark.parametrize("technique", sorted(CORRIDOR))
+@pytest.mark.parametrize("gt_format", ["npy", "csv"])
+def test_corridor_through_cli_similarity(data_dir, tmp_path, capsys, technique, gt_format):
+    z = np.load(data_dir / "vprbench_corridor_scores" / f"{technique}.npz")
+    s_path = tmp_path / "S.npy"
+    np.save(s_path, z["similarity"])
+    if gt_format == "npy":
+        gt_path = tmp_path / "gt.npy"
+        np.save(gt_path, z["gt"])
+    else:
+        gt_path = tmp_path / "gt.csv"
+        q, r = np.nonzero(z["gt"])
+        gt_path.write_text("query,ref\n" + "".join(f"{a},{b}\n" for a, b in zip(q, r)))
+    out = tmp_path / "out.json"
+    rc = main(["evaluate", "--similarity", str(s_path), "--gt", str(gt_path), "--method", technique,
+               "--dataset", "corridor", "--json", str(out)])
+    assert rc == 0
+    (res,) = json.loads(out.read_text())["results"]
+    tp, auc, ep, r1, r5 = CORRIDOR[technique]
+    assert (res["method"], res["dataset"], res["n_query"], res["n_ref"]) == (technique, "corridor", 111, 111)
+    assert round(res["tp_pct"], 1) == tp and round(res["auc"], 3) == auc and round(res["ep"], 3) == ep
+    assert round(res["recall_at"]["1"], 3) == r1 and round(res["recall_at"]["5"], 3) == r5
+    assert set(res["recall_at"]) == {"1", "5", "10", "20"}
+    table = capsys.readouterr().out
+    assert f"{ep:.3f}" in table and f"{tp:.1f}" in table
+
+
+def _err(capsys, argv):
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith("hbvpr: error: ") and "Traceback" not in err
+    return err
+
+
+def test_cli_errors_are_clean(tmp_path, capsys, small_folders):
+    ref, query = small_folders
+    s = tmp_path / "S.npy"
+    np.save(s, np.zeros((3, 4)))
+    gt = tmp_path / "gt.npy"
+    np.save(gt, np.zeros((3, 5), bool))
+    assert "3 queries x 5 references" in _err(capsys, ["evaluate", "--similarity", str(s), "--gt", str(gt)])
+    assert "needs --gt" in _err(capsys, ["evaluate", "--similarity", str(s)])
+    assert "not found" in _err(capsys, ["evaluate", "--similarity", str(tmp_path / "none.npy"), "--gt", str(gt)])
+    assert "unknown method" in _err(capsys, ["evaluate", "-m", "NoSuchNet", "--ref", str(ref), "--query",
+                                             str(query), "--tolerance", "1"])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert "holds no images" in _err(capsys, ["evaluate", "-m", "HOG", "--ref", str(empty), "--query", str(query),
+                                              "--tolerance", "1"])
+    assert "exactly one image source" in _err(capsys, ["evaluate", "-m", "HOG"])
+
+
+def test_malicious_gt_through_cli(tmp_path, capsys, small_folders):
+    ref, query = small_folders
+    marker = tmp_path / "pwned"
+    header = np.lib.format.header_data_from_array_1_0(np.empty((6, 2), dtype=object))
+    gt = tmp_path / "ground_truth_new.npy"
+    with open(gt, "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, header)
+        fh.write(b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR.")
+    err = _err(capsys, ["evaluate", "-m", "HOG", "--ref", str(ref), "--query", str(query), "--gt", str(gt)])
+    assert "refused" in err and "os.system" in err
+    assert not marker.exists()
+    pickle.loads(b"cos\nsystem\n(S'touch " + str(marker).encode() + b"'\ntR.")  # plain pickle runs it
+    assert marker.exists()
+
+
+def test_api_with_custom_describer_cache_plot(tiny, pairwise, small_folders, cache_env, tmp_path):
+    ref, query = small_folders
+    plots = tmp_path / "plots"
+    results = evaluate([tiny, pairwise], ref=ref, query=query, tolerance=1, plot_dir=plots, progress=False)
+    assert [r["method"] for r in results] == ["tiny", "pairwise"]
+    assert results[1]["similarity"] == "describer" and results[0]["similarity"] == "cosine"
+    for r in results:
+        assert (r["n_ref"], r["n_query"]) == (12, 6)
+        assert 0 <= r["ep"] <= 1 and 0 <= r["auc"] <= 1 and r["describe_ms"] > 0 and r["total_s"] > 0
+        assert r["recall_at"]["1"] == pytest.approx(r["tp_pct"] / 100)
+        assert r["recall_at"]["20"] == 1.0  # n_ref = 12 < 20: every query has a match
+    (png,) = plots.glob("pr_*.png")  # one figure for the one dataset, both methods
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    again = evaluate([tiny], ref=ref, query=query, tolerance=1, progress=False)
+    assert again[0]["cache_hit"] and again[0]["tp_pct"] == results[0]["tp_pct"]
+    assert hbvpr.evaluate is evaluate
+
+
+def test_skip_bad_images_reindexes_gt(tiny, small_folders, cache_env):
+    ref, query = small_folders
+    names = sorted(p.name for p in ref.iterdir())
+    # corrupt the reference frame at position 5: with tolerance 0 the query aligned with it loses its match
+    (ref / names[5]).write_bytes((ref / names[5]).read_bytes()[:100])
+    from hbvpr.errors import HbvprError
+
+    with pytest.raises(HbvprError, match=names[5]):
+        evaluate([tiny], ref=ref, query=query, tolerance=0, progress=False)
+    with pytest.warns(UserWarning, match="skipping unreadable image"):
+        (res,) = evaluate([tiny], ref=ref, query=query, tolerance=0, skip_bad_images=True, progress=False)
+    assert (res["n_ref"], res["n_query"]) == (11, 6) and res["skipped_images"][0].endswith(names[5])
+    assert res["recall_at"]["20"] == pytest.approx(5 / 6)  # query 5's only correct reference is gone
+
+
+def test_binary_option_reports_packed_size(tiny, small_folders, cache_env):
+    ref, query = small_folders
+    (res,) = evaluate([tiny], ref=ref, query=query, tolerance=1, binary=True, progress=False)
+    assert res["similarity"] == "hamming" and res["bytes_per_image"] == 128 // 8
