@@ -5,7 +5,7 @@ import pytest
 from hbvpr.bench.coldstart import measure_cold_start
 
 
-def test_cold_start_of_a_real_model(models_dir):
+def test_cold_start_of_a_real_model(shared_env):
     cs = measure_cold_start("HB1-FN", timeout_s=300)
     assert cs.get("error") is None, cs
     for key in ("import_s", "load_s", "first_call_s"):

@@ -102,7 +102,7 @@ def test_bad_options_are_clear_errors():
 
 
 @pytest.fixture(scope="module")
-def tiny_run(models_dir):
+def tiny_run(shared_env):
     return timing.run_benchmark(["HB1-FN", "FloppyNet"], threads=[1], batches=[1, 2],
                                 backends=["engine", "torch_fp32", "lce"], repeats=3, warmup=1,
                                 max_seconds=0.5, cold_start=False)
@@ -162,7 +162,7 @@ def test_torch_fp32_twin_has_no_binary_layer():
     assert not torch.equal(y, y.round())
 
 
-def test_cli_benchmark_writes_json(tmp_path, models_dir, capsys):
+def test_cli_benchmark_writes_json(tmp_path, shared_env, capsys):
     out = tmp_path / "b.json"
     rc = main(["benchmark", "--model", "HB1-FN", "--backend", "engine", "--repeats", "2", "--warmup", "1",
                "--no-cold-start", "--json", str(out)])
@@ -173,14 +173,14 @@ def test_cli_benchmark_writes_json(tmp_path, models_dir, capsys):
     assert "median ms" in capsys.readouterr().out
 
 
-def test_cli_benchmark_bad_model_is_a_clear_error(capsys, models_dir):
+def test_cli_benchmark_bad_model_is_a_clear_error(capsys, shared_env):
     assert main(["benchmark", "--model", "NoSuchNet", "--no-cold-start"]) == 2
     assert "hbvpr: error:" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["benchmark", "--model", "HB1-FN", "--threads", "0"])
 
 
-def test_baselines_tiny_run(models_dir, data_dir):
+def test_baselines_tiny_run(shared_env):
     res = timing.run_benchmark(["HOG", "CoHOG"], threads=[1], batches=[1, 2], repeats=2, warmup=1,
                                max_seconds=0.5, cold_start=False, map_size=3)
     rows = {(r["model"], r["batch"]): r for r in res.results}

@@ -27,7 +27,8 @@ def test_parameter_counts_and_torchvision_keys():
         model = hbvpr.create_model(name)
         assert sum(p.numel() for p in model.parameters()) == count, name
     vgg_convs = [0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28]
-    assert list(refs.vgg16_features().state_dict()) == [f"features.{i}.{k}" for i in vgg_convs for k in ("weight", "bias")]
+    vgg = list(refs.vgg16_features().state_dict())
+    assert vgg == [f"features.{i}.{k}" for i in vgg_convs for k in ("weight", "bias")]
     alex = refs.alexnet_features().state_dict()
     assert list(alex) == [f"features.{i}.{k}" for i in (0, 3, 6, 8, 10) for k in ("weight", "bias")]
     assert tuple(alex["features.0.weight"].shape) == (64, 3, 11, 11)
@@ -133,7 +134,8 @@ def test_bad_weight_files_name_the_file_and_key(tmp_path):
     state["conv3.weight"] = torch.zeros(8, 128, 3, 3)
     wrong = tmp_path / "wrong.pt"
     torch.save(state, wrong)
-    with pytest.raises(HbvprError, match=r"wrong.pt: key 'conv3.weight' has shape \(8, 128, 3, 3\), expected \(4, 128, 3, 3\)"):
+    shapes = r"wrong.pt: key 'conv3.weight' has shape \(8, 128, 3, 3\), expected \(4, 128, 3, 3\)"
+    with pytest.raises(HbvprError, match=shapes):
         refs.create_describer("CALC", weights=wrong)
     listed = tmp_path / "list.pt"
     torch.save([1, 2, 3], listed)
@@ -149,3 +151,75 @@ def test_vgg16_describer_with_random_weights():
     assert np.linalg.norm(desc) == pytest.approx(1.0, abs=1e-5)
     with pytest.raises(HbvprError, match="\\[N, 3, 224, 224\\]"):
         describer.describe(np.zeros((1, 3, 227, 227), np.float32))
+
+
+# --- a hand-written protobuf encoder, independent of the reader, to build small .caffemodel files ---
+def _varint(value: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte = value & 0x7F
+        value >>= 7
+        out.append(byte | (0x80 if value else 0))
+        if not value:
+            return bytes(out)
+
+
+def _field(number: int, payload: bytes) -> bytes:
+    return _varint(number << 3 | 2) + _varint(len(payload)) + payload
+
+
+def _int_field(number: int, value: int) -> bytes:
+    return _varint(number << 3) + _varint(value)
+
+
+def _blob(array: np.ndarray, legacy: bool) -> bytes:
+    data = array.astype("<f4")
+    if legacy:  # num/channels/height/width, unpacked floats (old Caffe writers)
+        dims = [1] * (4 - array.ndim) + list(array.shape)
+        head = b"".join(_int_field(f, d) for f, d in zip((1, 2, 3, 4), dims))
+        return head + b"".join(_varint(5 << 3 | 5) + v.tobytes() for v in data.reshape(-1))
+    shape = _field(1, b"".join(_varint(d) for d in array.shape))
+    return _field(7, shape) + _field(5, data.tobytes())
+
+
+def _caffemodel(state: dict, v1: bool = False, legacy_blobs: bool = False) -> bytes:
+    layers = []
+    fc4 = {"weight": np.ones((3, 2), np.float32), "bias": np.zeros(3, np.float32)}
+    names = [("data", None), ("conv1", "conv1"), ("relu1", None), ("conv2", "conv2"), ("conv3", "conv3"), ("fc4", fc4)]
+    for name, source in names:
+        if isinstance(source, str):
+            blobs = [state[f"{source}.weight"].numpy(), state[f"{source}.bias"].numpy()]
+        elif source is not None:
+            blobs = [source["weight"], source["bias"]]
+        else:
+            blobs = []
+        encoded = b"".join(_field(6 if v1 else 7, _blob(b, legacy_blobs)) for b in blobs)
+        body = _field(4 if v1 else 1, name.encode()) + (b"" if v1 else _field(2, b"Convolution")) + encoded
+        layers.append(_field(2 if v1 else 100, body))
+    return _field(1, b"CALC") + b"".join(layers)
+
+
+@pytest.mark.parametrize("v1,legacy_blobs", [(False, False), (True, True)])
+def test_calc_weights_from_a_caffemodel(tmp_path, v1, legacy_blobs):
+    state = _random_state(refs.calc_encoder(), 11)
+    path = tmp_path / "calc.caffemodel"
+    path.write_bytes(_caffemodel(state, v1=v1, legacy_blobs=legacy_blobs))
+    describer = refs.create_describer("CALC", weights=path)
+    for key, value in describer.network.state_dict().items():
+        torch.testing.assert_close(value, state[key], rtol=0, atol=0)
+    assert describer.cache_key()["weights_sha256"] == refs.sha256_file(path)
+
+
+def test_bad_caffemodels_raise_hbvpr_errors(tmp_path):
+    state = _random_state(refs.calc_encoder(), 11)
+    good = _caffemodel(state)
+    truncated = tmp_path / "cut.caffemodel"
+    truncated.write_bytes(good[: len(good) // 2])
+    with pytest.raises(HbvprError, match="cut.caffemodel is not a readable Caffe model"):
+        refs.create_describer("CALC", weights=truncated)
+    one_blob = tmp_path / "oneblob.caffemodel"  # conv1 with a single blob, no other layers
+    one_blob.write_bytes(_field(1, b"x") + _field(100, _field(1, b"conv1") + _field(7, _blob(np.ones(3), False))))
+    with pytest.raises(HbvprError, match="has no layer 'conv1' with weight and bias"):
+        refs.create_describer("CALC", weights=one_blob)
+    with pytest.raises(HbvprError, match="read for CALC only"):
+        refs.create_describer("VGG16", weights=truncated)

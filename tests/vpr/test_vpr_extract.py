@@ -49,7 +49,7 @@ def test_corrupt_cache_entry_is_recomputed(tiny, small_folders, cache_env):
     good = extract(tiny, files, cache=cache, progress=False).descriptors
     key = cache.key(tiny.cache_key(), files)
     path = cache.path(key)
-    for corrupt in (lambda b: b[: len(b) // 2], lambda b: b[:-200] + bytes(200)):
+    for corrupt in (lambda b: b[: len(b) // 2], lambda b: b[:-200] + bytes(200), lambda b: b"garbage"):
         path.write_bytes(corrupt(path.read_bytes()))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -58,6 +58,11 @@ def test_corrupt_cache_entry_is_recomputed(tiny, small_folders, cache_env):
         assert any("corrupt descriptor cache" in str(w.message) for w in caught)
         np.testing.assert_array_equal(out.descriptors, good)
         assert cache.load(key) is not None  # rewritten, whole
+    record = path.with_suffix(".json")
+    record.write_text(record.read_text()[:10])  # torn JSON record
+    with pytest.warns(UserWarning, match="corrupt descriptor cache"):
+        out = extract(tiny, files, cache=cache, progress=False)
+    assert not out.cache_hit and cache.load(key) is not None
 
 
 def test_checksum_mismatch_detected(tiny, small_folders, cache_env):
@@ -66,12 +71,9 @@ def test_checksum_mismatch_detected(tiny, small_folders, cache_env):
     extract(tiny, files, cache=cache, progress=False)
     key = cache.key(tiny.cache_key(), files)
     entry = cache.load(key)
-    with np.load(cache.path(key)) as z:
-        checksum = str(z["checksum"])
     tampered = entry.descriptors.copy()
     tampered[0, 0] += 1
-    np.savez(cache.path(key), descriptors=tampered, keep=entry.keep, bad_files=np.asarray([], str),
-             checksum=np.asarray(checksum))
+    np.save(cache.path(key), tampered)  # same shape, valid .npy, wrong content
     with pytest.warns(UserWarning, match="corrupt"):
         assert cache.load(key) is None
     assert not cache.path(key).exists()
@@ -89,8 +91,8 @@ def test_interrupted_write_leaves_no_entry(tiny, small_folders, cache_env, monke
     with pytest.raises(KeyboardInterrupt):
         cache.store(key, CacheEntry(np.ones((len(files), 4), np.float32), np.ones(len(files), bool), []))
     monkeypatch.undo()
-    assert not cache.path(key).exists()
-    assert not any(cache.path(key).parent.glob("*.tmp"))  # temp file removed
+    assert not cache.path(key).with_suffix(".json").exists()
+    assert not any(cache.path(key).parent.glob("*.tmp"))  # temp files removed
     assert cache.load(key) is None
 
 
@@ -107,7 +109,7 @@ def test_interrupted_extraction_leaves_cache_clean(tiny, small_folders, cache_en
     cache = DescriptorCache()
     with pytest.raises(KeyboardInterrupt):
         extract(d, files, batch_size=4, cache=cache, progress=False)
-    assert not cache.root.exists() or not any(cache.root.rglob("*.npz"))
+    assert not cache.root.exists() or not any(cache.root.rglob("*.json"))
 
 
 def _with_bad_images(folder):

@@ -133,4 +133,10 @@ def test_faiss_optional():
     d = match(qb, rb, metric="hamming", n_bits=64, matcher="dense")
     f = match(qb, rb, metric="hamming", n_bits=64, matcher="faiss-flat")
     np.testing.assert_allclose(f.best_score, d.best_score)
+    for metric, a, b in (("cosine", q, r), ("hamming", qb, rb)):
+        exact = match(a, b, metric=metric, n_bits=64, matcher="dense")
+        hnsw = match(a, b, metric=metric, n_bits=64, matcher="faiss-hnsw")
+        assert hnsw.topk_index.shape == (20, 20)
+        # approximate search: on a 100-item map it finds the exact best score for nearly every query
+        assert np.mean(np.isclose(hnsw.best_score, exact.best_score)) >= 0.9
     assert faiss is not None

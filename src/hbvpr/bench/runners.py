@@ -8,8 +8,9 @@
   removed, zero instead of +1 padding: same cost), random weights (latency does not depend on weight
   values), ``eval()``, ``torch.inference_mode()``, ``torch.set_num_threads(threads)``, NCHW input.
   Per-layer times from forward hooks on the leaf modules (a few microseconds of overhead per call).
-- ``lce``: Larq Compute Engine's ``Interpreter(flatbuffer, num_threads)`` when
-  ``larq_compute_engine`` is importable; otherwise skipped with a note.
+- ``lce``: Larq Compute Engine's ``Interpreter(flatbuffer, num_threads, use_indirect_bgemm=True,
+  use_xnnpack=True)`` (its fastest x86 options; flags recorded per row) when ``larq_compute_engine``
+  is importable (TensorFlow not needed, see ``import_lce_interpreter``); otherwise skipped with a note.
 - ``describe``: a baseline describer (HOG, CoHOG, VGG16, AlexNet, CALC, ...) from
   ``hbvpr.vpr.methods.get_describer``: ``describe(batch)`` on stacked ``prepare()`` outputs of real
   dataset images (nordland_sample when present, else seeded noise images, noted), CNNs with random
@@ -49,6 +50,10 @@ def engine_input(batch: int) -> np.ndarray:
     """Return a seeded float32 [batch, 227, 227, 3] input, uniform in [0, 1)."""
     rng = np.random.default_rng(SEED)
     return rng.random((batch, *INPUT_HW, 3), dtype=np.float32)
+
+
+class SkipBackend(Exception):
+    """Raised by ``Runner.prepare`` when this backend cannot run here; the benchmark notes it and goes on."""
 
 
 class Runner:
@@ -235,28 +240,81 @@ def resolve_tflite(source: str) -> Path | None:
     return None
 
 
+def import_lce_interpreter():
+    """Return LCE's ``Interpreter`` class, without TensorFlow when possible; raise ImportError if absent.
+
+    ``larq_compute_engine/__init__.py`` imports its converter, which imports TensorFlow; the
+    interpreter itself needs only its compiled extension. When the normal import fails for that
+    reason, the package is registered without running its ``__init__`` and the interpreter module
+    is imported from it.
+    """
+    import sys
+
+    try:
+        from larq_compute_engine.tflite.python.interpreter import Interpreter
+
+        return Interpreter
+    except ImportError:
+        spec = importlib.util.find_spec("larq_compute_engine")
+        if spec is None or not spec.submodule_search_locations:
+            raise
+    for name in [m for m in sys.modules if m == "larq_compute_engine" or m.startswith("larq_compute_engine.")]:
+        del sys.modules[name]
+    package = importlib.util.module_from_spec(spec)  # not executed: no TensorFlow import
+    sys.modules["larq_compute_engine"] = package
+    try:
+        module = importlib.import_module("larq_compute_engine.tflite.python.interpreter")
+    except ImportError:
+        del sys.modules["larq_compute_engine"]
+        raise
+    return module.Interpreter
+
+
+LCE_FAST_FLAGS = {"use_indirect_bgemm": True, "use_xnnpack": True}
+"""LCE interpreter options that are fastest on x86 (its default binary kernels there are reference ones)."""
+
+
 class LceRunner(Runner):
-    """Larq Compute Engine's Python interpreter (reference kernels on x86)."""
+    """Larq Compute Engine's Python interpreter, with its fastest x86 options (``LCE_FAST_FLAGS``)."""
 
     backend = "lce"
 
     def __init__(self, source: str, tflite: Path):
         super().__init__(source)
-        from larq_compute_engine.tflite.python.interpreter import Interpreter
-
-        self._interpreter_cls = Interpreter
+        self._interpreter_cls = import_lce_interpreter()
+        self.notes.append(f"lce {self.model}: Larq Compute Engine interpreter on {tflite}")
         self._flatbuffer = tflite.read_bytes()
         self._interpreters: dict[int, object] = {}
+        self._flags: dict[int, dict] = {}
+
+    def _make(self, threads: int):
+        """Create an interpreter with LCE's fastest x86 options, falling back for older LCE versions."""
+        attempts = [({"num_threads": threads, **LCE_FAST_FLAGS}, dict(LCE_FAST_FLAGS)),
+                    ({"num_threads": threads}, {}), ({}, {})]
+        for kwargs, flags in attempts:
+            try:
+                interpreter = self._interpreter_cls(self._flatbuffer, **kwargs)
+            except TypeError:
+                continue
+            self._flags[threads] = {**flags, "num_threads": kwargs.get("num_threads")}
+            return interpreter
+        raise SkipBackend(f"lce {self.model}: cannot construct LCE's Interpreter")
+
+    def extra_fields(self, threads, batch):
+        return {"lce_flags": dict(self._flags.get(threads, {}))}
 
     def prepare(self, threads, batch):
         if threads not in self._interpreters:
-            try:
-                self._interpreters[threads] = self._interpreter_cls(self._flatbuffer, num_threads=threads)
-            except TypeError:  # old LCE versions have no num_threads argument
-                self._interpreters[threads] = self._interpreter_cls(self._flatbuffer)
-                self.notes.append(f"lce {self.model}: this LCE version has no num_threads; default threads used")
+            self._interpreters[threads] = self._make(threads)
         interpreter = self._interpreters[threads]
         x = engine_input(batch)
+        try:
+            interpreter.predict(x[:1])
+        except (RuntimeError, ValueError, TypeError) as exc:
+            raise SkipBackend(
+                f"lce {self.model}: LCE's interpreter failed on a float32 [1, 227, 227, 3] input ({str(exc).strip()}); "
+                f"LCE's wheels may be built for numpy 1.x (numpy {np.__version__} is installed)"
+            ) from None
         return lambda: interpreter.predict(x)
 
     def close(self):
@@ -379,5 +437,8 @@ def make_runners(sources: list[str], backends, map_size: int, batches) -> tuple[
             elif tflite is None:
                 notes.append(f"lce {source}: skipped, no .tflite file for it")
             else:
-                runners.append(LceRunner(source, tflite))
+                try:
+                    runners.append(LceRunner(source, tflite))
+                except ImportError as exc:
+                    notes.append(f"lce {model_label(source)}: skipped, larq_compute_engine failed to import ({exc})")
     return runners, notes

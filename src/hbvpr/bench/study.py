@@ -15,7 +15,6 @@ Outputs in ``out_dir``: ``report.md``, ``study.json`` (every number), ``ep_vs_ti
 from __future__ import annotations
 
 import json
-import math
 import re
 import shutil
 import tempfile
@@ -28,7 +27,7 @@ from ..errors import HbvprError
 from .machine import describe_machine, usable_cores
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 from .runners import model_label
-from .timing import BenchmarkResult, run_benchmark
+from .timing import BenchmarkResult, json_safe, run_benchmark
 
 PAPER_DEPTHS = (1, 4, 8, 12, 24, 48)
 DEFAULT_MODELS = [f"HB{d}-FN" for d in PAPER_DEPTHS] + ["FloppyNet"]
@@ -160,18 +159,6 @@ def summarize_study(rows: list[dict], threads: list[int]) -> dict:
     return summary
 
 
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _json_safe(value.tolist())
-    return value
-
-
 def run_study(
     dataset: str = "nordland_sample",
     out_dir: Path | str = "report",
@@ -188,6 +175,7 @@ def run_study(
     ``models``: names or .tflite/.hbvpr paths (default: the paper's seven). ``threads``: thread counts
     for the benchmark (default 1 and all usable cores).
     """
+    from ..vpr.datasets import load_dataset
     from ..vpr.evaluate import evaluate
     from .study_report import write_plots, write_report
 
@@ -201,6 +189,7 @@ def run_study(
         raise HbvprError(f"--threads needs positive integers, got {threads}")
     if 1 not in threads:
         threads = [1] + threads
+    load_dataset(dataset)  # fail on a missing/unknown dataset before minutes of benchmarking
     out = Path(out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -233,7 +222,7 @@ def run_study(
     write_plots(result, out)
     write_report(result, out)
     try:
-        (out / "study.json").write_text(json.dumps(_json_safe(result.to_json()), indent=2) + "\n")
+        (out / "study.json").write_text(json.dumps(json_safe(result.to_json()), indent=2) + "\n")
     except OSError as exc:
         raise HbvprError(f"cannot write {out / 'study.json'}: {exc.strerror or exc}") from None
     return result

@@ -40,7 +40,7 @@ def table_ii(result) -> list[str]:
             "T_i first [ms] 1 thr", "T_i total [ms] 1 thr"]
     for t in many:
         head += [f"T_i first [ms] {t} thr", f"T_i total [ms] {t} thr"]
-    head += ["first-stage share 1 thr", "E_i [mJ] 1 thr", "EP", "AUC", "TP%"]
+    head += ["first-stage share 1 thr", "E_i [mJ] 1 thr", "EP", "AUC", "TP%", "paper T_i [ms] (RPi 4)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in result.rows:
         cells = [r["structure"], "-" if r["d"] is None else str(r["d"]), r["model"], fmt(r["params_32"], "d"),
@@ -49,7 +49,8 @@ def table_ii(result) -> list[str]:
         for t in many:
             cells += [fmt(r[f"first_ms_{t}t"], ".3f"), fmt(r[f"total_ms_{t}t"], ".3f")]
         cells += [fmt_pct(r["first_share_1t"]), fmt(r["energy_mj_1t"], ".3f"), fmt(r["ep"], ".3f"),
-                  fmt(r["auc"], ".3f"), fmt(r["tp_pct"], ".1f")]
+                  fmt(r["auc"], ".3f"), fmt(r["tp_pct"], ".1f"),
+                  fmt_pub(r["published"].get("total_ms_rpi4"), ".1f")]
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -210,7 +211,7 @@ def plot_ep_vs_time(result, path: Path) -> None:
     cmap = plt.get_cmap("tab10")
     e_max = max(energies) if have_energy else None
     for i, r in enumerate(rows):
-        area = 60 + 900 * r["energy_mj_1t"] / e_max if have_energy and e_max > 0 else 150
+        area = 1000 * r["energy_mj_1t"] / e_max if have_energy and e_max > 0 else 150
         label = r["model"] + (f" ({r['energy_mj_1t']:.2f} mJ)" if have_energy else "")
         ax.scatter(r["total_ms_1t"], r["ep"], s=area, color=cmap(i % 10), alpha=0.6, edgecolors="black",
                    label=label)
@@ -219,8 +220,9 @@ def plot_ep_vs_time(result, path: Path) -> None:
     ax.set_xlabel("T_i: descriptor time per image [ms] (engine, batch 1, 1 thread)")
     ax.set_ylabel("EP (extended precision) on " + result.dataset)
     title = "EP vs time per image"
-    title += ("; circle area proportional to energy per image E_i [mJ]" if have_energy
-              else "; energy unavailable: equal circles")
+    source = result.energy.get("source")
+    title += (f"; circle area proportional to energy per image E_i [mJ] (P_w from {source})" if have_energy
+              else "; energy unavailable (no RAPL, no --power-watts): equal circles")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     if rows:

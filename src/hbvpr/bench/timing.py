@@ -1,8 +1,9 @@
 """The benchmark behind ``hbvpr benchmark``: latency per model x backend x threads x batch, in one run.
 
 For every configuration: warm-up calls, then up to ``repeats`` timed calls (``time.perf_counter_ns``
-around the call only; inputs are made before), stopping early once ``max_seconds`` of timed calls
-are spent (never fewer than ``MIN_REPEATS``). Reported per row:
+around the call only; inputs are made before; Python's garbage collector paused, as ``timeit`` does),
+stopping early once ``max_seconds`` of timed calls are spent (never fewer than ``MIN_REPEATS``).
+Reported per row:
 
 - ``median_ms``, ``p90_ms``: median and 90th percentile (numpy linear interpolation) of the call times.
 - ``per_image_ms = median_ms / batch``; ``images_per_s = 1000 * batch / median_ms``.
@@ -18,6 +19,7 @@ Ratios (``ratios``) are computed from rows of this same run only.
 
 from __future__ import annotations
 
+import gc
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,7 +31,7 @@ from ..errors import HbvprError
 from .coldstart import measure_cold_start
 from .energy import EnergySource, choose_energy_source, energy_per_image_mj
 from .machine import describe_machine
-from .runners import BACKENDS, Runner, make_runners
+from .runners import BACKENDS, Runner, SkipBackend, make_runners
 
 MIN_REPEATS = 3
 DEFAULT_BACKENDS = ("engine", "torch_fp32", "lce")
@@ -70,22 +72,29 @@ def time_calls(
     samples: list[float] = []
     layers: list[list[dict]] = []
     meter = energy.meter if energy is not None else None
-    if meter is not None:
-        meter.start()
-    begin = time.perf_counter_ns()
-    min_repeats = min(MIN_REPEATS, repeats)
-    for _ in range(repeats):
-        t0 = time.perf_counter_ns()
-        call()
-        t1 = time.perf_counter_ns()
-        samples.append((t1 - t0) / 1e6)
-        if layer_times is not None:
-            lt = layer_times()
-            if lt:
-                layers.append(lt)
-        if len(samples) >= min_repeats and (t1 - begin) / 1e9 > max_seconds:
-            break
-    power_w = meter.stop().power_w if meter is not None else None
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()  # as timeit: no collector pauses inside the timed calls
+    try:
+        if meter is not None:
+            meter.start()
+        begin = time.perf_counter_ns()
+        min_repeats = min(MIN_REPEATS, repeats)
+        for _ in range(repeats):
+            t0 = time.perf_counter_ns()
+            call()
+            t1 = time.perf_counter_ns()
+            samples.append((t1 - t0) / 1e6)
+            if layer_times is not None:
+                lt = layer_times()
+                if lt:
+                    layers.append(lt)
+            if len(samples) >= min_repeats and (t1 - begin) / 1e9 > max_seconds:
+                break
+        power_w = meter.stop().power_w if meter is not None else None
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return Timing(samples, layers, power_w)
 
 
@@ -266,25 +275,49 @@ def run_benchmark(
         },
         energy=energy.to_json(),
     )
+    cores = result.machine["usable_cores"]
+    if max(threads) > cores:
+        result.notes.append(f"--threads {max(threads)} exceeds the {cores} usable cores: those rows oversubscribe")
     runners, notes = make_runners(models, backends, map_size=map_size, batches=batches)
     result.notes.extend(notes)
+    if log is not None:
+        log(TABLE_HEADER)
     for runner in runners:
-        for t in threads:
-            for b in batches:
-                call = runner.prepare(t, b)
-                timing = time_calls(call, warmup, repeats, max_seconds, runner.layer_times, energy)
-                row = summarize(runner, t, b, timing)
-                result.results.append(row)
-                if log is not None:
-                    log(format_row(row))
+        try:
+            for t in threads:
+                for b in batches:
+                    call = runner.prepare(t, b)
+                    timing = time_calls(call, warmup, repeats, max_seconds, runner.layer_times, energy)
+                    row = summarize(runner, t, b, timing)
+                    result.results.append(row)
+                    if log is not None:
+                        log(format_row(row))
+        except SkipBackend as skip:
+            result.notes.append(f"{skip} -- skipped")
         result.notes.extend(runner.notes)
         runner.close()
     if cold_start:
         for runner in runners:
             if runner.backend == "engine":
                 result.cold_start[runner.model] = measure_cold_start(runner.source)
+        for row in result.results:
+            if row["backend"] == "engine" and row["model"] in result.cold_start:
+                row["cold_start_s"] = result.cold_start[row["model"]].get("cold_start_s")
     result.ratios = compute_ratios(result)
     return result
+
+
+def json_safe(value):
+    """Return ``value`` with NaN/inf floats replaced by None and numpy values made plain (for JSON)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if hasattr(value, "tolist"):
+        return json_safe(value.tolist())
+    return value
 
 
 def _check_positive(values, option: str) -> list[int]:

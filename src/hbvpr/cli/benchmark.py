@@ -61,7 +61,7 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ..bench.timing import DEFAULT_BACKENDS, format_report, run_benchmark
+    from ..bench.timing import DEFAULT_BACKENDS, format_report, json_safe, run_benchmark
 
     models = [m for group in args.model for m in group]
     if args.map_size < 1:
@@ -81,7 +81,7 @@ def run(args) -> int:
     )
     print(format_report(result))
     if args.json is not None:
-        write_json(args.json, result.to_json())
+        write_json(args.json, json_safe(result.to_json()))
         print(f"\nwrote {args.json}")
     return 0
 

@@ -1,15 +1,23 @@
-"""`hbvpr export`: placeholder until its issue lands (prints that it is not available yet)."""
+"""`hbvpr export`: write a checkpoint (or a .tflite/.hbvpr model) as an engine ``.hbvpr`` or an LCE ``.tflite``."""
 
 from __future__ import annotations
 
-from ..errors import HbvprError
-
 
 def add_parser(sub):
-    p = sub.add_parser("export", help="(not available yet)")
+    p = sub.add_parser("export", help="export a trained checkpoint to .hbvpr (engine) or .tflite (LCE)",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("source", metavar="CHECKPOINT",
+                   help="training checkpoint (.pt), or a .tflite / .hbvpr model to convert")
+    p.add_argument("--format", dest="fmt", choices=["engine", "tflite"],
+                   help="output format (default: from the -o suffix, .hbvpr or .tflite)")
+    p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    raise HbvprError("'hbvpr export' is not implemented yet")
+    from ..train.export import export_model
+
+    path = export_model(args.source, args.output, args.fmt)
+    print(f"wrote {path}")
+    return 0

@@ -8,14 +8,42 @@ vectorized ACROSS output channels or output pixels, never inside one sum.
 
 Bit contract: see ``engine/packing.py`` (bit 1 = -1, channel c -> word c//32 bit c%32, LSB first).
 Packed tensors are int32 in memory; kernels reinterpret them as uint32 where they shift.
+
+Performance notes: numba wraps negative indices, so an inner-loop index ``q + i`` with unknown sign
+turns contiguous loads into gathers; such indices are cast to ``np.uint64`` (no wraparound). Inner
+loops run over lane counts that are multiples of 16 (padded rows) so no scalar remainder is left, and
+several taps are summed per statement (in order) to cut accumulator loads/stores.
 """
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from llvmlite import ir
 from numba import njit, prange, types
+from numba.core import config as numba_config
 from numba.extending import intrinsic
+
+def _prefer_512bit_vectors() -> None:
+    """Let LLVM use 512-bit vectors on AVX-512 CPUs (it prefers 256-bit by default on Intel).
+
+    Only takes effect if no numba function was compiled yet in this process; set
+    ``HBVPR_VECTOR_WIDTH=256`` (or ``NUMBA_CPU_FEATURES``) to keep LLVM's default.
+    """
+    if os.environ.get("HBVPR_VECTOR_WIDTH") == "256" or numba_config.CPU_FEATURES is not None:
+        return
+    try:
+        import llvmlite.binding as llvm
+
+        features = llvm.get_host_cpu_features()
+    except (RuntimeError, ImportError):  # pragma: no cover - exotic LLVM builds
+        return
+    if features.get("avx512f") and numba_config.ENABLE_AVX:
+        numba_config.CPU_FEATURES = features.flatten() + ",-prefer-256-bit"
+
+
+_prefer_512bit_vectors()
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 FLT_LOWEST = np.float32(np.finfo(np.float32).min)
@@ -46,6 +74,13 @@ def _popcount(typingctx, x):
     return sig, codegen
 
 
+if numba_config.DISABLE_JIT:  # pure-Python fallback (coverage runs with NUMBA_DISABLE_JIT=1)
+
+    def _popcount(x):  # noqa: F811
+        """Return popcount of the low 32 bits of x as int32."""
+        return np.int32(bin(int(x) & 0xFFFFFFFF).count("1"))
+
+
 @njit(**_JIT)
 def _ftz(v):
     """Flush a float32 subnormal to a signed zero (LCE-x86 runs with FTZ/DAZ)."""
@@ -58,26 +93,34 @@ def _ftz(v):
 # layout helpers
 # ---------------------------------------------------------------------------------------------
 @njit(**_PJIT)
-def _phase_split(x, pad_top, pad_left, stride_w, out):
-    """Pad and split columns by stride phase: x [N,H,W,C] -> out [N,C,Hp,sw,Wq].
+def _phase_planes(x, pad_top, pad_left, stride_h, stride_w, row_len, out):
+    """Pad x and split it by stride phase into flat planes: x [N,H,W,C] -> out [N, C, sh, sw, P].
 
-    out[n, c, y, r, j] = xpad[n, y, j*sw + r, c] (0 outside the image), xpad = x padded by
-    (pad_top, pad_left) before; so a stride-sw row of taps becomes a contiguous run over j.
+    out[n, c, ry, rx, i*row_len + j] = xpad[n, i*sh + ry, j*sw + rx, c] (0 outside the image, and
+    for the tail of each plane), xpad = x padded by (pad_top, pad_left) before. A conv tap (ky, kx)
+    of output pixel (oy, ox) then reads plane (ky % sh, kx % sw) at
+    ``(oy*row_len + ox) + (ky//sh)*row_len + kx//sw``: one contiguous run over the flat output index.
     """
     n_img, h, w, c = x.shape
-    hp, wq = out.shape[2], out.shape[4]
-    for t in prange(n_img * hp):
-        n = t // hp
-        y = t % hp
-        iy = y - pad_top
-        for ch in range(c):
-            for r in range(stride_w):
-                for j in range(wq):
-                    ix = j * stride_w + r - pad_left
-                    if 0 <= iy < h and 0 <= ix < w:
-                        out[n, ch, y, r, j] = x[n, iy, ix, ch]
+    plane = out.shape[4]
+    n_rows = (plane + row_len - 1) // row_len
+    for t in prange(n_img * c * stride_h):
+        n = t // (c * stride_h)
+        ch = (t // stride_h) % c
+        ry = t % stride_h
+        for rx in range(stride_w):
+            for i in range(n_rows):
+                iy = i * stride_h + ry - pad_top
+                inside = 0 <= iy < h
+                for j in range(row_len):
+                    idx = i * row_len + j
+                    if idx >= plane:
+                        break
+                    ix = j * stride_w + rx - pad_left
+                    if inside and 0 <= ix < w:
+                        out[n, ch, ry, rx, idx] = x[n, iy, ix, ch]
                     else:
-                        out[n, ch, y, r, j] = 0.0
+                        out[n, ch, ry, rx, idx] = 0.0
 
 
 @njit(**_PJIT)
@@ -95,102 +138,153 @@ def _pad_nhwc(x, pad_top, pad_left, out):
 # ---------------------------------------------------------------------------------------------
 # first-stage float convolutions
 # ---------------------------------------------------------------------------------------------
-@njit(**_JIT)
-def _dw_row(xph, n, oy, weights, bias, stride_h, stride_w, mult, acc):
-    """Depthwise conv of one output row into acc [C*M, OW]: acc = bias; for ky: for kx: acc += x*w.
+DW_TILE = 256  # flat output positions per depthwise tile (a multiple of 64)
 
-    xph [N,C,Hp,sw,Wq] from ``_phase_split``; weights [KH,KW,C*M]; output channel oc reads c = oc // M.
-    Vectorized across output pixels ox; each (oc, ox) sum keeps the ky-outer, kx-inner order.
+
+@njit(**_JIT)
+def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc):
+    """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T].
+
+    planes [N, C, sh, sw, P] from ``_phase_planes``; flat position L = oy*row_len + ox. For each
+    output channel oc (reading c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)),
+    four consecutive kx per statement, in order. Vectorized across L; positions with ox >= OW are
+    computed and ignored by the caller.
     """
     kh, kw, cm = weights.shape
-    ow = acc.shape[1]
+    tile = acc.shape[1]
     for oc in range(cm):
+        c = oc // mult
         b = bias[oc]
-        for ox in range(ow):
-            acc[oc, ox] = b
-    for ky in range(kh):
-        iy = oy * stride_h + ky
-        for kx in range(kw):
-            r = kx % stride_w
-            q = kx // stride_w
-            for oc in range(cm):
-                wv = weights[ky, kx, oc]
-                c = oc // mult
-                for ox in range(ow):
-                    acc[oc, ox] = acc[oc, ox] + xph[n, c, iy, r, q + ox] * wv
+        for li in range(tile):
+            acc[oc, li] = b
+        for ky in range(kh):
+            ry = ky % stride_h
+            base_y = (ky // stride_h) * row_len + l0
+            kx = 0
+            while kx + 4 <= kw:
+                r0 = kx % stride_w
+                r1 = (kx + 1) % stride_w
+                r2 = (kx + 2) % stride_w
+                r3 = (kx + 3) % stride_w
+                b0 = base_y + kx // stride_w
+                b1 = base_y + (kx + 1) // stride_w
+                b2 = base_y + (kx + 2) // stride_w
+                b3 = base_y + (kx + 3) // stride_w
+                w0 = weights[ky, kx, oc]
+                w1 = weights[ky, kx + 1, oc]
+                w2 = weights[ky, kx + 2, oc]
+                w3 = weights[ky, kx + 3, oc]
+                for li in range(tile):
+                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+                    a = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
+                    a = a + planes[n, c, ry, r2, np.uint64(b2 + li)] * w2
+                    acc[oc, li] = a + planes[n, c, ry, r3, np.uint64(b3 + li)] * w3
+                kx += 4
+            while kx < kw:
+                r0 = kx % stride_w
+                b0 = base_y + kx // stride_w
+                w0 = weights[ky, kx, oc]
+                for li in range(tile):
+                    acc[oc, li] = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+                kx += 1
 
 
 @njit(**_PJIT)
-def _depthwise(xph, weights, bias, stride_h, stride_w, mult, out):
-    """Depthwise conv: xph [N,C,Hp,sw,Wq] -> out float32 [N,OH,OW,C*M] (TFLite float32 order)."""
+def _depthwise(planes, weights, bias, stride_h, stride_w, mult, row_len, out):
+    """Depthwise conv: planes [N,C,sh,sw,P] -> out float32 [N,OH,OW,C*M] (TFLite float32 order)."""
     n_img, oh, ow, cm = out.shape
-    for t in prange(n_img * oh):
-        n = t // oh
-        oy = t % oh
-        acc = np.empty((cm, ow), np.float32)
-        _dw_row(xph, n, oy, weights, bias, stride_h, stride_w, mult, acc)
-        for ox in range(ow):
-            for oc in range(cm):
-                out[n, oy, ox, oc] = acc[oc, ox]
+    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
+    for t in prange(n_img * n_tiles):
+        n = t // n_tiles
+        l0 = (t % n_tiles) * DW_TILE
+        acc = np.empty((cm, DW_TILE), np.float32)
+        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        for li in range(DW_TILE):
+            oy = (l0 + li) // row_len
+            ox = (l0 + li) % row_len
+            if oy < oh and ox < ow:
+                for oc in range(cm):
+                    out[n, oy, ox, oc] = acc[oc, li]
 
 
 @njit(**_JIT)
-def _pack_columns(acc, ox, dst, n, y, x):
-    """Pack the signs of acc[:, ox] (float32 [C, OW]) into dst[n, y, x, :] int32 [ceil(C/32)]."""
-    c = acc.shape[0]
-    words = dst.shape[3]
-    for wd in range(words):
-        v = np.uint32(0)
+def _pack_tile(acc, bits):
+    """Pack the signs of acc float32 [C, T] into bits int32 [ceil(C/32), T] (vectorized across T)."""
+    c, tile = acc.shape
+    for wd in range(bits.shape[0]):
+        for li in range(tile):
+            bits[wd, li] = 0
         for b in range(min(32, c - wd * 32)):
-            if acc[wd * 32 + b, ox] <= -FLT_MIN:
-                v |= np.uint32(1) << np.uint32(b)
-        dst[n, y, x, wd] = np.int32(v)
+            bit = np.int32(1) << np.int32(b)
+            for li in range(tile):
+                if acc[wd * 32 + b, li] <= -FLT_MIN:
+                    bits[wd, li] |= bit
 
 
 @njit(**_PJIT)
-def _depthwise_quantize(xph, weights, bias, stride_h, stride_w, mult, oh, ow, dst, dst_top, dst_left):
+def _depthwise_quantize(planes, weights, bias, stride_h, stride_w, mult, row_len, oh, ow,
+                        dst, dst_top, dst_left):
     """Depthwise conv [OH, OW] then sign-pack: writes dst int32 [N, *, *, ceil(C*M/32)] at the offset."""
-    n_img = xph.shape[0]
+    n_img = planes.shape[0]
     cm = weights.shape[2]
-    for t in prange(n_img * oh):
-        n = t // oh
-        oy = t % oh
-        acc = np.empty((cm, ow), np.float32)
-        _dw_row(xph, n, oy, weights, bias, stride_h, stride_w, mult, acc)
-        for ox in range(ow):
-            _pack_columns(acc, ox, dst, n, oy + dst_top, ox + dst_left)
+    words = dst.shape[3]
+    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
+    for t in prange(n_img * n_tiles):
+        n = t // n_tiles
+        l0 = (t % n_tiles) * DW_TILE
+        acc = np.empty((cm, DW_TILE), np.float32)
+        bits = np.empty((words, DW_TILE), np.int32)
+        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        _pack_tile(acc, bits)
+        oy = l0 // row_len
+        ox = l0 % row_len
+        for li in range(DW_TILE):
+            if oy < oh and ox < ow:
+                for wd in range(words):
+                    dst[n, oy + dst_top, ox + dst_left, wd] = bits[wd, li]
+            ox += 1
+            if ox == row_len:
+                ox = 0
+                oy += 1
 
 
 @njit(**_PJIT)
-def _depthwise_quantize_bconv1x1(xph, weights, bias, stride_h, stride_w, mult, oh, ow,
-                                 filt_t, out_mult, out_bias, k, x_lo, x_hi, out):
-    """HB-DS first stage fused per row: depthwise -> sign-pack -> 1x1 binary conv -> float32 out.
+def _depthwise_quantize_bconv1x1(planes, weights, bias, stride_h, stride_w, mult, row_len, oh, ow,
+                                 filt_t, out_mult, out_bias, x_lo, x_hi, out):
+    """HB-DS first stage fused per tile: depthwise -> sign-pack -> 1x1 binary conv -> float32 out.
 
     filt_t int32 [words, O] (1x1 filter, transposed); out float32 [N, OH, OW, O] with the bconv
     transform y = f32(f32(clamp(2*popc, x_lo, x_hi)) * out_mult + out_bias).
     """
-    n_img = xph.shape[0]
+    n_img = planes.shape[0]
     cm = weights.shape[2]
     words, o_ch = filt_t.shape
-    for t in prange(n_img * oh):
-        n = t // oh
-        oy = t % oh
-        acc = np.empty((cm, ow), np.float32)
-        bits = np.empty((1, 1, ow, words), np.int32)
+    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
+    for t in prange(n_img * n_tiles):
+        n = t // n_tiles
+        l0 = (t % n_tiles) * DW_TILE
+        acc = np.empty((cm, DW_TILE), np.float32)
+        bits = np.empty((words, DW_TILE), np.int32)
         popc = np.empty(o_ch, np.int32)
-        _dw_row(xph, n, oy, weights, bias, stride_h, stride_w, mult, acc)
-        for ox in range(ow):
-            _pack_columns(acc, ox, bits, 0, 0, ox)
-        for ox in range(ow):
-            for o in range(o_ch):
-                popc[o] = 0
-            for wd in range(words):
-                xw = bits[0, 0, ox, wd]
+        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        _pack_tile(acc, bits)
+        oy = l0 // row_len
+        ox = l0 % row_len
+        for li in range(DW_TILE):
+            if oy < oh and ox < ow:
                 for o in range(o_ch):
-                    popc[o] += _popcount(xw ^ filt_t[wd, o])
-            for o in range(o_ch):
-                v = min(max(2 * popc[o], x_lo), x_hi)
-                out[n, oy, ox, o] = np.float32(v) * out_mult[o] + out_bias[o]
+                    popc[o] = 0
+                for wd in range(words):
+                    xw = bits[wd, li]
+                    for o in range(o_ch):
+                        popc[o] += _popcount(xw ^ filt_t[wd, o])
+                for o in range(o_ch):
+                    v = min(max(2 * popc[o], x_lo), x_hi)
+                    out[n, oy, ox, o] = np.float32(v) * out_mult[o] + out_bias[o]
+            ox += 1
+            if ox == row_len:
+                ox = 0
+                oy += 1
 
 
 @njit(**_PJIT)
@@ -331,24 +425,51 @@ def _pool_bn_quantize(x, fh, fw, sh, sw, pad_top, pad_left, oh, ow, scale, shift
 # binary convolution
 # ---------------------------------------------------------------------------------------------
 @njit(**_JIT)
-def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, filt_t, acc0, acc1):
-    """Popcounts of two output pixels sharing a row: acc [O] = sum popcount(x XOR w) over taps, words.
+def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
+    """Popcounts of two output pixels: acc [O] = sum over taps and words of popcount(x XOR w).
 
-    xpad int32 [N,Hp,Wp,words] (already padded with zero words), filt_t int32 [KH,KW,words,O].
+    xpad int32 [N,Hp,Wp,words] (already padded with zero words); filt int32 [T, O] with
+    T = KH*KW*words taps in (ky, kx, word) order; patch int32 [2, T] scratch. The two input patches
+    are gathered first, then four taps are summed per statement (integer sums: any order is exact).
     """
-    kh, kw, words, o_ch = filt_t.shape
-    for o in range(o_ch):
-        acc0[o] = 0
-        acc1[o] = 0
+    n_taps, o_ch = filt.shape
+    words = xpad.shape[3]
+    t = 0
     for ky in range(kh):
         for kx in range(kw):
             for wd in range(words):
-                x0 = xpad[n, iy0 + ky, ix0 + kx, wd]
-                x1 = xpad[n, iy0 + ky, ix1 + kx, wd]
-                for o in range(o_ch):
-                    fo = filt_t[ky, kx, wd, o]
-                    acc0[o] += _popcount(x0 ^ fo)
-                    acc1[o] += _popcount(x1 ^ fo)
+                patch[0, t] = xpad[n, iy0 + ky, ix0 + kx, wd]
+                patch[1, t] = xpad[n, iy0 + ky, ix1 + kx, wd]
+                t += 1
+    for o in range(o_ch):
+        acc0[o] = 0
+        acc1[o] = 0
+    t = 0
+    while t + 4 <= n_taps:
+        a0 = patch[0, t]
+        a1 = patch[0, t + 1]
+        a2 = patch[0, t + 2]
+        a3 = patch[0, t + 3]
+        b0 = patch[1, t]
+        b1 = patch[1, t + 1]
+        b2 = patch[1, t + 2]
+        b3 = patch[1, t + 3]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            f1 = filt[t + 1, o]
+            f2 = filt[t + 2, o]
+            f3 = filt[t + 3, o]
+            acc0[o] += (_popcount(a0 ^ f0) + _popcount(a1 ^ f1)) + (_popcount(a2 ^ f2) + _popcount(a3 ^ f3))
+            acc1[o] += (_popcount(b0 ^ f0) + _popcount(b1 ^ f1)) + (_popcount(b2 ^ f2) + _popcount(b3 ^ f3))
+        t += 4
+    while t < n_taps:
+        a0 = patch[0, t]
+        b0 = patch[1, t]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            acc0[o] += _popcount(a0 ^ f0)
+            acc1[o] += _popcount(b0 ^ f0)
+        t += 1
 
 
 @njit(**_JIT)
@@ -360,24 +481,27 @@ def _bconv_transform(acc, out_mult, out_bias, x_lo, x_hi, dst, n, y, x):
 
 
 @njit(**_PJIT)
-def _bconv(xpad, filt_t, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, out):
-    """Binary conv, float output: xpad int32 [N,Hp,Wp,words] -> out float32 [N,OH,OW,O]."""
+def _bconv(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, out):
+    """Binary conv, float output: xpad int32 [N,Hp,Wp,words], filt [KH*KW*words, O] -> out f32 [N,OH,OW,O]."""
     n_img, oh, ow, o_ch = out.shape
+    n_taps = filt.shape[0]
     for t in prange(n_img * oh):
         n = t // oh
         oy = t % oh
         acc0 = np.empty(o_ch, np.int32)
         acc1 = np.empty(o_ch, np.int32)
+        patch = np.empty((2, n_taps), np.int32)
         for ox0 in range(0, ow, 2):
             ox1 = ox0 + 1 if ox0 + 1 < ow else ox0
-            _bconv_pixel_pair(xpad, n, oy * stride_h, ox0 * stride_w, ox1 * stride_w, filt_t, acc0, acc1)
+            _bconv_pixel_pair(xpad, n, oy * stride_h, ox0 * stride_w, ox1 * stride_w, kh, kw, filt, patch,
+                              acc0, acc1)
             _bconv_transform(acc0, out_mult, out_bias, x_lo, x_hi, out, n, oy, ox0)
             if ox1 != ox0:
                 _bconv_transform(acc1, out_mult, out_bias, x_lo, x_hi, out, n, oy, ox1)
 
 
 @njit(**_PJIT)
-def _bconv_pool(xpad, filt_t, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, conv_h, conv_w,
+def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, conv_h, conv_w,
                 fh, fw, ph, pw, pad_top, pad_left, oh, ow, scale, shift, do_mul, do_add, do_quant,
                 out, dst, dst_top, dst_left):
     """Fused binary conv -> max-pool -> [mul] -> [add] -> [sign-pack], computing only pooled pixels.
@@ -387,11 +511,12 @@ def _bconv_pool(xpad, filt_t, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi
     not do_quant, else dst int32 [N,*,*,ceil(O/32)] at (dst_top, dst_left).
     """
     n_img = xpad.shape[0]
-    o_ch = filt_t.shape[3]
+    n_taps, o_ch = filt.shape
     words = dst.shape[3]
     for t in prange(n_img * oh):
         n = t // oh
         py = t % oh
+        patch = np.empty((2, n_taps), np.int32)
         acc0 = np.empty(o_ch, np.int32)
         acc1 = np.empty(o_ch, np.int32)
         val = np.empty((2, 1, 1, o_ch), np.float32)
@@ -412,7 +537,8 @@ def _bconv_pool(xpad, filt_t, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi
                         continue
                     a0 = cx0 if ok0 else cx1
                     a1 = cx1 if ok1 else a0
-                    _bconv_pixel_pair(xpad, n, cy * stride_h, a0 * stride_w, a1 * stride_w, filt_t, acc0, acc1)
+                    _bconv_pixel_pair(xpad, n, cy * stride_h, a0 * stride_w, a1 * stride_w, kh, kw, filt, patch,
+                                      acc0, acc1)
                     _bconv_transform(acc0, out_mult, out_bias, x_lo, x_hi, val, 0, 0, 0)
                     _bconv_transform(acc1, out_mult, out_bias, x_lo, x_hi, val, 1, 0, 0)
                     for o in range(o_ch):

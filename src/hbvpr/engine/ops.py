@@ -64,18 +64,30 @@ def bconv_output_transform(post_multiplier, post_bias, k: int, activation: str):
     return mult, bias, int(k - act_max), int(k - act_min)
 
 
-def phase_split(x: np.ndarray, kh: int, kw: int, stride, padding: str):
-    """Pad x [N,H,W,C] and split its columns by stride phase for the depthwise kernel.
+def phase_planes(x: np.ndarray, kh: int, kw: int, stride, padding: str):
+    """Pad x [N,H,W,C] and split it by stride phase into flat planes for the depthwise kernel.
 
-    Returns (xph float32 [N, C, Hp, sw, Wq], OH, OW) with xph[n,c,y,r,j] = xpad[n, y, j*sw + r, c].
+    Returns (planes float32 [N, C, sh, sw, P], OH, OW, row_len) with
+    planes[n, c, ry, rx, i*row_len + j] = xpad[n, i*sh + ry, j*sw + rx, c]; row_len = ceil(Wp / sw);
+    P covers every tile of flat output positions (see ``kernels._dw_tile``).
     """
     n, h, w, c = x.shape
     sh, sw = _pair(stride)
     oh, ow, pt, pb, pl, pr = pad_amounts(h, w, kh, kw, stride, padding)
-    wq = max(-(-(w + pl + pr) // sw), (kw - 1) // sw + ow)
-    xph = np.empty((n, c, h + pt + pb, sw, wq), np.float32)
-    K._phase_split(x, pt, pl, sw, xph)
-    return xph, oh, ow
+    row_len, plane = plane_geometry(oh, w + pl + pr, kh, kw, sh, sw)
+    planes = np.empty((n, c, sh, sw, plane), np.float32)
+    K._phase_planes(x, pt, pl, sh, sw, row_len, planes)
+    return planes, oh, ow, row_len
+
+
+def plane_geometry(oh: int, padded_w: int, kh: int, kw: int, sh: int, sw: int) -> tuple[int, int]:
+    """Return (row_len, plane length P) of the depthwise phase planes.
+
+    row_len = ceil(Wp / sw); P = ceil(OH*row_len / T)*T + (KH-1)//sh * row_len + (KW-1)//sw, T = DW_TILE.
+    """
+    row_len = -(-padded_w // sw)
+    tiles = -(-(oh * row_len) // K.DW_TILE)
+    return row_len, tiles * K.DW_TILE + (kh - 1) // sh * row_len + (kw - 1) // sw
 
 
 def depthwise_conv2d(x, weights, bias, stride, padding, depth_multiplier) -> np.ndarray:
@@ -89,10 +101,10 @@ def depthwise_conv2d(x, weights, bias, stride, padding, depth_multiplier) -> np.
         raise HbvprError(f"depthwise_conv2d: weights {list(weights.shape)} / bias {list(bias.shape)} do not "
                          f"match {x.shape[3]} input channels x multiplier {depth_multiplier}")
     sh, sw = _pair(stride)
-    xph, oh, ow = phase_split(x, kh, kw, stride, padding)
+    planes, oh, ow, row_len = phase_planes(x, kh, kw, stride, padding)
     out = np.empty((x.shape[0], oh, ow, cm), np.float32)
-    K._depthwise(xph, np.ascontiguousarray(weights, np.float32), np.ascontiguousarray(bias, np.float32),
-                 sh, sw, int(depth_multiplier), out)
+    K._depthwise(planes, np.ascontiguousarray(weights, np.float32), np.ascontiguousarray(bias, np.float32),
+                 sh, sw, int(depth_multiplier), row_len, out)
     return out
 
 
@@ -121,8 +133,9 @@ def conv_weights_t(weights: np.ndarray) -> np.ndarray:
 
 
 def bconv_filter_t(filter_bits: np.ndarray) -> np.ndarray:
-    """Transpose packed filters int32 [O,KH,KW,words] -> [KH,KW,words,O] (output channels innermost)."""
-    return np.ascontiguousarray(np.transpose(filter_bits, (1, 2, 3, 0)), np.int32)
+    """Flatten and transpose packed filters int32 [O,KH,KW,words] -> [KH*KW*words, O] (taps, then O)."""
+    o = filter_bits.shape[0]
+    return np.ascontiguousarray(filter_bits.reshape(o, -1).T, np.int32)
 
 
 def pad_input(x: np.ndarray, pt: int, pb: int, pl: int, pr: int) -> np.ndarray:
@@ -162,7 +175,7 @@ def bconv2d(x_bits, filter_bits, post_multiplier, post_bias, channels_in, stride
     mult, bias, lo, hi = bconv_output_transform(post_multiplier, post_bias, kh * kw * channels_in, activation)
     out = np.empty((n, oh, ow, o), np.float32)
     sh, sw = _pair(stride)
-    K._bconv(xpad, bconv_filter_t(filter_bits), sh, sw, mult, bias, lo, hi, out)
+    K._bconv(xpad, kh, kw, bconv_filter_t(filter_bits), sh, sw, mult, bias, lo, hi, out)
     return out
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import kernels as K
 from .graph import EngineGraph
-from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, pad_amounts
+from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, pad_amounts, plane_geometry
 from .packing import packed_words
 
 _DUMMY_F = np.zeros(1, np.float32)
@@ -130,12 +130,12 @@ class Plan:
         sh, sw = p["stride"]
         mult = int(p["depth_multiplier"])
         oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
-        wq = max(-(-(cur.w + pl + pr) // sw), (kw - 1) // sw + ow)
-        xph = np.empty((self.batch, cur.c, cur.h + pt + pb, sw, wq), np.float32)
+        row_len, plane = plane_geometry(oh, cur.w + pl + pr, kh, kw, sh, sw)
+        planes = np.empty((self.batch, cur.c, sh, sw, plane), np.float32)
         x = cur.array
 
         def split():
-            K._phase_split(x, pt, pl, sw, xph)
+            K._phase_planes(x, pt, pl, sh, sw, row_len, planes)
 
         tail = self._chain(i, ("quantize", "bconv2d"))
         if len(tail) == 2:
@@ -154,8 +154,8 @@ class Plan:
 
             def run():
                 split()
-                K._depthwise_quantize_bconv1x1(xph, wts, bias, sh, sw, mult, oh, ow, filt, m2, b2,
-                                               b.params["channels_in"], lo, hi, d)
+                K._depthwise_quantize_bconv1x1(planes, wts, bias, sh, sw, mult, row_len, oh, ow, filt, m2, b2,
+                                               lo, hi, d)
             self._add([op, *tail], run)
             return i + 3, out
         if len(tail) == 1:
@@ -164,7 +164,7 @@ class Plan:
 
             def run():
                 split()
-                K._depthwise_quantize(xph, wts, bias, sh, sw, mult, oh, ow, d, out.top, out.left)
+                K._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, d, out.top, out.left)
             self._add([op, tail[0]], run)
             return i + 2, out
         out = self._float_buffer(oh, ow, cm)
@@ -172,7 +172,7 @@ class Plan:
 
         def run():
             split()
-            K._depthwise(xph, wts, bias, sh, sw, mult, d)
+            K._depthwise(planes, wts, bias, sh, sw, mult, row_len, d)
         self._add([op], run)
         return i + 1, out
 
@@ -234,7 +234,7 @@ class Plan:
         if not pool:
             out = self._float_buffer(oh, ow, o)
             d = out.array
-            self._add([op], lambda: K._bconv(x, filt, sh, sw, m2, b2, lo, hi, d))
+            self._add([op], lambda: K._bconv(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, d))
             return i + 1, out
         pop = pool[0]
         fh, fw = pop.params["filter"]
@@ -250,7 +250,7 @@ class Plan:
         top, left = out.top, out.left
 
         def run():
-            K._bconv_pool(x, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
+            K._bconv_pool(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
                           scale, shift, do_mul, do_add, do_quant, fout, dst, top, left)
         self._add([op, pop, *tail], run)
         return i + 2 + len(tail), out

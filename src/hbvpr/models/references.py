@@ -21,8 +21,10 @@ not kept, as the BNNs' 227x227 path; no centre crop) and scale to [0, 1]; CALC f
 
 Weights come from a user file: a torchvision-format state dict for VGG16/AlexNet (a Places365
 ``*.pth.tar`` checkpoint with ``state_dict`` and ``module.`` prefixes is accepted; classifier keys are
-ignored), a converted CALC encoder state dict for CALC. Without a file, ``create_describer`` refuses unless
-``allow_random_weights=True`` (latency measurements only: timing does not depend on weight values).
+ignored); for CALC a converted encoder state dict or the original ``calc.caffemodel`` itself (from
+``calc.tar.gz``; read with a minimal protobuf decoder, no Caffe needed). Without a file,
+``create_describer`` refuses unless ``allow_random_weights=True`` (latency measurements only: timing does
+not depend on weight values).
 Importing this module registers the three networks in :mod:`hbvpr.models.registry`.
 """
 
@@ -167,10 +169,133 @@ def sha256_file(path: Path) -> str:
     return digest.hexdigest()
 
 
+# --- Caffe .caffemodel (binary protobuf NetParameter) -> {layer name: [blobs]}, no caffe/protobuf needed ---
+# Field numbers from caffe.proto: NetParameter.layer = 100 (LayerParameter: name 1, blobs 7) and the legacy
+# NetParameter.layers = 2 (V1LayerParameter: name 4, blobs 6); BlobProto: shape 7 (BlobShape.dim 1),
+# data 5 (packed float), legacy num/channels/height/width 1-4.
+_NET_LAYER, _NET_V1_LAYERS = 100, 2
+_LAYER_FIELDS = {_NET_LAYER: (1, 7), _NET_V1_LAYERS: (4, 6)}  # container field -> (name field, blobs field)
+
+
+def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
+    """Decode a protobuf varint at ``pos``: return (value, next position)."""
+    value = shift = 0
+    while True:
+        if pos >= len(buf) or shift > 63:
+            raise ValueError("truncated varint")
+        byte = buf[pos]
+        pos += 1
+        value |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return value, pos
+        shift += 7
+
+
+def _fields(buf: memoryview):
+    """Yield (field number, wire type, value) of one protobuf message; value is an int or a memoryview."""
+    pos = 0
+    while pos < len(buf):
+        key, pos = _varint(buf, pos)
+        field, wire = key >> 3, key & 7
+        if wire == 0:
+            value, pos = _varint(buf, pos)
+        elif wire == 1:
+            value, pos = buf[pos:pos + 8], pos + 8
+        elif wire == 2:
+            size, pos = _varint(buf, pos)
+            value, pos = buf[pos:pos + size], pos + size
+        elif wire == 5:
+            value, pos = buf[pos:pos + 4], pos + 4
+        else:
+            raise ValueError(f"unsupported protobuf wire type {wire}")
+        if pos > len(buf):
+            raise ValueError("truncated message")
+        yield field, wire, value
+
+
+def _blob(buf: memoryview) -> np.ndarray:
+    """Decode a BlobProto into a float32 array shaped by ``shape`` (or the legacy num/channels/height/width)."""
+    data: list[bytes] = []
+    dims: list[int] = []
+    legacy = {}
+    for field, wire, value in _fields(buf):
+        if field == 5 and wire in (2, 5):  # packed run, or one unpacked float
+            data.append(bytes(value))
+        elif field == 7 and wire == 2:
+            for sub, sub_wire, sub_value in _fields(value):
+                if sub == 1 and sub_wire == 2:
+                    pos = 0
+                    while pos < len(sub_value):
+                        dim, pos = _varint(sub_value, pos)
+                        dims.append(dim)
+                elif sub == 1 and sub_wire == 0:
+                    dims.append(int(sub_value))
+        elif field in (1, 2, 3, 4) and wire == 0:
+            legacy[field] = int(value)
+    raw = b"".join(data)
+    if len(raw) % 4:
+        raise ValueError("blob data is not a whole number of float32 values")
+    values = np.frombuffer(raw, dtype="<f4").astype(np.float32)
+    if not dims and legacy:
+        dims = [legacy.get(f, 1) or 1 for f in (1, 2, 3, 4)]
+    if dims and int(np.prod(dims)) != values.size:
+        raise ValueError(f"blob shape {dims} does not hold its {values.size} values")
+    return values.reshape(dims) if dims else values
+
+
+def read_caffemodel_blobs(path: Path) -> dict[str, list[np.ndarray]]:
+    """Read a ``.caffemodel``: {layer name: [float32 blobs]} for every layer that carries blobs."""
+    try:
+        buf = memoryview(path.read_bytes())
+    except OSError as exc:
+        raise HbvprError(f"cannot read Caffe model {path}: {exc}") from exc
+    layers: dict[str, list[np.ndarray]] = {}
+    try:
+        for field, wire, value in _fields(buf):
+            if field not in _LAYER_FIELDS or wire != 2:
+                continue
+            name_field, blobs_field = _LAYER_FIELDS[field]
+            name, blobs = "", []
+            for sub, sub_wire, sub_value in _fields(value):
+                if sub == name_field and sub_wire == 2:
+                    name = bytes(sub_value).decode("utf-8", "replace")
+                elif sub == blobs_field and sub_wire == 2:
+                    blobs.append(_blob(sub_value))
+            if blobs:
+                layers[name] = blobs
+    except ValueError as exc:
+        raise HbvprError(f"{path} is not a readable Caffe model (binary NetParameter): {exc}") from exc
+    return layers
+
+
+def calc_state_dict_from_caffemodel(path: Path) -> dict[str, torch.Tensor]:
+    """Extract CALC's encoder from ``calc.caffemodel``: {conv{1,2,3}.{weight,bias}: float32 tensors}.
+
+    Caffe stores a convolution's blobs as [weight (O, I, KH, KW), bias (O)], the layout of ``nn.Conv2d``.
+    Shapes are checked by ``load_weights``; the decoder layers (fc4-fc6) are ignored.
+    """
+    layers = read_caffemodel_blobs(path)
+    state = {}
+    for conv in ("conv1", "conv2", "conv3"):
+        blobs = layers.get(conv)
+        if blobs is None or len(blobs) != 2:
+            found = ", ".join(sorted(layers)) or "none"
+            raise HbvprError(
+                f"Caffe model {path} has no layer {conv!r} with weight and bias (layers with blobs: {found})"
+            )
+        state[f"{conv}.weight"] = torch.from_numpy(blobs[0].copy())
+        state[f"{conv}.bias"] = torch.from_numpy(blobs[1].reshape(-1).copy())
+    return state
+
+
 def read_state_dict(path: Path, arch: str) -> dict[str, torch.Tensor]:
     """Read a weights file into {key: tensor}: unwraps ``{"state_dict": ...}`` and strips ``module.`` prefixes."""
     if not path.is_file():
         raise HbvprError(f"{arch} weights file not found: {path}")
+    if path.suffix.lower() == ".caffemodel":
+        if arch != "CALC":
+            raise HbvprError(f"{arch} weights file {path}: .caffemodel files are read for CALC only")
+        return calc_state_dict_from_caffemodel(path)
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - torch.load raises IndexError, UnpicklingError, ... on bad files
@@ -262,7 +387,8 @@ class CnnDescriber:
         batch = np.asarray(batch)
         if batch.ndim != 4 or tuple(batch.shape[1:]) != self.input_shape:
             raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as [N, {', '.join(map(str, self.input_shape))}], "
+                f"{self.name}: describe() expects prepare() outputs stacked as "
+                f"[N, {', '.join(map(str, self.input_shape))}], "
                 f"got {batch.shape}"
             )
         with torch.inference_mode():
@@ -308,7 +434,8 @@ def create_describer(arch: str, weights: str | Path | None = None, allow_random_
         if not allow_random_weights:
             raise HbvprError(
                 f"{name} needs real weights for accuracy: pass --weights FILE "
-                + ("(a converted CALC encoder state dict with conv1/conv2/conv3 weight and bias)" if name == "CALC"
+                + ("(calc.caffemodel from calc.tar.gz, or a converted encoder state dict with conv1/conv2/conv3 "
+                   "weight and bias)" if name == "CALC"
                    else "(a torchvision-format state dict, e.g. a Places365 conversion)")
                 + "; random weights are only allowed for latency benchmarks"
             )

@@ -1,12 +1,14 @@
 """Descriptor cache under ``hbvpr.paths.cache_dir()/descriptors``: atomic writes, checksummed reads.
 
 Key = sha256 of JSON ``{"version", "describer": describer.cache_key(), "files": [[abs path, size, mtime_ns]]}``,
-so a change of method, weights, preprocessing or any file invalidates the entry. An entry is one ``.npz``
-(``allow_pickle=False``) holding ``descriptors`` [N_ok, D], ``keep`` bool [N] (False = unreadable image,
-only stored by ``--skip-bad-images`` runs), ``bad_files`` str [N_bad] and ``checksum`` (sha256 of the
-descriptor bytes, dtype and shape). Writes go to a temporary file in the same folder, are fsynced and moved in
-place with ``os.replace``, so an interrupted run leaves either the old state or the complete entry. An entry
-that fails to load or whose checksum does not match is deleted and recomputed.
+so a change of method, weights, preprocessing or any file invalidates the entry. An entry is two files:
+``<key>.npy`` (``descriptors`` [N_ok, D], read with ``allow_pickle=False``) and ``<key>.json``
+(``keep`` [N] bools, False = unreadable image, only stored by ``--skip-bad-images`` runs; ``bad_files``;
+``sha256`` of the descriptor bytes, dtype and shape). Each file goes to a temporary file in the same
+folder, is fsynced and moved into place with ``os.replace``; the JSON record is written last and names the
+checksum of the array, so an interrupted run leaves either no entry or a complete one, and a stale or torn
+array is caught by its checksum. An entry that fails to load or whose checksum does not match is deleted and
+recomputed.
 """
 
 from __future__ import annotations
@@ -16,7 +18,6 @@ import json
 import os
 import tempfile
 import warnings
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -56,49 +57,48 @@ class DescriptorCache:
             try:
                 st = os.stat(p)
             except OSError:
-                stats.append([str(Path(p).resolve()), -1, -1])
+                stats.append([os.path.abspath(p), -1, -1])
                 continue
-            stats.append([str(Path(p).resolve()), st.st_size, st.st_mtime_ns])
+            stats.append([os.path.abspath(p), st.st_size, st.st_mtime_ns])
         blob = json.dumps({"version": CACHE_VERSION, "describer": describer_key, "files": stats},
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()
 
     def path(self, key: str) -> Path:
-        """Return the entry file of ``key``."""
-        return self.root / f"{key[:2]}" / f"{key}.npz"
+        """Return the descriptor array file of ``key`` (its record is the same path with ``.json``)."""
+        return self.root / key[:2] / f"{key}.npy"
+
+    def _drop(self, key: str) -> None:
+        for p in (self.path(key).with_suffix(".json"), self.path(key)):
+            try:
+                p.unlink()
+            except OSError:
+                pass
 
     def load(self, key: str) -> CacheEntry | None:
         """Return the entry of ``key``, or None if absent or corrupt (a corrupt entry is deleted)."""
         path = self.path(key)
-        if not path.is_file():
+        record_path = path.with_suffix(".json")
+        if not record_path.is_file():
             return None
         try:
-            with np.load(path, allow_pickle=False) as z:
-                desc = z["descriptors"]
-                keep = z["keep"].astype(bool)
-                bad = [str(b) for b in z["bad_files"]]
-                checksum = str(z["checksum"])
-            if checksum != _checksum(desc) or int(keep.sum()) != len(desc):
+            record = json.loads(record_path.read_text())
+            desc = np.load(path, allow_pickle=False)
+            keep = np.asarray(record["keep"], dtype=bool)
+            bad = [str(b) for b in record["bad_files"]]
+            if record["sha256"] != _checksum(desc) or int(keep.sum()) != len(desc) or desc.ndim != 2:
                 raise ValueError("checksum mismatch")
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+        except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
             warnings.warn(f"hbvpr: corrupt descriptor cache entry {path} ({exc}); recomputing", stacklevel=2)
-            try:
-                path.unlink()
-            except OSError:
-                pass
+            self._drop(key)
             return None
         return CacheEntry(desc, keep, bad)
 
-    def store(self, key: str, entry: CacheEntry) -> Path:
-        """Write ``entry`` atomically (temp file + fsync + os.replace); return its path."""
-        path = self.path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}-", suffix=".tmp", dir=path.parent)
+    def _write_atomic(self, path: Path, write) -> None:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem[:16]}-", suffix=".tmp", dir=path.parent)
         try:
             with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, descriptors=entry.descriptors, keep=np.asarray(entry.keep, bool),
-                         bad_files=np.asarray(entry.bad_files, dtype=str),
-                         checksum=np.asarray(_checksum(entry.descriptors)))
+                write(fh)
                 fh.flush()
                 os.fsync(fh.fileno())
             os.replace(tmp, path)
@@ -108,4 +108,14 @@ class DescriptorCache:
             except OSError:
                 pass
             raise
+
+    def store(self, key: str, entry: CacheEntry) -> Path:
+        """Write ``entry`` atomically (array, then the JSON record; temp file + fsync + os.replace)."""
+        path = self.path(key)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        desc = np.ascontiguousarray(entry.descriptors)
+        record = {"keep": np.asarray(entry.keep, bool).tolist(), "bad_files": list(entry.bad_files),
+                  "sha256": _checksum(desc), "shape": list(desc.shape), "dtype": desc.dtype.str}
+        self._write_atomic(path, lambda fh: np.save(fh, desc, allow_pickle=False))
+        self._write_atomic(path.with_suffix(".json"), lambda fh: fh.write(json.dumps(record).encode()))
         return path

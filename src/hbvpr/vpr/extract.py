@@ -78,7 +78,8 @@ def _extract_files(describer, files: list[Path], *, batch_size: int, threads: in
     n = len(files)
     keep = np.ones(n, dtype=bool)
     bad: list[str] = []
-    chunks: list[np.ndarray] = []
+    out: np.ndarray | None = None  # preallocated [n, D] once D is known (no concatenation copy)
+    filled = 0
     starts = list(range(0, n, batch_size))
     with ThreadPoolExecutor(max_workers=threads) as pool, _progress(n, label, progress) as bar:
         pending: deque = deque()
@@ -107,16 +108,23 @@ def _extract_files(describer, files: list[Path], *, batch_size: int, threads: in
                         bad.append(str(exc.path))
                         warnings.warn(f"hbvpr: skipping unreadable image {exc.path}", stacklevel=2)
                 if items:
-                    chunks.append(_check_output(describer, describer.describe(np.stack(items)), len(items)))
+                    desc = _check_output(describer, describer.describe(np.stack(items)), len(items))
+                    if out is None:
+                        out = np.empty((n, desc.shape[1]), dtype=desc.dtype)
+                    elif desc.shape[1] != out.shape[1]:
+                        raise HbvprError(f"describer {describer.name} changed its descriptor size "
+                                         f"from {out.shape[1]} to {desc.shape[1]}")
+                    out[filled : filled + len(desc)] = desc
+                    filled += len(desc)
                 bar.update(len(futures))
         except BaseException:
             for _, futures in pending:
                 for fut in futures:
                     fut.cancel()
             raise
-    if not chunks:
+    if out is None:
         raise HbvprError(f"no readable images in {label or 'the image list'} ({len(bad)} skipped)")
-    return np.concatenate(chunks), keep, bad
+    return (out if filled == n else out[:filled].copy()), keep, bad
 
 
 def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int | None = None,

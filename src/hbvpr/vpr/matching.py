@@ -49,12 +49,18 @@ class Matches:
 
 
 def l2_normalize(x: np.ndarray) -> np.ndarray:
-    """Return float32 [N, D] rows divided by their L2 norm (zero rows stay zero)."""
+    """Return float32 [N, D] rows divided by their L2 norm (zero rows stay zero).
+
+    Rows already of unit norm (|sum x^2 - 1| <= 1e-5, e.g. the describers' own output) are returned as is.
+    """
     x = np.asarray(x, dtype=np.float32)
     if x.ndim != 2:
         raise HbvprError(f"descriptors must be 2-D [N, D], got shape {x.shape}")
-    norm = np.linalg.norm(x, axis=1, keepdims=True)
-    return x / np.where(norm > 0, norm, 1.0).astype(np.float32)
+    sq = np.einsum("ij,ij->i", x, x, dtype=np.float64)
+    if np.all(np.abs(sq - 1.0) <= 1e-5):
+        return x
+    norm = np.sqrt(sq)[:, None]
+    return (x / np.where(norm > 0, norm, 1.0)).astype(np.float32)
 
 
 def cosine_similarity(query: np.ndarray, ref: np.ndarray) -> np.ndarray:

@@ -122,6 +122,8 @@ def test_region_shapes_at_512_and_256():
     assert cohog.create("authors").config.entropy_threshold == 0.5
     assert cohog.create("vprbench").config.entropy_threshold == 0.4
     assert cohog.create("vprbench").name == "CoHOG-vprbench"
+    assert cohog.create("authors-256").name == "CoHOG-256" and cohog.create("authors-256").config.n_regions == 225
+    assert cohog.create("vprbench-256").config == cohog.CohogConfig(size_px=256, entropy_threshold=0.4)
 
 
 def test_entropy_mask_flat_half_and_noisy_half():
@@ -152,6 +154,7 @@ def test_self_similarity_is_one_and_matcher_matches_slow_reference(monkeypatch):
     np.testing.assert_allclose(np.diag(got)[:3], 1.0, atol=1e-6)
     monkeypatch.setattr(cohog, "_MATCH_BLOCK_FLOATS", 1)  # one reference per block
     monkeypatch.setattr(cohog, "_MATCH_ROWS", 5)  # several row blocks per query
+    monkeypatch.setattr(cohog, "_MATCH_GROUP_FLOATS", 1)  # one reference per transposed group
     np.testing.assert_allclose(describer.similarity(desc[:2], desc), got[:2], atol=1e-7)
 
 
@@ -174,6 +177,8 @@ def test_bad_options_and_descriptors_raise_hbvpr_errors():
         cohog.create("py2")
     with pytest.raises(HbvprError, match="size_px=200"):
         cohog.create("authors", size_px=200)
+    with pytest.raises(HbvprError, match="unknown CoHOG variant 'authors-big'"):
+        cohog.create("authors-big")
     describer = cohog.create("authors", size_px=256)
     with pytest.raises(HbvprError, match="reference descriptors must be \\[N, 7425\\]"):
         describer.similarity(np.zeros((1, 7425), np.float32), np.zeros((1, 31713), np.float32))

@@ -41,8 +41,9 @@ from hbvpr.errors import HbvprError
 VARIANTS = ("authors", "vprbench")
 _ENTROPY_SIZE_PX = 100
 _ENTROPY_DISK_RADIUS = 5
-_MATCH_ROWS = 256  # query regions per product block
-_MATCH_BLOCK_FLOATS = 256 * 1024  # one product block: at most 1 MiB of float32 (stays in L2)
+_MATCH_ROWS = 128  # query regions per product block
+_MATCH_BLOCK_FLOATS = 128 * 1024  # one product block: at most 512 KiB of float32 (stays in L2)
+_MATCH_GROUP_FLOATS = 2 * 1024 * 1024  # references transposed at a time: at most 8 MiB of float32
 
 
 @dataclass(frozen=True)
@@ -167,6 +168,16 @@ def _entropy_filter():
     return entropy, disk
 
 
+def _skimage_version() -> str:
+    """Return scikit-image's version (part of the cache key: the entropy map comes from it), or "missing"."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("scikit-image")
+    except PackageNotFoundError:
+        return "missing"
+
+
 def region_entropy(gray: np.ndarray, config: CohogConfig) -> np.ndarray:
     """Return each region's mean entropy / 8 bits: uint8 [S, S] -> float64 [R] in [0, 1] (row-major).
 
@@ -210,7 +221,7 @@ class CohogDescriber:
             "method": "CoHOG", "name": self.name, "size_px": c.size_px, "cell_px": c.cell_px,
             "nbins": c.nbins, "entropy_threshold": c.entropy_threshold, "gray": "cv2.COLOR_RGB2GRAY",
             "entropy": f"rank.entropy disk({_ENTROPY_DISK_RADIUS}) at {_ENTROPY_SIZE_PX}px",
-            "layout": "regions|mask",
+            "layout": "regions|mask", "opencv": cv2.__version__, "scikit-image": _skimage_version(),
         }
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
@@ -247,7 +258,7 @@ class CohogDescriber:
                 f"({self.config.n_regions} regions at {self.config.size_px}px), got {descriptors.shape}"
             )
         r, d = self.config.n_regions, self.config.region_dim
-        regions = np.ascontiguousarray(descriptors[:, : r * d], dtype=np.float32).reshape(-1, r, d)
+        regions = descriptors[:, : r * d].astype(np.float32, copy=False).reshape(-1, r, d)  # a view when float32
         mask = np.asarray(descriptors[:, r * d:], dtype=np.float32)
         return regions, mask
 
@@ -256,39 +267,51 @@ class CohogDescriber:
 
         ``S[q, r] = sum_i g_qi max_j <Q_qi, P_rj> / sum_i g_qi``; only the query's mask is used, and a query
         with sum g = 0 uses all its regions. Computed as ``Q_kept [K, 32] @ P_block [32, b R]`` per block of
-        b references for up to 256 kept query regions at a time, then a max over each reference's R regions;
-        a block holds at most 256 Ki float32 values (1 MiB, cache-resident).
+        b references for up to 128 kept query regions at a time, then a max over each reference's R regions;
+        a block holds at most 128 Ki float32 values (512 KiB, cache-resident), and references are transposed
+        in groups of at most 2 Mi values (8 MiB), so memory stays bounded whatever the map size.
         """
         q_regions, q_mask = self.split(query, "query")
         r_regions, _ = self.split(ref, "reference")
         n_q, n_r = q_regions.shape[0], r_regions.shape[0]
         r, d = self.config.n_regions, self.config.region_dim
-        ref_t = np.ascontiguousarray(r_regions.reshape(n_r * r, d).T)  # [32, n_r R]
-        out = np.zeros((n_q, n_r), dtype=np.float32)
-        for qi in range(n_q):
-            keep = q_mask[qi] > 0
-            kept = q_regions[qi][keep] if keep.any() else q_regions[qi]
-            best_sum = np.zeros(n_r, dtype=np.float64)
-            for row in range(0, kept.shape[0], _MATCH_ROWS):
-                rows = kept[row: row + _MATCH_ROWS]
-                block_refs = max(1, _MATCH_BLOCK_FLOATS // (rows.shape[0] * r))
-                for start in range(0, n_r, block_refs):
-                    stop = min(n_r, start + block_refs)
-                    products = rows @ ref_t[:, start * r: stop * r]  # [k, b R]
-                    best = products.reshape(rows.shape[0], stop - start, r).max(axis=2)  # [k, b]
-                    best_sum[start:stop] += best.sum(axis=0, dtype=np.float64)
-            out[qi] = best_sum / kept.shape[0]
-        return out
+        kept = [q_regions[qi][q_mask[qi] > 0] if np.any(q_mask[qi] > 0) else q_regions[qi] for qi in range(n_q)]
+        best_sum = np.zeros((n_q, n_r), dtype=np.float64)
+        group = max(1, _MATCH_GROUP_FLOATS // (r * d))  # references transposed together
+        for g_start in range(0, n_r, group):
+            g_stop = min(n_r, g_start + group)
+            ref_t = np.ascontiguousarray(r_regions[g_start:g_stop].reshape(-1, d).T)  # [32, g R]
+            for qi in range(n_q):
+                for row in range(0, kept[qi].shape[0], _MATCH_ROWS):
+                    rows = kept[qi][row: row + _MATCH_ROWS]
+                    block = max(1, _MATCH_BLOCK_FLOATS // (rows.shape[0] * r))
+                    for start in range(0, g_stop - g_start, block):
+                        stop = min(g_stop - g_start, start + block)
+                        products = rows @ ref_t[:, start * r: stop * r]  # [k, b R]
+                        best = products.reshape(rows.shape[0], stop - start, r).max(axis=2)  # [k, b]
+                        best_sum[qi, g_start + start: g_start + stop] += best.sum(axis=0, dtype=np.float64)
+        counts = np.array([k.shape[0] for k in kept], dtype=np.float64)
+        return (best_sum / counts[:, None]).astype(np.float32)
 
 
-def create(variant: str = "authors", size_px: int = 512) -> CohogDescriber:
-    """Return the CoHOG describer: "authors" (method CoHOG, ET 0.5) or "vprbench" (CoHOG-vprbench, ET 0.4)."""
-    if variant == "authors":
+def create(variant: str = "authors", size_px: int | None = None) -> CohogDescriber:
+    """Return the CoHOG describer: "authors" (method CoHOG, ET 0.5) or "vprbench" (CoHOG-vprbench, ET 0.4).
+
+    The image side is 512 px unless ``size_px`` is given or the variant carries it as a suffix
+    (``"authors-256"``: the paper's 256x256 parameters, 225 regions; named ``CoHOG-256``).
+    """
+    base, _, suffix = str(variant).partition("-")
+    if suffix:
+        if not suffix.isdigit() or size_px is not None:
+            raise HbvprError(f"unknown CoHOG variant {variant!r}; choose authors, vprbench, or e.g. authors-256")
+        size_px = int(suffix)
+    size_px = 512 if size_px is None else int(size_px)
+    if base == "authors":
         name, threshold = "CoHOG", 0.5
-    elif variant == "vprbench":
+    elif base == "vprbench":
         name, threshold = "CoHOG-vprbench", 0.4
     else:
-        raise HbvprError(f"unknown CoHOG variant {variant!r}; choose one of {', '.join(VARIANTS)}")
+        raise HbvprError(f"unknown CoHOG variant {variant!r}; choose one of {', '.join(VARIANTS)} (optionally -256)")
     if size_px != 512:
         name = f"{name}-{size_px}"
-    return CohogDescriber(name, CohogConfig(size_px=int(size_px), entropy_threshold=threshold))
+    return CohogDescriber(name, CohogConfig(size_px=size_px, entropy_threshold=threshold))

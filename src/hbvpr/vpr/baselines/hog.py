@@ -107,7 +107,8 @@ class HogDescriber:
         expected = (s, s, 3) if self.config.colour else (s, s)
         if batch.dtype != np.uint8 or batch.shape[1:] != expected:
             raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as uint8 [N, {', '.join(map(str, expected))}], "
+                f"{self.name}: describe() expects prepare() outputs stacked as "
+                f"uint8 [N, {', '.join(map(str, expected))}], "
                 f"got {batch.dtype} {batch.shape}"
             )
         out = np.empty((batch.shape[0], self.descriptor_dim), dtype=np.float32)

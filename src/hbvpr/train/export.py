@@ -1,0 +1,77 @@
+"""Export a trained checkpoint (or convert a model file) to the engine's ``.hbvpr`` or an LCE ``.tflite``.
+
+Sources: a training checkpoint (``.pt``, e.g. ``runs/x/best.pt``: the descriptor network up to ``pool5``
+in eval mode, i.e. with the running batch-norm statistics; the classification head is dropped), an LCE
+``.tflite`` or an ``.hbvpr`` file. Targets: ``engine`` (``formats.hbvpr_file.write_hbvpr``) or ``tflite``
+(``formats.tflite_write.write_tflite``, runnable by LCE's ARM runtime).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import HbvprError
+
+FORMATS = {"engine": ".hbvpr", "tflite": ".tflite"}
+
+
+def checkpoint_to_torch(path: str | Path):
+    """Return the eval-mode torch network stored in a training checkpoint (head included)."""
+    from ..models.registry import create_model
+    from .checkpoint import load_checkpoint
+
+    state = load_checkpoint(path)
+    name = state.get("model_name")
+    if not name:
+        raise HbvprError(f"checkpoint {path} does not name its model")
+    num_classes = state.get("num_classes")
+    model = create_model(name, num_classes=num_classes)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise HbvprError(f"checkpoint {path} does not fit {name}: {str(exc).splitlines()[0]}") from None
+    return model.eval()
+
+
+def load_graph(source: str | Path):
+    """Return the ``EngineGraph`` of a checkpoint (``.pt``), ``.tflite`` or ``.hbvpr`` file."""
+    source = Path(source)
+    if not source.is_file():
+        raise HbvprError(f"model file not found: {source}")
+    suffix = source.suffix.lower()
+    if suffix == ".tflite":
+        from ..formats.tflite_read import read_tflite
+
+        return read_tflite(source)
+    if suffix == ".hbvpr":
+        from ..formats.hbvpr_file import read_hbvpr
+
+        return read_hbvpr(source)
+    from ..formats.torch_bridge import torch_to_graph
+
+    return torch_to_graph(checkpoint_to_torch(source))
+
+
+def export_model(source: str | Path, output: str | Path, fmt: str | None = None) -> Path:
+    """Write ``source`` (checkpoint / .tflite / .hbvpr) as ``fmt`` ("engine" | "tflite"; default from the
+    output suffix) to ``output``; return the path written."""
+    output = Path(output)
+    if fmt is None:
+        by_suffix = {v: k for k, v in FORMATS.items()}
+        fmt = by_suffix.get(output.suffix.lower())
+        if fmt is None:
+            raise HbvprError(f"cannot tell the format from {output.name}: pass --format engine|tflite")
+    if fmt not in FORMATS:
+        raise HbvprError(f"unknown export format {fmt!r} (use engine or tflite)")
+    if not output.parent.is_dir():
+        raise HbvprError(f"output folder does not exist: {output.parent}")
+    graph = load_graph(source)
+    if fmt == "engine":
+        from ..formats.hbvpr_file import write_hbvpr
+
+        write_hbvpr(graph, output)
+    else:
+        from ..formats.tflite_write import write_tflite
+
+        write_tflite(graph, output)
+    return output

@@ -1,0 +1,6 @@
+"""Make tests/naive.py importable as ``naive`` for the engine tests."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
