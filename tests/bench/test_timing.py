@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 
 from hbvpr.bench import timing
@@ -43,6 +42,29 @@ def test_time_calls_stops_at_budget_but_keeps_min_repeats():
     assert len(t.samples_ms) == timing.MIN_REPEATS
     with pytest.raises(HbvprError, match="--repeats"):
         timing.time_calls(slow, warmup=0, repeats=0, max_seconds=1)
+
+
+def test_interleaved_rounds_and_separate_budgets():
+    import time
+
+    order = []
+    fast = timing.Series(lambda: order.append("a"))
+    slow = timing.Series(lambda: (order.append("b"), time.sleep(0.012)))
+    out = timing.time_interleaved([fast, slow], warmup=1, repeats=6, max_seconds=0.03)
+    assert order[:2] == ["a", "b"]  # warm-ups
+    timed = order[2:]
+    assert timed[:6] == ["a", "b"] * 3  # round-robin
+    assert len(out[0].samples_ms) == 6  # fast: all repeats
+    assert len(out[1].samples_ms) == timing.MIN_REPEATS  # slow: budget spent after 3 calls (36 ms > 30 ms)
+    assert timed.count("a") == 6 and timed.count("b") == 3
+
+
+def test_interleaved_energy_uses_only_timed_calls():
+    from hbvpr.bench.energy import choose_energy_source
+
+    source = choose_energy_source(power_watts=2.5)
+    (t,) = timing.time_interleaved([timing.Series(lambda: sum(range(1000)))], 0, 4, 10, source)
+    assert t.power_w == pytest.approx(2.5)
 
 
 def test_median_layers_by_hand():
@@ -99,6 +121,8 @@ def test_bad_options_are_clear_errors():
         timing.run_benchmark(["HB1-FN"], backends=["tensorrt"])
     with pytest.raises(HbvprError, match="--threads"):
         timing.run_benchmark(["HB1-FN"], threads=[0])
+    with pytest.raises(HbvprError, match="--repeats"):
+        timing.run_benchmark(["HB1-FN"], repeats=0)
 
 
 @pytest.fixture(scope="module")

@@ -113,12 +113,13 @@ def test_max_pool2d_is_exact(f, s, padding):
 
 
 def test_mul_add_flush_subnormals_like_lce():
-    x = np.array([1.5, 1e-39, -1e-39, 2.0, 3e-38], np.float32).reshape(1, 1, 1, 5)
+    # FLT_MIN = 1.18e-38: 1e-39 and 1e-38 are subnormal inputs/constants, 1.2e-38 * 0.5 a subnormal product
+    x = np.array([1.5, 1e-39, -1e-39, 2.0, 1.2e-38], np.float32).reshape(1, 1, 1, 5)
     c = np.array([2.0, 1.0, 1.0, 1e-38, 0.5], np.float32)
     got_mul = ops.mul(x, c)
     assert np.array_equal(got_mul, naive.mul(x, c))
-    assert got_mul.ravel().tolist()[:3] == [3.0, 0.0, 0.0]
-    assert got_mul.ravel()[4] == 0.0  # 1.5e-38 is subnormal -> flushed
+    assert got_mul.ravel().tolist() == [3.0, 0.0, 0.0, 0.0, 0.0]
+    assert np.signbit(got_mul.ravel()[2])
     got_add = ops.add(x, c)
     assert np.array_equal(got_add, naive.add(x, c))
     y = RNG.standard_normal((2, 4, 5, 7)).astype(np.float32)

@@ -198,3 +198,44 @@ def test_bad_image_reported_or_skipped(tmp_path):
                           batch_size=25, num_workers=0, progress=False))
     with pytest.warns(UserWarning, match="skipping undecodable image .*broken.jpg"):
         assert main(["train", "--data", str(root), "--skip-bad-images", *common]) == 0
+
+
+def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_path):
+    """--init HB1-FN.tflite: the body starts from the authors' binary weights, the head is new."""
+    import numpy as np
+
+    from hbvpr.formats.tflite_read import read_tflite
+    from hbvpr.formats.torch_bridge import torch_to_graph
+    from hbvpr.train.loop import build_model
+
+    path = lce_model_path("HB1-FN")
+    model, name = build_model(TrainConfig(init=str(path), data="unused"), num_classes=4)
+    assert name == "HB1-FN" and model.head.fc8.out_features == 4
+    original = read_tflite(path)
+    exported = torch_to_graph(model)
+    for a, b in zip(original.ops, exported.ops):
+        if a.kind == "bconv2d":
+            assert np.array_equal(a.arrays["filter_bits"], b.arrays["filter_bits"]), a.name
+        if a.kind in ("mul", "add"):
+            np.testing.assert_allclose(a.arrays["constant"], b.arrays["constant"], rtol=1e-6, atol=1e-6)
+    with pytest.raises(HbvprError, match="holds a HB1-FN network, but --model is HB4-FN"):
+        build_model(TrainConfig(init=str(path), model="HB4-FN", data="unused"), num_classes=4)
+    out = tmp_path / "ft"
+    assert main(["train", "--init", str(path), "--data", str(synthetic_dataset), "--out", str(out),
+                 "--epochs", "1", "--max-train-batches", "2", "--num-workers", "0", "--no-progress",
+                 "--lr", "1e-4"]) == 0
+    state = load_checkpoint(out / "last.pt")
+    assert state["model_name"] == "HB1-FN" and state["config"]["init"] == str(path)
+    # two small steps from the authors' weights: the binary conv signs are still nearly all theirs
+    tuned = torch_to_graph(_load_net(state))
+    agree = np.mean(np.unpackbits(~(original.ops[7].arrays["filter_bits"] ^ tuned.ops[7].arrays["filter_bits"])
+                                  .view(np.uint8)))
+    assert agree > 0.99
+
+
+def _load_net(state):
+    from hbvpr.models.registry import create_model
+
+    net = create_model(state["model_name"], num_classes=state["num_classes"])
+    net.load_state_dict(state["model"])
+    return net.eval()

@@ -5,9 +5,10 @@ Sources, in order of preference:
 1. ``--power-watts W`` when the user gives it (e.g. a Raspberry Pi 4 figure measured with a power
    meter): P_w = W for every run. An explicit figure wins because the user asked for it.
 2. Intel RAPL, package domain(s): ``/sys/class/powercap/intel-rapl:N/energy_uj`` read before and
-   after the timed loop; P_w = (sum over packages of delta energy_uj) / loop duration. The counter
-   wraps at ``max_energy_range_uj``: delta = end - start (+ max_energy_range_uj when end < start).
-   RAPL measures the whole package, so other processes' work counts too (a busy machine inflates it).
+   after each timed call; P_w = (sum over calls and packages of delta energy_uj) / (sum of the calls'
+   durations). The counter wraps at ``max_energy_range_uj``: delta = end - start
+   (+ max_energy_range_uj when end < start). RAPL updates about every millisecond and measures the
+   whole package, so other processes' work counts too (a busy machine inflates it).
 3. Neither: energy is *unavailable* (``None`` in JSON, "n/a" in reports). No figure is ever invented.
 """
 

@@ -433,7 +433,7 @@ def make_runners(sources: list[str], backends, map_size: int, batches) -> tuple[
             tflite = resolve_tflite(source)
             if not lce_available:
                 notes.append(f"lce {model_label(source)}: skipped, larq_compute_engine is not importable "
-                             "(pip install larq-compute-engine; its x86 kernels are reference kernels)")
+                             "(pip install larq-compute-engine; its 0.16 wheels need numpy < 2; TensorFlow is not needed)")
             elif tflite is None:
                 notes.append(f"lce {source}: skipped, no .tflite file for it")
             else:

@@ -168,7 +168,9 @@ def write_report(result, out_dir: Path) -> Path:
         "",
         f"- Benchmark: threads {result.threads}, batch 1, up to {settings['repeats']} timed calls after "
         f"{settings['warmup']} warm-up calls, at most {settings['max_seconds']} s per configuration "
-        f"(min {settings['min_repeats']}); {settings['timer']}; {settings['statistics']}.",
+        f"(min {settings['min_repeats']}); {settings['timer']}; {settings['order']}; {settings['statistics']}.",
+        "- On a machine shared with other work, multi-thread rows suffer most (a parallel region waits for "
+        "its slowest thread): compare them only on an otherwise idle machine.",
         f"- Study wall time: {result.elapsed_s:.1f} s. All numbers: `study.json`.",
     ]
     if bench.notes:

@@ -1,9 +1,10 @@
 """The benchmark behind ``hbvpr benchmark``: latency per model x backend x threads x batch, in one run.
 
-For every configuration: warm-up calls, then up to ``repeats`` timed calls (``time.perf_counter_ns``
-around the call only; inputs are made before; Python's garbage collector paused, as ``timeit`` does),
-stopping early once ``max_seconds`` of timed calls are spent (never fewer than ``MIN_REPEATS``).
-Reported per row:
+For every threads x batch setting, all model/backend runners are timed interleaved (round-robin, one
+call each per round, so a shared machine's load drifts hit them alike): warm-up calls, then up to
+``repeats`` timed calls each (``time.perf_counter_ns`` around the call only; inputs are made before;
+Python's garbage collector paused, as ``timeit`` does), a runner stopping early once ``max_seconds``
+of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported per row:
 
 - ``median_ms``, ``p90_ms``: median and 90th percentile (numpy linear interpolation) of the call times.
 - ``per_image_ms = median_ms / batch``; ``images_per_s = 1000 * batch / median_ms``.
@@ -46,6 +47,78 @@ class Timing:
     power_w: float | None
 
 
+@dataclass
+class Series:
+    """One callable being timed: its samples so far, its layer times, and the energy its calls used."""
+
+    call: Callable[[], object]
+    layer_times: Callable[[], list[dict] | None] | None = None
+    samples_ms: list[float] = field(default_factory=list)
+    layer_samples: list[list[dict]] = field(default_factory=list)
+    energy_j: float = 0.0
+    energy_s: float = 0.0
+
+    def finished(self, repeats: int, max_seconds: float) -> bool:
+        """True after ``repeats`` calls, or after ``max_seconds`` of call time and at least MIN_REPEATS calls."""
+        n = len(self.samples_ms)
+        return n >= repeats or (n >= min(MIN_REPEATS, repeats) and sum(self.samples_ms) / 1e3 > max_seconds)
+
+    def timing(self) -> Timing:
+        """Return the Timing; power = energy of the timed calls / their duration (None without a meter)."""
+        power_w = self.energy_j / self.energy_s if self.energy_s > 0 else None
+        return Timing(list(self.samples_ms), list(self.layer_samples), power_w)
+
+
+def time_interleaved(series: list[Series], warmup: int, repeats: int, max_seconds: float,
+                     energy: EnergySource | None = None) -> list[Timing]:
+    """Time several callables round-robin: each round calls every unfinished series once.
+
+    Interleaving makes background-load drifts hit every model alike, so ratios between series of one
+    round are fair on a shared machine. Per series: ``warmup`` untimed calls first (stopping after
+    ``max_seconds / 2``, at least one), then timed calls until :meth:`Series.finished`.
+    ``perf_counter_ns`` brackets the call only; ``layer_times()`` is read after it; the energy
+    meter, when given, brackets each timed call. Python's garbage collector is paused during the
+    rounds (as ``timeit`` does).
+    """
+    if repeats < 1:
+        raise HbvprError(f"--repeats must be >= 1, got {repeats}")
+    if warmup < 0:
+        raise HbvprError(f"--warmup must be >= 0, got {warmup}")
+    for s in series:
+        begin = time.perf_counter_ns()
+        for _ in range(warmup):
+            s.call()
+            if (time.perf_counter_ns() - begin) / 1e9 > max_seconds / 2:
+                break
+    meter = energy.meter if energy is not None else None
+    gc_was_enabled = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        pending = list(series)
+        while pending:
+            for s in pending:
+                if meter is not None:
+                    meter.start()
+                t0 = time.perf_counter_ns()
+                s.call()
+                t1 = time.perf_counter_ns()
+                if meter is not None:
+                    reading = meter.stop()
+                    s.energy_j += reading.energy_j
+                    s.energy_s += reading.duration_s
+                s.samples_ms.append((t1 - t0) / 1e6)
+                if s.layer_times is not None:
+                    lt = s.layer_times()
+                    if lt:
+                        s.layer_samples.append(lt)
+            pending = [s for s in pending if not s.finished(repeats, max_seconds)]
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    return [s.timing() for s in series]
+
+
 def time_calls(
     call: Callable[[], object],
     warmup: int,
@@ -54,48 +127,8 @@ def time_calls(
     layer_times: Callable[[], list[dict] | None] | None = None,
     energy: EnergySource | None = None,
 ) -> Timing:
-    """Time ``call()``: ``warmup`` untimed calls, then up to ``repeats`` timed ones within ``max_seconds``.
-
-    Warm-up stops early after ``max_seconds / 2`` (at least one call). Timed loop: at least
-    ``MIN_REPEATS`` (or ``repeats`` if smaller) calls. ``layer_times()`` is read after each timed call.
-    The energy meter, when given, brackets the timed loop; ``power_w`` is its mean power.
-    """
-    if repeats < 1:
-        raise HbvprError(f"--repeats must be >= 1, got {repeats}")
-    if warmup < 0:
-        raise HbvprError(f"--warmup must be >= 0, got {warmup}")
-    begin = time.perf_counter_ns()
-    for i in range(warmup):
-        call()
-        if (time.perf_counter_ns() - begin) / 1e9 > max_seconds / 2:
-            break
-    samples: list[float] = []
-    layers: list[list[dict]] = []
-    meter = energy.meter if energy is not None else None
-    gc_was_enabled = gc.isenabled()
-    gc.collect()
-    gc.disable()  # as timeit: no collector pauses inside the timed calls
-    try:
-        if meter is not None:
-            meter.start()
-        begin = time.perf_counter_ns()
-        min_repeats = min(MIN_REPEATS, repeats)
-        for _ in range(repeats):
-            t0 = time.perf_counter_ns()
-            call()
-            t1 = time.perf_counter_ns()
-            samples.append((t1 - t0) / 1e6)
-            if layer_times is not None:
-                lt = layer_times()
-                if lt:
-                    layers.append(lt)
-            if len(samples) >= min_repeats and (t1 - begin) / 1e9 > max_seconds:
-                break
-        power_w = meter.stop().power_w if meter is not None else None
-    finally:
-        if gc_was_enabled:
-            gc.enable()
-    return Timing(samples, layers, power_w)
+    """Time one callable (see :func:`time_interleaved`, of which this is the one-series case)."""
+    return time_interleaved([Series(call, layer_times)], warmup, repeats, max_seconds, energy)[0]
 
 
 def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], float | None]:
@@ -257,6 +290,8 @@ def run_benchmark(
         raise HbvprError(f"unknown --backend {', '.join(unknown)} (choose from {', '.join(BACKENDS)})")
     if max_seconds <= 0:
         raise HbvprError(f"--max-seconds must be > 0, got {max_seconds}")
+    if repeats < 1 or warmup < 0:
+        raise HbvprError(f"--repeats must be >= 1 and --warmup >= 0, got {repeats} and {warmup}")
     energy = choose_energy_source(power_watts)
     result = BenchmarkResult(
         machine=describe_machine(),
@@ -271,6 +306,8 @@ def run_benchmark(
             "min_repeats": MIN_REPEATS,
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
+            "order": "per threads x batch, all models/backends interleaved round-robin (one call each per "
+                     "round) so background load affects them alike; garbage collector paused",
             "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
         },
         energy=energy.to_json(),
@@ -282,18 +319,26 @@ def run_benchmark(
     result.notes.extend(notes)
     if log is not None:
         log(TABLE_HEADER)
+    active = list(runners)
+    for t in threads:
+        for b in batches:
+            prepared: list[tuple[Runner, Series]] = []
+            for runner in list(active):
+                try:
+                    prepared.append((runner, Series(runner.prepare(t, b), runner.layer_times)))
+                except SkipBackend as skip:
+                    result.notes.append(f"{skip} -- skipped")
+                    active.remove(runner)
+            timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy)
+            for (runner, _), timing in zip(prepared, timings):
+                row = summarize(runner, t, b, timing)
+                result.results.append(row)
+                if log is not None:
+                    log(format_row(row))
+    order = {id(r): i for i, r in enumerate(runners)}
+    keyed = {(r.model, r.backend): order[id(r)] for r in runners}
+    result.results.sort(key=lambda row: (keyed[(row["model"], row["backend"])], row["threads"], row["batch"]))
     for runner in runners:
-        try:
-            for t in threads:
-                for b in batches:
-                    call = runner.prepare(t, b)
-                    timing = time_calls(call, warmup, repeats, max_seconds, runner.layer_times, energy)
-                    row = summarize(runner, t, b, timing)
-                    result.results.append(row)
-                    if log is not None:
-                        log(format_row(row))
-        except SkipBackend as skip:
-            result.notes.append(f"{skip} -- skipped")
         result.notes.extend(runner.notes)
         runner.close()
     if cold_start:
@@ -373,7 +418,7 @@ def format_report(result: BenchmarkResult) -> str:
     if result.ratios:
         lines += ["", "Ratios (from this run; numerator median / denominator median):"]
         for r in result.ratios:
-            n, d = r["numerator"], r["denominator"]
+            n = r["numerator"]
             lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}")
     lines += ["", f"Energy: {result.energy['note']}"]
     if result.notes:

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 def add_parser(sub):
     p = sub.add_parser("export", help="export a trained checkpoint to .hbvpr (engine) or .tflite (LCE)",
-                       description=__doc__.splitlines()[0])
+                       description="Write a training checkpoint (or a .tflite / .hbvpr model) as an "
+                                   "engine .hbvpr file or an LCE .tflite flatbuffer.")
     p.add_argument("source", metavar="CHECKPOINT",
                    help="training checkpoint (.pt), or a .tflite / .hbvpr model to convert")
     p.add_argument("--format", dest="fmt", choices=["engine", "tflite"],

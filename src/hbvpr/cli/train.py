@@ -47,7 +47,8 @@ def add_parser(sub):
     from ..train.config import FIELDS, TrainConfig
 
     p = sub.add_parser("train", help="train or fine-tune an HB-DS network (Places365 recipe)",
-                       description=__doc__.splitlines()[0])
+                       description="Train (or fine-tune with --init) an HB{d}-FN / FloppyNet network on "
+                                   "Places365-style data; multi-GPU via torchrun.")
     p.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings (keys as the flags)")
     p.add_argument("--resume", metavar="CKPT", help="continue from this checkpoint (or output folder)")
     defaults = TrainConfig()

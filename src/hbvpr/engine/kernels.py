@@ -147,7 +147,7 @@ def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, ac
 
     planes [N, C, sh, sw, P] from ``_phase_planes``; flat position L = oy*row_len + ox. For each
     output channel oc (reading c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)),
-    four consecutive kx per statement, in order. Vectorized across L; positions with ox >= OW are
+    four consecutive kx per statement (then 3, 2 or 1), in order. Vectorized across L; positions with ox >= OW are
     computed and ignored by the caller.
     """
     kh, kw, cm = weights.shape
@@ -180,13 +180,37 @@ def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, ac
                     a = a + planes[n, c, ry, r2, np.uint64(b2 + li)] * w2
                     acc[oc, li] = a + planes[n, c, ry, r3, np.uint64(b3 + li)] * w3
                 kx += 4
-            while kx < kw:
+            rest = kw - kx
+            if rest == 3:
+                r0 = kx % stride_w
+                r1 = (kx + 1) % stride_w
+                r2 = (kx + 2) % stride_w
+                b0 = base_y + kx // stride_w
+                b1 = base_y + (kx + 1) // stride_w
+                b2 = base_y + (kx + 2) // stride_w
+                w0 = weights[ky, kx, oc]
+                w1 = weights[ky, kx + 1, oc]
+                w2 = weights[ky, kx + 2, oc]
+                for li in range(tile):
+                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+                    a = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
+                    acc[oc, li] = a + planes[n, c, ry, r2, np.uint64(b2 + li)] * w2
+            elif rest == 2:
+                r0 = kx % stride_w
+                r1 = (kx + 1) % stride_w
+                b0 = base_y + kx // stride_w
+                b1 = base_y + (kx + 1) // stride_w
+                w0 = weights[ky, kx, oc]
+                w1 = weights[ky, kx + 1, oc]
+                for li in range(tile):
+                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+                    acc[oc, li] = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
+            elif rest == 1:
                 r0 = kx % stride_w
                 b0 = base_y + kx // stride_w
                 w0 = weights[ky, kx, oc]
                 for li in range(tile):
                     acc[oc, li] = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
-                kx += 1
 
 
 @njit(**_PJIT)

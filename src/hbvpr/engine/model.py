@@ -91,7 +91,7 @@ class EngineModel:
         if x.ndim != 4 or tuple(x.shape[1:]) != self.input_shape or x.shape[0] < 1:
             raise HbvprError(f"{self.name}: forward expects float32 [N, {', '.join(map(str, self.input_shape))}] "
                              f"(NHWC), got shape {list(x.shape)}")
-        return x
+        return np.ascontiguousarray(x)
 
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5)."""

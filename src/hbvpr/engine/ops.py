@@ -191,9 +191,15 @@ def max_pool2d(x, filter, stride, padding) -> np.ndarray:
     return out
 
 
+def ftz_array(a: np.ndarray) -> np.ndarray:
+    """Return float32 a with subnormals flushed to signed zeros (LCE-x86 runs with DAZ)."""
+    a = np.ascontiguousarray(a, np.float32)
+    return np.where(np.abs(a) < np.finfo(np.float32).tiny, a * np.float32(0), a).astype(np.float32)
+
+
 def _elementwise(x, constant, do_mul: bool, what: str) -> np.ndarray:
     x = _nhwc(x, np.float32, f"{what} input")
-    constant = np.ascontiguousarray(constant, np.float32)
+    constant = ftz_array(constant)
     if constant.shape != (x.shape[3],):
         raise HbvprError(f"{what}: constant of shape {list(constant.shape)} does not match {x.shape[3]} channels")
     out = np.empty_like(x)
@@ -202,12 +208,12 @@ def _elementwise(x, constant, do_mul: bool, what: str) -> np.ndarray:
 
 
 def mul(x, constant) -> np.ndarray:
-    """y = ftz(ftz(x) * c), c f32 [C] broadcast over the last axis."""
+    """y = ftz(ftz(x) * ftz(c)), c f32 [C] broadcast over the last axis."""
     return _elementwise(x, constant, True, "mul")
 
 
 def add(x, constant) -> np.ndarray:
-    """y = ftz(ftz(x) + c), c f32 [C] broadcast over the last axis."""
+    """y = ftz(ftz(x) + ftz(c)), c f32 [C] broadcast over the last axis."""
     return _elementwise(x, constant, False, "add")
 
 

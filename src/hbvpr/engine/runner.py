@@ -21,7 +21,7 @@ import numpy as np
 
 from . import kernels as K
 from .graph import EngineGraph
-from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, pad_amounts, plane_geometry
+from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry
 from .packing import packed_words
 
 _DUMMY_F = np.zeros(1, np.float32)
@@ -56,13 +56,13 @@ class Plan:
         self.ops = graph.ops
         self.shapes = graph.validate()
         h, w, c = graph.input_shape
-        self.input = np.empty((batch, h, w, c), np.float32)
+        self._input = [np.zeros((batch, h, w, c), np.float32)]  # holder: run() puts the caller's array here
         self.steps: list[Step] = []
-        cur = _Tensor(self.input, h, w, c)
+        cur = _Tensor(None, h, w, c)
         i = 0
         while i < len(self.ops):
             i, cur = self._compile(i, cur)
-        self.output = cur.array
+        self.output = cur.array if cur.array is not None else self._input[0]
         self.times_ms = [0.0] * len(self.steps)
 
     # ---- helpers --------------------------------------------------------------------------
@@ -87,6 +87,14 @@ class Plan:
         buf = np.zeros((self.batch, h + pt + pb, w + pl + pr, packed_words(c)), np.int32)
         return _Tensor(buf, h, w, c, packed=True, top=pt, left=pl)
 
+    def _source(self, cur: _Tensor):
+        """Return a zero-argument getter of the tensor's array (the graph input is bound at run time)."""
+        if cur.array is None:
+            holder = self._input
+            return lambda: holder[0]
+        arr = cur.array
+        return lambda: arr
+
     def _float_buffer(self, h: int, w: int, c: int) -> _Tensor:
         return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
 
@@ -106,19 +114,18 @@ class Plan:
             return self._pool(i, cur)
         if op.kind == "quantize":
             out = self._bits_buffer(i, cur.h, cur.w, cur.c)
-            x, d = cur.array, out.array
-            self._add([op], lambda: K._quantize(x, d, out.top, out.left))
+            src, d = self._source(cur), out.array
+            self._add([op], lambda: K._quantize(src(), d, out.top, out.left))
             return i + 1, out
         # mul / add (+ add)
         ops = [op] + (self._chain(i, ("add",)) if op.kind == "mul" else [])
         do_mul = op.kind == "mul"
         scale = op.arrays["constant"] if do_mul else _DUMMY_F
         shift = ops[-1].arrays["constant"] if ops[-1].kind == "add" else _DUMMY_F
-        scale = np.ascontiguousarray(scale, np.float32)
-        shift = np.ascontiguousarray(shift, np.float32)
+        scale, shift = ftz_array(scale), ftz_array(shift)
         out = self._float_buffer(cur.h, cur.w, cur.c)
-        x, d, do_add = cur.array, out.array, ops[-1].kind == "add"
-        self._add(ops, lambda: K._scale_shift(x, scale, shift, do_mul, do_add, d))
+        src, d, do_add = self._source(cur), out.array, ops[-1].kind == "add"
+        self._add(ops, lambda: K._scale_shift(src(), scale, shift, do_mul, do_add, d))
         return i + len(ops), out
 
     def _depthwise(self, i: int, cur: _Tensor):
@@ -132,10 +139,10 @@ class Plan:
         oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
         row_len, plane = plane_geometry(oh, cur.w + pl + pr, kh, kw, sh, sw)
         planes = np.empty((self.batch, cur.c, sh, sw, plane), np.float32)
-        x = cur.array
+        src = self._source(cur)
 
         def split():
-            K._phase_planes(x, pt, pl, sh, sw, row_len, planes)
+            K._phase_planes(src(), pt, pl, sh, sw, row_len, planes)
 
         tail = self._chain(i, ("quantize", "bconv2d"))
         if len(tail) == 2:
@@ -184,16 +191,18 @@ class Plan:
         wt = conv_weights_t(wts)
         bias = np.ascontiguousarray(op.arrays["bias"], np.float32)
         sh, sw = op.params["stride"]
-        x = cur.array
+        src = self._source(cur)
         padded = (pt, pb, pl, pr) != (0, 0, 0, 0)
-        xpad = np.zeros((self.batch, cur.h + pt + pb, cur.w + pl + pr, cur.c), np.float32) if padded else x
+        xpad = np.zeros((self.batch, cur.h + pt + pb, cur.w + pl + pr, cur.c), np.float32) if padded else None
         out = self._float_buffer(oh, ow, o)
         d = out.array
 
         def run():
             if padded:
-                K._pad_nhwc(x, pt, pl, xpad)
-            K._conv2d(xpad, wt, bias, sh, sw, d)
+                K._pad_nhwc(src(), pt, pl, xpad)
+                K._conv2d(xpad, wt, bias, sh, sw, d)
+            else:
+                K._conv2d(src(), wt, bias, sh, sw, d)
         self._add([op], run)
         return i + 1, out
 
@@ -210,9 +219,9 @@ class Plan:
             ops.append(nxt)
             j += 1
             if kind == "mul":
-                do_mul, scale = True, np.ascontiguousarray(nxt.arrays["constant"], np.float32)
+                do_mul, scale = True, ftz_array(nxt.arrays["constant"])
             elif kind == "add":
-                do_add, shift = True, np.ascontiguousarray(nxt.arrays["constant"], np.float32)
+                do_add, shift = True, ftz_array(nxt.arrays["constant"])
             else:
                 do_quant = True
         return ops, scale, shift, do_mul, do_add, do_quant
@@ -229,7 +238,7 @@ class Plan:
         m2, b2, lo, hi = bconv_output_transform(op.arrays["post_multiplier"], op.arrays["post_bias"],
                                                 kh * kw * p["channels_in"], p["activation"])
         sh, sw = p["stride"]
-        x = cur.array
+        x = cur.array  # packed tensors are always plan buffers, never the graph input
         pool = self._chain(i, ("max_pool2d",))
         if not pool:
             out = self._float_buffer(oh, ow, o)
@@ -261,25 +270,27 @@ class Plan:
         sh, sw = op.params["stride"]
         oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, fh, fw, op.params["stride"], op.params["padding"])
         tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i)
-        x = cur.array
+        src = self._source(cur)
         if do_quant:
             out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
             d = out.array
 
             def run():
-                K._pool_bn_quantize(x, fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
+                K._pool_bn_quantize(src(), fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
                                     d, out.top, out.left)
             self._add([op, *tail], run)
             return i + 1 + len(tail), out
         out = self._float_buffer(oh, ow, cur.c)
         d = out.array
-        self._add([op], lambda: K._max_pool(x, fh, fw, sh, sw, pt, pl, d))
+        self._add([op], lambda: K._max_pool(src(), fh, fw, sh, sw, pt, pl, d))
         return i + 1, out
 
     # ---- execution --------------------------------------------------------------------------
     def run(self, x: np.ndarray) -> np.ndarray:
         """Run the plan on x float32 [batch, H, W, C]; return a fresh copy of the output."""
-        np.copyto(self.input, x)
+        if x.shape != self._input[0].shape or x.dtype != np.float32 or not x.flags.c_contiguous:
+            raise ValueError("plan input must be C-contiguous float32 of the planned shape")
+        self._input[0] = x
         clock = time.perf_counter
         for k, step in enumerate(self.steps):
             t0 = clock()

@@ -30,6 +30,8 @@ _ACTIVATIONS = {0: "NONE", 1: "RELU", 2: "RELU_N1_TO_1", 3: "RELU6"}
 _BCONV_KEYS = {"channels_in", "dilation_height_factor", "dilation_width_factor", "fused_activation_function",
                "pad_values", "padding", "stride_height", "stride_width"}
 _MAX_FILE_BYTES = 1 << 30
+_MAX_DIM = 1 << 14  # largest accepted spatial/channel size of the graph input
+_MAX_ELEMENTS = 1 << 26  # largest accepted input tensor (elements per image)
 
 # exceptions the flatbuffers/flexbuffers readers raise on malformed bytes
 _PARSE_ERRORS = (struct.error, IndexError, ValueError, TypeError, KeyError, OverflowError,
@@ -65,7 +67,11 @@ def parse_tflite(data: bytes, name: str = "model", source: str = "<bytes>") -> E
     graph = EngineGraph(name=name, input_shape=input_shape, ops=ops,
                         metadata={"source": source, "format": "tflite",
                                   "sha256": hashlib.sha256(data).hexdigest()})
-    graph.validate()
+    inferred = graph.validate()
+    for op, shape, declared in zip(ops, inferred, reader.out_shapes):
+        if [1, *shape] != declared:
+            raise HbvprError(f"{source}: op {op.name!r} ({op.kind}) computes shape {[1, *shape]} but the file "
+                             f"declares {declared}; file corrupted or unsupported")
     return graph
 
 
@@ -172,6 +178,9 @@ class _Reader:
         if inp["shape"][0] != 1:
             raise HbvprError(f"{self.source}: graph input batch must be 1 in the file, got {inp['shape']}")
         self.input_shape = tuple(inp["shape"][1:])
+        if max(self.input_shape) > _MAX_DIM or int(np.prod(self.input_shape)) > _MAX_ELEMENTS:
+            raise HbvprError(f"{self.source}: implausible input shape {inp['shape']}")
+        self.out_shapes = []
         n_ops = self._length(self.sub.OperatorsLength(), "operators")
         ops = []
         current = inputs[0]
@@ -179,6 +188,7 @@ class _Reader:
         for i in range(n_ops):
             op, out = self._read_op(i, current, counters)
             ops.append(op)
+            self.out_shapes.append(list(self.tensors[out]["shape"]))
             current = out
         if current != outputs[0]:
             raise HbvprError(f"{self.source}: the op chain does not end at the graph output tensor "

@@ -168,7 +168,7 @@ def _byte_vector(builder: flatbuffers.Builder, data: bytes, alignment: int = 16)
     builder.StartVector(1, len(data), alignment)
     builder.head = builder.head - len(data)
     builder.Bytes[builder.head : builder.head + len(data)] = data
-    return builder.EndVector(len(data))
+    return builder.EndVector()
 
 
 def _builtin_options(builder: flatbuffers.Builder, spec) -> tuple[int, int]:
@@ -261,7 +261,7 @@ def _vector_of_tables(builder: flatbuffers.Builder, offsets: list[int]) -> int:
     builder.StartVector(4, len(offsets), 4)
     for off in reversed(offsets):
         builder.PrependUOffsetTRelative(off)
-    return builder.EndVector(len(offsets))
+    return builder.EndVector()
 
 
 def _tensor_map(builder: flatbuffers.Builder, name: str, index: int) -> int:

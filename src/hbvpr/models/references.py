@@ -50,7 +50,7 @@ _VGG16_CFG = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M"
 _RANDOM_SEED = 0
 
 
-class _ImageNetFeatures(nn.Module):
+class ImageNetFeatures(nn.Module):
     """Normalise [0, 1] RGB with the ImageNet mean/std, then run a truncated ``features`` stack."""
 
     def __init__(self, features: nn.Sequential, output_shape: tuple[int, int, int]):
@@ -100,16 +100,16 @@ _LAYERS = {
 }
 
 
-def vgg16_features(layer: str = "pool5") -> _ImageNetFeatures:
+def vgg16_features(layer: str = "pool5") -> ImageNetFeatures:
     """Build VGG-16 up to ``layer`` ("pool5" or "conv5_3"): [N, 3, 224, 224] in [0, 1] -> [N, 512, 7|14, 7|14]."""
     keep, shape = _layer("VGG16", layer)
-    return _ImageNetFeatures(nn.Sequential(*_vgg16_layers()[:keep]), shape)
+    return ImageNetFeatures(nn.Sequential(*_vgg16_layers()[:keep]), shape)
 
 
-def alexnet_features(layer: str = "pool5") -> _ImageNetFeatures:
+def alexnet_features(layer: str = "pool5") -> ImageNetFeatures:
     """Build AlexNet up to ``layer`` ("pool5" or "conv5"): [N, 3, 224, 224] in [0, 1] -> [N, 256, 6|13, 6|13]."""
     keep, shape = _layer("AlexNet", layer)
-    return _ImageNetFeatures(nn.Sequential(*_alexnet_layers()[:keep]), shape)
+    return ImageNetFeatures(nn.Sequential(*_alexnet_layers()[:keep]), shape)
 
 
 def _layer(arch: str, layer: str) -> tuple[int, tuple[int, int, int]]:

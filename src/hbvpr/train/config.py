@@ -24,7 +24,7 @@ from ..errors import HbvprError
 class TrainConfig:
     """Every training hyper-parameter; the defaults are the paper's recipe."""
 
-    model: str = "HB12-FN"
+    model: str = ""  # "" = the --init file's architecture, else HB12-FN (the paper's headline model)
     data: str = ""  # dataset root (Places365 layout) or a train file list
     val_data: str = ""  # optional: separate validation root or file list (default: DATA's "val" split)
     out: str = "runs/train"  # output folder: last.pt, best.pt, epoch_NNN.pt, log.csv

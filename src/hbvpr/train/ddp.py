@@ -50,7 +50,8 @@ class DistInfo:
         return self.world_size > 1
 
 
-def _env_int(name: str, default: int) -> int:
+def env_int(name: str, default: int) -> int:
+    """Return the integer environment variable ``name`` (``default`` if unset); HbvprError if not an int."""
     value = os.environ.get(name)
     if value is None:
         return default
@@ -75,10 +76,10 @@ def resolve_device(spec: str, local_rank: int) -> torch.device:
 
 def init_distributed(device: torch.device) -> DistInfo:
     """Join the process group set up by ``torchrun`` (env://) if ``WORLD_SIZE`` > 1; else single-process."""
-    world = _env_int("WORLD_SIZE", 1)
+    world = env_int("WORLD_SIZE", 1)
     if world <= 1:
         return DistInfo()
-    info = DistInfo(_env_int("RANK", 0), world, _env_int("LOCAL_RANK", 0))
+    info = DistInfo(env_int("RANK", 0), world, env_int("LOCAL_RANK", 0))
     if not dist.is_initialized():
         backend = "nccl" if device.type == "cuda" else "gloo"
         if device.type == "cuda":

@@ -250,7 +250,7 @@ def train(config: TrainConfig, *, resume: str | None = None) -> TrainResult:
     flags on top, e.g. a larger ``epochs``). Returns the per-epoch history and the checkpoint paths.
     """
     validate(config)
-    device = ddp.resolve_device(config.device, ddp._env_int("LOCAL_RANK", 0))
+    device = ddp.resolve_device(config.device, ddp.env_int("LOCAL_RANK", 0))
     info = ddp.init_distributed(device)
     try:
         return _train(config, resume, device, info)

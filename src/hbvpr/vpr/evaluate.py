@@ -45,7 +45,7 @@ def load_similarity(path) -> np.ndarray:
         raise HbvprError(f"similarity file not found: {path}")
     try:
         if path.suffix.lower() == ".npy":
-            s = np.load(path, allow_pickle=False)
+            s = np.load(path, allow_pickle=False, mmap_mode="r")  # large score files are read in blocks
         elif path.suffix.lower() == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 if "similarity" in z.files:

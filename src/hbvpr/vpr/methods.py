@@ -109,9 +109,13 @@ def _engine_describer(name: str, source: str, threads: int | None) -> EngineDesc
         engine_model = import_module("hbvpr.engine.model")
     except ImportError as exc:
         raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
-    from .extract import default_threads
+    if threads is None:
+        import numba
 
-    model = engine_model.load_model(source, threads=int(threads) if threads else default_threads())
+        from .extract import default_threads
+
+        threads = min(default_threads(), int(numba.config.NUMBA_NUM_THREADS))
+    model = engine_model.load_model(source, threads=int(threads))
     return EngineDescriber(name, model, _model_file(source))
 
 

@@ -102,7 +102,7 @@ def pr_summary(curve: PrCurve) -> tuple[float, float, float, float]:
     rr = np.r_[0.0, r]
     pp = np.r_[1.0, p]
     auc = float(np.sum(np.diff(rr) * (pp[1:] + pp[:-1]) * 0.5))
-    return p_r0, r_p100, (p_r0 + r_p100) / 2.0, abs(auc)
+    return p_r0, r_p100, (p_r0 + r_p100) / 2.0, auc
 
 
 def first_correct_rank_dense(similarity: np.ndarray, gt, block_rows: int = 1024) -> np.ndarray:

@@ -156,6 +156,10 @@ def test_self_similarity_is_one_and_matcher_matches_slow_reference(monkeypatch):
     monkeypatch.setattr(cohog, "_MATCH_ROWS", 5)  # several row blocks per query
     monkeypatch.setattr(cohog, "_MATCH_GROUP_FLOATS", 1)  # one reference per transposed group
     np.testing.assert_allclose(describer.similarity(desc[:2], desc), got[:2], atol=1e-7)
+    monkeypatch.setattr(cohog, "match_threads", lambda: 1)
+    serial = describer.similarity(desc, desc)
+    monkeypatch.setattr(cohog, "match_threads", lambda: 3)  # one group per thread, disjoint columns
+    np.testing.assert_array_equal(describer.similarity(desc, desc), serial)
 
 
 def test_no_region_and_black_queries_give_finite_scores():

@@ -30,6 +30,9 @@ a decoder's own grayscale by one grey level. Matching runs in float32 BLAS as th
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import cv2
@@ -269,29 +272,71 @@ class CohogDescriber:
         with sum g = 0 uses all its regions. Computed as ``Q_kept [K, 32] @ P_block [32, b R]`` per block of
         b references for up to 128 kept query regions at a time, then a max over each reference's R regions;
         a block holds at most 128 Ki float32 values (512 KiB, cache-resident), and references are transposed
-        in groups of at most 2 Mi values (8 MiB), so memory stays bounded whatever the map size.
+        in groups of at most 2 Mi values (8 MiB), so memory stays bounded whatever the map size. Groups run on
+        ``match_threads()`` threads, each with single-threaded BLAS.
         """
         q_regions, q_mask = self.split(query, "query")
         r_regions, _ = self.split(ref, "reference")
         n_q, n_r = q_regions.shape[0], r_regions.shape[0]
-        r, d = self.config.n_regions, self.config.region_dim
         kept = [q_regions[qi][q_mask[qi] > 0] if np.any(q_mask[qi] > 0) else q_regions[qi] for qi in range(n_q)]
         best_sum = np.zeros((n_q, n_r), dtype=np.float64)
-        group = max(1, _MATCH_GROUP_FLOATS // (r * d))  # references transposed together
-        for g_start in range(0, n_r, group):
-            g_stop = min(n_r, g_start + group)
-            ref_t = np.ascontiguousarray(r_regions[g_start:g_stop].reshape(-1, d).T)  # [32, g R]
-            for qi in range(n_q):
-                for row in range(0, kept[qi].shape[0], _MATCH_ROWS):
-                    rows = kept[qi][row: row + _MATCH_ROWS]
-                    block = max(1, _MATCH_BLOCK_FLOATS // (rows.shape[0] * r))
-                    for start in range(0, g_stop - g_start, block):
-                        stop = min(g_stop - g_start, start + block)
-                        products = rows @ ref_t[:, start * r: stop * r]  # [k, b R]
-                        best = products.reshape(rows.shape[0], stop - start, r).max(axis=2)  # [k, b]
-                        best_sum[qi, g_start + start: g_start + stop] += best.sum(axis=0, dtype=np.float64)
+        threads = max(1, min(match_threads(), n_r))
+        group = max(1, min(_MATCH_GROUP_FLOATS // (r_regions.shape[1] * r_regions.shape[2]), -(-n_r // threads)))
+        groups = [(g, min(n_r, g + group)) for g in range(0, n_r, group)]
+        with _single_threaded_blas():
+            if threads == 1 or len(groups) == 1:
+                for g_start, g_stop in groups:
+                    _match_group(kept, r_regions, g_start, g_stop, best_sum)
+            else:
+                with ThreadPoolExecutor(max_workers=threads) as pool:
+                    list(pool.map(lambda g: _match_group(kept, r_regions, g[0], g[1], best_sum), groups))
         counts = np.array([k.shape[0] for k in kept], dtype=np.float64)
         return (best_sum / counts[:, None]).astype(np.float32)
+
+
+def _match_group(kept: list[np.ndarray], r_regions: np.ndarray, g_start: int, g_stop: int,
+                 best_sum: np.ndarray) -> None:
+    """Add sum_i max_j <Q_i, P_j> for every query and references g_start..g_stop-1 into best_sum[:, group].
+
+    ``kept``: per query float32 [K_q, 32]; ``r_regions`` float32 [n_r, R, 32]; ``best_sum`` float64 [n_q, n_r]
+    (threads write disjoint column ranges).
+    """
+    r, d = r_regions.shape[1], r_regions.shape[2]
+    ref_t = np.ascontiguousarray(r_regions[g_start:g_stop].reshape(-1, d).T)  # [32, g R]
+    for qi, regions in enumerate(kept):
+        for row in range(0, regions.shape[0], _MATCH_ROWS):
+            rows = regions[row: row + _MATCH_ROWS]
+            block = max(1, _MATCH_BLOCK_FLOATS // (rows.shape[0] * r))
+            for start in range(0, g_stop - g_start, block):
+                stop = min(g_stop - g_start, start + block)
+                products = rows @ ref_t[:, start * r: stop * r]  # [k, b R]
+                best = products.reshape(rows.shape[0], stop - start, r).max(axis=2)  # [k, b]
+                best_sum[qi, g_start + start: g_start + stop] += best.sum(axis=0, dtype=np.float64)
+
+
+def match_threads() -> int:
+    """Return the matcher's thread count: numba's setting (hbvpr's ``--threads``), else the CPU count."""
+    try:
+        import numba
+    except ImportError:
+        return os.cpu_count() or 1
+    return int(numba.get_num_threads())
+
+
+@contextmanager
+def _single_threaded_blas():
+    """Hold BLAS at one thread (threadpoolctl, when installed): the matcher parallelises over references itself.
+
+    Multi-threaded OpenBLAS on these small products is slower, and collapses on a loaded CPU (measured 4 ms
+    vs 25-70 ms per pair at 512 px with two busy cores).
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 def create(variant: str = "authors", size_px: int | None = None) -> CohogDescriber:

@@ -1,0 +1,80 @@
+"""The engine reproduces LCE 0.16 bit for bit on the authors' seven models (golden files in ../shared)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from hbvpr.engine import load_model
+
+MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
+
+
+@pytest.fixture(scope="module")
+def golden(golden_dir):
+    with np.load(golden_dir / "lce_outputs.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+@pytest.fixture(scope="module")
+def inputs(golden):
+    return (golden["inputs_uint8"] / np.float32(255)).astype(np.float32)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, lce_model_path, golden, inputs):
+    model = load_model(lce_model_path(name), threads=1)
+    ref = golden[name]
+    assert ref.shape == (11, 6, 6, 256)
+    out = model.forward(inputs)
+    assert out.dtype == np.float32 and out.shape == ref.shape
+    assert np.array_equal(out, ref), f"max abs err {np.abs(out - ref).max()}"
+    model.threads = 2
+    assert np.array_equal(model.forward(inputs), ref)
+    singles = np.concatenate([model.forward(inputs[i:i + 1]) for i in (0, 8, 10)])
+    assert np.array_equal(singles, ref[[0, 8, 10]])
+    # values are exact even integers in [-2304, 2304] (conv3: K - 2 popc with K = 2304)
+    assert np.all(out % 2 == 0) and np.abs(out).max() <= 2304
+
+
+@pytest.mark.parametrize("name", ["HB12-FN", "HB48-FN", "FloppyNet"])
+def test_every_intermediate_matches_lce(name, lce_model_path, golden_dir):
+    model = load_model(lce_model_path(name))
+    with np.load(golden_dir / f"lce_intermediates_{name}.npz") as z:
+        meta = json.loads(str(z["meta_json"]))
+        outs = model.forward_intermediates(z["input"])
+        assert len(outs) == len(meta) == len(model.graph.ops)
+        for i, (got, m) in enumerate(zip(outs, meta)):
+            ref = z[f"op{i:02d}"]
+            assert list(got.shape) == m["shape"] and got.dtype == ref.dtype, m
+            assert np.array_equal(got, ref), f"op {i} ({m['op']}) differs"
+
+
+def test_describe_of_the_real_image_is_the_normalized_golden_output(data_dir, lce_model_path, golden):
+    model = load_model(lce_model_path("HB12-FN"))
+    path = data_dir / "nordland_sample" / "summer" / "17901.jpg"
+    desc = model.describe([path])
+    ref = golden["HB12-FN"][0].reshape(-1).astype(np.float64)
+    ref = (ref / np.linalg.norm(ref)).astype(np.float32)
+    assert desc.shape == (1, 9216) and desc.dtype == np.float32
+    assert np.array_equal(desc[0], ref)
+    # the same image as a uint8 array (any size), and as the golden prepared input
+    from hbvpr.engine.preprocess import load_image_rgb
+
+    rgb = load_image_rgb(path)
+    assert rgb.shape == (360, 640, 3)
+    assert np.array_equal(model.describe([rgb, str(path)]), np.stack([ref, ref]))
+    assert np.array_equal(model.prepare(rgb) * 255, golden["inputs_uint8"][0].astype(np.float32))
+
+
+def test_layer_times_cover_both_stages(lce_model_path, inputs):
+    model = load_model(lce_model_path("HB12-FN"))
+    assert model.layer_times() == []
+    model.forward(inputs[:2])
+    times = model.layer_times()
+    assert {t["stage"] for t in times} == {"first", "rest"}
+    assert all(set(t) == {"name", "kind", "stage", "ms"} and t["ms"] >= 0 for t in times)
+    names = "+".join(t["name"] for t in times).split("+")
+    assert names == [op.name for op in model.graph.ops]
+    assert model.first_stage_ms == pytest.approx(sum(t["ms"] for t in times if t["stage"] == "first"))
+    assert times[0]["kind"].startswith("depthwise_conv2d")
