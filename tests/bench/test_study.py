@@ -66,6 +66,7 @@ def test_times_are_those_of_the_benchmark_result(study):
         assert row["total_ms_1t"] == b["median_ms"]
         assert row["first_ms_1t"] == b["first_stage_ms"]
         assert row["first_share_1t"] == b["first_stage_share"]
+        assert row["rest_ms_1t"] == b["rest_ms"]
         # --power-watts 5: E_i = 5 W x T_i
         assert row["energy_mj_1t"] == pytest.approx(5.0 * b["median_ms"])
     assert saved["energy"]["source"] == "power_watts"
@@ -96,15 +97,18 @@ def test_rows_and_summary_by_hand():
     bench = BenchmarkResult(machine={}, settings={}, energy={})
     bench.results = [
         {"model": "HB12-FN", "backend": "engine", "threads": 1, "batch": 1, "median_ms": 2.0,
-         "first_stage_ms": 0.5, "first_stage_share": 0.25, "energy_mj_per_image": None, "power_w": None},
+         "first_stage_ms": 0.5, "rest_ms": 1.5, "first_stage_share": 0.25, "energy_mj_per_image": None,
+         "power_w": None},
         {"model": "FloppyNet", "backend": "engine", "threads": 1, "batch": 1, "median_ms": 4.0,
-         "first_stage_ms": 3.0, "first_stage_share": 0.75, "energy_mj_per_image": None, "power_w": None},
+         "first_stage_ms": 3.0, "rest_ms": 1.0, "first_stage_share": 0.75, "energy_mj_per_image": None,
+         "power_w": None},
     ]
     evaluation = [{"method": "HB12-FN", "ep": 0.6, "auc": 0.9, "tp_pct": 90.0, "p_r0": 0.2, "r_p100": 0.1,
                    "describe_ms": 1.0}]
     rows = build_rows(["HB12-FN", "FloppyNet"], [1], {"HB12-FN": None, "FloppyNet": None}, bench, evaluation)
     assert rows[0]["structure"] == "HB-DS" and rows[0]["d"] == 12 and rows[1]["d"] is None
     assert rows[0]["ep"] == 0.6 and rows[1]["ep"] is None
+    assert (rows[0]["first_ms_1t"], rows[0]["rest_ms_1t"], rows[0]["total_ms_1t"]) == (0.5, 1.5, 2.0)
     assert rows[0]["published"] == PUBLISHED["HB12-FN"]
     summary = summarize_study(rows, [1])
     assert summary["time_ratio"]["1t"] == {"HB12-FN": 0.5}

@@ -73,9 +73,11 @@ def test_median_layers_by_hand():
         [{"name": "dw", "kind": "k", "stage": "first", "ms": 3.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 1.0}],
         [{"name": "dw", "kind": "k", "stage": "first", "ms": 2.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 9.0}],
     ]
-    per_layer, first_ms = timing.median_layers(samples)
+    per_layer, stages = timing.median_layers(samples)
     assert [(p["name"], p["stage"], p["ms"]) for p in per_layer] == [("dw", "first", 2.0), ("b", "rest", 5.0)]
-    assert first_ms == 2.0
+    # per call: first 1, 3, 2; rest 5, 1, 9; all 6, 4, 11; share 1/6, 3/4, 2/11
+    assert stages == {"first_stage_ms": 2.0, "rest_ms": 5.0, "layers_ms": 6.0,
+                      "first_stage_share": pytest.approx(2 / 11)}
     samples[1] = samples[1][::-1]
     with pytest.raises(HbvprError, match="op list"):
         timing.median_layers(samples)
@@ -90,8 +92,9 @@ def test_summarize_statistics_by_hand():
     assert row["p90_ms"] == pytest.approx(4.6)  # linear interpolation between 4 and 5
     assert row["per_image_ms"] == 1.5
     assert row["images_per_s"] == pytest.approx(2000 / 3)
-    assert row["first_stage_ms"] == 1.0 and row["rest_ms"] == 2.0
-    assert row["first_stage_share"] == pytest.approx(1 / 3)
+    # per call: first 1, .5, 1.5, 1, 2; rest .5 each; all 1.5, 1, 2, 1.5, 2.5
+    assert row["first_stage_ms"] == 1.0 and row["rest_ms"] == 0.5 and row["layers_ms"] == 1.5
+    assert row["first_stage_share"] == pytest.approx(2 / 3)  # shares 2/3, 1/2, 3/4, 2/3, 4/5
     assert row["energy_mj_per_image"] == pytest.approx(15.0)  # 10 W x 1.5 ms
     assert row["repeats"] == 5
 
@@ -123,6 +126,8 @@ def test_bad_options_are_clear_errors():
         timing.run_benchmark(["HB1-FN"], threads=[0])
     with pytest.raises(HbvprError, match="--repeats"):
         timing.run_benchmark(["HB1-FN"], repeats=0)
+    with pytest.raises(HbvprError, match="distinct"):
+        timing.run_benchmark(["HB1-FN", "/models/HB1-FN.tflite"])
 
 
 @pytest.fixture(scope="module")
@@ -143,6 +148,7 @@ def test_tiny_run_rows_are_consistent(tiny_run):
         assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"]
         assert r["images_per_s"] == pytest.approx(1000 * r["batch"] / r["median_ms"])
         assert 0 < r["first_stage_ms"] <= r["median_ms"]
+        assert 0 < r["first_stage_share"] < 1 and 0 < r["rest_ms"] <= r["median_ms"]
         assert r["per_layer_ms"] and all(p["ms"] >= 0 for p in r["per_layer_ms"])
         assert {p["stage"] for p in r["per_layer_ms"]} == {"first", "rest"}
         assert r["energy_mj_per_image"] is None or r["energy_mj_per_image"] > 0

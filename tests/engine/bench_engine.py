@@ -19,7 +19,7 @@ MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "Floppy
 
 
 def median_ms(model, x, repeat: int):
-    """Return (median ms, per-step median ms dict) of model.forward(x) after 3 warm-ups."""
+    """Return (median ms, per-step median ms dict, min ms) of model.forward(x) after 3 warm-ups."""
     for _ in range(3):
         model.forward(x)
     times, steps = [], {}
@@ -29,7 +29,7 @@ def median_ms(model, x, repeat: int):
         times.append((time.perf_counter() - t0) * 1e3)
         for t in model.layer_times():
             steps.setdefault((t["name"], t["stage"]), []).append(t["ms"])
-    return statistics.median(times), {k: statistics.median(v) for k, v in steps.items()}
+    return statistics.median(times), {k: statistics.median(v) for k, v in steps.items()}, min(times)
 
 
 def main() -> None:
@@ -44,12 +44,12 @@ def main() -> None:
     x64 = rng.random((64, 227, 227, 3), dtype=np.float32)
     for name in args.models.split(","):
         model = hbvpr.load_model(name, threads=1)
-        ms, steps = median_ms(model, x1, args.repeat)
-        line = f"{name:10s} b1 t1 median {ms:7.3f} ms"
+        ms, steps, best = median_ms(model, x1, args.repeat)
+        line = f"{name:10s} b1 t1 median {ms:7.3f} ms (min {best:7.3f})"
         if args.batch64:
-            t1, _ = median_ms(model, x64, max(3, args.repeat // 10))
+            t1, _, _ = median_ms(model, x64, max(3, args.repeat // 10))
             model.threads = 2
-            t2, _ = median_ms(model, x64, max(3, args.repeat // 10))
+            t2, _, _ = median_ms(model, x64, max(3, args.repeat // 10))
             line += f" | b64 t1 {t1:8.1f} ms  t2 {t2:8.1f} ms  speedup {t1 / t2:4.2f}x"
         print(line, flush=True)
         if args.profile:

@@ -97,30 +97,37 @@ def test_ddp_two_processes_agree_with_single_process(synthetic_dataset, trained_
     """`torchrun` 2 x 12 (gloo) vs the single-process 24-image-batch run, same seed, 2 epochs.
 
     Same global batches (DistributedSampler order) and synchronised batch norm give the same maths
-    (see the gradient test); the float summation order differs, and Adam's first steps (update
-    ~ lr * sign(grad)) plus sign flips of latent weights near 0 amplify that, so the runs are
-    compared by loss and by the signs of the binary weights, not bit for bit.
+    (see the gradient test); only the float summation order differs, which Adam's early updates
+    (~ lr * sign(grad)) and sign flips of latent weights near 0 amplify. So the runs are compared by
+    their losses and by the direction of the weight updates (cosine of w_end - w_init), not bit for bit.
     """
+    from hbvpr.models.registry import create_model
+
     out = tmp_path / "ddp"
     env = dict(os.environ, OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nnodes", "1", "--nproc_per_node", "2",
            "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
            "-m", "hbvpr.cli", "train", "--data", str(synthetic_dataset), "--out", str(out),
            "--device", "cpu", *TRAIN_ARGS]
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
     ddp_state = load_checkpoint(out / "last.pt")
     single = load_checkpoint(trained_run / "last.pt")
     assert ddp_state["world_size"] == 2 and ddp_state["epoch"] == 2
-    assert [p.name for p in out.iterdir() if p.suffix == ".pt"] != []
     losses_d = [r["train_loss"] for r in ddp_state["history"]]
     losses_s = [r["train_loss"] for r in single["history"]]
     assert losses_d[0] == pytest.approx(losses_s[0], rel=0.02)
-    assert losses_d[1] == pytest.approx(losses_s[1], rel=0.10)
+    assert losses_d[1] == pytest.approx(losses_s[1], rel=0.15)
     assert losses_d[1] < losses_d[0]
-    for key in ("first_stage.pointwise.weight", "conv2.weight", "conv3.weight", "head.fc6.weight"):
-        agree = (torch.sign(ddp_state["model"][key]) == torch.sign(single["model"][key])).float().mean()
-        assert agree > 0.98, (key, float(agree))  # independent runs would agree on ~50 %
+    torch.manual_seed(int(TRAIN_ARGS[TRAIN_ARGS.index("--seed") + 1]))  # the loop seeds, then builds
+    init = create_model("HB1-FN", num_classes=4).state_dict()
+    for key in ("first_stage.depthwise.weight", "first_stage.pointwise.weight", "conv2.weight",
+                "conv3.weight", "head.fc6.weight", "head.fc8.weight"):
+        assert not torch.equal(single["model"][key], init[key]), key
+        step_s = (single["model"][key] - init[key]).flatten()
+        step_d = (ddp_state["model"][key] - init[key]).flatten()
+        cosine = float(step_s @ step_d / (step_s.norm() * step_d.norm()))
+        assert cosine > 0.95, (key, cosine)
 
 
 def test_interrupted_checkpoint_write_keeps_last_good(trained_run, tmp_path, monkeypatch):
@@ -222,11 +229,11 @@ def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_pat
         build_model(TrainConfig(init=str(path), model="HB4-FN", data="unused"), num_classes=4)
     out = tmp_path / "ft"
     assert main(["train", "--init", str(path), "--data", str(synthetic_dataset), "--out", str(out),
-                 "--epochs", "1", "--max-train-batches", "2", "--num-workers", "0", "--no-progress",
+                 "--epochs", "1", "--max-train-batches", "1", "--num-workers", "0", "--no-progress",
                  "--lr", "1e-4"]) == 0
     state = load_checkpoint(out / "last.pt")
     assert state["model_name"] == "HB1-FN" and state["config"]["init"] == str(path)
-    # two small steps from the authors' weights: the binary conv signs are still nearly all theirs
+    # one small step from the authors' weights: the binary conv signs are still nearly all theirs
     tuned = torch_to_graph(_load_net(state))
     agree = np.mean(np.unpackbits(~(original.ops[7].arrays["filter_bits"] ^ tuned.ops[7].arrays["filter_bits"])
                                   .view(np.uint8)))

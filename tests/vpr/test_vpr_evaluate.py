@@ -125,3 +125,36 @@ def test_binary_option_reports_packed_size(tiny, small_folders, cache_env):
     ref, query = small_folders
     (res,) = evaluate([tiny], ref=ref, query=query, tolerance=1, binary=True, progress=False)
     assert res["similarity"] == "hamming" and res["bytes_per_image"] == 128 // 8
+
+
+def test_list_and_recall_denominator(capsys, data_dir, tmp_path):
+    assert main(["evaluate", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "HB12-FN" in out and "CoHOG-vprbench" in out and "nordland_sample" in out and "combined" in out
+    z = np.load(data_dir / "vprbench_corridor_scores" / "CALC.npz")
+    np.save(tmp_path / "S.npy", z["similarity"])
+    np.save(tmp_path / "gt.npy", z["gt"])
+    (vb,) = evaluate(similarity=tmp_path / "S.npy", gt=tmp_path / "gt.npy")
+    (tut,) = evaluate(similarity=tmp_path / "S.npy", gt=tmp_path / "gt.npy", recall_denominator="queries")
+    assert vb["tp_pct"] == tut["tp_pct"] and vb["p_r0"] == tut["p_r0"]
+    assert tut["r_p100"] == pytest.approx(vb["r_p100"] * vb["tp_pct"] / 100)  # max recall = TP%, not 1
+    assert tut["auc"] < vb["auc"]
+
+
+def test_binary_warns_when_signs_carry_nothing(small_folders, cache_env):
+    ref, query = small_folders
+
+    class Positive:
+        name, kind = "positive", "trainless"
+
+        def cache_key(self):
+            return {"method": "positive"}
+
+        def prepare(self, rgb):
+            return rgb[:4, :4].astype(np.float32)
+
+        def describe(self, batch):
+            return batch.reshape(len(batch), -1) + 1.0
+
+    with pytest.warns(UserWarning, match="sign bits of positive are the same"):
+        evaluate([Positive()], ref=ref, query=query, tolerance=1, binary=True, progress=False)

@@ -105,8 +105,8 @@ def build_rows(models_labels: list[str], threads: list[int], complexity: dict,
                bench: BenchmarkResult, evaluation: list[dict]) -> list[dict]:
     """Return one Table II row per model, every value copied from the three results (nothing recomputed).
 
-    Keys: model, structure, d, params_32, params_1, macs_32, macs_1 (first stage), first_ms_1t,
-    total_ms_1t, first_share_1t, energy_mj_1t, total_ms_<N>t / first_ms_<N>t for each thread count N,
+    Keys: model, structure, d, params_32, params_1, macs_32, macs_1 (first stage), and for each thread
+    count N: first_ms_<N>t, rest_ms_<N>t, total_ms_<N>t, first_share_<N>t, energy_mj_<N>t, power_w_<N>t;
     ep, auc, tp_pct, p_r0, r_p100, published (the paper's values for this model, or {}).
     """
     rows = []
@@ -121,6 +121,7 @@ def build_rows(models_labels: list[str], threads: list[int], complexity: dict,
             b = bench.find(model, "engine", t, 1)
             row[f"first_ms_{t}t"] = b["first_stage_ms"] if b else None
             row[f"total_ms_{t}t"] = b["median_ms"] if b else None
+            row[f"rest_ms_{t}t"] = b["rest_ms"] if b else None
             row[f"first_share_{t}t"] = b["first_stage_share"] if b else None
             row[f"energy_mj_{t}t"] = b["energy_mj_per_image"] if b else None
             row[f"power_w_{t}t"] = b["power_w"] if b else None

@@ -135,7 +135,8 @@ def write_report(result, out_dir: Path) -> Path:
         "",
         "First-stage params/MACs from `hbvpr complexity` (counted from the module structure); T_i from "
         "`hbvpr benchmark` (engine, batch 1, median of the timed calls; first = HB-DS depthwise + quantize + "
-        "1x1 binary conv, or FloppyNet's first conv); E_i = P_w x T_i (Eq. 9, 1 thread); EP/AUC/TP% from "
+        "1x1 binary conv, or FloppyNet's first conv); first-stage share = median over the timed calls of "
+        "first-stage time / time of all ops in that call; E_i = P_w x T_i (Eq. 9, 1 thread); EP/AUC/TP% from "
         f"`hbvpr evaluate` on {result.dataset}.",
         "",
         f"## Published figures ({PUBLISHED_SOURCE})",
@@ -155,7 +156,8 @@ def write_report(result, out_dir: Path) -> Path:
         "## Figures",
         "",
         "- `ep_vs_time.png`: EP vs T_i (circle area proportional to E_i when energy is available; Fig. 6).",
-        "- `layer_time.png`: first stage vs rest of the network per model (Fig. 7).",
+        "- `layer_time.png`: first stage vs rest of the network per model (Fig. 7): bar = T_i total, red part = "
+        "first-stage share x T_i.",
         "- `pr_curves.png`: precision-recall curves on the dataset.",
         "",
         "![EP vs time](ep_vs_time.png)",
@@ -238,29 +240,33 @@ def plot_ep_vs_time(result, path: Path) -> None:
 
 
 def plot_layer_time(result, path: Path) -> None:
-    """Write stacked bars of first-stage vs rest-of-network time per model (paper Fig. 7)."""
+    """Write stacked bars of first-stage vs rest-of-network time per model (paper Fig. 7).
+
+    Bar height = median T_i total; the red part = first_stage_share x T_i (the share being the median
+    over calls of first-stage / all-ops time), the blue part the rest.
+    """
     plt = _pyplot()
     threads = [1] + [t for t in result.threads if t != 1][-1:]
     fig, axes = plt.subplots(1, len(threads), figsize=(6 * len(threads), 4.5), dpi=120, squeeze=False)
     for ax, t in zip(axes[0], threads):
-        rows = [r for r in result.rows if r[f"first_ms_{t}t"] is not None]
+        rows = [r for r in result.rows if r[f"first_share_{t}t"] is not None and r[f"total_ms_{t}t"]]
         names = [r["model"] for r in rows]
-        first = [r[f"first_ms_{t}t"] for r in rows]
-        rest = [r[f"total_ms_{t}t"] - r[f"first_ms_{t}t"] for r in rows]
+        totals = [r[f"total_ms_{t}t"] for r in rows]
+        first = [r[f"first_share_{t}t"] * total for r, total in zip(rows, totals)]
+        rest = [total - f for total, f in zip(totals, first)]
         x = range(len(rows))
         ax.bar(x, first, color="tab:red", label="first stage (HB-DS / first conv)")
         ax.bar(x, rest, bottom=first, color="tab:blue", label="rest of the network")
         for i, r in enumerate(rows):
-            ax.text(i, r[f"total_ms_{t}t"], fmt_pct(r[f"first_share_{t}t"]), ha="center", va="bottom",
-                    fontsize=8)
+            ax.text(i, totals[i], fmt_pct(r[f"first_share_{t}t"]), ha="center", va="bottom", fontsize=8)
         ax.set_xticks(list(x))
         ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel("time per image [ms] (engine, batch 1)")
+        ax.set_ylabel("T_i per image [ms] (engine, batch 1), split by first-stage share")
         ax.set_title(f"{t} thread{'s' if t > 1 else ''}: first stage vs rest (label: first-stage share)",
                      fontsize=9)
         ax.grid(axis="y", alpha=0.3)
         if rows:
-            ax.set_ylim(0, max(r[f"total_ms_{t}t"] for r in rows) * 1.15)
+            ax.set_ylim(0, max(totals) * 1.15)
         ax.legend(fontsize=8, loc="upper left")
     _save(fig, path, plt)
 

@@ -10,9 +10,10 @@ of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported pe
 - ``per_image_ms = median_ms / batch``; ``images_per_s = 1000 * batch / median_ms``.
 - ``per_layer_ms``: per op ``{name, kind, stage, ms}``, the median over the repeats of that op's time
   (engine ``layer_times()``; torch_fp32 forward hooks in separate, untimed-for-latency passes).
-- ``first_stage_ms``: median over the repeats of the summed first-stage ops (HB-DS depthwise + quantize
-  + 1x1 binary conv, or FloppyNet's float conv); ``first_stage_share = first_stage_ms / median_ms``
-  (the paper's Fig. 7); ``rest_ms = median_ms - first_stage_ms``.
+- ``first_stage_ms`` / ``rest_ms`` / ``layers_ms``: medians over the repeats of the summed first-stage
+  ops (HB-DS depthwise + quantize + 1x1 binary conv, or FloppyNet's float conv), of the other ops, and
+  of all ops; ``first_stage_share``: median over the repeats of first-stage / all-ops time of the same
+  call (the paper's Fig. 7).
 - energy: ``power_w`` and ``energy_mj_per_image = power_w * per_image_ms`` (Eq. 9) when a source exists.
 
 Ratios (``ratios``) are computed from rows of this same run only.
@@ -32,7 +33,7 @@ from ..errors import HbvprError
 from .coldstart import measure_cold_start
 from .energy import EnergySource, choose_energy_source, energy_per_image_mj
 from .machine import describe_machine
-from .runners import BACKENDS, Runner, SkipBackend, make_runners
+from .runners import BACKENDS, Runner, SkipBackend, make_runners, model_label
 
 MIN_REPEATS = 3
 DEFAULT_BACKENDS = ("engine", "torch_fp32", "lce")
@@ -131,13 +132,18 @@ def time_calls(
     return time_interleaved([Series(call, layer_times)], warmup, repeats, max_seconds, energy)[0]
 
 
-def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], float | None]:
-    """Return (per-op medians [{name, kind, stage, ms}], median over calls of the first-stage sum in ms).
+def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], dict]:
+    """Return (per-op medians [{name, kind, stage, ms}], stage statistics) over the calls' layer times.
 
-    Ops are matched by position; every call must report the same op names in the same order.
+    Stage statistics (None without layer times or without first-stage ops), each a median over calls:
+    ``first_stage_ms`` (sum of first-stage ops), ``rest_ms`` (sum of the other ops), ``layers_ms``
+    (sum of all ops) and ``first_stage_share`` (first-stage sum / all-ops sum of the same call; robust
+    to a preemption landing in a different op of each call). Ops are matched by position; every call
+    must report the same op names in the same order.
     """
+    empty = {"first_stage_ms": None, "rest_ms": None, "layers_ms": None, "first_stage_share": None}
     if not layer_samples:
-        return [], None
+        return [], empty
     first = layer_samples[0]
     names = [op["name"] for op in first]
     for sample in layer_samples:
@@ -150,8 +156,17 @@ def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], float | 
         for op, m in zip(first, medians)
     ]
     is_first = np.array([op.get("stage") == "first" for op in first])
-    first_ms = float(np.median(ms[:, is_first].sum(axis=1))) if is_first.any() else None
-    return per_layer, first_ms
+    if not is_first.any():
+        return per_layer, empty
+    first_sum = ms[:, is_first].sum(axis=1)
+    all_sum = ms.sum(axis=1)
+    share = np.where(all_sum > 0, first_sum / np.where(all_sum > 0, all_sum, 1.0), np.nan)
+    return per_layer, {
+        "first_stage_ms": float(np.median(first_sum)),
+        "rest_ms": float(np.median(ms[:, ~is_first].sum(axis=1))),
+        "layers_ms": float(np.median(all_sum)),
+        "first_stage_share": float(np.nanmedian(share)) if np.isfinite(share).any() else None,
+    }
 
 
 def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
@@ -159,7 +174,7 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
     samples = np.asarray(timing.samples_ms, dtype=np.float64)
     median_ms = float(np.median(samples))
     p90_ms = float(np.percentile(samples, 90))
-    per_layer, first_ms = median_layers(timing.layer_samples)
+    per_layer, stages = median_layers(timing.layer_samples)
     per_image_ms = median_ms / batch
     row = {
         "model": runner.model,
@@ -174,9 +189,7 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
         "min_ms": float(samples.min()),
         "per_image_ms": per_image_ms,
         "images_per_s": 1000.0 * batch / median_ms if median_ms > 0 else math.inf,
-        "first_stage_ms": first_ms,
-        "rest_ms": (median_ms - first_ms) if first_ms is not None else None,
-        "first_stage_share": (first_ms / median_ms) if first_ms is not None and median_ms > 0 else None,
+        **stages,
         "per_layer_ms": per_layer,
         "power_w": timing.power_w,
         "energy_mj_per_image": energy_per_image_mj(timing.power_w, per_image_ms),
@@ -283,6 +296,9 @@ def run_benchmark(
     """
     if not models:
         raise HbvprError("benchmark needs at least one --model")
+    labels = [model_label(m) for m in models]
+    if len(set(labels)) != len(labels):
+        raise HbvprError(f"--model names must be distinct (file paths count by their stem): {labels}")
     threads = _check_positive(threads, "--threads")
     batches = _check_positive(batches, "--batch")
     unknown = [b for b in backends if b not in BACKENDS]

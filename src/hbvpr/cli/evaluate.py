@@ -53,6 +53,7 @@ def add_parser(sub):
     out = p.add_argument_group("output")
     out.add_argument("--json", type=Path, metavar="FILE", help='write {"results": [...]} as JSON')
     out.add_argument("--plot", type=Path, metavar="DIR", help="write PR curves (one PNG per dataset)")
+    out.add_argument("--list", action="store_true", help="list the built-in methods and datasets, then exit")
     p.set_defaults(func=run)
     return p
 
@@ -88,8 +89,26 @@ def format_table(results: list[dict]) -> str:
     return "\n\n".join(blocks)
 
 
+def _list() -> str:
+    from ..vpr.datasets import DATASETS, list_datasets
+    from ..vpr.methods import METHODS
+
+    lines = ["methods (or a .tflite/.hbvpr path):"]
+    lines += [f"  {name:<16} {spec.kind}" for name, spec in METHODS.items()]
+    lines.append("datasets (under $HBVPR_DATA):")
+    for name in list_datasets():
+        spec = DATASETS.get(name)
+        where = f"{spec.ref} -> {spec.query}" if spec else "union of the paper's datasets, 200 queries each"
+        lines.append(f"  {name:<16} {where}")
+    return "\n".join(lines)
+
+
 def run(args) -> int:
     from ..vpr.evaluate import evaluate
+
+    if args.list:
+        print(_list())
+        return 0
 
     results = evaluate(
         args.method, args.dataset, ref=args.ref, query=args.query, tolerance=args.tolerance, gt=args.gt,

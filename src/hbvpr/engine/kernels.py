@@ -141,76 +141,117 @@ def _pad_nhwc(x, pad_top, pad_left, out):
 DW_TILE = 256  # flat output positions per depthwise tile (a multiple of 64)
 
 
+@njit(inline="always", **_JIT)
+def _dw_taps(planes, n, c, ry, weights, ky, kx, k, oc, pair, base_y, stride_w, acc):
+    """Add k (1..4) consecutive kx taps, in order, to acc[oc] (and acc[oc+1] when pair; same input c)."""
+    tile = acc.shape[1]
+    r0 = kx % stride_w
+    b0 = base_y + kx // stride_w
+    w0 = weights[ky, kx, oc]
+    v0 = weights[ky, kx, oc + 1] if pair else w0
+    if k == 1:
+        if pair:
+            for li in range(tile):
+                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+                a = acc[oc, li]
+                b = acc[oc + 1, li]
+                acc[oc, li] = a + x0 * w0
+                acc[oc + 1, li] = b + x0 * v0
+        else:
+            for li in range(tile):
+                acc[oc, li] = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+        return
+    r1 = (kx + 1) % stride_w
+    b1 = base_y + (kx + 1) // stride_w
+    w1 = weights[ky, kx + 1, oc]
+    v1 = weights[ky, kx + 1, oc + 1] if pair else w1
+    if k == 2:
+        if pair:
+            for li in range(tile):
+                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+                a = acc[oc, li]
+                b = acc[oc + 1, li]
+                acc[oc, li] = (a + x0 * w0) + x1 * w1
+                acc[oc + 1, li] = (b + x0 * v0) + x1 * v1
+        else:
+            for li in range(tile):
+                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+                acc[oc, li] = (acc[oc, li] + x0 * w0) + x1 * w1
+        return
+    r2 = (kx + 2) % stride_w
+    b2 = base_y + (kx + 2) // stride_w
+    w2 = weights[ky, kx + 2, oc]
+    v2 = weights[ky, kx + 2, oc + 1] if pair else w2
+    if k == 3:
+        if pair:
+            for li in range(tile):
+                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+                x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
+                a = acc[oc, li]
+                b = acc[oc + 1, li]
+                acc[oc, li] = ((a + x0 * w0) + x1 * w1) + x2 * w2
+                acc[oc + 1, li] = ((b + x0 * v0) + x1 * v1) + x2 * v2
+        else:
+            for li in range(tile):
+                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+                x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
+                acc[oc, li] = ((acc[oc, li] + x0 * w0) + x1 * w1) + x2 * w2
+        return
+    r3 = (kx + 3) % stride_w
+    b3 = base_y + (kx + 3) // stride_w
+    w3 = weights[ky, kx + 3, oc]
+    v3 = weights[ky, kx + 3, oc + 1] if pair else w3
+    if pair:
+        for li in range(tile):
+            x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+            x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+            x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
+            x3 = planes[n, c, ry, r3, np.uint64(b3 + li)]
+            a = acc[oc, li]
+            b = acc[oc + 1, li]
+            acc[oc, li] = (((a + x0 * w0) + x1 * w1) + x2 * w2) + x3 * w3
+            acc[oc + 1, li] = (((b + x0 * v0) + x1 * v1) + x2 * v2) + x3 * v3
+    else:
+        for li in range(tile):
+            x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
+            x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
+            x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
+            x3 = planes[n, c, ry, r3, np.uint64(b3 + li)]
+            acc[oc, li] = (((acc[oc, li] + x0 * w0) + x1 * w1) + x2 * w2) + x3 * w3
+
+
 @njit(**_JIT)
 def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc):
     """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T].
 
     planes [N, C, sh, sw, P] from ``_phase_planes``; flat position L = oy*row_len + ox. For each
     output channel oc (reading c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)),
-    four consecutive kx per statement (then 3, 2 or 1), in order. Vectorized across L; positions with ox >= OW are
-    computed and ignored by the caller.
+    up to four consecutive kx per statement, in order; two output channels of the same input channel
+    share the loads. Vectorized across L; positions with ox >= OW are computed and ignored by the caller.
     """
     kh, kw, cm = weights.shape
     tile = acc.shape[1]
-    for oc in range(cm):
+    oc = 0
+    while oc < cm:
         c = oc // mult
-        b = bias[oc]
-        for li in range(tile):
-            acc[oc, li] = b
+        pair = oc + 1 < cm and (oc + 1) // mult == c
+        for q in range(2 if pair else 1):
+            b = bias[oc + q]
+            for li in range(tile):
+                acc[oc + q, li] = b
         for ky in range(kh):
             ry = ky % stride_h
             base_y = (ky // stride_h) * row_len + l0
             kx = 0
-            while kx + 4 <= kw:
-                r0 = kx % stride_w
-                r1 = (kx + 1) % stride_w
-                r2 = (kx + 2) % stride_w
-                r3 = (kx + 3) % stride_w
-                b0 = base_y + kx // stride_w
-                b1 = base_y + (kx + 1) // stride_w
-                b2 = base_y + (kx + 2) // stride_w
-                b3 = base_y + (kx + 3) // stride_w
-                w0 = weights[ky, kx, oc]
-                w1 = weights[ky, kx + 1, oc]
-                w2 = weights[ky, kx + 2, oc]
-                w3 = weights[ky, kx + 3, oc]
-                for li in range(tile):
-                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
-                    a = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
-                    a = a + planes[n, c, ry, r2, np.uint64(b2 + li)] * w2
-                    acc[oc, li] = a + planes[n, c, ry, r3, np.uint64(b3 + li)] * w3
-                kx += 4
-            rest = kw - kx
-            if rest == 3:
-                r0 = kx % stride_w
-                r1 = (kx + 1) % stride_w
-                r2 = (kx + 2) % stride_w
-                b0 = base_y + kx // stride_w
-                b1 = base_y + (kx + 1) // stride_w
-                b2 = base_y + (kx + 2) // stride_w
-                w0 = weights[ky, kx, oc]
-                w1 = weights[ky, kx + 1, oc]
-                w2 = weights[ky, kx + 2, oc]
-                for li in range(tile):
-                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
-                    a = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
-                    acc[oc, li] = a + planes[n, c, ry, r2, np.uint64(b2 + li)] * w2
-            elif rest == 2:
-                r0 = kx % stride_w
-                r1 = (kx + 1) % stride_w
-                b0 = base_y + kx // stride_w
-                b1 = base_y + (kx + 1) // stride_w
-                w0 = weights[ky, kx, oc]
-                w1 = weights[ky, kx + 1, oc]
-                for li in range(tile):
-                    a = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
-                    acc[oc, li] = a + planes[n, c, ry, r1, np.uint64(b1 + li)] * w1
-            elif rest == 1:
-                r0 = kx % stride_w
-                b0 = base_y + kx // stride_w
-                w0 = weights[ky, kx, oc]
-                for li in range(tile):
-                    acc[oc, li] = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
+            while kx < kw:
+                k = min(4, kw - kx)
+                _dw_taps(planes, n, c, ry, weights, ky, kx, k, oc, pair, base_y, stride_w, acc)
+                kx += k
+        oc += 2 if pair else 1
 
 
 @njit(**_PJIT)
@@ -266,45 +307,6 @@ def _depthwise_quantize(planes, weights, bias, stride_h, stride_w, mult, row_len
             if oy < oh and ox < ow:
                 for wd in range(words):
                     dst[n, oy + dst_top, ox + dst_left, wd] = bits[wd, li]
-            ox += 1
-            if ox == row_len:
-                ox = 0
-                oy += 1
-
-
-@njit(**_PJIT)
-def _depthwise_quantize_bconv1x1(planes, weights, bias, stride_h, stride_w, mult, row_len, oh, ow,
-                                 filt_t, out_mult, out_bias, x_lo, x_hi, out):
-    """HB-DS first stage fused per tile: depthwise -> sign-pack -> 1x1 binary conv -> float32 out.
-
-    filt_t int32 [words, O] (1x1 filter, transposed); out float32 [N, OH, OW, O] with the bconv
-    transform y = f32(f32(clamp(2*popc, x_lo, x_hi)) * out_mult + out_bias).
-    """
-    n_img = planes.shape[0]
-    cm = weights.shape[2]
-    words, o_ch = filt_t.shape
-    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
-    for t in prange(n_img * n_tiles):
-        n = t // n_tiles
-        l0 = (t % n_tiles) * DW_TILE
-        acc = np.empty((cm, DW_TILE), np.float32)
-        bits = np.empty((words, DW_TILE), np.int32)
-        popc = np.empty(o_ch, np.int32)
-        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
-        _pack_tile(acc, bits)
-        oy = l0 // row_len
-        ox = l0 % row_len
-        for li in range(DW_TILE):
-            if oy < oh and ox < ow:
-                for o in range(o_ch):
-                    popc[o] = 0
-                for wd in range(words):
-                    xw = bits[wd, li]
-                    for o in range(o_ch):
-                        popc[o] += _popcount(xw ^ filt_t[wd, o])
-                for o in range(o_ch):
-                    v = min(max(2 * popc[o], x_lo), x_hi)
-                    out[n, oy, ox, o] = np.float32(v) * out_mult[o] + out_bias[o]
             ox += 1
             if ox == row_len:
                 ox = 0

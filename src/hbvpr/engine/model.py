@@ -19,6 +19,9 @@ from ..paths import models_dir
 from .graph import EngineGraph
 
 _MAX_PLANS = 3
+# large batches run in chunks of this many images per thread, so that every intermediate tensor of a
+# chunk stays in the CPU caches (a whole batch of 64 would stream ~100 MB through DRAM per layer)
+_IMAGES_PER_THREAD = 1
 
 
 def _max_threads() -> int:
@@ -94,15 +97,26 @@ class EngineModel:
         return np.ascontiguousarray(x)
 
     def forward(self, x: np.ndarray) -> np.ndarray:
-        """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5)."""
+        """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5).
+
+        Any N; images are processed in chunks of ``threads`` images, rows split over the threads.
+        ``layer_times()`` then reports the last chunk.
+        """
         import numba
 
         x = self._check_input(x)
-        plan = self._plan(x.shape[0])
+        n = x.shape[0]
+        chunk = min(n, self._threads * _IMAGES_PER_THREAD)
+        plan = self._plan(chunk)
+        out = np.empty((n, *self.output_shape), np.float32)
         previous = numba.get_num_threads()
         numba.set_num_threads(self._threads)
         try:
-            out = plan.run(x)
+            for start in range(0, n, chunk):
+                stop = min(start + chunk, n)
+                if stop - start != chunk:
+                    plan = self._plan(stop - start)
+                out[start:stop] = plan.run(x[start:stop])
         finally:
             numba.set_num_threads(previous)
         self._last = plan

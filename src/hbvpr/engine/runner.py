@@ -150,19 +150,20 @@ class Plan:
             fb = b.arrays["filter_bits"]
             if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1]:
                 tail = tail[:1]
-        if len(tail) == 2:
+        if len(tail) == 2:  # depthwise -> quantize (packed buffer) -> 1x1 bconv, one step
             b = tail[1]
             fb = b.arrays["filter_bits"]
-            filt = np.ascontiguousarray(fb[:, 0, 0, :].T, np.int32)  # [words, O]
+            filt = bconv_filter_t(fb)
             m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
                                                     b.params["channels_in"], b.params["activation"])
+            bits = np.zeros((self.batch, oh, ow, packed_words(cm)), np.int32)
             out = self._float_buffer(oh, ow, fb.shape[0])
             d = out.array
 
             def run():
                 split()
-                K._depthwise_quantize_bconv1x1(planes, wts, bias, sh, sw, mult, row_len, oh, ow, filt, m2, b2,
-                                               lo, hi, d)
+                K._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, bits, 0, 0)
+                K._bconv(bits, 1, 1, filt, 1, 1, m2, b2, lo, hi, d)
             self._add([op, *tail], run)
             return i + 3, out
         if len(tail) == 1:

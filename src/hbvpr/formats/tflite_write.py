@@ -123,7 +123,7 @@ def _lay_out(graph: EngineGraph) -> tuple[_TensorTable, list[dict], int, int]:
     graph_input = current
     operators: list[dict] = []
     for op, shape in zip(graph.ops, shapes):
-        a, p = op.arrays, op.params
+        a = op.arrays
         out_dtype = np.int32 if op.kind == "quantize" else np.float32
         entry: dict = {"custom_options": None, "options": None}
         if op.kind == "depthwise_conv2d":

@@ -1,1 +1,2 @@
-"""(package)"""
+"""Training (PyTorch): Places365 data (``data``), settings (``config``), the loop with DDP (``loop``, ``ddp``),
+checkpoints (``checkpoint``) and export to the engine / LCE formats (``export``). Imports torch."""

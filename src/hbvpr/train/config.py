@@ -13,11 +13,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..errors import HbvprError
+
+try:  # Python >= 3.11
+    import tomllib
+except ImportError:  # pragma: no cover - Python 3.10: TOML configs need the 'tomli' package
+    try:
+        import tomli as tomllib
+    except ImportError:
+        tomllib = None
 
 
 @dataclass
@@ -103,12 +110,14 @@ def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig
         raise HbvprError(f"config file not found: {path}")
     try:
         if path.suffix.lower() == ".toml":
+            if tomllib is None:
+                raise HbvprError(f"config file {path}: TOML needs Python >= 3.11 or 'pip install tomli'")
             values = tomllib.loads(path.read_text(encoding="utf-8"))
         elif path.suffix.lower() == ".json":
             values = json.loads(path.read_text(encoding="utf-8"))
         else:
             raise HbvprError(f"config file {path}: expected a .json or .toml file")
-    except (json.JSONDecodeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:  # TOMLDecodeError is a ValueError
         raise HbvprError(f"config file {path} is not valid: {exc}") from None
     if not isinstance(values, dict):
         raise HbvprError(f"config file {path}: expected a table/object of options")

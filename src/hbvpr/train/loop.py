@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import os
 import random
 import time
 import warnings
@@ -262,6 +263,7 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
     if config.batch_size % info.world_size:
         raise HbvprError(f"batch_size {config.batch_size} is not divisible by the {info.world_size} processes")
     if config.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # required by deterministic cuBLAS
         torch.use_deterministic_algorithms(True)
     _seed_everything(config.seed)
     out_dir = Path(config.out)

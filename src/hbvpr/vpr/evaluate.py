@@ -11,6 +11,7 @@ scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -123,6 +124,9 @@ def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_
         n_bits = ref.descriptors.shape[1]
         q_desc, r_desc = pack_signs(qry.descriptors), pack_signs(ref.descriptors)
         metric, mode = "hamming", "hamming"
+        if not r_desc.any() or not np.any(r_desc != r_desc[:1]):
+            warnings.warn(f"hbvpr: --binary: the sign bits of {describer.name} are the same for every reference "
+                          "(non-negative descriptors?), so Hamming matching cannot tell places apart", stacklevel=2)
         bytes_per_image = int(r_desc.shape[1])
     else:
         metric, n_bits, mode = "cosine", None, "cosine"
