@@ -83,7 +83,7 @@ def test_cli_bad_model_and_bad_json_path(tmp_path, capsys):
 
 
 def test_demo_prints_table_ii(capsys):
-    assert main(["demo"]) == 0
+    assert main(["demo", "--complexity-only"]) == 0
     out = capsys.readouterr().out
     for name, (p32, p1, m32, m1) in TABLE_II.items():
         row = next(line for line in out.splitlines() if line.startswith(name + " "))

@@ -99,7 +99,8 @@ def test_ddp_two_processes_agree_with_single_process(synthetic_dataset, trained_
     Same global batches (DistributedSampler order) and synchronised batch norm give the same maths
     (see the gradient test); only the float summation order differs, which Adam's early updates
     (~ lr * sign(grad)) and sign flips of latent weights near 0 amplify. So the runs are compared by
-    their losses and by the direction of the weight updates (cosine of w_end - w_init), not bit for bit.
+    their losses and by the direction of the weight updates (cosine of w_end - w_init), not bit for bit:
+    measured 0.98-0.99 here, against 0.24-0.44 for a run from the same init with another sample order.
     """
     from hbvpr.models.registry import create_model
 

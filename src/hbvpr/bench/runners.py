@@ -68,6 +68,15 @@ class Runner:
         self.model = model_label(source)
         self.notes: list[str] = []
 
+    @property
+    def runtime(self) -> str:
+        """Thread runtime this runner uses; only runners with the same runtime are timed interleaved.
+
+        Different OpenMP runtimes (numba's, torch's, LCE's) spin-wait after parallel regions and slow
+        each other down several-fold when their calls alternate, so they are timed one after another.
+        """
+        return self.backend
+
     def prepare(self, threads: int, batch: int) -> Callable[[], object]:
         """Return a zero-argument callable that runs one timed call with these settings."""
         raise NotImplementedError
@@ -361,6 +370,11 @@ class DescriberRunner(Runner):
     """A baseline describer's ``describe()`` on prepared inputs; optional matcher timing."""
 
     backend = "describe"
+
+    @property
+    def runtime(self) -> str:
+        """Each baseline is timed on its own (OpenCV, numba or torch underneath)."""
+        return f"describe:{self.model}"
 
     def __init__(self, source: str, map_size: int, max_batch: int):
         super().__init__(source)

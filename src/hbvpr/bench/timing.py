@@ -1,7 +1,9 @@
 """The benchmark behind ``hbvpr benchmark``: latency per model x backend x threads x batch, in one run.
 
-For every threads x batch setting, all model/backend runners are timed interleaved (round-robin, one
-call each per round, so a shared machine's load drifts hit them alike): warm-up calls, then up to
+For every threads x batch setting and every thread runtime (engine, torch_fp32, lce, each baseline:
+different OpenMP pools spin-wait and slow each other several-fold when alternated, so runtimes run one
+after another), the runners are timed interleaved (round-robin, one call each per round, so a shared
+machine's load drifts hit HB12-FN and FloppyNet alike): warm-up calls, then up to
 ``repeats`` timed calls each (``time.perf_counter_ns`` around the call only; inputs are made before;
 Python's garbage collector paused, as ``timeit`` does), a runner stopping early once ``max_seconds``
 of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported per row:
@@ -13,7 +15,7 @@ of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported pe
 - ``first_stage_ms`` / ``rest_ms`` / ``layers_ms``: medians over the repeats of the summed first-stage
   ops (HB-DS depthwise + quantize + 1x1 binary conv, or FloppyNet's float conv), of the other ops, and
   of all ops; ``first_stage_share``: median over the repeats of first-stage / all-ops time of the same
-  call (the paper's Fig. 7).
+  call (the paper's Fig. 7); ``layer_coverage = layers_ms / median_ms`` (a note flags rows below 0.5).
 - energy: ``power_w`` and ``energy_mj_per_image = power_w * per_image_ms`` (Eq. 9) when a source exists.
 
 Ratios (``ratios``) are computed from rows of this same run only.
@@ -36,6 +38,8 @@ from .machine import describe_machine
 from .runners import BACKENDS, Runner, SkipBackend, make_runners, model_label
 
 MIN_REPEATS = 3
+RUNTIME_SWITCH_PAUSE_S = 0.3
+LOW_LAYER_COVERAGE = 0.5
 DEFAULT_BACKENDS = ("engine", "torch_fp32", "lce")
 
 
@@ -190,6 +194,7 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
         "per_image_ms": per_image_ms,
         "images_per_s": 1000.0 * batch / median_ms if median_ms > 0 else math.inf,
         **stages,
+        "layer_coverage": (stages["layers_ms"] / median_ms) if stages["layers_ms"] and median_ms > 0 else None,
         "per_layer_ms": per_layer,
         "power_w": timing.power_w,
         "energy_mj_per_image": energy_per_image_mj(timing.power_w, per_image_ms),
@@ -322,8 +327,10 @@ def run_benchmark(
             "min_repeats": MIN_REPEATS,
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
-            "order": "per threads x batch, all models/backends interleaved round-robin (one call each per "
-                     "round) so background load affects them alike; garbage collector paused",
+            "order": "per threads x batch and per thread runtime (engine, torch_fp32, lce, each baseline), "
+                     "the models interleaved round-robin (one call each per round) so background load affects "
+                     f"them alike; runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
+                     "spin-waiting thread pools slow each other when alternated); garbage collector paused",
             "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
         },
         energy=energy.to_json(),
@@ -335,22 +342,35 @@ def run_benchmark(
     result.notes.extend(notes)
     if log is not None:
         log(TABLE_HEADER)
-    active = list(runners)
+    groups: dict[str, list[Runner]] = {}
+    for runner in runners:
+        groups.setdefault(runner.runtime, []).append(runner)
     for t in threads:
         for b in batches:
-            prepared: list[tuple[Runner, Series]] = []
-            for runner in list(active):
-                try:
-                    prepared.append((runner, Series(runner.prepare(t, b), runner.layer_times)))
-                except SkipBackend as skip:
-                    result.notes.append(f"{skip} -- skipped")
-                    active.remove(runner)
-            timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy)
-            for (runner, _), timing in zip(prepared, timings):
-                row = summarize(runner, t, b, timing)
-                result.results.append(row)
-                if log is not None:
-                    log(format_row(row))
+            for group in groups.values():
+                prepared: list[tuple[Runner, Series]] = []
+                for runner in list(group):
+                    try:
+                        prepared.append((runner, Series(runner.prepare(t, b), runner.layer_times)))
+                    except SkipBackend as skip:
+                        result.notes.append(f"{skip} -- skipped")
+                        group.remove(runner)
+                if not prepared:
+                    continue
+                time.sleep(RUNTIME_SWITCH_PAUSE_S)  # let the previous runtime's spinning threads go idle
+                timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy)
+                for (runner, _), timing in zip(prepared, timings):
+                    row = summarize(runner, t, b, timing)
+                    result.results.append(row)
+                    if log is not None:
+                        log(format_row(row))
+    low = sorted({f"{r['model']} {r['backend']} batch {r['batch']}" for r in result.results
+                  if r["layer_coverage"] is not None and r["layer_coverage"] < LOW_LAYER_COVERAGE})
+    if low:
+        result.notes.append(
+            f"per-layer times cover less than {LOW_LAYER_COVERAGE:.0%} of the call time for: {', '.join(low)} "
+            "(layer_times() may report only part of the call, e.g. the last chunk of a batch): "
+            "first_stage_ms/rest_ms there are not per call; first_stage_share still is a ratio")
     order = {id(r): i for i, r in enumerate(runners)}
     keyed = {(r.model, r.backend): order[id(r)] for r in runners}
     result.results.sort(key=lambda row: (keyed[(row["model"], row["backend"])], row["threads"], row["batch"]))

@@ -94,33 +94,29 @@ def _ftz(v):
 # ---------------------------------------------------------------------------------------------
 @njit(**_PJIT)
 def _phase_planes(x, pad_top, pad_left, stride_h, stride_w, row_len, out):
-    """Pad x and split it by stride phase into flat planes: x [N,H,W,C] -> out [N, C, sh, sw, P].
+    """Split x by stride phase into flat planes: x [N,H,W,C] -> out [N, C, sh, sw, P] (interior only).
 
-    out[n, c, ry, rx, i*row_len + j] = xpad[n, i*sh + ry, j*sw + rx, c] (0 outside the image, and
-    for the tail of each plane), xpad = x padded by (pad_top, pad_left) before. A conv tap (ky, kx)
-    of output pixel (oy, ox) then reads plane (ky % sh, kx % sw) at
-    ``(oy*row_len + ox) + (ky//sh)*row_len + kx//sw``: one contiguous run over the flat output index.
+    out[n, c, ry, rx, i*row_len + j] = xpad[n, i*sh + ry, j*sw + rx, c], xpad = x padded by
+    (pad_top, pad_left) before. Only cells inside the image are written: ``out`` must be zero
+    elsewhere (allocate it with np.zeros once and reuse it). A conv tap (ky, kx) of output pixel
+    (oy, ox) then reads plane (ky % sh, kx % sw) at ``(oy*row_len + ox) + (ky//sh)*row_len + kx//sw``:
+    one contiguous run over the flat output index.
     """
     n_img, h, w, c = x.shape
-    plane = out.shape[4]
-    n_rows = (plane + row_len - 1) // row_len
-    for t in prange(n_img * c * stride_h):
-        n = t // (c * stride_h)
-        ch = (t // stride_h) % c
-        ry = t % stride_h
+    for t in prange(n_img * h):
+        n = t // h
+        iy = t % h
+        yp = iy + pad_top
+        ry = yp % stride_h
+        i = yp // stride_h
         for rx in range(stride_w):
-            for i in range(n_rows):
-                iy = i * stride_h + ry - pad_top
-                inside = 0 <= iy < h
-                for j in range(row_len):
-                    idx = i * row_len + j
-                    if idx >= plane:
-                        break
-                    ix = j * stride_w + rx - pad_left
-                    if inside and 0 <= ix < w:
-                        out[n, ch, ry, rx, idx] = x[n, iy, ix, ch]
-                    else:
-                        out[n, ch, ry, rx, idx] = 0.0
+            # columns j with 0 <= j*sw + rx - pad_left < w
+            j_lo = max(0, (pad_left - rx + stride_w - 1) // stride_w)
+            j_hi = (w - 1 + pad_left - rx) // stride_w
+            base = i * row_len
+            for ch in range(c):
+                for j in range(j_lo, j_hi + 1):
+                    out[n, ch, ry, rx, base + j] = x[n, iy, j * stride_w + rx - pad_left, ch]
 
 
 @njit(**_PJIT)
@@ -456,7 +452,8 @@ def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
 
     xpad int32 [N,Hp,Wp,words] (already padded with zero words); filt int32 [T, O] with
     T = KH*KW*words taps in (ky, kx, word) order; patch int32 [2, T] scratch. The two input patches
-    are gathered first, then four taps are summed per statement (integer sums: any order is exact).
+    are gathered first, then four taps (the last 1-3 together) are summed per statement (integer sums:
+    any order is exact).
     """
     n_taps, o_ch = filt.shape
     words = xpad.shape[3]
@@ -488,14 +485,37 @@ def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
             acc0[o] += (_popcount(a0 ^ f0) + _popcount(a1 ^ f1)) + (_popcount(a2 ^ f2) + _popcount(a3 ^ f3))
             acc1[o] += (_popcount(b0 ^ f0) + _popcount(b1 ^ f1)) + (_popcount(b2 ^ f2) + _popcount(b3 ^ f3))
         t += 4
-    while t < n_taps:
+    rest = n_taps - t
+    if rest == 3:
+        a0 = patch[0, t]
+        a1 = patch[0, t + 1]
+        a2 = patch[0, t + 2]
+        b0 = patch[1, t]
+        b1 = patch[1, t + 1]
+        b2 = patch[1, t + 2]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            f1 = filt[t + 1, o]
+            f2 = filt[t + 2, o]
+            acc0[o] += (_popcount(a0 ^ f0) + _popcount(a1 ^ f1)) + _popcount(a2 ^ f2)
+            acc1[o] += (_popcount(b0 ^ f0) + _popcount(b1 ^ f1)) + _popcount(b2 ^ f2)
+    elif rest == 2:
+        a0 = patch[0, t]
+        a1 = patch[0, t + 1]
+        b0 = patch[1, t]
+        b1 = patch[1, t + 1]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            f1 = filt[t + 1, o]
+            acc0[o] += _popcount(a0 ^ f0) + _popcount(a1 ^ f1)
+            acc1[o] += _popcount(b0 ^ f0) + _popcount(b1 ^ f1)
+    elif rest == 1:
         a0 = patch[0, t]
         b0 = patch[1, t]
         for o in range(o_ch):
             f0 = filt[t, o]
             acc0[o] += _popcount(a0 ^ f0)
             acc1[o] += _popcount(b0 ^ f0)
-        t += 1
 
 
 @njit(**_JIT)

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from collections import OrderedDict
 from pathlib import Path
 
@@ -44,6 +45,7 @@ class EngineModel:
         self.output_shape = tuple(int(v) for v in self.shapes[-1])
         self._plans: OrderedDict = OrderedDict()
         self._last = None
+        self._lock = threading.Lock()  # plans own their buffers: one forward at a time per model
 
     # ---- configuration ---------------------------------------------------------------------
     @property
@@ -99,27 +101,30 @@ class EngineModel:
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5).
 
-        Any N; images are processed in chunks of ``threads`` images, rows split over the threads.
-        ``layer_times()`` then reports the last chunk.
+        Any N; images are processed in chunks of ``threads`` images (rows split over the threads), and
+        ``layer_times()`` sums each step over the chunks.
         """
         import numba
 
         x = self._check_input(x)
         n = x.shape[0]
         chunk = min(n, self._threads * _IMAGES_PER_THREAD)
-        plan = self._plan(chunk)
         out = np.empty((n, *self.output_shape), np.float32)
-        previous = numba.get_num_threads()
-        numba.set_num_threads(self._threads)
-        try:
-            for start in range(0, n, chunk):
-                stop = min(start + chunk, n)
-                if stop - start != chunk:
-                    plan = self._plan(stop - start)
-                out[start:stop] = plan.run(x[start:stop])
-        finally:
-            numba.set_num_threads(previous)
-        self._last = plan
+        with self._lock:
+            previous = numba.get_num_threads()
+            numba.set_num_threads(self._threads)
+            try:
+                plan = self._plan(chunk)
+                times = [0.0] * len(plan.steps)
+                for start in range(0, n, chunk):
+                    stop = min(start + chunk, n)
+                    if stop - start != plan.batch:
+                        plan = self._plan(stop - start)
+                    out[start:stop] = plan.run(x[start:stop])
+                    times = [a + b for a, b in zip(times, plan.times_ms)]
+                self._last = (plan.steps, times)
+            finally:
+                numba.set_num_threads(previous)
         return out
 
     def forward_intermediates(self, x: np.ndarray) -> list:
@@ -176,11 +181,15 @@ class EngineModel:
 
     # ---- timing -------------------------------------------------------------------------------
     def layer_times(self) -> list:
-        """Per-step times of the last ``forward``: [{name, kind, stage ("first"/"rest"), ms}]."""
+        """Per-step times of the last ``forward`` (whole batch): [{name, kind, stage ("first"/"rest"), ms}].
+
+        A step is one kernel call; fused ops appear as one step named ``"conv2+pool2+bn3_mul+..."``
+        (kind likewise joined by '+'). Fusion never crosses the first/rest stage boundary.
+        """
         if self._last is None:
             return []
-        return [{"name": s.name, "kind": s.kind, "stage": s.stage, "ms": float(t)}
-                for s, t in zip(self._last.steps, self._last.times_ms)]
+        steps, times = self._last
+        return [{"name": s.name, "kind": s.kind, "stage": s.stage, "ms": float(t)} for s, t in zip(steps, times)]
 
     @property
     def first_stage_ms(self) -> float:

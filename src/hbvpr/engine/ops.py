@@ -75,7 +75,7 @@ def phase_planes(x: np.ndarray, kh: int, kw: int, stride, padding: str):
     sh, sw = _pair(stride)
     oh, ow, pt, pb, pl, pr = pad_amounts(h, w, kh, kw, stride, padding)
     row_len, plane = plane_geometry(oh, w + pl + pr, kh, kw, sh, sw)
-    planes = np.empty((n, c, sh, sw, plane), np.float32)
+    planes = np.zeros((n, c, sh, sw, plane), np.float32)
     K._phase_planes(x, pt, pl, sh, sw, row_len, planes)
     return planes, oh, ow, row_len
 

@@ -138,7 +138,7 @@ class Plan:
         mult = int(p["depth_multiplier"])
         oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
         row_len, plane = plane_geometry(oh, cur.w + pl + pr, kh, kw, sh, sw)
-        planes = np.empty((self.batch, cur.c, sh, sw, plane), np.float32)
+        planes = np.zeros((self.batch, cur.c, sh, sw, plane), np.float32)  # border cells stay 0
         src = self._source(cur)
 
         def split():
