@@ -220,3 +220,30 @@ def test_baselines_tiny_run(shared_env):
     assert cohog["map_size"] == 3 and cohog["match_ms_per_query"] > 0
     assert cohog["match_ms_per_pair"] == pytest.approx(cohog["match_ms_per_query"] / 3)
     assert "match_ms_per_query" not in rows[("HOG", 1)]
+
+
+class RecordingRunner(Runner):
+    backend = "engine"
+
+    def __init__(self, model, runtime, log):
+        super().__init__(model)
+        self._runtime, self._log = runtime, log
+
+    @property
+    def runtime(self):
+        return self._runtime
+
+    def prepare(self, threads, batch):
+        return lambda: self._log.append(self.model)
+
+
+def test_runtimes_are_timed_one_after_another(monkeypatch):
+    log = []
+    made = [RecordingRunner("HB1-FN", "numba", log), RecordingRunner("FloppyNet", "numba", log),
+            RecordingRunner("X", "torch", log)]
+    monkeypatch.setattr(timing, "make_runners", lambda *a, **k: (made, []))
+    monkeypatch.setattr(timing, "RUNTIME_SWITCH_PAUSE_S", 0.0)
+    res = timing.run_benchmark(["HB1-FN", "FloppyNet", "X"], repeats=3, warmup=0, cold_start=False)
+    assert log == ["HB1-FN", "FloppyNet"] * 3 + ["X"] * 3
+    assert [r["model"] for r in res.results] == ["HB1-FN", "FloppyNet", "X"]
+    assert res.ratios[0]["description"] == "HB1-FN / FloppyNet time (engine)"

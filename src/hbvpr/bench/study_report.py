@@ -261,13 +261,15 @@ def plot_layer_time(result, path: Path) -> None:
             ax.text(i, totals[i], fmt_pct(r[f"first_share_{t}t"]), ha="center", va="bottom", fontsize=8)
         ax.set_xticks(list(x))
         ax.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
-        ax.set_ylabel("T_i per image [ms] (engine, batch 1), split by first-stage share")
+        ax.set_ylabel("T_i per image [ms] (engine, batch 1)")
         ax.set_title(f"{t} thread{'s' if t > 1 else ''}: first stage vs rest (label: first-stage share)",
                      fontsize=9)
         ax.grid(axis="y", alpha=0.3)
         if rows:
-            ax.set_ylim(0, max(totals) * 1.15)
-        ax.legend(fontsize=8, loc="upper left")
+            ax.set_ylim(0, max(totals) * 1.12)
+    handles, labels = axes[0][0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, -0.17),
+               title="bar = median T_i total; red = first-stage share x T_i", title_fontsize=8)
     _save(fig, path, plt)
 
 

@@ -250,6 +250,99 @@ def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, ac
         oc += 2 if pair else 1
 
 
+@njit(**_JIT)
+def _dw_tile_k11s4(planes, n, l0, weights, bias, stride_h, mult, row_len, acc):
+    """``_dw_tile`` specialized for 11-wide kernels with column stride 4 (the paper's first layer).
+
+    All 11 kx taps of a kernel row go into one statement (in order), two output channels of the
+    same input channel share the loads: planes rows r = kx % 4 at offsets kx // 4 = 0, 1, 2.
+    """
+    kh = weights.shape[0]
+    cm = weights.shape[2]
+    tile = acc.shape[1]
+    one = np.uint64(1)
+    two = np.uint64(2)
+    oc = 0
+    while oc < cm:
+        c = oc // mult
+        pair = oc + 1 < cm and (oc + 1) // mult == c
+        o2 = oc + 1 if pair else oc
+        for li in range(tile):
+            acc[oc, li] = bias[oc]
+            acc[o2, li] = bias[o2]
+        for ky in range(kh):
+            ry = ky % stride_h
+            by = (ky // stride_h) * row_len + l0
+            p0 = planes[n, c, ry, 0]
+            p1 = planes[n, c, ry, 1]
+            p2 = planes[n, c, ry, 2]
+            p3 = planes[n, c, ry, 3]
+            w = weights[ky]
+            if pair:
+                for li in range(tile):
+                    j = np.uint64(by + li)
+                    x0 = p0[j]
+                    x1 = p1[j]
+                    x2 = p2[j]
+                    x3 = p3[j]
+                    x4 = p0[j + one]
+                    x5 = p1[j + one]
+                    x6 = p2[j + one]
+                    x7 = p3[j + one]
+                    x8 = p0[j + two]
+                    x9 = p1[j + two]
+                    x10 = p2[j + two]
+                    a = acc[oc, li]
+                    b = acc[o2, li]
+                    a = a + x0 * w[0, oc]
+                    b = b + x0 * w[0, o2]
+                    a = a + x1 * w[1, oc]
+                    b = b + x1 * w[1, o2]
+                    a = a + x2 * w[2, oc]
+                    b = b + x2 * w[2, o2]
+                    a = a + x3 * w[3, oc]
+                    b = b + x3 * w[3, o2]
+                    a = a + x4 * w[4, oc]
+                    b = b + x4 * w[4, o2]
+                    a = a + x5 * w[5, oc]
+                    b = b + x5 * w[5, o2]
+                    a = a + x6 * w[6, oc]
+                    b = b + x6 * w[6, o2]
+                    a = a + x7 * w[7, oc]
+                    b = b + x7 * w[7, o2]
+                    a = a + x8 * w[8, oc]
+                    b = b + x8 * w[8, o2]
+                    a = a + x9 * w[9, oc]
+                    b = b + x9 * w[9, o2]
+                    acc[oc, li] = a + x10 * w[10, oc]
+                    acc[o2, li] = b + x10 * w[10, o2]
+            else:
+                for li in range(tile):
+                    j = np.uint64(by + li)
+                    a = acc[oc, li]
+                    a = a + p0[j] * w[0, oc]
+                    a = a + p1[j] * w[1, oc]
+                    a = a + p2[j] * w[2, oc]
+                    a = a + p3[j] * w[3, oc]
+                    a = a + p0[j + one] * w[4, oc]
+                    a = a + p1[j + one] * w[5, oc]
+                    a = a + p2[j + one] * w[6, oc]
+                    a = a + p3[j + one] * w[7, oc]
+                    a = a + p0[j + two] * w[8, oc]
+                    a = a + p1[j + two] * w[9, oc]
+                    acc[oc, li] = a + p2[j + two] * w[10, oc]
+        oc += 2 if pair else 1
+
+
+@njit(**_JIT)
+def _dw_any_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc):
+    """Dispatch to the specialized 11x(stride 4) tile kernel or the generic one (same results)."""
+    if weights.shape[1] == 11 and stride_w == 4:
+        _dw_tile_k11s4(planes, n, l0, weights, bias, stride_h, mult, row_len, acc)
+    else:
+        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+
+
 @njit(**_PJIT)
 def _depthwise(planes, weights, bias, stride_h, stride_w, mult, row_len, out):
     """Depthwise conv: planes [N,C,sh,sw,P] -> out float32 [N,OH,OW,C*M] (TFLite float32 order)."""
@@ -259,7 +352,7 @@ def _depthwise(planes, weights, bias, stride_h, stride_w, mult, row_len, out):
         n = t // n_tiles
         l0 = (t % n_tiles) * DW_TILE
         acc = np.empty((cm, DW_TILE), np.float32)
-        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        _dw_any_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
         for li in range(DW_TILE):
             oy = (l0 + li) // row_len
             ox = (l0 + li) % row_len
@@ -295,7 +388,7 @@ def _depthwise_quantize(planes, weights, bias, stride_h, stride_w, mult, row_len
         l0 = (t % n_tiles) * DW_TILE
         acc = np.empty((cm, DW_TILE), np.float32)
         bits = np.empty((words, DW_TILE), np.int32)
-        _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        _dw_any_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
         _pack_tile(acc, bits)
         oy = l0 // row_len
         ox = l0 % row_len
