@@ -148,7 +148,7 @@ def test_invalid_graph_and_bad_path(tmp_path):
         serialize_tflite(bad)
     good = EngineGraph("ok", (8, 8, 3), [Op("max_pool2d", "p", "rest",
                                             {"filter": [2, 2], "stride": [2, 2], "padding": "VALID"})])
-    with pytest.raises(HbvprError, match="output folder does not exist"):
+    with pytest.raises(HbvprError, match="does not exist"):
         write_tflite(good, tmp_path / "no" / "such" / "m.tflite")
     path = write_tflite(good, tmp_path / "m.tflite")
     assert read_tflite(path).ops[0].params["filter"] == [2, 2]

@@ -402,41 +402,76 @@ def _depthwise_quantize(planes, weights, bias, stride_h, stride_w, mult, row_len
                 oy += 1
 
 
+@njit(inline="always", **_JIT)
+def _conv2d_taps(x0, x1, wrow, a0, a1, k, j):
+    """Add k (1..4) consecutive taps j.. of two pixels to a0/a1 [O], in order: a = (a + x*w) + ..."""
+    o_ch = a0.shape[0]
+    if k == 4:
+        u0, u1, u2, u3 = x0[j], x0[j + 1], x0[j + 2], x0[j + 3]
+        v0, v1, v2, v3 = x1[j], x1[j + 1], x1[j + 2], x1[j + 3]
+        for o in range(o_ch):
+            w0 = wrow[j, o]
+            w1 = wrow[j + 1, o]
+            w2 = wrow[j + 2, o]
+            w3 = wrow[j + 3, o]
+            a = a0[o]
+            b = a1[o]
+            a0[o] = (((a + u0 * w0) + u1 * w1) + u2 * w2) + u3 * w3
+            a1[o] = (((b + v0 * w0) + v1 * w1) + v2 * w2) + v3 * w3
+    else:
+        for q in range(k):
+            u0 = x0[j + q]
+            v0 = x1[j + q]
+            for o in range(o_ch):
+                w0 = wrow[j + q, o]
+                a = a0[o]
+                b = a1[o]
+                a0[o] = a + u0 * w0
+                a1[o] = b + v0 * w0
+
+
 @njit(**_PJIT)
 def _conv2d(xpad, weights_t, bias, stride_h, stride_w, out):
-    """Float conv: xpad [N,Hp,Wp,I], weights_t [KH,KW,I,O] -> out [N,OH,OW,O].
+    """Float conv: xpad [N,Hp,Wp,I], weights_t [KH,KW*I,O] -> out [N,OH,OW,O].
 
-    acc = 0; for (ky, kx, ic): acc = f32(acc + f32(x*w)); y = acc + bias. Vectorized across O.
+    acc = 0; for (ky, kx, ic): acc = f32(acc + f32(x*w)); y = acc + bias. Vectorized across O, two
+    output pixels per pass, four consecutive (kx, ic) taps of a kernel row per statement, in order.
     """
     n_img, oh, ow, o_ch = out.shape
-    kh, kw, ci = weights_t.shape[:3]
+    kh, kk = weights_t.shape[:2]
+    ci = xpad.shape[3]
     for t in prange(n_img * oh):
         n = t // oh
         oy = t % oh
         a0 = np.empty(o_ch, np.float32)
         a1 = np.empty(o_ch, np.float32)
+        x0 = np.empty(kk, np.float32)
+        x1 = np.empty(kk, np.float32)
         for ox0 in range(0, ow, 2):
             two = ox0 + 1 < ow
+            ox1 = ox0 + 1 if two else ox0
             for o in range(o_ch):
                 a0[o] = 0.0
                 a1[o] = 0.0
             for ky in range(kh):
                 iy = oy * stride_h + ky
-                for kx in range(kw):
-                    ix0 = ox0 * stride_w + kx
-                    ix1 = ix0 + stride_w if two else ix0
+                q = 0
+                for kx in range(kk // ci):  # the kernel row of both pixels, (kx, ic) order
                     for ic in range(ci):
-                        x0 = xpad[n, iy, ix0, ic]
-                        x1 = xpad[n, iy, ix1, ic]
-                        for o in range(o_ch):
-                            wv = weights_t[ky, kx, ic, o]
-                            a0[o] = a0[o] + x0 * wv
-                            a1[o] = a1[o] + x1 * wv
+                        x0[q] = xpad[n, iy, ox0 * stride_w + kx, ic]
+                        x1[q] = xpad[n, iy, ox1 * stride_w + kx, ic]
+                        q += 1
+                wrow = weights_t[ky]
+                j = 0
+                while j < kk:
+                    k = min(4, kk - j)
+                    _conv2d_taps(x0, x1, wrow, a0, a1, k, j)
+                    j += k
             for o in range(o_ch):
                 out[n, oy, ox0, o] = a0[o] + bias[o]
             if two:
                 for o in range(o_ch):
-                    out[n, oy, ox0 + 1, o] = a1[o] + bias[o]
+                    out[n, oy, ox1, o] = a1[o] + bias[o]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -539,7 +574,7 @@ def _pool_bn_quantize(x, fh, fw, sh, sw, pad_top, pad_left, oh, ow, scale, shift
 # ---------------------------------------------------------------------------------------------
 # binary convolution
 # ---------------------------------------------------------------------------------------------
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
     """Popcounts of two output pixels: acc [O] = sum over taps and words of popcount(x XOR w).
 
@@ -611,7 +646,7 @@ def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
             acc1[o] += _popcount(b0 ^ f0)
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _bconv_transform(acc, out_mult, out_bias, x_lo, x_hi, dst, n, y, x):
     """LCE float output transform: dst[n,y,x,:] = f32(f32(clamp(2*popc, x_lo, x_hi)) * mult' + bias')."""
     for o in range(acc.shape[0]):

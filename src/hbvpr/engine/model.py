@@ -19,10 +19,14 @@ from ..errors import HbvprError
 from ..paths import models_dir
 from .graph import EngineGraph
 
-# plans (buffers) kept per model: one per worker thread, a few spare. Images always run one at a time
-# per plan, so that every intermediate tensor stays in the CPU caches (a whole batch of 64 at once
-# would stream ~100 MB through DRAM per layer).
-_MAX_PLANS = 8
+_MAX_PLANS = 3  # plans (buffers) kept per model, by chunk size
+# batches run in chunks, so that the intermediate tensors of a chunk stay in the CPU caches (a whole
+# batch of 64 at once would stream ~100 MB through memory per layer): one image at a time with 1
+# thread; with several threads 8 images per thread, which keeps the fork/join count per image low
+# (measured: with 1 image per thread, an OpenMP team whose second core is busy with another process
+# spends most of its time spin-waiting at the ~6 joins per chunk).
+_IMAGES_PER_THREAD_SERIAL = 1
+_IMAGES_PER_THREAD_PARALLEL = 8
 
 
 def _max_threads() -> int:
@@ -46,9 +50,6 @@ class EngineModel:
         self._plans: OrderedDict = OrderedDict()
         self._last = None
         self._lock = threading.Lock()  # plans own their buffers: one forward at a time per model
-        self._plans_lock = threading.Lock()
-        self._pool = None
-        self._pool_size = 0
 
     # ---- configuration ---------------------------------------------------------------------
     @property
@@ -75,20 +76,18 @@ class EngineModel:
                 "preprocess": f"cv2.INTER_LINEAR {self.input_shape[0]}x{self.input_shape[1]} RGB /255"}
 
     # ---- running -----------------------------------------------------------------------------
-    def _plan(self, batch: int, worker=None):
-        """Return the (cached) plan for ``batch`` images; each worker thread gets its own buffers."""
+    def _plan(self, batch: int):
+        """Return the (cached) plan, with its preallocated buffers, for chunks of ``batch`` images."""
         from .runner import Plan
 
-        key = (batch, worker)
-        with self._plans_lock:
-            plan = self._plans.get(key)
-            if plan is None:
-                plan = Plan(self.graph, batch)
-                self._plans[key] = plan
-                while len(self._plans) > _MAX_PLANS:
-                    self._plans.popitem(last=False)
-            else:
-                self._plans.move_to_end(key)
+        plan = self._plans.get(batch)
+        if plan is None:
+            plan = Plan(self.graph, batch)
+            self._plans[batch] = plan
+            while len(self._plans) > _MAX_PLANS:
+                self._plans.popitem(last=False)
+        else:
+            self._plans.move_to_end(batch)
         return plan
 
     def _check_input(self, x) -> np.ndarray:
@@ -107,53 +106,32 @@ class EngineModel:
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5).
 
-        Any N. With ``threads`` > 1 and N >= threads, the batch is split image-wise over worker threads
-        (each runs the kernels single-threaded on its own buffers: no synchronization between layers);
-        otherwise one image at a time with each kernel's rows split over the threads. Results are
-        identical either way (every output is computed by the same code in the same order).
+        Any N; images run in chunks (1 image with 1 thread, 8 per thread otherwise), each kernel's
+        (image, row/tile) iterations split over the threads; results do not depend on the chunking.
         """
-        x = self._check_input(x)
-        n = x.shape[0]
-        out = np.empty((n, *self.output_shape), np.float32)
-        with self._lock:
-            if self._threads > 1 and n >= self._threads:
-                parts = np.array_split(np.arange(n), self._threads)
-                pool = self._worker_pool()
-                futures = [pool.submit(self._run_images, x, out, idx[0], idx[-1] + 1, k)
-                           for k, idx in enumerate(parts)]
-                results = [f.result() for f in futures]
-                steps = results[0][0]
-                times = [sum(r[1][k] for r in results) / len(results) for k in range(len(steps))]
-            else:
-                steps, times = self._run_images(x, out, 0, n, None, self._threads)
-            self._last = (steps, times)
-        return out
-
-    def _run_images(self, x, out, start: int, stop: int, worker, threads: int = 1):
-        """Run images start..stop one at a time with ``threads`` numba threads; return (steps, ms per step)."""
         import numba
 
-        previous = numba.get_num_threads()
-        numba.set_num_threads(threads)  # thread-local in numba
-        try:
-            plan = self._plan(1, worker)
-            times = [0.0] * len(plan.steps)
-            for i in range(start, stop):
-                out[i] = plan.run(x[i:i + 1])[0]
-                times = [a + b for a, b in zip(times, plan.times_ms)]
-        finally:
-            numba.set_num_threads(previous)
-        return plan.steps, times
-
-    def _worker_pool(self):
-        from concurrent.futures import ThreadPoolExecutor
-
-        if self._pool is None or self._pool_size != self._threads:
-            if self._pool is not None:
-                self._pool.shutdown(wait=True)
-            self._pool = ThreadPoolExecutor(max_workers=self._threads, thread_name_prefix="hbvpr-engine")
-            self._pool_size = self._threads
-        return self._pool
+        x = self._check_input(x)
+        n = x.shape[0]
+        per_thread = _IMAGES_PER_THREAD_SERIAL if self._threads == 1 else _IMAGES_PER_THREAD_PARALLEL
+        chunk = min(n, self._threads * per_thread)
+        out = np.empty((n, *self.output_shape), np.float32)
+        with self._lock:
+            previous = numba.get_num_threads()
+            numba.set_num_threads(self._threads)
+            try:
+                plan = self._plan(chunk)
+                times = [0.0] * len(plan.steps)
+                for start in range(0, n, chunk):
+                    stop = min(start + chunk, n)
+                    if stop - start != plan.batch:
+                        plan = self._plan(stop - start)
+                    out[start:stop] = plan.run(x[start:stop])
+                    times = [a + b for a, b in zip(times, plan.times_ms)]
+                self._last = (plan.steps, times)
+            finally:
+                numba.set_num_threads(previous)
+        return out
 
     def forward_intermediates(self, x: np.ndarray) -> list:
         """Run op by op with the unfused kernels; return every op's output (for checks against LCE)."""
@@ -211,8 +189,7 @@ class EngineModel:
     def layer_times(self) -> list:
         """Per-step times of the last ``forward`` (whole batch): [{name, kind, stage ("first"/"rest"), ms}].
 
-        ``ms`` sums the step over the batch's images; when the batch ran image-parallel on worker
-        threads it is divided by the number of workers (so the steps add up to about the wall time).
+        ``ms`` is the step's wall time summed over the chunks of the batch.
 
         A step is one kernel call; fused ops appear as one step named ``"conv2+pool2+bn3_mul+..."``
         (kind likewise joined by '+'). Fusion never crosses the first/rest stage boundary.

@@ -128,8 +128,9 @@ def conv2d(x, weights, bias, stride, padding) -> np.ndarray:
 
 
 def conv_weights_t(weights: np.ndarray) -> np.ndarray:
-    """Transpose float conv weights [O,KH,KW,I] -> [KH,KW,I,O] (output channels innermost)."""
-    return np.ascontiguousarray(np.transpose(weights, (1, 2, 3, 0)), np.float32)
+    """Transpose float conv weights [O,KH,KW,I] -> [KH, KW*I, O] (taps of a row, then output channels)."""
+    o, kh, kw, ci = weights.shape
+    return np.ascontiguousarray(np.transpose(weights, (1, 2, 3, 0)).reshape(kh, kw * ci, o), np.float32)
 
 
 def bconv_filter_t(filter_bits: np.ndarray) -> np.ndarray:

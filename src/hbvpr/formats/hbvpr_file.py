@@ -28,6 +28,7 @@ import numpy as np
 
 from ..engine.graph import EngineGraph
 from ..errors import HbvprError
+from ..fileio import atomic_write
 
 FORMAT_NAME = "hbvpr"
 FORMAT_VERSION = 1
@@ -74,14 +75,8 @@ def write_hbvpr(graph: EngineGraph, path: str | os.PathLike) -> Path:
     except (TypeError, ValueError) as exc:
         raise HbvprError(f"model {graph.name}: graph metadata is not JSON-serializable: {exc}") from None
     members[_GRAPH_MEMBER] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **members)
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise HbvprError(f"cannot write model file {str(path)!r}: {exc.strerror or exc}") from None
+    with atomic_write(path, "model file") as fh:
+        np.savez(fh, **members)
     return path
 
 

@@ -38,6 +38,7 @@ from flatbuffers import flexbuffers
 
 from ..engine.graph import EngineGraph
 from ..errors import HbvprError
+from ..fileio import atomic_write
 
 SCHEMA_VERSION = 3
 MIN_RUNTIME_VERSION = "1.5.0"
@@ -349,16 +350,6 @@ def write_tflite(graph: EngineGraph, path: str | os.PathLike, *, description: st
     """Write ``graph`` as an LCE ``.tflite`` file at ``path`` (atomically: temp file + rename)."""
     path = Path(path)
     data = serialize_tflite(graph, description=description)
-    if not path.parent.is_dir():
-        raise HbvprError(f"output folder does not exist: {path.parent}")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path, "tflite file") as fh:
+        fh.write(data)
     return path

@@ -30,7 +30,6 @@ Importing this module registers the three networks in :mod:`hbvpr.models.registr
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
 import cv2
@@ -39,6 +38,7 @@ import torch
 from torch import nn
 
 from ..errors import HbvprError
+from ..fileio import sha256_file
 from .registry import register_model
 
 ARCHS = ("VGG16", "AlexNet", "CALC")
@@ -158,15 +158,6 @@ class CalcEncoder(nn.Module):
 def calc_encoder() -> CalcEncoder:
     """Build CALC's encoder with Caffe's ceil-mode pooling (1064-D descriptor)."""
     return CalcEncoder(ceil_mode=True)
-
-
-def sha256_file(path: Path) -> str:
-    """Return the hex sha256 of a file, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 # --- Caffe .caffemodel (binary protobuf NetParameter) -> {layer name: [blobs]}, no caffe/protobuf needed ---

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from ..errors import HbvprError
+from ..fileio import atomic_write
 
 FORMAT = "hbvpr-train-checkpoint"
 FORMAT_VERSION = 1
@@ -67,20 +68,13 @@ def restore_rng_state(state: dict) -> int:
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
     """Write ``state`` to ``path`` atomically (temp file in the same folder, fsync, ``os.replace``)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state}
     try:
-        with open(tmp, "wb") as fh:
-            torch.save(payload, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise HbvprError(f"cannot write checkpoint {path}: {exc.strerror or exc}") from None
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+        raise HbvprError(f"cannot create checkpoint folder {str(path.parent)!r}: {exc.strerror or exc}") from None
+    payload = {"format": FORMAT, "format_version": FORMAT_VERSION, **state}
+    with atomic_write(path, "checkpoint") as fh:
+        torch.save(payload, fh)
     return path
 
 

@@ -16,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import paths
+from ..fileio import atomic_write
 
 CACHE_VERSION = 1
 
@@ -94,21 +94,6 @@ class DescriptorCache:
             return None
         return CacheEntry(desc, keep, bad)
 
-    def _write_atomic(self, path: Path, write) -> None:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem[:16]}-", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                write(fh)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
-
     def store(self, key: str, entry: CacheEntry) -> Path:
         """Write ``entry`` atomically (array, then the JSON record; temp file + fsync + os.replace)."""
         path = self.path(key)
@@ -116,6 +101,8 @@ class DescriptorCache:
         desc = np.ascontiguousarray(entry.descriptors)
         record = {"keep": np.asarray(entry.keep, bool).tolist(), "bad_files": list(entry.bad_files),
                   "sha256": _checksum(desc), "shape": list(desc.shape), "dtype": desc.dtype.str}
-        self._write_atomic(path, lambda fh: np.save(fh, desc, allow_pickle=False))
-        self._write_atomic(path.with_suffix(".json"), lambda fh: fh.write(json.dumps(record).encode()))
+        with atomic_write(path, "descriptor cache entry") as fh:
+            np.save(fh, desc, allow_pickle=False)
+        with atomic_write(path.with_suffix(".json"), "descriptor cache record") as fh:
+            fh.write(json.dumps(record).encode())
         return path

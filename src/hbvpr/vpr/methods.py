@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
 from importlib import import_module
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from .. import paths
 from ..errors import HbvprError
+from ..fileio import sha256_file
 
 
 @dataclass(frozen=True)
@@ -54,14 +54,6 @@ def list_methods() -> list[str]:
     return list(METHODS)
 
 
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _model_file(source: str) -> Path | None:
     p = Path(source)
     if p.suffix.lower() in MODEL_SUFFIXES:
@@ -84,7 +76,7 @@ class EngineDescriber:
         self.name = name
         self.model = model
         self._prepare_image = prepare_image
-        self._weights_sha256 = _file_sha256(model_file) if model_file is not None else None
+        self._weights_sha256 = sha256_file(model_file) if model_file is not None else None
 
     def cache_key(self) -> dict:
         """Return the method, weights hash and preprocessing parameters."""
