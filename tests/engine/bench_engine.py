@@ -1,6 +1,7 @@
 """Timing script (not a test): per-model median forward times of the engine.
 
-Run: ``python tests/engine/bench_engine.py [--repeat 30] [--models HB12-FN,FloppyNet] [--batch64]``.
+Run: ``python tests/engine/bench_engine.py [--repeat 30] [--models HB12-FN,FloppyNet] [--batch64]
+[--profile] [--fuse-stages]`` (with HBVPR_MODELS set).
 Prints batch-1 1-thread medians with the per-step profile, and with ``--batch64`` batch-64 times
 for 1 and 2 threads.
 """
@@ -38,12 +39,13 @@ def main() -> None:
     parser.add_argument("--models", default=",".join(MODELS))
     parser.add_argument("--batch64", action="store_true")
     parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--fuse-stages", action="store_true", help="let fusion cross the first/rest boundary")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
     x1 = rng.random((1, 227, 227, 3), dtype=np.float32)
     x64 = rng.random((64, 227, 227, 3), dtype=np.float32)
     for name in args.models.split(","):
-        model = hbvpr.load_model(name, threads=1)
+        model = hbvpr.load_model(name, threads=1, fuse_stages=args.fuse_stages)
         ms, steps, best = median_ms(model, x1, args.repeat)
         line = f"{name:10s} b1 t1 median {ms:7.3f} ms (min {best:7.3f})"
         if args.batch64:

@@ -37,6 +37,13 @@ def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, lce_model
     assert np.all(out % 2 == 0) and np.abs(out).max() <= 2304
 
 
+@pytest.mark.parametrize("name", ["HB1-FN", "HB12-FN", "HB48-FN"])
+def test_cross_stage_fusion_is_bit_exact_too(name, lce_model_path, golden, inputs):
+    model = load_model(lce_model_path(name), fuse_stages=True)
+    assert np.array_equal(model.forward(inputs), golden[name])
+    assert model.layer_times()[1]["name"].startswith("conv1+pool1")
+
+
 @pytest.mark.parametrize("name", ["HB12-FN", "HB48-FN", "FloppyNet"])
 def test_every_intermediate_matches_lce(name, lce_model_path, golden_dir):
     model = load_model(lce_model_path(name))

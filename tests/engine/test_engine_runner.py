@@ -79,13 +79,13 @@ def dw_quant_then_conv():
 
 
 @pytest.mark.parametrize("make", [hb_like, floppy_like, odd_chain, dw_quant_then_conv])
-@pytest.mark.parametrize("threads", [1, 2])
-def test_fused_plan_equals_naive_graph(make, threads):
+@pytest.mark.parametrize("threads,fuse_stages", [(1, False), (2, False), (1, True)])
+def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
     graph = make()
     h, w, c = graph.input_shape
     x = RNG.random((3, h, w, c), dtype=np.float32)
     ref = naive.run_graph(graph, x)[-1]
-    model = EngineModel(graph, threads=threads)
+    model = EngineModel(graph, threads=threads, fuse_stages=fuse_stages)
     out = model.forward(x)
     assert out.shape == ref.shape
     assert np.array_equal(out, ref)
@@ -102,6 +102,11 @@ def test_plan_fuses_the_hb_patterns_within_stages():
         "conv1_dw+conv1_sign+conv1", "pool1+bn2_mul+bn2_add+conv2_sign",
         "conv2+pool2+bn3_mul+bn3_add+conv3_sign", "conv3+pool3"]
     assert [s.stage for s in plan.steps] == ["first", "rest", "rest", "rest"]
+    fused = Plan(hb_like(), 1, fuse_stages=True)
+    assert [s.name for s in fused.steps] == [
+        "conv1_dw+conv1_sign", "conv1+pool1+bn2_mul+bn2_add+conv2_sign",
+        "conv2+pool2+bn3_mul+bn3_add+conv3_sign", "conv3+pool3"]
+    assert [s.stage for s in fused.steps] == ["first", "first", "rest", "rest"]
 
 
 def test_graph_validation_names_the_bad_op():

@@ -574,7 +574,7 @@ def _pool_bn_quantize(x, fh, fw, sh, sw, pad_top, pad_left, oh, ow, scale, shift
 # ---------------------------------------------------------------------------------------------
 # binary convolution
 # ---------------------------------------------------------------------------------------------
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
     """Popcounts of two output pixels: acc [O] = sum over taps and words of popcount(x XOR w).
 
@@ -646,7 +646,7 @@ def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
             acc1[o] += _popcount(b0 ^ f0)
 
 
-@njit(inline="always", **_JIT)
+@njit(**_JIT)
 def _bconv_transform(acc, out_mult, out_bias, x_lo, x_hi, dst, n, y, x):
     """LCE float output transform: dst[n,y,x,:] = f32(f32(clamp(2*popc, x_lo, x_hi)) * mult' + bias')."""
     for o in range(acc.shape[0]):
@@ -674,14 +674,78 @@ def _bconv(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_h
                 _bconv_transform(acc1, out_mult, out_bias, x_lo, x_hi, out, n, oy, ox1)
 
 
+@njit(**_JIT)
+def _bconv_pixel_quad(xpad, n, ys, xs, kh, kw, filt, patch, acc):
+    """Popcounts of four output pixels (input corners ys[k], xs[k]) into acc int32 [4, O].
+
+    Same sum as ``_bconv_pixel_pair``; four pixels share every filter load.
+    """
+    n_taps, o_ch = filt.shape
+    words = xpad.shape[3]
+    for k in range(4):
+        t = 0
+        for ky in range(kh):
+            for kx in range(kw):
+                for wd in range(words):
+                    patch[k, t] = xpad[n, ys[k] + ky, xs[k] + kx, wd]
+                    t += 1
+    for k in range(4):
+        for o in range(o_ch):
+            acc[k, o] = 0
+    t = 0
+    while t + 4 <= n_taps:
+        a0, a1, a2, a3 = patch[0, t], patch[0, t + 1], patch[0, t + 2], patch[0, t + 3]
+        b0, b1, b2, b3 = patch[1, t], patch[1, t + 1], patch[1, t + 2], patch[1, t + 3]
+        c0, c1, c2, c3 = patch[2, t], patch[2, t + 1], patch[2, t + 2], patch[2, t + 3]
+        d0, d1, d2, d3 = patch[3, t], patch[3, t + 1], patch[3, t + 2], patch[3, t + 3]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            f1 = filt[t + 1, o]
+            f2 = filt[t + 2, o]
+            f3 = filt[t + 3, o]
+            acc[0, o] += (_popcount(a0 ^ f0) + _popcount(a1 ^ f1)) + (_popcount(a2 ^ f2) + _popcount(a3 ^ f3))
+            acc[1, o] += (_popcount(b0 ^ f0) + _popcount(b1 ^ f1)) + (_popcount(b2 ^ f2) + _popcount(b3 ^ f3))
+            acc[2, o] += (_popcount(c0 ^ f0) + _popcount(c1 ^ f1)) + (_popcount(c2 ^ f2) + _popcount(c3 ^ f3))
+            acc[3, o] += (_popcount(d0 ^ f0) + _popcount(d1 ^ f1)) + (_popcount(d2 ^ f2) + _popcount(d3 ^ f3))
+        t += 4
+    while t + 2 <= n_taps:
+        a0 = patch[0, t]
+        a1 = patch[0, t + 1]
+        b0 = patch[1, t]
+        b1 = patch[1, t + 1]
+        c0 = patch[2, t]
+        c1 = patch[2, t + 1]
+        d0 = patch[3, t]
+        d1 = patch[3, t + 1]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            f1 = filt[t + 1, o]
+            acc[0, o] += _popcount(a0 ^ f0) + _popcount(a1 ^ f1)
+            acc[1, o] += _popcount(b0 ^ f0) + _popcount(b1 ^ f1)
+            acc[2, o] += _popcount(c0 ^ f0) + _popcount(c1 ^ f1)
+            acc[3, o] += _popcount(d0 ^ f0) + _popcount(d1 ^ f1)
+        t += 2
+    if t < n_taps:
+        a0 = patch[0, t]
+        b0 = patch[1, t]
+        c0 = patch[2, t]
+        d0 = patch[3, t]
+        for o in range(o_ch):
+            f0 = filt[t, o]
+            acc[0, o] += _popcount(a0 ^ f0)
+            acc[1, o] += _popcount(b0 ^ f0)
+            acc[2, o] += _popcount(c0 ^ f0)
+            acc[3, o] += _popcount(d0 ^ f0)
+
+
 @njit(**_PJIT)
 def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, conv_h, conv_w,
                 fh, fw, ph, pw, pad_top, pad_left, oh, ow, scale, shift, do_mul, do_add, do_quant,
                 out, dst, dst_top, dst_left):
     """Fused binary conv -> max-pool -> [mul] -> [add] -> [sign-pack], computing only pooled pixels.
 
-    Conv pixels are computed in horizontal pairs; the pool max is taken over the transformed float
-    outputs (identical to pooling the conv's float output). Writes out float32 [N,OH,OW,O] when
+    The window's conv pixels are computed four at a time; the pool max is taken over the transformed
+    float outputs (identical to pooling the conv's float output). Writes out float32 [N,OH,OW,O] when
     not do_quant, else dst int32 [N,*,*,ceil(O/32)] at (dst_top, dst_left).
     """
     n_img = xpad.shape[0]
@@ -690,36 +754,34 @@ def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo
     for t in prange(n_img * oh):
         n = t // oh
         py = t % oh
-        patch = np.empty((2, n_taps), np.int32)
-        acc0 = np.empty(o_ch, np.int32)
-        acc1 = np.empty(o_ch, np.int32)
-        val = np.empty((2, 1, 1, o_ch), np.float32)
+        patch = np.empty((4, n_taps), np.int32)
+        acc = np.empty((4, o_ch), np.int32)
+        val = np.empty((4, 1, 1, o_ch), np.float32)
         res = np.empty(o_ch, np.float32)
+        ys = np.empty(fh * fw + 4, np.int64)
+        xs = np.empty(fh * fw + 4, np.int64)
         for px in range(ow):
             for o in range(o_ch):
                 res[o] = FLT_LOWEST
+            n_cells = 0  # the window's conv pixels inside the conv output
             for fy in range(fh):
                 cy = py * ph + fy - pad_top
-                if cy < 0 or cy >= conv_h:
-                    continue
-                for fx0 in range(0, fw, 2):
-                    cx0 = px * pw + fx0 - pad_left
-                    cx1 = cx0 + 1 if fx0 + 1 < fw else cx0
-                    ok0 = 0 <= cx0 < conv_w
-                    ok1 = 0 <= cx1 < conv_w and cx1 != cx0
-                    if not ok0 and not ok1:
-                        continue
-                    a0 = cx0 if ok0 else cx1
-                    a1 = cx1 if ok1 else a0
-                    _bconv_pixel_pair(xpad, n, cy * stride_h, a0 * stride_w, a1 * stride_w, kh, kw, filt, patch,
-                                      acc0, acc1)
-                    _bconv_transform(acc0, out_mult, out_bias, x_lo, x_hi, val, 0, 0, 0)
-                    _bconv_transform(acc1, out_mult, out_bias, x_lo, x_hi, val, 1, 0, 0)
+                for fx in range(fw):
+                    cx = px * pw + fx - pad_left
+                    if 0 <= cy < conv_h and 0 <= cx < conv_w:
+                        ys[n_cells] = cy * stride_h
+                        xs[n_cells] = cx * stride_w
+                        n_cells += 1
+            for g in range(0, n_cells, 4):
+                for k in range(n_cells, g + 4):  # pad the last group with copies of its first pixel
+                    ys[k] = ys[g]
+                    xs[k] = xs[g]
+                _bconv_pixel_quad(xpad, n, ys[g:g + 4], xs[g:g + 4], kh, kw, filt, patch, acc)
+                for k in range(4):
+                    _bconv_transform(acc[k], out_mult, out_bias, x_lo, x_hi, val, k, 0, 0)
                     for o in range(o_ch):
-                        v0 = val[0, 0, 0, o]
-                        r = v0 if res[o] < v0 else res[o]
-                        v1 = val[1, 0, 0, o]
-                        res[o] = v1 if r < v1 else r
+                        v = val[k, 0, 0, o]
+                        res[o] = v if res[o] < v else res[o]
             if do_mul or do_add:
                 for o in range(o_ch):
                     v = _ftz(res[o])

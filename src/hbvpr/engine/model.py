@@ -36,12 +36,18 @@ def _max_threads() -> int:
 
 
 class EngineModel:
-    """A compiled engine graph: ``forward``, ``describe``, ``layer_times``; ``threads`` numba threads per call."""
+    """A compiled engine graph: ``forward``, ``describe``, ``layer_times``; ``threads`` numba threads per call.
+
+    ``fuse_stages=True`` lets kernel fusion cross the first/rest stage boundary (about 0.15 ms faster
+    for HB12-FN; HB-DS's 1x1 binary conv is then timed together with pool1/bn2 as a "first" step).
+    """
 
     kind = "BNN"
 
-    def __init__(self, graph: EngineGraph, threads: int = 1, name: str | None = None):
+    def __init__(self, graph: EngineGraph, threads: int = 1, name: str | None = None,
+                 fuse_stages: bool = False):
         self.shapes = graph.validate()
+        self.fuse_stages = bool(fuse_stages)
         self.graph = graph
         self.name = name or graph.name
         self.threads = threads
@@ -82,7 +88,7 @@ class EngineModel:
 
         plan = self._plans.get(batch)
         if plan is None:
-            plan = Plan(self.graph, batch)
+            plan = Plan(self.graph, batch, self.fuse_stages)
             self._plans[batch] = plan
             while len(self._plans) > _MAX_PLANS:
                 self._plans.popitem(last=False)
@@ -225,10 +231,13 @@ def resolve_model_path(source) -> Path:
                      + " (set HBVPR_MODELS to the directory holding the models)")
 
 
-def load_model(source, threads: int = 1) -> EngineModel:
-    """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``."""
+def load_model(source, threads: int = 1, fuse_stages: bool = False) -> EngineModel:
+    """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``.
+
+    ``fuse_stages``: see ``EngineModel`` (faster, but per-stage times are no longer separable).
+    """
     if isinstance(source, EngineGraph):
-        return EngineModel(source, threads=threads)
+        return EngineModel(source, threads=threads, fuse_stages=fuse_stages)
     if not isinstance(source, (str, os.PathLike)):
         raise HbvprError(f"load_model expects a path or a model name, got {type(source).__name__}")
     path = resolve_model_path(source)
@@ -243,4 +252,4 @@ def load_model(source, threads: int = 1) -> EngineModel:
     else:
         raise HbvprError(f"unsupported model file type {path.suffix!r} ({path}); expected .tflite or .hbvpr")
     name = path.stem if path.suffix.lower() == ".tflite" else (graph.name or path.stem)
-    return EngineModel(graph, threads=threads, name=name)
+    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages)

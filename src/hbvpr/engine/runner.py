@@ -2,8 +2,10 @@
 
 A ``Plan`` preallocates every buffer once (activations, bit-packed buffers with their zero-word
 padding border for the next binary conv, the phase-split input of the depthwise conv) and turns the
-op list into a few fused steps. Fusion never crosses a stage boundary (``"first"``/``"rest"``), so
-per-step times add up to the per-stage times. Fused patterns (all exact, see kernels.py):
+op list into a few fused steps. By default fusion never crosses a stage boundary (``"first"``/``"rest"``),
+so per-step times add up to the per-stage times; with ``fuse_stages=True`` it may (faster: HB-DS's 1x1
+binary conv then runs inside the pool1 step, whose stage is reported as ``"first"``). Fused patterns
+(all exact, see kernels.py):
 
 - ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage)
 - ``bconv2d -> max_pool2d [-> mul] [-> add] [-> quantize]``  (only the pooled pixels are computed)
@@ -50,9 +52,10 @@ class _Tensor:
 class Plan:
     """Fused kernels with preallocated buffers for ``graph`` at batch size ``batch``."""
 
-    def __init__(self, graph: EngineGraph, batch: int):
+    def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False):
         self.graph = graph
         self.batch = batch
+        self.fuse_stages = fuse_stages
         self.ops = graph.ops
         self.shapes = graph.validate()
         h, w, c = graph.input_shape
@@ -72,10 +75,13 @@ class Plan:
         got = []
         for k, kind in enumerate(kinds):
             j = i + 1 + k
-            if j >= len(self.ops) or self.ops[j].kind != kind or self.ops[j].stage != stage:
+            if j >= len(self.ops) or self.ops[j].kind != kind or not self._same_stage(self.ops[j].stage, stage):
                 break
             got.append(self.ops[j])
         return got
+
+    def _same_stage(self, a: str, b: str) -> bool:
+        return self.fuse_stages or a == b
 
     def _bits_buffer(self, after: int, h: int, w: int, c: int):
         """Allocate the packed buffer for the tensor produced by op ``after``: padded for its consumer."""
@@ -99,7 +105,8 @@ class Plan:
         return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
 
     def _add(self, ops: list, run) -> None:
-        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), ops[0].stage, run))
+        stage = "first" if any(o.stage == "first" for o in ops) else "rest"
+        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run))
 
     # ---- compilation ------------------------------------------------------------------------
     def _compile(self, i: int, cur: _Tensor):
@@ -148,8 +155,9 @@ class Plan:
         if len(tail) == 2:
             b = tail[1]
             fb = b.arrays["filter_bits"]
-            if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1]:
-                tail = tail[:1]
+            pooled = self.fuse_stages and self._chain(i + 2, ("max_pool2d",))
+            if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1] or pooled:
+                tail = tail[:1]  # (with fuse_stages, a pooled 1x1 bconv fuses with its pool instead)
         if len(tail) == 2:  # depthwise -> quantize (packed buffer) -> 1x1 bconv, one step
             b = tail[1]
             fb = b.arrays["filter_bits"]
@@ -215,7 +223,7 @@ class Plan:
         do_mul = do_add = do_quant = False
         for kind in ("mul", "add", "quantize"):
             nxt = self.ops[j + 1] if j + 1 < len(self.ops) else None
-            if nxt is None or nxt.kind != kind or nxt.stage != self.ops[i].stage:
+            if nxt is None or nxt.kind != kind or not self._same_stage(nxt.stage, self.ops[i].stage):
                 continue
             ops.append(nxt)
             j += 1
