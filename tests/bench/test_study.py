@@ -13,7 +13,7 @@ from hbvpr.cli.complexity import complexity_report
 from hbvpr.vpr.evaluate import evaluate
 
 MODELS = ["HB1-FN", "HB12-FN", "FloppyNet"]
-METRICS = ("tp_pct", "ep", "auc", "p_r0", "r_p100", "recall_at", "n_ref", "n_query")
+METRICS = ("tp_pct", "ep", "auc", "p_r0", "r_p100", "recall_at", "n_ref", "n_query", "pr_curve")
 
 
 @pytest.fixture(scope="module")

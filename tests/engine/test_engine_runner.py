@@ -78,7 +78,35 @@ def dw_quant_then_conv():
     return EngineGraph("dwq", (9, 10, 3), ops)
 
 
-@pytest.mark.parametrize("make", [hb_like, floppy_like, odd_chain, dw_quant_then_conv])
+def _signed_1x1(name, o, cin, act):
+    """A first-stage 1x1 bconv whose multipliers have both signs, +0 and -0 (pooled-ints min/max paths)."""
+    op = _bconv(name, o, 1, cin, "VALID", stage="first", act=act, random_mb=True)
+    op.arrays["post_multiplier"][:3] = np.array([0.0, -0.0, -1.5], np.float32)
+    op.arrays["post_bias"][:2] = np.array([-0.0, 0.0], np.float32)
+    return op
+
+
+def hb_ints_signed():
+    """dw 3x3 stride 2 SAME (generic tile) -> 1x1 bconv with signed multipliers, RELU -> SAME pool -> bn."""
+    ops = [Op("depthwise_conv2d", "dw", "first", {"stride": [2, 2], "padding": "SAME", "depth_multiplier": 5},
+              {"weights": _f(3, 3, 20), "bias": _f(20)}),
+           _q("dw_sign", "first"), _signed_1x1("pw", 37, 20, "RELU"),
+           _pool("pool1", 3, 2, "SAME"), *_bn("bn2", 37), _q("conv2_sign"), _bconv("conv2", 19, 3, 37)]
+    return EngineGraph("ints-signed", (29, 26, 4), ops)
+
+
+def hb_ints_wide():
+    """HB-like first layer (11x11 stride 4) with 3*48 channels: clamp(2*popc) up to 288 needs int16 ints."""
+    ops = [Op("depthwise_conv2d", "dw", "first", {"stride": [4, 4], "padding": "VALID", "depth_multiplier": 48},
+              {"weights": _f(11, 11, 144), "bias": _f(144)}),
+           _q("dw_sign", "first"), _signed_1x1("pw", 50, 144, "NONE"),
+           _pool("pool1"), Op("add", "bn2_add", "rest", arrays={"constant": _f(50)}), _q("conv2_sign"),
+           _bconv("conv2", 16, 3, 50)]
+    return EngineGraph("ints-wide", (39, 43, 3), ops)
+
+
+@pytest.mark.parametrize("make", [hb_like, floppy_like, odd_chain, dw_quant_then_conv, hb_ints_signed,
+                                  hb_ints_wide])
 @pytest.mark.parametrize("threads,fuse_stages", [(1, False), (2, False), (1, True)])
 def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
     graph = make()
@@ -94,6 +122,18 @@ def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
     # the unfused kernels agree op by op
     for got, want in zip(model.forward_intermediates(x), naive.run_graph(graph, x)):
         assert np.array_equal(got, want)
+
+
+def test_first_stage_stores_small_ints_when_a_pool_and_sign_follow():
+    # the 1x1 bconv's clamp(2*popc) crosses the stage boundary as uint8 (int16 when 2K > 255), not float
+    for make, dtype in ((hb_like, np.uint8), (hb_ints_wide, np.int16)):
+        for parallel in (True, False):
+            plan = Plan(make(), 2, parallel=parallel)
+            step = plan.steps[0]
+            ints = [c.cell_contents for c in step.run.__closure__
+                    if isinstance(c.cell_contents, np.ndarray) and c.cell_contents.ndim == 4]
+            assert [a.dtype for a in ints] == [dtype], make.__name__
+            assert step.stage == "first" and plan.steps[1].stage == "rest"
 
 
 def test_plan_fuses_the_hb_patterns_within_stages():

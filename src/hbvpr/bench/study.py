@@ -6,7 +6,8 @@ the very functions behind the other commands -- no second implementation:
 - ``hbvpr.models.complexity.complexity_of`` (``hbvpr complexity``): first-stage params/MACs;
 - ``hbvpr.bench.timing.run_benchmark`` (``hbvpr benchmark``), engine backend, batch 1, 1 thread and
   all usable threads: T_i first stage and total, energy per image E_i = P_w x T_i (Eq. 9);
-- ``hbvpr.vpr.evaluate.evaluate`` (``hbvpr evaluate``, descriptor cache on): EP, AUC, TP%, PR curves.
+- ``hbvpr.vpr.evaluate.evaluate`` (``hbvpr evaluate``, descriptor cache on): EP, AUC, TP%, PR curves
+  (each ``evaluation`` entry of study.json carries its ``pr_curve`` {"recall", "precision"} points).
 
 Outputs in ``out_dir``: ``report.md``, ``study.json`` (every number), ``ep_vs_time.png``,
 ``layer_time.png``, ``pr_curves.png``.
@@ -14,7 +15,6 @@ Outputs in ``out_dir``: ``report.md``, ``study.json`` (every number), ``ep_vs_ti
 
 from __future__ import annotations
 
-import json
 import re
 import shutil
 import tempfile
@@ -177,7 +177,7 @@ def run_study(
     for the benchmark (default 1 and all usable cores).
     """
     from ..vpr.datasets import load_dataset
-    from ..vpr.evaluate import evaluate
+    from ..vpr.evaluate import evaluate, json_text
     from .study_report import write_plots, write_report
 
     start = time.perf_counter()
@@ -223,7 +223,8 @@ def run_study(
     write_plots(result, out)
     write_report(result, out)
     try:
-        (out / "study.json").write_text(json.dumps(json_safe(result.to_json()), indent=2) + "\n")
+        # number lists (the PR curves in "evaluation") on one line each
+        (out / "study.json").write_text(json_text(json_safe(result.to_json())) + "\n")
     except OSError as exc:
         raise HbvprError(f"cannot write {out / 'study.json'}: {exc.strerror or exc}") from None
     return result

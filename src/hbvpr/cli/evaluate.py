@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -104,7 +103,7 @@ def _list() -> str:
 
 
 def run(args) -> int:
-    from ..vpr.evaluate import evaluate
+    from ..vpr.evaluate import evaluate, json_text
 
     if args.list:
         print(_list())
@@ -123,7 +122,7 @@ def run(args) -> int:
                   + ", ".join(r["skipped_images"][:5]))
     if args.json is not None:
         try:
-            args.json.write_text(json.dumps({"results": results}, indent=2) + "\n")
+            args.json.write_text(json_text({"results": results}) + "\n")
         except OSError as exc:
             raise HbvprError(f"cannot write --json file {str(args.json)!r}: {exc.strerror}") from None
         print(f"wrote {args.json}")

@@ -1,8 +1,9 @@
 """Private numba kernels of the engine (``_name``); call them through ``engine/ops.py`` or the runner.
 
 All kernels take preallocated, C-contiguous outputs and write into them (no allocation in the loops
-over pixels, except one small scratch row per parallel iteration). Batch*rows are split over threads
-with ``prange``. Float kernels are compiled without fastmath, so every multiply and add rounds on its
+over pixels, except one small scratch row/tile per parallel iteration). Batch*rows are split over threads
+with ``prange``; every prange kernel also has a serial twin (``SERIAL``, ``kernel_set``) for the
+1-thread path and for whole images run concurrently on Python threads (all kernels are nogil). Float kernels are compiled without fastmath, so every multiply and add rounds on its
 own in float32 (no FMA contraction) and each output's sum keeps TFLite's order; the loops are
 vectorized ACROSS output channels or output pixels, never inside one sum.
 
@@ -18,6 +19,7 @@ several taps are summed per statement (in order) to cut accumulator loads/stores
 from __future__ import annotations
 
 import os
+import types as pytypes
 
 import numpy as np
 from llvmlite import ir
@@ -50,6 +52,30 @@ FLT_LOWEST = np.float32(np.finfo(np.float32).min)
 
 _JIT = {"cache": True, "nogil": True}
 _PJIT = {"cache": True, "nogil": True, "parallel": True}
+
+SERIAL: dict = {}  # name -> single-threaded twin of each parallel kernel (prange runs as range)
+
+
+def _pkernel(func):
+    """Compile ``func`` as a parallel kernel (returned) and as a serial twin in ``SERIAL[func.__name__]``.
+
+    The twin (its own qualname, so its own numba cache entry) has no OpenMP region: it is what the
+    1-thread path and the per-thread batch parts run, with no fork/join or spin-wait cost.
+    """
+    twin = pytypes.FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__,
+                                func.__closure__)
+    twin.__qualname__ = func.__qualname__ + "__serial"
+    twin.__doc__ = func.__doc__
+    twin.__module__ = func.__module__
+    SERIAL[func.__name__] = njit(**_JIT)(twin)
+    return njit(**_PJIT)(func)
+
+
+def kernel_set(parallel: bool) -> pytypes.SimpleNamespace:
+    """Return the parallel kernels (``parallel=True``) or their serial twins as attributes by name."""
+    if parallel:
+        return pytypes.SimpleNamespace(**{name: globals()[name] for name in SERIAL})
+    return pytypes.SimpleNamespace(**SERIAL)
 
 
 @intrinsic
@@ -92,7 +118,7 @@ def _ftz(v):
 # ---------------------------------------------------------------------------------------------
 # layout helpers
 # ---------------------------------------------------------------------------------------------
-@njit(**_PJIT)
+@_pkernel
 def _phase_planes(x, pad_top, pad_left, stride_h, stride_w, row_len, out):
     """Split x by stride phase into flat planes: x [N,H,W,C] -> out [N, C, sh, sw, P] (interior only).
 
@@ -119,7 +145,7 @@ def _phase_planes(x, pad_top, pad_left, stride_h, stride_w, row_len, out):
                     out[n, ch, ry, rx, base + j] = x[n, iy, j * stride_w + rx - pad_left, ch]
 
 
-@njit(**_PJIT)
+@_pkernel
 def _pad_nhwc(x, pad_top, pad_left, out):
     """Copy x [N,H,W,C] into the zeroed interior of out [N,Hp,Wp,C] at (pad_top, pad_left)."""
     n_img, h, w, c = x.shape
@@ -343,7 +369,7 @@ def _dw_any_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len
         _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc)
 
 
-@njit(**_PJIT)
+@_pkernel
 def _depthwise(planes, weights, bias, stride_h, stride_w, mult, row_len, out):
     """Depthwise conv: planes [N,C,sh,sw,P] -> out float32 [N,OH,OW,C*M] (TFLite float32 order)."""
     n_img, oh, ow, cm = out.shape
@@ -375,7 +401,7 @@ def _pack_tile(acc, bits):
                     bits[wd, li] |= bit
 
 
-@njit(**_PJIT)
+@_pkernel
 def _depthwise_quantize(planes, weights, bias, stride_h, stride_w, mult, row_len, oh, ow,
                         dst, dst_top, dst_left):
     """Depthwise conv [OH, OW] then sign-pack: writes dst int32 [N, *, *, ceil(C*M/32)] at the offset."""
@@ -430,7 +456,7 @@ def _conv2d_taps(x0, x1, wrow, a0, a1, k, j):
                 a1[o] = b + v0 * w0
 
 
-@njit(**_PJIT)
+@_pkernel
 def _conv2d(xpad, weights_t, bias, stride_h, stride_w, out):
     """Float conv: xpad [N,Hp,Wp,I], weights_t [KH,KW*I,O] -> out [N,OH,OW,O].
 
@@ -477,7 +503,7 @@ def _conv2d(xpad, weights_t, bias, stride_h, stride_w, out):
 # ---------------------------------------------------------------------------------------------
 # sign packing, pooling, batch norm
 # ---------------------------------------------------------------------------------------------
-@njit(**_PJIT)
+@_pkernel
 def _quantize(x, dst, dst_top, dst_left):
     """Sign-pack x float32 [N,H,W,C] into dst int32 [N,*,*,ceil(C/32)] at (dst_top, dst_left)."""
     n_img, h, w, c = x.shape
@@ -513,7 +539,7 @@ def _pool_pixel(x, n, oy, ox, fh, fw, sh, sw, pad_top, pad_left, res):
                 res[ch] = v if res[ch] < v else res[ch]
 
 
-@njit(**_PJIT)
+@_pkernel
 def _max_pool(x, fh, fw, sh, sw, pad_top, pad_left, out):
     """Max-pool x [N,H,W,C] -> out [N,OH,OW,C]."""
     n_img, oh, ow, c = out.shape
@@ -527,7 +553,7 @@ def _max_pool(x, fh, fw, sh, sw, pad_top, pad_left, out):
                 out[n, oy, ox, ch] = res[ch]
 
 
-@njit(**_PJIT)
+@_pkernel
 def _scale_shift(x, scale, shift, do_mul, do_add, out):
     """Per-channel batch norm as two float32 ops: y = ftz(ftz(x)*s) then y = ftz(y + b) (each optional)."""
     n_img, h, w, c = x.shape
@@ -544,7 +570,7 @@ def _scale_shift(x, scale, shift, do_mul, do_add, out):
                 out[n, y, xx, ch] = v
 
 
-@njit(**_PJIT)
+@_pkernel
 def _pool_bn_quantize(x, fh, fw, sh, sw, pad_top, pad_left, oh, ow, scale, shift, do_mul, do_add,
                       dst, dst_top, dst_left):
     """Fused max-pool -> [mul] -> [add] -> sign-pack: x float32 [N,H,W,C] -> dst int32 at offset."""
@@ -654,7 +680,7 @@ def _bconv_transform(acc, out_mult, out_bias, x_lo, x_hi, dst, n, y, x):
         dst[n, y, x, o] = np.float32(v) * out_mult[o] + out_bias[o]
 
 
-@njit(**_PJIT)
+@_pkernel
 def _bconv(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, out):
     """Binary conv, float output: xpad int32 [N,Hp,Wp,words], filt [KH*KW*words, O] -> out f32 [N,OH,OW,O]."""
     n_img, oh, ow, o_ch = out.shape
@@ -738,7 +764,7 @@ def _bconv_pixel_quad(xpad, n, ys, xs, kh, kw, filt, patch, acc):
             acc[3, o] += _popcount(d0 ^ f0)
 
 
-@njit(**_PJIT)
+@_pkernel
 def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo, x_hi, conv_h, conv_w,
                 fh, fw, ph, pw, pad_top, pad_left, oh, ow, scale, shift, do_mul, do_add, do_quant,
                 out, dst, dst_top, dst_left):
@@ -800,3 +826,140 @@ def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo
             else:
                 for o in range(o_ch):
                     out[n, py, px, o] = res[o]
+
+
+# ---------------------------------------------------------------------------------------------
+# HB-DS first stage with the 1x1 binary conv fused into the depthwise tile
+# ---------------------------------------------------------------------------------------------
+# The first stage stores the 1x1 binary conv's clamped popcount term x = clamp(2*popc, x_lo, x_hi)
+# (small integers) instead of its float output y = T(x) = f32(f32(x)*mult' + bias'). T is monotone per
+# channel (non-decreasing for mult' >= 0, non-increasing for mult' < 0; float rounding keeps order), so
+# max-pooling y equals T(max x) or T(min x) exactly: the next ("rest") step pools the integers, then
+# applies T, batch norm and the sign. A quarter of the bytes of the float tensor cross the stage boundary.
+@njit(**_JIT)
+def _fill_band(x, n, l0, pad_top, pad_left, row_len, lp):
+    """Phase planes of one depthwise tile: lp [1, C, sh, sw, S] from x [N,H,W,C] (zero outside x).
+
+    lp[0, c, ry, rx, q] = xpad[n, i*sh + ry, j*sw + rx, c] for the flat position l0 + q = i*row_len + j:
+    the slice [l0, l0 + S) of ``_phase_planes``' planes, so a tile reads it exactly as it reads those.
+    """
+    _, c, sh, sw, span = lp.shape
+    h, w = x.shape[1], x.shape[2]
+    lp[:] = 0.0
+    for i in range(l0 // row_len, (l0 + span - 1) // row_len + 1):
+        q0 = i * row_len - l0
+        j_lo = max(0, -q0)
+        j_hi = min(row_len, span - q0)
+        for ry in range(sh):
+            iy = i * sh + ry - pad_top
+            if iy < 0 or iy >= h:
+                continue
+            src = x[n, iy].reshape(w * c)  # one image row, (column, channel) order
+            for rx in range(sw):
+                ja = max(j_lo, (pad_left - rx + sw - 1) // sw)
+                jb = min(j_hi, (w - 1 + pad_left - rx) // sw + 1)
+                if jb <= ja:
+                    continue
+                step = np.uint64(sw * c)
+                for ch in range(c):
+                    dst = lp[0, ch, ry, rx]
+                    d0 = np.uint64(q0 + ja)  # >= 0: unsigned indices, no wraparound checks
+                    s0 = np.uint64((ja * sw + rx - pad_left) * c + ch)
+                    for jj in range(np.uint64(jb - ja)):
+                        dst[d0 + jj] = src[s0 + jj * step]
+
+
+@_pkernel
+def _depthwise_bconv1x1(x, pad_top, pad_left, weights, bias, stride_h, stride_w, mult, row_len, oh, ow,
+                        filt, x_lo, x_hi, dst):
+    """Depthwise conv -> sign-pack -> 1x1 binary conv: dst[n, oy, ox, o] = clamp(2*popc, x_lo, x_hi).
+
+    x float32 [N,H,W,C] (padded by pad_top/pad_left virtually); each tile of DW_TILE flat positions
+    builds its own slice of the phase planes (``_fill_band``, cache-resident: no image-sized planes
+    buffer) and runs ``_dw_any_tile`` on it. filt int32 [words, O] (``bconv_filter_t`` of a 1x1 filter),
+    dst integer [N, OH, OW, O] (uint8/int16: holds 0..x_hi); popc = sum_w popcount(bits_w XOR filt[w, o]).
+    """
+    n_img, c = x.shape[0], x.shape[3]
+    kh, kw, cm = weights.shape
+    words, o_ch = filt.shape
+    span = DW_TILE + (kh - 1) // stride_h * row_len + (kw - 1) // stride_w
+    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
+    for t in prange(n_img * n_tiles):
+        n = t // n_tiles
+        l0 = (t % n_tiles) * DW_TILE
+        tile = min(DW_TILE, (oh * row_len - l0 + 15) // 16 * 16)  # the last tile: only what is left
+        lp = np.empty((1, c, stride_h, stride_w, span), np.float32)
+        acc = np.empty((cm, tile), np.float32)
+        bits = np.empty((words, tile), np.int32)
+        popc = np.empty(o_ch, np.int32)
+        _fill_band(x, n, l0, pad_top, pad_left, row_len, lp)
+        _dw_any_tile(lp, 0, 0, weights, bias, stride_h, stride_w, mult, row_len, acc)
+        _pack_tile(acc, bits)
+        oy = l0 // row_len
+        ox = l0 % row_len
+        for li in range(tile):
+            if oy < oh and ox < ow:
+                for o in range(o_ch):
+                    popc[o] = 0
+                for wd in range(words):
+                    b = bits[wd, li]
+                    for o in range(o_ch):
+                        popc[o] += _popcount(b ^ filt[wd, o])
+                row = dst[n, oy, ox]
+                for o in range(o_ch):
+                    row[o] = min(max(2 * popc[o], x_lo), x_hi)
+            ox += 1
+            if ox == row_len:
+                ox = 0
+                oy += 1
+
+
+@_pkernel
+def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, out_bias, use_min,
+                       scale, shift, do_mul, do_add, dst, dst_top, dst_left):
+    """Max-pool of T(x) via the integers, then [mul] [add] and sign-pack into dst int32 at the offset.
+
+    xs integer [N,H,W,O] from ``_depthwise_bconv1x1``; per channel o the pooled value is
+    T(max x) (use_min[o] False) or T(min x) (True), T(x) = f32(f32(x)*out_mult[o] + out_bias[o]);
+    then v = ftz(v), v = ftz(v*scale), v = ftz(v + shift), bit = v <= -FLT_MIN (as ``_pool_bn_quantize``).
+    """
+    n_img, h, w, c = xs.shape
+    words = dst.shape[3]
+    for t in prange(n_img * oh):
+        n = t // oh
+        oy = t % oh
+        hi = np.empty(c, np.int32)
+        lo = np.empty(c, np.int32)
+        res = np.empty(c, np.float32)
+        for ox in range(ow):
+            for ch in range(c):
+                hi[ch] = -2147483647
+                lo[ch] = 2147483647
+            for fy in range(fh):
+                iy = oy * sh + fy - pad_top
+                if iy < 0 or iy >= h:
+                    continue
+                for fx in range(fw):
+                    ix = ox * sw + fx - pad_left
+                    if ix < 0 or ix >= w:
+                        continue
+                    row = xs[n, iy, ix]
+                    for ch in range(c):
+                        v = np.int32(row[ch])
+                        hi[ch] = max(hi[ch], v)
+                        lo[ch] = min(lo[ch], v)
+            for ch in range(c):
+                q = lo[ch] if use_min[ch] else hi[ch]
+                v = np.float32(q) * out_mult[ch] + out_bias[ch]
+                v = _ftz(v)
+                if do_mul:
+                    v = _ftz(v * scale[ch])
+                if do_add:
+                    v = _ftz(v + shift[ch])
+                res[ch] = v
+            for wd in range(words):
+                u = np.uint32(0)
+                for b in range(min(32, c - wd * 32)):
+                    if res[wd * 32 + b] <= -FLT_MIN:
+                        u |= np.uint32(1) << np.uint32(b)
+                dst[n, oy + dst_top, ox + dst_left, wd] = np.int32(u)

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 from collections import OrderedDict
@@ -19,14 +20,16 @@ from ..errors import HbvprError
 from ..paths import models_dir
 from .graph import EngineGraph
 
-_MAX_PLANS = 3  # plans (buffers) kept per model, by chunk size
-# batches run in chunks, so that the intermediate tensors of a chunk stay in the CPU caches (a whole
-# batch of 64 at once would stream ~100 MB through memory per layer): one image at a time with 1
-# thread; with several threads 8 images per thread, which keeps the fork/join count per image low
-# (measured: with 1 image per thread, an OpenMP team whose second core is busy with another process
-# spends most of its time spin-waiting at the ~6 joins per chunk).
-_IMAGES_PER_THREAD_SERIAL = 1
-_IMAGES_PER_THREAD_PARALLEL = 8
+_MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
+# How a batch runs (results never depend on it):
+# - 1 thread: one image at a time through a serial plan, so a chunk's intermediates stay in the caches
+#   (a whole batch of 64 at once would stream ~100 MB through memory per layer) and no OpenMP region
+#   is entered;
+# - T > 1 threads and N >= T images: T Python threads each take the next unclaimed image and run it
+#   through their own serial plan (nogil kernels, per-thread buffers): every core runs whole networks
+#   with no fork/join barrier (per-op prange regions made each core wait ~6 times per image, and an
+#   OpenMP team whose second core is busy spin-waits), and a core slowed by another process does fewer;
+# - T > 1 threads and N < T (batch 1): the kernels' prange loops split each op over the threads.
 
 
 def _max_threads() -> int:
@@ -36,10 +39,11 @@ def _max_threads() -> int:
 
 
 class EngineModel:
-    """A compiled engine graph: ``forward``, ``describe``, ``layer_times``; ``threads`` numba threads per call.
+    """A compiled engine graph: ``forward``, ``describe``, ``layer_times``; ``threads`` threads per call.
 
-    ``fuse_stages=True`` lets kernel fusion cross the first/rest stage boundary (about 0.15 ms faster
-    for HB12-FN; HB-DS's 1x1 binary conv is then timed together with pool1/bn2 as a "first" step).
+    ``fuse_stages=True`` lets kernel fusion cross the first/rest stage boundary (HB-DS's 1x1 binary
+    conv is then timed together with pool1/bn2 as a "first" step). Since the default plan passes the
+    1x1 conv's small integers across the boundary (see runner.py) it is no faster for HB12-FN.
     """
 
     kind = "BNN"
@@ -54,6 +58,7 @@ class EngineModel:
         self.input_shape = tuple(int(v) for v in graph.input_shape)
         self.output_shape = tuple(int(v) for v in self.shapes[-1])
         self._plans: OrderedDict = OrderedDict()
+        self._executor = None  # worker threads for batch parts 1..T-1 (part 0 runs on the caller's thread)
         self._last = None
         self._lock = threading.Lock()  # plans own their buffers: one forward at a time per model
 
@@ -68,6 +73,10 @@ class EngineModel:
         limit = _max_threads()
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not 1 <= value <= limit:
             raise HbvprError(f"threads must be an integer in 1..{limit} (NUMBA_NUM_THREADS), got {value!r}")
+        executor = getattr(self, "_executor", None)
+        if executor is not None and int(value) != getattr(self, "_threads", None):
+            executor.shutdown(wait=False)
+            self._executor = None
         self._threads = int(value)
 
     @property
@@ -82,18 +91,22 @@ class EngineModel:
                 "preprocess": f"cv2.INTER_LINEAR {self.input_shape[0]}x{self.input_shape[1]} RGB /255"}
 
     # ---- running -----------------------------------------------------------------------------
-    def _plan(self, batch: int):
-        """Return the (cached) plan, with its preallocated buffers, for chunks of ``batch`` images."""
+    def _plan(self, batch: int, parallel: bool = True, worker: int = 0):
+        """Return the (cached) plan, with its preallocated buffers, for chunks of ``batch`` images.
+
+        ``parallel``: prange kernels or their serial twins; ``worker``: which batch part's thread owns it.
+        """
         from .runner import Plan
 
-        plan = self._plans.get(batch)
+        key = (batch, parallel, worker)
+        plan = self._plans.get(key)
         if plan is None:
-            plan = Plan(self.graph, batch, self.fuse_stages)
-            self._plans[batch] = plan
-            while len(self._plans) > _MAX_PLANS:
+            plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel)
+            self._plans[key] = plan
+            while len(self._plans) > _MAX_PLANS + self._threads:
                 self._plans.popitem(last=False)
         else:
-            self._plans.move_to_end(batch)
+            self._plans.move_to_end(key)
         return plan
 
     def _check_input(self, x) -> np.ndarray:
@@ -112,32 +125,74 @@ class EngineModel:
     def forward(self, x: np.ndarray) -> np.ndarray:
         """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5).
 
-        Any N; images run in chunks (1 image with 1 thread, 8 per thread otherwise), each kernel's
-        (image, row/tile) iterations split over the threads; results do not depend on the chunking.
+        Any N. With T threads and N >= T, T threads run whole images concurrently, one single-threaded
+        network each; with N < T each kernel's loops are split over the threads. Results do not depend
+        on the split.
         """
-        import numba
-
         x = self._check_input(x)
         n = x.shape[0]
-        per_thread = _IMAGES_PER_THREAD_SERIAL if self._threads == 1 else _IMAGES_PER_THREAD_PARALLEL
-        chunk = min(n, self._threads * per_thread)
         out = np.empty((n, *self.output_shape), np.float32)
         with self._lock:
-            previous = numba.get_num_threads()
-            numba.set_num_threads(self._threads)
-            try:
-                plan = self._plan(chunk)
-                times = [0.0] * len(plan.steps)
-                for start in range(0, n, chunk):
-                    stop = min(start + chunk, n)
-                    if stop - start != plan.batch:
-                        plan = self._plan(stop - start)
-                    out[start:stop] = plan.run(x[start:stop])
-                    times = [a + b for a, b in zip(times, plan.times_ms)]
-                self._last = (plan.steps, times)
-            finally:
-                numba.set_num_threads(previous)
+            if self._threads == 1:
+                self._plan(1, parallel=False, worker=0)
+                self._last = self._run_part(x, out, itertools.count(), 0)
+            elif n >= self._threads:
+                self._last = self._run_split(x, out)
+            else:
+                self._last = self._run_parallel(x, out)
         return out
+
+    def _run_split(self, x: np.ndarray, out: np.ndarray):
+        """Run the batch on T threads, whole images each (serial kernels); per-step times summed.
+
+        Each thread takes the next unclaimed image until none is left (a core slowed by another process
+        then simply does fewer images); thread 0 is the caller's.
+        """
+        from concurrent.futures import ThreadPoolExecutor, wait
+
+        parts = self._threads
+        for worker in range(parts):  # create the plans here: the plan cache is not thread-safe
+            self._plan(1, parallel=False, worker=worker)
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=parts - 1, thread_name_prefix="hbvpr-engine")
+        claim = itertools.count()  # next(claim) is atomic under the GIL
+        futures = [self._executor.submit(self._run_part, x, out, claim, k) for k in range(1, parts)]
+        try:
+            results = [self._run_part(x, out, claim, 0)]
+        finally:  # never leave a worker writing into the plans after the lock is released
+            wait(futures)
+        results += [f.result() for f in futures]
+        steps = results[0][0]
+        times = [sum(col) for col in zip(*(r[1] for r in results))]
+        return steps, times
+
+    def _run_part(self, x: np.ndarray, out: np.ndarray, claim, worker: int):
+        """Run images next(claim), ... (< N) one at a time through worker's serial plan; return (steps, ms).
+
+        Does not touch the plan cache (it runs on worker threads); ``ms`` per step summed over the images.
+        """
+        plan = self._plans[(1, False, worker)]
+        times = [0.0] * len(plan.steps)
+        n = x.shape[0]
+        for i in claim:
+            if i >= n:
+                break
+            plan.run(x[i:i + 1], out[i:i + 1])
+            times = [a + b for a, b in zip(times, plan.times_ms)]
+        return plan.steps, times
+
+    def _run_parallel(self, x: np.ndarray, out: np.ndarray):
+        """Run the whole (small) batch at once with the prange kernels on T numba threads."""
+        import numba
+
+        previous = numba.get_num_threads()
+        numba.set_num_threads(self._threads)
+        try:
+            plan = self._plan(x.shape[0], parallel=True)
+            plan.run(x, out)
+        finally:
+            numba.set_num_threads(previous)
+        return plan.steps, list(plan.times_ms)
 
     def forward_intermediates(self, x: np.ndarray) -> list:
         """Run op by op with the unfused kernels; return every op's output (for checks against LCE)."""
@@ -195,7 +250,8 @@ class EngineModel:
     def layer_times(self) -> list:
         """Per-step times of the last ``forward`` (whole batch): [{name, kind, stage ("first"/"rest"), ms}].
 
-        ``ms`` is the step's wall time summed over the chunks of the batch.
+        ``ms`` is the step's wall time summed over the batch's images (or chunks); with several
+        threads running images concurrently the sum is per-thread time and can exceed the call's wall time.
 
         A step is one kernel call; fused ops appear as one step named ``"conv2+pool2+bn3_mul+..."``
         (kind likewise joined by '+'). Fusion never crosses the first/rest stage boundary.
@@ -234,7 +290,7 @@ def resolve_model_path(source) -> Path:
 def load_model(source, threads: int = 1, fuse_stages: bool = False) -> EngineModel:
     """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``.
 
-    ``fuse_stages``: see ``EngineModel`` (faster, but per-stage times are no longer separable).
+    ``fuse_stages``: see ``EngineModel`` (per-stage times are then no longer separable).
     """
     if isinstance(source, EngineGraph):
         return EngineModel(source, threads=threads, fuse_stages=fuse_stages)

@@ -3,11 +3,14 @@
 A ``Plan`` preallocates every buffer once (activations, bit-packed buffers with their zero-word
 padding border for the next binary conv, the phase-split input of the depthwise conv) and turns the
 op list into a few fused steps. By default fusion never crosses a stage boundary (``"first"``/``"rest"``),
-so per-step times add up to the per-stage times; with ``fuse_stages=True`` it may (faster: HB-DS's 1x1
+so per-step times add up to the per-stage times; with ``fuse_stages=True`` it may (HB-DS's 1x1
 binary conv then runs inside the pool1 step, whose stage is reported as ``"first"``). Fused patterns
 (all exact, see kernels.py):
 
-- ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage)
+- ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage); when a
+  ``max_pool2d [-> mul] [-> add] -> quantize`` follows, the first stage stores the bconv's small
+  integers clamp(2*popc) and the pool step pools those and applies the bconv's float transform
+  (exact: the transform is monotone per channel; 4x fewer bytes cross the stage boundary)
 - ``bconv2d -> max_pool2d [-> mul] [-> add] [-> quantize]``  (only the pooled pixels are computed)
 - ``max_pool2d [-> mul] [-> add] [-> quantize]``
 - ``mul [-> add]``
@@ -47,15 +50,22 @@ class _Tensor:
     def __init__(self, array, h, w, c, packed=False, top=0, left=0):
         self.array, self.h, self.w, self.c = array, h, w, c
         self.packed, self.top, self.left = packed, top, left
+        self.transform = None  # (mult', bias', use_min) when array holds a 1x1 bconv's clamp(2*popc) ints
 
 
 class Plan:
-    """Fused kernels with preallocated buffers for ``graph`` at batch size ``batch``."""
+    """Fused kernels with preallocated buffers for ``graph`` at batch size ``batch``.
 
-    def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False):
+    ``parallel=False`` runs the serial twins of the kernels (one thread, the caller's; nogil, so several
+    plans can run at once on different Python threads).
+    """
+
+    def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False, parallel: bool = True):
         self.graph = graph
         self.batch = batch
         self.fuse_stages = fuse_stages
+        self.parallel = parallel
+        self.kernels = K.kernel_set(parallel)  # prange kernels, or their serial twins (no OpenMP region)
         self.ops = graph.ops
         self.shapes = graph.validate()
         h, w, c = graph.input_shape
@@ -110,6 +120,7 @@ class Plan:
 
     # ---- compilation ------------------------------------------------------------------------
     def _compile(self, i: int, cur: _Tensor):
+        k = self.kernels
         op = self.ops[i]
         if op.kind == "depthwise_conv2d":
             return self._depthwise(i, cur)
@@ -122,7 +133,7 @@ class Plan:
         if op.kind == "quantize":
             out = self._bits_buffer(i, cur.h, cur.w, cur.c)
             src, d = self._source(cur), out.array
-            self._add([op], lambda: K._quantize(src(), d, out.top, out.left))
+            self._add([op], lambda: k._quantize(src(), d, out.top, out.left))
             return i + 1, out
         # mul / add (+ add)
         ops = [op] + (self._chain(i, ("add",)) if op.kind == "mul" else [])
@@ -132,10 +143,11 @@ class Plan:
         scale, shift = ftz_array(scale), ftz_array(shift)
         out = self._float_buffer(cur.h, cur.w, cur.c)
         src, d, do_add = self._source(cur), out.array, ops[-1].kind == "add"
-        self._add(ops, lambda: K._scale_shift(src(), scale, shift, do_mul, do_add, d))
+        self._add(ops, lambda: k._scale_shift(src(), scale, shift, do_mul, do_add, d))
         return i + len(ops), out
 
     def _depthwise(self, i: int, cur: _Tensor):
+        k = self.kernels
         op = self.ops[i]
         p = op.params
         wts = np.ascontiguousarray(op.arrays["weights"], np.float32)
@@ -145,12 +157,7 @@ class Plan:
         mult = int(p["depth_multiplier"])
         oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
         row_len, plane = plane_geometry(oh, cur.w + pl + pr, kh, kw, sh, sw)
-        planes = np.zeros((self.batch, cur.c, sh, sw, plane), np.float32)  # border cells stay 0
         src = self._source(cur)
-
-        def split():
-            K._phase_planes(src(), pt, pl, sh, sw, row_len, planes)
-
         tail = self._chain(i, ("quantize", "bconv2d"))
         if len(tail) == 2:
             b = tail[1]
@@ -158,6 +165,12 @@ class Plan:
             pooled = self.fuse_stages and self._chain(i + 2, ("max_pool2d",))
             if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1] or pooled:
                 tail = tail[:1]  # (with fuse_stages, a pooled 1x1 bconv fuses with its pool instead)
+        if len(tail) == 2 and self._pools_to_bits(i + 3):
+            return self._depthwise_bconv_ints(i, cur, tail[1], pt, pl, oh, ow, row_len)
+        planes = np.zeros((self.batch, cur.c, sh, sw, plane), np.float32)  # border cells stay 0
+
+        def split():
+            k._phase_planes(src(), pt, pl, sh, sw, row_len, planes)
         if len(tail) == 2:  # depthwise -> quantize (packed buffer) -> 1x1 bconv, one step
             b = tail[1]
             fb = b.arrays["filter_bits"]
@@ -170,8 +183,8 @@ class Plan:
 
             def run():
                 split()
-                K._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, bits, 0, 0)
-                K._bconv(bits, 1, 1, filt, 1, 1, m2, b2, lo, hi, d)
+                k._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, bits, 0, 0)
+                k._bconv(bits, 1, 1, filt, 1, 1, m2, b2, lo, hi, d)
             self._add([op, *tail], run)
             return i + 3, out
         if len(tail) == 1:
@@ -180,7 +193,7 @@ class Plan:
 
             def run():
                 split()
-                K._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, d, out.top, out.left)
+                k._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, d, out.top, out.left)
             self._add([op, tail[0]], run)
             return i + 2, out
         out = self._float_buffer(oh, ow, cm)
@@ -188,11 +201,43 @@ class Plan:
 
         def run():
             split()
-            K._depthwise(planes, wts, bias, sh, sw, mult, row_len, d)
+            k._depthwise(planes, wts, bias, sh, sw, mult, row_len, d)
         self._add([op], run)
         return i + 1, out
 
+    def _pools_to_bits(self, j: int) -> bool:
+        """True if op j is a max-pool whose [mul] [add] tail ends in a quantize (the pooled-ints pattern)."""
+        if j >= len(self.ops) or self.ops[j].kind != "max_pool2d":
+            return False
+        return self._bn_tail(j)[5]
+
+    def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, pt: int, pl: int, oh: int, ow: int, row_len: int):
+        """Step for depthwise -> quantize -> 1x1 bconv storing clamp(2*popc) (pooled and transformed next)."""
+        k = self.kernels
+        op = self.ops[i]
+        p = op.params
+        wts = np.ascontiguousarray(op.arrays["weights"], np.float32)
+        bias = np.ascontiguousarray(op.arrays["bias"], np.float32)
+        sh, sw = p["stride"]
+        mult = int(p["depth_multiplier"])
+        fb = b.arrays["filter_bits"]
+        filt = bconv_filter_t(fb)
+        m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
+                                                b.params["channels_in"], b.params["activation"])
+        dtype = np.uint8 if hi <= 255 else np.int16 if hi <= 32767 else np.int32
+        ints = np.zeros((self.batch, oh, ow, fb.shape[0]), dtype)
+
+        src = self._source(cur)
+
+        def run():
+            k._depthwise_bconv1x1(src(), pt, pl, wts, bias, sh, sw, mult, row_len, oh, ow, filt, lo, hi, ints)
+        self._add([op, *self.ops[i + 1:i + 3]], run)
+        out = _Tensor(ints, oh, ow, fb.shape[0])
+        out.transform = (m2, b2, m2 < 0)  # y = T(x) of the ints, monotone per channel (see kernels.py)
+        return i + 3, out
+
     def _conv2d(self, i: int, cur: _Tensor):
+        k = self.kernels
         op = self.ops[i]
         wts = op.arrays["weights"]
         o, kh, kw, _ = wts.shape
@@ -208,10 +253,10 @@ class Plan:
 
         def run():
             if padded:
-                K._pad_nhwc(src(), pt, pl, xpad)
-                K._conv2d(xpad, wt, bias, sh, sw, d)
+                k._pad_nhwc(src(), pt, pl, xpad)
+                k._conv2d(xpad, wt, bias, sh, sw, d)
             else:
-                K._conv2d(src(), wt, bias, sh, sw, d)
+                k._conv2d(src(), wt, bias, sh, sw, d)
         self._add([op], run)
         return i + 1, out
 
@@ -236,6 +281,7 @@ class Plan:
         return ops, scale, shift, do_mul, do_add, do_quant
 
     def _bconv(self, i: int, cur: _Tensor):
+        k = self.kernels
         op = self.ops[i]
         p = op.params
         fb = op.arrays["filter_bits"]
@@ -252,7 +298,7 @@ class Plan:
         if not pool:
             out = self._float_buffer(oh, ow, o)
             d = out.array
-            self._add([op], lambda: K._bconv(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, d))
+            self._add([op], lambda: k._bconv(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, d))
             return i + 1, out
         pop = pool[0]
         fh, fw = pop.params["filter"]
@@ -268,35 +314,46 @@ class Plan:
         top, left = out.top, out.left
 
         def run():
-            K._bconv_pool(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
+            k._bconv_pool(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
                           scale, shift, do_mul, do_add, do_quant, fout, dst, top, left)
         self._add([op, pop, *tail], run)
         return i + 2 + len(tail), out
 
     def _pool(self, i: int, cur: _Tensor):
+        k = self.kernels
         op = self.ops[i]
         fh, fw = op.params["filter"]
         sh, sw = op.params["stride"]
         oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, fh, fw, op.params["stride"], op.params["padding"])
         tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i)
         src = self._source(cur)
+        if cur.transform is not None:  # pooled ints of a fused 1x1 bconv (do_quant: see _pools_to_bits)
+            m2, b2, use_min = cur.transform
+            out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
+            x, d = cur.array, out.array
+
+            def run_ints():
+                k._xpool_bn_quantize(x, fh, fw, sh, sw, pt, pl, oh, ow, m2, b2, use_min, scale, shift,
+                                     do_mul, do_add, d, out.top, out.left)
+            self._add([op, *tail], run_ints)
+            return i + 1 + len(tail), out
         if do_quant:
             out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
             d = out.array
 
             def run():
-                K._pool_bn_quantize(src(), fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
+                k._pool_bn_quantize(src(), fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
                                     d, out.top, out.left)
             self._add([op, *tail], run)
             return i + 1 + len(tail), out
         out = self._float_buffer(oh, ow, cur.c)
         d = out.array
-        self._add([op], lambda: K._max_pool(src(), fh, fw, sh, sw, pt, pl, d))
+        self._add([op], lambda: k._max_pool(src(), fh, fw, sh, sw, pt, pl, d))
         return i + 1, out
 
     # ---- execution --------------------------------------------------------------------------
-    def run(self, x: np.ndarray) -> np.ndarray:
-        """Run the plan on x float32 [batch, H, W, C]; return a fresh copy of the output."""
+    def run(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Run the plan on x float32 [batch, H, W, C]; return a fresh copy of the output (or fill ``out``)."""
         if x.shape != self._input[0].shape or x.dtype != np.float32 or not x.flags.c_contiguous:
             raise ValueError("plan input must be C-contiguous float32 of the planned shape")
         self._input[0] = x
@@ -305,4 +362,7 @@ class Plan:
             t0 = clock()
             step.run()
             self.times_ms[k] = (clock() - t0) * 1e3
-        return self.output.copy()
+        if out is None:
+            return self.output.copy()
+        out[...] = self.output
+        return out

@@ -8,7 +8,9 @@ so a change of method, weights, preprocessing or any file invalidates the entry.
 folder, is fsynced and moved into place with ``os.replace``; the JSON record is written last and names the
 checksum of the array, so an interrupted run leaves either no entry or a complete one, and a stale or torn
 array is caught by its checksum. An entry that fails to load or whose checksum does not match is deleted and
-recomputed.
+recomputed. Loaded descriptors are a read-only memory map of the array file (no copy: on a VM each fresh
+page of a copied 132 MB array costs a page fault; the checksum pass maps the file's cached pages); the
+map stays valid when the entry is later replaced or deleted, since entries are never written in place.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,17 +52,24 @@ class DescriptorCache:
 
     def __init__(self, root: Path | None = None):
         self.root = Path(root) if root is not None else paths.cache_dir() / "descriptors"
+        self._pending: list[threading.Thread] = []
 
     def key(self, describer_key: dict, files: list[Path]) -> str:
         """Return the hex key for a describer's ``cache_key()`` and the files' paths/sizes/mtimes."""
         stats = []
+        folders: dict[str, str] = {}  # abspath(p) == join(abspath(dirname(p)), basename(p)), once per folder
         for p in files:
+            head, tail = os.path.split(os.fspath(p))
+            folder = folders.get(head)
+            if folder is None:
+                folder = folders[head] = os.path.abspath(head or os.curdir)
+            full = os.path.join(folder, tail) if tail else os.path.abspath(p)
             try:
-                st = os.stat(p)
+                st = os.stat(full)
             except OSError:
-                stats.append([os.path.abspath(p), -1, -1])
+                stats.append([full, -1, -1])
                 continue
-            stats.append([os.path.abspath(p), st.st_size, st.st_mtime_ns])
+            stats.append([full, st.st_size, st.st_mtime_ns])
         blob = json.dumps({"version": CACHE_VERSION, "describer": describer_key, "files": stats},
                           sort_keys=True, default=str)
         return hashlib.sha256(blob.encode()).hexdigest()
@@ -83,7 +93,7 @@ class DescriptorCache:
             return None
         try:
             record = json.loads(record_path.read_text())
-            desc = np.load(path, allow_pickle=False)
+            desc = np.load(path, allow_pickle=False, mmap_mode="r")  # page cache mapped, not copied
             keep = np.asarray(record["keep"], dtype=bool)
             bad = [str(b) for b in record["bad_files"]]
             if record["sha256"] != _checksum(desc) or int(keep.sum()) != len(desc) or desc.ndim != 2:
@@ -93,6 +103,27 @@ class DescriptorCache:
             self._drop(key)
             return None
         return CacheEntry(desc, keep, bad)
+
+    def store_in_background(self, key: str, entry: CacheEntry) -> None:
+        """Start ``store(key, entry)`` in a thread (the write and fsync overlap the caller's work).
+
+        ``flush()`` waits for it; a failed write is reported there as a warning. The entry stays
+        atomic: a process killed mid-write leaves no entry (at most a stray temporary file).
+        """
+        thread = threading.Thread(target=self._store_or_warn, args=(key, entry), name="hbvpr-cache-store")
+        thread.start()
+        self._pending.append(thread)
+
+    def _store_or_warn(self, key: str, entry: CacheEntry) -> None:
+        try:
+            self.store(key, entry)
+        except OSError as exc:
+            warnings.warn(f"hbvpr: could not write the descriptor cache under {self.root}: {exc}", stacklevel=2)
+
+    def flush(self) -> None:
+        """Wait until every ``store_in_background`` write has finished."""
+        while self._pending:
+            self._pending.pop().join()
 
     def store(self, key: str, entry: CacheEntry) -> Path:
         """Write ``entry`` atomically (array, then the JSON record; temp file + fsync + os.replace)."""

@@ -5,11 +5,16 @@ Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``typ
 "20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
 scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
 ("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
-``gt_rule``, ``skipped_images``, ``cache_hit``.
+``gt_rule``, ``skipped_images``, ``cache_hit``, and ``pr_curve`` {"recall": [...], "precision": [...]}: the
+points the AUC integrates, in decreasing-threshold order, the first being VPR-Bench's appended end point
+(R=0, P=1), one more per distinct best-match score (so at most n_query + 1);
+``auc == trapezoid(precision, recall)``. :func:`json_text` writes results with these lists on one line.
 """
 
 from __future__ import annotations
 
+import json
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -82,10 +87,43 @@ def _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench) -> list[dsmo
     return [dsmod.custom_dataset(ref, query, tolerance=tolerance, gt=gt)]
 
 
+def pr_curve_points(curve) -> dict:
+    """Return {"recall": [0, R_1, ...], "precision": [1, P_1, ...]} (floats) of a metrics ``PrCurve``.
+
+    The (R=0, P=1) end point first, then one point per distinct best score, decreasing threshold.
+    """
+    return {"recall": [0.0] + [float(v) for v in curve.recall],
+            "precision": [1.0] + [float(v) for v in curve.precision]}
+
+
+def json_text(obj, indent: int = 2) -> str:
+    """Return ``obj`` as indented JSON text, lists of plain values (numbers, strings) kept on one line.
+
+    ``json.loads(json_text(obj)) == json.loads(json.dumps(obj))``; PR curves of thousands of points then
+    take two lines instead of thousands.
+    """
+
+    def enc(o, level: int) -> str:
+        pad, end = " " * (indent * (level + 1)), " " * (indent * level)
+        if isinstance(o, dict):
+            if not o:
+                return "{}"
+            items = [f"{pad}{json.dumps(str(k))}: {enc(v, level + 1)}" for k, v in o.items()]
+            return "{\n" + ",\n".join(items) + "\n" + end + "}"
+        if isinstance(o, (list, tuple)):
+            if all(o_ is None or isinstance(o_, (bool, int, float, str)) for o_ in o):
+                return json.dumps(list(o))
+            return "[\n" + ",\n".join(pad + enc(v, level + 1) for v in o) + "\n" + end + "]"
+        return json.dumps(o)
+
+    return enc(obj, 0)
+
+
 def _result(method: str, kind: str, dataset: str, n_ref: int, n_query: int, metrics, **extra) -> dict:
     out = {"method": method, "type": kind, "dataset": dataset, "n_ref": n_ref, "n_query": n_query}
     out.update(metrics.as_dict())
     out.update(extra)
+    out["pr_curve"] = pr_curve_points(metrics.curve)
     return out
 
 
@@ -106,13 +144,55 @@ def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
     return res, metrics
 
 
+class _WarmUp:
+    """Run ``describer.warm_up()`` (if it has one) in a background thread; ``wait()`` joins it.
+
+    Loading compiled kernels takes ~1 s for an engine model; overlapped with the cache reads or the
+    extraction it is off the critical path. Errors are ignored here: the timed calls repeat the work
+    and raise them.
+    """
+
+    def __init__(self, describer):
+        warm_up = getattr(describer, "warm_up", None)
+        self._thread = None
+        if callable(warm_up):
+            self._thread = threading.Thread(target=self._run, args=(warm_up,), name="hbvpr-warm-up", daemon=True)
+            self._thread.start()
+
+    @staticmethod
+    def _run(warm_up) -> None:
+        try:
+            warm_up()
+        except Exception:  # noqa: BLE001 - re-raised by the real call (see class docstring)
+            pass
+
+    def wait(self) -> None:
+        """Block until the warm-up has finished."""
+        if self._thread is not None:
+            self._thread.join()
+
+
 def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_size, skip_bad_images, cache,
-                  matcher, recall_denominator, progress):
+                  matcher, recall_denominator, progress, warm_up: _WarmUp | None = None):
     t0 = time.perf_counter()
     common = dict(batch_size=batch_size, threads=threads, skip_bad_images=skip_bad_images, cache=cache,
                   progress=progress)
-    ref = extract(describer, ds.ref_paths, label=f"{describer.name} {ds.name} ref", **common)
-    qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query", **common)
+    try:
+        # a new reference entry is written to the cache while the queries are described
+        ref = extract(describer, ds.ref_paths, label=f"{describer.name} {ds.name} ref",
+                      store_in_background=True, **common)
+        qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query",
+                      store_in_background=True, **common)
+        return _match_and_score(describer, kind, ds, ref, qry, t0, binary=binary, matcher=matcher,
+                                recall_denominator=recall_denominator, warm_up=warm_up, cache=cache,
+                                threads=threads)
+    finally:
+        if cache is not None:
+            cache.flush()
+
+
+def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, recall_denominator, warm_up, cache,
+                     threads):
     skipped = ref.bad_files + qry.bad_files
     gt = ds.gt.subset(qry.keep, ref.keep) if skipped else ds.gt
     own = getattr(describer, "similarity", None)
@@ -132,9 +212,16 @@ def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_
         metric, n_bits, mode = "cosine", None, "cosine"
         q_desc, r_desc = qry.descriptors, ref.descriptors
         bytes_per_image = int(ref.descriptors.shape[1] * 4)
-    m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=matcher, k=max(RECALL_NS))
+    # the warm-up and a new query entry's cache write run while the lists are matched
+    m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=matcher, k=max(RECALL_NS), threads=threads)
     metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=m.similarity, topk_index=m.topk_index,
                               recall_denominator=recall_denominator)
+    # T_i on a quiet process: after the warm-up and the cache writes (their checksum and copy would take a
+    # core); dense matching leaves no BLAS threads spinning (matching.dense_similarity)
+    if warm_up is not None:
+        warm_up.wait()
+    if cache is not None:
+        cache.flush()
     describe_ms = measure_describe_ms(describer, [p for p, k in zip(ds.query_paths, qry.keep) if k])
     res = _result(describer.name, kind, ds.name, int(ref.keep.sum()), int(qry.keep.sum()), metrics,
                   describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
@@ -180,19 +267,19 @@ def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int
         cache = DescriptorCache() if use_cache else None
         from .methods import get_describer, method_kind
 
-        describers = []
+        describers = []  # (describer, kind, warm-up)
         for m in method_list:
             if isinstance(m, (str, Path)):
                 d = get_describer(str(m), weights=weights, allow_random_weights=allow_random_weights,
                                   threads=threads)
-                describers.append((d, method_kind(str(m))))
+                describers.append((d, method_kind(str(m)), _WarmUp(d)))
             else:
-                describers.append((m, getattr(m, "kind", "custom")))
+                describers.append((m, getattr(m, "kind", "custom"), _WarmUp(m)))
         for ds in data:
-            for d, kind in describers:
+            for d, kind, warm in describers:
                 res, met = _evaluate_one(d, kind, ds, binary=binary, threads=threads, batch_size=batch_size,
                                          skip_bad_images=skip_bad_images, cache=cache, matcher=matcher,
-                                         recall_denominator=recall_denominator, progress=progress)
+                                         recall_denominator=recall_denominator, progress=progress, warm_up=warm)
                 results.append(res)
                 curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
     if plot_dir is not None:

@@ -1,8 +1,18 @@
 """Descriptor extraction: threaded decode + ``prepare``, batched ``describe``, cache, T_i timing.
 
-Images are decoded (OpenCV releases the GIL) and passed through ``describer.prepare`` in a thread pool,
-at most ``LOOKAHEAD_BATCHES`` batches ahead of the batched ``describer.describe`` calls in the calling
-thread, so memory stays O(batch_size * prepared image size).
+Two schedules, same results:
+
+- **replicas** (describers with ``replicas(n)``, e.g. the engine BNNs): ``threads`` workers (the calling
+  thread and ``threads - 1`` others), each with its own single-threaded replica and its own preallocated
+  [batch_size, ...] input buffer, take the next batch, decode it, prepare it into the buffer
+  (``prepare_into`` when the describer has it) and describe it. No worker waits on another (no
+  fork/join per layer, no oversubscription), which on a small machine shared with other processes is
+  faster than one multi-threaded describe fed by decode threads.
+- **pipeline** (any other describer): images are decoded (OpenCV releases the GIL) and passed through
+  ``describer.prepare`` in a thread pool, at most ``LOOKAHEAD_BATCHES`` batches ahead of the batched
+  ``describer.describe`` calls in the calling thread.
+
+Either way memory stays O(threads * batch_size * prepared image size) besides the [N, D] output.
 
 ``describe_ms`` (the paper's T_i) = median wall time of ``describer.describe`` on *one* prepared image
 (batch 1), decoding and resizing excluded, over up to ``TIMING_SAMPLES`` images spread evenly over the
@@ -15,6 +25,7 @@ from __future__ import annotations
 import os
 import statistics
 import sys
+import threading
 import time
 import warnings
 from collections import deque
@@ -29,7 +40,7 @@ from .cache import CacheEntry, DescriptorCache
 from .images import BadImageError, read_rgb
 
 LOOKAHEAD_BATCHES = 2
-TIMING_SAMPLES = 20
+TIMING_SAMPLES = 10  # batch-1 calls timed per run (plus one untimed warm-up); T_i = their median
 
 
 @dataclass
@@ -127,10 +138,114 @@ def _extract_files(describer, files: list[Path], *, batch_size: int, threads: in
     return (out if filled == n else out[:filled].copy()), keep, bad
 
 
+def _replica_workers(describer, threads: int) -> list | None:
+    make = getattr(describer, "replicas", None)
+    if threads < 2 or not callable(make):
+        return None
+    workers = list(make(threads))
+    return workers if len(workers) > 1 else None
+
+
+def _prepare_into(describer, image: np.ndarray, out: np.ndarray) -> None:
+    into = getattr(describer, "prepare_into", None)
+    if callable(into):
+        into(image, out)
+        return
+    x = describer.prepare(image)
+    if np.shape(x) != out.shape:
+        raise HbvprError(f"describer {describer.name} prepared images of different shapes "
+                         f"({list(out.shape)} and {list(np.shape(x))}); cannot batch them")
+    out[...] = x
+
+
+def _extract_replicas(workers: list, files: list[Path], *, batch_size: int, skip_bad_images: bool,
+                      progress: bool, label: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Run the "replicas" schedule (module docstring); return (descriptors, keep, bad files)."""
+    n = len(files)
+    keep = np.ones(n, dtype=bool)
+    starts = list(range(0, n, batch_size))
+    lock = threading.Lock()
+    state: dict = {"next": 0, "out": None, "error": None, "bad": []}
+
+    def take() -> int | None:
+        with lock:
+            if state["error"] is not None or state["next"] >= len(starts):
+                return None
+            state["next"] += 1
+            return starts[state["next"] - 1]
+
+    def store(rows: list[int], desc: np.ndarray, describer) -> None:
+        with lock:
+            out = state["out"]
+            if out is None:
+                out = state["out"] = np.empty((n, desc.shape[1]), dtype=desc.dtype)
+            elif desc.shape[1] != out.shape[1]:
+                raise HbvprError(f"describer {describer.name} changed its descriptor size "
+                                 f"from {out.shape[1]} to {desc.shape[1]}")
+            out[rows] = desc
+
+    def work(describer, bar) -> None:
+        buf = None
+        try:
+            while (a := take()) is not None:
+                rows = []
+                for i in range(a, min(a + batch_size, n)):
+                    try:
+                        image = read_rgb(files[i])
+                    except BadImageError as exc:
+                        if not skip_bad_images:
+                            raise
+                        with lock:
+                            keep[i] = False
+                            state["bad"].append((i, str(exc.path)))
+                        continue
+                    if buf is None:
+                        first = np.asarray(describer.prepare(image))
+                        buf = np.empty((batch_size, *first.shape), dtype=first.dtype)
+                        buf[0] = first
+                    else:
+                        _prepare_into(describer, image, buf[len(rows)])
+                    rows.append(i)
+                if rows:
+                    desc = _check_output(describer, describer.describe(buf[: len(rows)]), len(rows))
+                    store(rows, desc, describer)
+                with lock:
+                    bar.update(min(a + batch_size, n) - a)
+        except BaseException as exc:  # noqa: BLE001 - handed to the calling thread, re-raised there
+            with lock:
+                if state["error"] is None:
+                    state["error"] = exc
+
+    with _progress(n, label, progress) as bar:
+        others = [threading.Thread(target=work, args=(w, bar), name=f"hbvpr-extract-{k}", daemon=True)
+                  for k, w in enumerate(workers[1:], 1)]
+        for t in others:
+            t.start()
+        try:
+            work(workers[0], bar)
+            for t in others:
+                t.join()
+        except BaseException as exc:  # e.g. Ctrl-C while joining: stop the workers after their batch
+            with lock:
+                state["error"] = state["error"] or exc
+            raise
+    if state["error"] is not None:
+        raise state["error"]
+    bad = [path for _, path in sorted(state["bad"])]
+    for path in bad:
+        warnings.warn(f"hbvpr: skipping unreadable image {path}", stacklevel=3)
+    out = state["out"]
+    if out is None:
+        raise HbvprError(f"no readable images in {label or 'the image list'} ({len(bad)} skipped)")
+    return (out if not bad else out[keep]), keep, bad
+
+
 def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int | None = None,
             skip_bad_images: bool = False, cache: DescriptorCache | None = None, progress: bool = True,
-            label: str = "") -> Extraction:
+            label: str = "", store_in_background: bool = False) -> Extraction:
     """Return the descriptors [n_kept, D] of ``files`` (cache first; computed and stored on a miss).
+
+    ``store_in_background``: write a new cache entry in a thread (``cache.flush()`` waits for it).
 
     Unreadable images raise :class:`~hbvpr.vpr.images.BadImageError` naming the file, or are skipped
     (``keep[i] = False``) with ``skip_bad_images``.
@@ -150,9 +265,16 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
             if entry.bad_files and not skip_bad_images:
                 raise BadImageError(entry.bad_files[0], "not a decodable image (recorded in the descriptor cache)")
             return Extraction(entry.descriptors, entry.keep, entry.bad_files, time.perf_counter() - t0, True)
-    desc, keep, bad = _extract_files(describer, files, batch_size=batch_size, threads=threads,
-                                     skip_bad_images=skip_bad_images, progress=progress, label=label)
-    if cache is not None:
+    workers = _replica_workers(describer, threads)
+    if workers is not None:
+        desc, keep, bad = _extract_replicas(workers, files, batch_size=batch_size,
+                                            skip_bad_images=skip_bad_images, progress=progress, label=label)
+    else:
+        desc, keep, bad = _extract_files(describer, files, batch_size=batch_size, threads=threads,
+                                         skip_bad_images=skip_bad_images, progress=progress, label=label)
+    if cache is not None and store_in_background:
+        cache.store_in_background(key, CacheEntry(desc, keep, bad))
+    elif cache is not None:
         try:
             cache.store(key, CacheEntry(desc, keep, bad))
         except OSError as exc:

@@ -8,6 +8,7 @@ The content decides the format, not the name (Nordland sample PNGs are named ``.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -30,11 +31,13 @@ def list_images(folder, what: str = "image folder") -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise HbvprError(f"{what} not found: {folder}")
-    files = [
-        p
-        for p in folder.iterdir()
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_EXTENSIONS
-    ]
+    try:
+        with os.scandir(folder) as entries:  # the entries' types come with the listing: no stat per file
+            files = [folder / e.name for e in entries
+                     if not e.name.startswith(".") and os.path.splitext(e.name)[1].lower() in IMAGE_EXTENSIONS
+                     and e.is_file()]
+    except OSError as exc:
+        raise HbvprError(f"cannot list {what} {folder}: {exc.strerror or exc}") from None
     if not files:
         raise HbvprError(f"{what} {folder} holds no images ({', '.join(IMAGE_EXTENSIONS)})")
     return sorted(files, key=lambda p: natural_key(p.name))

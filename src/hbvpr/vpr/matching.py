@@ -19,6 +19,8 @@ toward the lowest reference index, top-k lists are ordered by (score descending,
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -30,6 +32,7 @@ from ..errors import HbvprError
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
 DEFAULT_TOPK = 20
 MATCHERS = ("auto", "dense", "blocked", "faiss-flat", "faiss-hnsw")
+PARALLEL_MIN_ROWS = 256  # dense matching splits the query rows over threads in bands of at least this
 
 
 @dataclass
@@ -212,14 +215,64 @@ def _faiss_match(query, ref, *, binary: bool, n_bits: int | None, hnsw: bool, k:
     return Matches(idx[:, 0].copy(), score[:, 0].copy(), idx, score)
 
 
+def _cpu_count() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - non-Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray:
+    """Return the dense [n_q, n_r] similarity of a cosine/hamming ``_Similarity``, rows split over threads.
+
+    Each of ``threads`` Python threads computes a band of query rows with single-threaded BLAS
+    (``S[a:b] = Q[a:b] @ R.T``, written in place). Each entry is the same dot product, in the same
+    order, as in one multi-threaded GEMM (OpenBLAS splits the output, not the sum), so the values are
+    identical; but no BLAS thread pool is left spinning afterwards (it would slow the engine's timed
+    calls) and a band never waits on another (no stall when another process holds a core).
+    """
+    n_q, n_r = sim.n_query, sim.n_ref
+    threads = _cpu_count() if threads is None else max(1, int(threads))
+    ref_block = sim.ref_block(0, n_r)
+    if threads == 1 or n_q < 2 * PARALLEL_MIN_ROWS or callable(sim.metric):
+        return sim.block(0, n_q, 0, n_r, ref_block)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
+        return sim.block(0, n_q, 0, n_r, ref_block)
+    bands = min(threads, n_q // PARALLEL_MIN_ROWS)
+    bounds = [n_q * i // bands for i in range(bands + 1)]
+    out = np.empty((n_q, n_r), np.float32)
+    errors: list[BaseException] = []
+
+    def band(a: int, b: int) -> None:
+        try:
+            out[a:b] = sim.block(a, b, 0, n_r, ref_block)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
+            errors.append(exc)
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        workers = [threading.Thread(target=band, args=(bounds[i], bounds[i + 1]), name=f"hbvpr-match-{i}")
+                   for i in range(1, bands)]
+        for w in workers:
+            w.start()
+        band(bounds[0], bounds[1])
+        for w in workers:
+            w.join()
+    if errors:
+        raise errors[0]
+    return out
+
+
 def match(query, ref, *, metric: str | Callable = "cosine", n_bits: int | None = None,
-          matcher: str = "auto", k: int = DEFAULT_TOPK, block_rows: int = 1024, block_cols: int = 4096) -> Matches:
+          matcher: str = "auto", k: int = DEFAULT_TOPK, block_rows: int = 1024, block_cols: int = 4096,
+          threads: int | None = None) -> Matches:
     """Match query descriptors [n_q, D] against ref descriptors [n_r, D]; return :class:`Matches`.
 
     ``metric``: "cosine" (float descriptors), "hamming" (uint8 packed bits from :func:`pack_signs`,
     ``n_bits`` = D) or a callable ``f(query [b, D], ref [c, D]) -> [b, c]`` (e.g. CoHOG's matcher).
     ``matcher``: "auto" (dense up to ``DENSE_LIMIT_ELEMENTS`` entries, else blocked), "dense", "blocked",
-    "faiss-flat", "faiss-hnsw".
+    "faiss-flat", "faiss-hnsw". ``threads``: dense matching's row bands (default: the usable CPUs).
     """
     if matcher not in MATCHERS:
         raise HbvprError(f"unknown matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
@@ -234,7 +287,7 @@ def match(query, ref, *, metric: str | Callable = "cosine", n_bits: int | None =
         sim = _Similarity(query, ref, metric, n_bits)
         dense = matcher == "dense" or (matcher == "auto" and len(query) * len(ref) <= DENSE_LIMIT_ELEMENTS)
         if dense:
-            out = matches_from_similarity(sim.block(0, len(query), 0, len(ref), sim.ref_block(0, len(ref))))
+            out = matches_from_similarity(dense_similarity(sim, threads))
         else:
             out = match_blocked(sim, k=k, block_rows=block_rows, block_cols=block_cols)
     out.match_s = time.perf_counter() - t0

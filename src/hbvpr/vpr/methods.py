@@ -47,6 +47,8 @@ METHODS: dict[str, MethodSpec] = {
 }
 
 MODEL_SUFFIXES = (".tflite", ".hbvpr")
+# uint8 pixel value v -> f32(v) / f32(255), the engine's input scaling (prepare_image), as a cv2.LUT table
+_DIVIDE_BY_255 = (np.arange(256, dtype=np.float32) / np.float32(255.0)).reshape(1, 256)
 
 
 def list_methods() -> list[str]:
@@ -66,17 +68,26 @@ def _model_file(source: str) -> Path | None:
 
 
 class EngineDescriber:
-    """Adapter: engine model -> Describer (kind "BNN"); descriptor = L2-normalized flattened pool5."""
+    """Adapter: engine model -> Describer (kind "BNN"); descriptor = L2-normalized flattened pool5.
+
+    Besides the Describer protocol it offers what ``hbvpr.vpr.extract`` uses when present:
+    ``prepare_into`` (prepare straight into a batch buffer), ``replicas(n)`` (n describers sharing the
+    weights, each running the engine on one thread, for n concurrent extraction workers) and
+    ``warm_up`` (one untimed forward, so the compiled kernels are loaded before they are timed).
+    """
 
     kind = "BNN"
 
-    def __init__(self, name: str, model, model_file: Path | None):
+    def __init__(self, name: str, model, model_file: Path | None, weights_sha256: str | None = None):
         from hbvpr.engine.preprocess import prepare_image
 
         self.name = name
         self.model = model
         self._prepare_image = prepare_image
-        self._weights_sha256 = sha256_file(model_file) if model_file is not None else None
+        if weights_sha256 is None and model_file is not None:
+            weights_sha256 = sha256_file(model_file)
+        self._weights_sha256 = weights_sha256
+        self._replicas: list[EngineDescriber] = []
 
     def cache_key(self) -> dict:
         """Return the method, weights hash and preprocessing parameters."""
@@ -88,12 +99,49 @@ class EngineDescriber:
         """Return float32 [227, 227, 3] in [0, 1] from RGB uint8 [H, W, 3]."""
         return self._prepare_image(image_rgb)
 
+    def prepare_into(self, image_rgb: np.ndarray, out: np.ndarray) -> None:
+        """Write ``prepare(image_rgb)`` into ``out`` float32 [227, 227, 3] (same values, no temporaries).
+
+        ``out = f32(cv2.resize(rgb, (227, 227), INTER_LINEAR)) / f32(255)``, the division done by
+        ``cv2.LUT`` with the table ``f32(v) / f32(255)`` for v in 0..255 (the same float32 division, so
+        identical for every pixel value); other inputs (gray, non-uint8) go through ``prepare``.
+        """
+        import cv2
+
+        h, w = out.shape[:2]
+        if (isinstance(image_rgb, np.ndarray) and image_rgb.dtype == np.uint8 and image_rgb.ndim == 3
+                and image_rgb.shape[2] == 3 and out.dtype == np.float32 and out.shape == (h, w, 3)
+                and out.flags.c_contiguous and tuple(self.model.input_shape) == (h, w, 3)):
+            resized = cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_LINEAR)
+            if cv2.LUT(resized, _DIVIDE_BY_255, dst=out) is out:
+                return
+        out[...] = self.prepare(image_rgb)
+
     def describe(self, batch: np.ndarray) -> np.ndarray:
         """Return float32 [N, 9216]: ``normalize(forward(batch).reshape(N, -1))``."""
         out = np.asarray(self.model.forward(np.ascontiguousarray(batch, dtype=np.float32)), dtype=np.float32)
         out = out.reshape(len(batch), -1)
         norm = np.sqrt(np.sum(out.astype(np.float64) ** 2, axis=1, keepdims=True))
         return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+    def warm_up(self) -> None:
+        """Run one untimed batch-1 forward on zeros (loads the compiled kernels and the batch-1 plan)."""
+        self.model.forward(np.zeros((1, *self.model.input_shape), np.float32))
+
+    def replicas(self, n: int) -> list[EngineDescriber]:
+        """Return ``n`` describers with this one's weights, each on its own 1-thread engine model.
+
+        They give the same descriptors as ``describe`` (the engine's results do not depend on threads or
+        chunking) and may run concurrently, one per thread (numba kernels release the GIL). Kept, so
+        later calls reuse their compiled plans.
+        """
+        from hbvpr.engine.model import EngineModel
+
+        while len(self._replicas) < n:
+            model = EngineModel(self.model.graph, threads=1, name=self.model.name,
+                                fuse_stages=getattr(self.model, "fuse_stages", False))
+            self._replicas.append(EngineDescriber(self.name, model, None, self._weights_sha256))
+        return self._replicas[:n]
 
 
 def _engine_describer(name: str, source: str, threads: int | None) -> EngineDescriber:
