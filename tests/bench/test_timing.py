@@ -53,10 +53,12 @@ def test_interleaved_rounds_and_separate_budgets():
     out = timing.time_interleaved([fast, slow], warmup=1, repeats=6, max_seconds=0.03)
     assert order[:2] == ["a", "b"]  # warm-ups
     timed = order[2:]
-    assert timed[:6] == ["a", "b"] * 3  # round-robin
+    block = timing.BLOCK_CALLS
+    assert block == 5
+    # round-robin in blocks: one untimed cache-refill call, then up to BLOCK_CALLS timed calls
+    assert timed == ["a"] * (1 + block) + ["b"] * (1 + timing.MIN_REPEATS) + ["a"] * (1 + 6 - block)
     assert len(out[0].samples_ms) == 6  # fast: all repeats
     assert len(out[1].samples_ms) == timing.MIN_REPEATS  # slow: budget spent after 3 calls (36 ms > 30 ms)
-    assert timed.count("a") == 6 and timed.count("b") == 3
 
 
 def test_interleaved_energy_uses_only_timed_calls():
@@ -244,6 +246,7 @@ def test_runtimes_are_timed_one_after_another(monkeypatch):
     monkeypatch.setattr(timing, "make_runners", lambda *a, **k: (made, []))
     monkeypatch.setattr(timing, "RUNTIME_SWITCH_PAUSE_S", 0.0)
     res = timing.run_benchmark(["HB1-FN", "FloppyNet", "X"], repeats=3, warmup=0, cold_start=False)
-    assert log == ["HB1-FN", "FloppyNet"] * 3 + ["X"] * 3
+    # numba runtime: both models in blocks (1 refill + 3 timed each); then the torch runtime alone
+    assert log == ["HB1-FN"] * 4 + ["FloppyNet"] * 4 + ["X"] * 3
     assert [r["model"] for r in res.results] == ["HB1-FN", "FloppyNet", "X"]
     assert res.ratios[0]["description"] == "HB1-FN / FloppyNet time (engine)"

@@ -2,8 +2,9 @@
 
 For every threads x batch setting and every thread runtime (engine, torch_fp32, lce, each baseline:
 different OpenMP pools spin-wait and slow each other several-fold when alternated, so runtimes run one
-after another), the runners are timed interleaved (round-robin, one call each per round, so a shared
-machine's load drifts hit HB12-FN and FloppyNet alike): warm-up calls, then up to
+after another), the runners are timed interleaved (round-robin in blocks of ``BLOCK_CALLS`` consecutive calls after
+one untimed cache-refill call, so a shared machine's load drifts hit HB12-FN and FloppyNet alike while
+each model is timed warm): warm-up calls, then up to
 ``repeats`` timed calls each (``time.perf_counter_ns`` around the call only; inputs are made before;
 Python's garbage collector paused, as ``timeit`` does), a runner stopping early once ``max_seconds``
 of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported per row:
@@ -74,9 +75,16 @@ class Series:
         return Timing(list(self.samples_ms), list(self.layer_samples), power_w)
 
 
+BLOCK_CALLS = 5
+
+
 def time_interleaved(series: list[Series], warmup: int, repeats: int, max_seconds: float,
                      energy: EnergySource | None = None) -> list[Timing]:
-    """Time several callables round-robin: each round calls every unfinished series once.
+    """Time several callables round-robin: each round runs a block of calls of every unfinished series.
+
+    A block is one untimed call (it refills the caches the previous series evicted; skipped with a
+    single series) followed by up to ``BLOCK_CALLS`` timed calls, so each model is timed in its steady
+    state, as LCE's ``benchmark_model`` times repeated calls, while load drifts still hit every model.
 
     Interleaving makes background-load drifts hit every model alike, so ratios between series of one
     round are fair on a shared machine. Per series: ``warmup`` untimed calls first (stopping after
@@ -103,20 +111,25 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
         pending = list(series)
         while pending:
             for s in pending:
-                if meter is not None:
-                    meter.start()
-                t0 = time.perf_counter_ns()
-                s.call()
-                t1 = time.perf_counter_ns()
-                if meter is not None:
-                    reading = meter.stop()
-                    s.energy_j += reading.energy_j
-                    s.energy_s += reading.duration_s
-                s.samples_ms.append((t1 - t0) / 1e6)
-                if s.layer_times is not None:
-                    lt = s.layer_times()
-                    if lt:
-                        s.layer_samples.append(lt)
+                if len(series) > 1:
+                    s.call()  # untimed: refills the caches the previous series evicted
+                for _ in range(BLOCK_CALLS):
+                    if s.finished(repeats, max_seconds):
+                        break
+                    if meter is not None:
+                        meter.start()
+                    t0 = time.perf_counter_ns()
+                    s.call()
+                    t1 = time.perf_counter_ns()
+                    if meter is not None:
+                        reading = meter.stop()
+                        s.energy_j += reading.energy_j
+                        s.energy_s += reading.duration_s
+                    s.samples_ms.append((t1 - t0) / 1e6)
+                    if s.layer_times is not None:
+                        lt = s.layer_times()
+                        if lt:
+                            s.layer_samples.append(lt)
             pending = [s for s in pending if not s.finished(repeats, max_seconds)]
     finally:
         if gc_was_enabled:
@@ -328,8 +341,8 @@ def run_benchmark(
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
             "order": "per threads x batch and per thread runtime (engine, torch_fp32, lce, each baseline), "
-                     "the models interleaved round-robin (one call each per round) so background load affects "
-                     f"them alike; runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
+                     f"the models interleaved round-robin in blocks of {BLOCK_CALLS} timed calls after one untimed "
+                     "cache-refill call, so background load affects them alike and each is timed warm; runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
                      "spin-waiting thread pools slow each other when alternated); garbage collector paused",
             "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
         },
