@@ -138,6 +138,9 @@ def test_warm_up_runs_in_background_and_ignores_errors():
             raise RuntimeError("no kernels")
 
     w = _WarmUp(Warm())
+    assert calls == []  # started by start() (or wait()), not on construction
+    w.start()
+    w.start()
     w.wait()
     assert calls == ["hbvpr-warm-up"]
     _WarmUp(Broken()).wait()  # the real describe call reports such errors

@@ -153,10 +153,14 @@ class _WarmUp:
     """
 
     def __init__(self, describer):
-        warm_up = getattr(describer, "warm_up", None)
+        self._warm_up = getattr(describer, "warm_up", None)
         self._thread = None
-        if callable(warm_up):
-            self._thread = threading.Thread(target=self._run, args=(warm_up,), name="hbvpr-warm-up", daemon=True)
+
+    def start(self) -> None:
+        """Start the warm-up thread (once; later calls do nothing)."""
+        if self._thread is None and callable(self._warm_up):
+            self._thread = threading.Thread(target=self._run, args=(self._warm_up,), name="hbvpr-warm-up",
+                                            daemon=True)
             self._thread.start()
 
     @staticmethod
@@ -167,7 +171,8 @@ class _WarmUp:
             pass
 
     def wait(self) -> None:
-        """Block until the warm-up has finished."""
+        """Block until the warm-up has finished (start it first if needed)."""
+        self.start()
         if self._thread is not None:
             self._thread.join()
 
@@ -177,12 +182,18 @@ def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_
     t0 = time.perf_counter()
     common = dict(batch_size=batch_size, threads=threads, skip_bad_images=skip_bad_images, cache=cache,
                   progress=progress)
+    keys = {}
+    if cache is not None:  # before the warm-up competes for the GIL (it is mostly Python; the keys too)
+        describer_key = describer.cache_key()
+        keys = {"ref": cache.key(describer_key, ds.ref_paths), "query": cache.key(describer_key, ds.query_paths)}
+    if warm_up is not None:
+        warm_up.start()
     try:
         # a new reference entry is written to the cache while the queries are described
         ref = extract(describer, ds.ref_paths, label=f"{describer.name} {ds.name} ref",
-                      store_in_background=True, **common)
+                      store_in_background=True, key=keys.get("ref"), **common)
         qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query",
-                      store_in_background=True, **common)
+                      store_in_background=True, key=keys.get("query"), **common)
         return _match_and_score(describer, kind, ds, ref, qry, t0, binary=binary, matcher=matcher,
                                 recall_denominator=recall_denominator, warm_up=warm_up, cache=cache,
                                 threads=threads)

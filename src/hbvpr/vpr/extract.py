@@ -242,10 +242,11 @@ def _extract_replicas(workers: list, files: list[Path], *, batch_size: int, skip
 
 def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int | None = None,
             skip_bad_images: bool = False, cache: DescriptorCache | None = None, progress: bool = True,
-            label: str = "", store_in_background: bool = False) -> Extraction:
+            label: str = "", store_in_background: bool = False, key: str | None = None) -> Extraction:
     """Return the descriptors [n_kept, D] of ``files`` (cache first; computed and stored on a miss).
 
-    ``store_in_background``: write a new cache entry in a thread (``cache.flush()`` waits for it).
+    ``store_in_background``: write a new cache entry in a thread (``cache.flush()`` waits for it);
+    ``key``: ``cache.key(describer.cache_key(), files)`` if the caller has just computed it.
 
     Unreadable images raise :class:`~hbvpr.vpr.images.BadImageError` naming the file, or are skipped
     (``keep[i] = False``) with ``skip_bad_images``.
@@ -257,9 +258,8 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
         raise HbvprError(f"--threads must be >= 1, got {threads}")
     files = [Path(f) for f in files]
     t0 = time.perf_counter()
-    key = None
     if cache is not None:
-        key = cache.key(describer.cache_key(), files)
+        key = cache.key(describer.cache_key(), files) if key is None else key
         entry = cache.load(key)
         if entry is not None and len(entry.keep) == len(files):
             if entry.bad_files and not skip_bad_images:
