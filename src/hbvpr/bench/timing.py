@@ -342,7 +342,8 @@ def run_benchmark(
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
             "order": "per threads x batch and per thread runtime (engine, torch_fp32, lce, each baseline), "
                      f"the models interleaved round-robin in blocks of {BLOCK_CALLS} timed calls after one untimed "
-                     "cache-refill call, so background load affects them alike and each is timed warm; runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
+                     "cache-refill call, so background load affects them alike and each is timed warm; "
+                     f"runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
                      "spin-waiting thread pools slow each other when alternated); garbage collector paused",
             "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
         },
