@@ -6,6 +6,8 @@ float op rounded on its own (numpy never fuses a multiply and an add). Shapes ar
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
@@ -139,24 +141,10 @@ def add(x, constant):
 
 
 def run_op(op, x):
-    """Run one engine ``Op`` record naively on batch ``x``."""
-    p, a = op.params, op.arrays
-    if op.kind == "depthwise_conv2d":
-        return depthwise_conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"], p["depth_multiplier"])
-    if op.kind == "conv2d":
-        return conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"])
-    if op.kind == "quantize":
-        return quantize(x)
-    if op.kind == "bconv2d":
-        return bconv2d(x, a["filter_bits"], a["post_multiplier"], a["post_bias"], p["channels_in"],
-                       p["stride"], p["padding"], p["activation"])
-    if op.kind == "max_pool2d":
-        return max_pool2d(x, p["filter"], p["stride"], p["padding"])
-    if op.kind == "mul":
-        return mul(x, a["constant"])
-    if op.kind == "add":
-        return add(x, a["constant"])
-    raise ValueError(op.kind)
+    """Run one engine ``Op`` record naively on batch ``x`` (the engine's dispatch, these references)."""
+    from hbvpr.engine.ops import run_op as dispatch
+
+    return dispatch(op, x, impl=sys.modules[__name__])
 
 
 def run_graph(graph, x):

@@ -7,6 +7,8 @@ reference versions with the same names live in ``tests/naive.py``.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
 from ..errors import HbvprError
@@ -218,22 +220,25 @@ def add(x, constant) -> np.ndarray:
     return _elementwise(x, constant, False, "add")
 
 
-def run_op(op, x: np.ndarray) -> np.ndarray:
-    """Run one ``graph.Op`` record on batch ``x`` with the unfused kernels."""
+def run_op(op, x: np.ndarray, impl=None) -> np.ndarray:
+    """Run one ``graph.Op`` record on batch ``x`` with the unfused kernels.
+
+    ``impl``: a module with the same op functions (default: this one); the slow references in
+    ``tests/naive.py`` reuse this dispatch with ``impl=naive``.
+    """
+    m = impl if impl is not None else sys.modules[__name__]
     p, a = op.params, op.arrays
     if op.kind == "depthwise_conv2d":
-        return depthwise_conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"], p["depth_multiplier"])
+        return m.depthwise_conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"], p["depth_multiplier"])
     if op.kind == "conv2d":
-        return conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"])
+        return m.conv2d(x, a["weights"], a["bias"], p["stride"], p["padding"])
     if op.kind == "quantize":
-        return quantize(x)
+        return m.quantize(x)
     if op.kind == "bconv2d":
-        return bconv2d(x, a["filter_bits"], a["post_multiplier"], a["post_bias"], p["channels_in"],
-                       p["stride"], p["padding"], p["activation"])
+        return m.bconv2d(x, a["filter_bits"], a["post_multiplier"], a["post_bias"], p["channels_in"],
+                         p["stride"], p["padding"], p["activation"])
     if op.kind == "max_pool2d":
-        return max_pool2d(x, p["filter"], p["stride"], p["padding"])
-    if op.kind == "mul":
-        return mul(x, a["constant"])
-    if op.kind == "add":
-        return add(x, a["constant"])
+        return m.max_pool2d(x, p["filter"], p["stride"], p["padding"])
+    if op.kind in ("mul", "add"):
+        return getattr(m, op.kind)(x, a["constant"])
     raise HbvprError(f"op {op.name!r}: unsupported kind {op.kind!r}")
