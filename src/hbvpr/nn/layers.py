@@ -48,7 +48,30 @@ def _pad_same(x: torch.Tensor, kernel: tuple[int, int], stride: tuple[int, int],
     return F.pad(x, (left, right, top, bottom), mode="constant", value=value)
 
 
-class BinaryConv2d(nn.Module):
+class _QuantizedLayer(nn.Module):
+    """Shared part of the binary layers: input/kernel quantizers, clip range, quantized weights."""
+
+    def _set_quantizers(self, input_quantizer, kernel_quantizer, clip_value) -> None:
+        self.input_quantizer = get_quantizer(input_quantizer)
+        self.kernel_quantizer = get_quantizer(kernel_quantizer)
+        self.clip_value = None if clip_value is None else float(clip_value)
+
+    @property
+    def binary_input(self) -> bool:
+        """True when the input is binarized."""
+        return self.input_quantizer is not None
+
+    @property
+    def binary_kernel(self) -> bool:
+        """True when the weights are binarized."""
+        return self.kernel_quantizer is not None
+
+    def quantized_weight(self) -> torch.Tensor:
+        """Return the weights as used in the forward pass (latent weights through the kernel quantizer)."""
+        return self.weight if self.kernel_quantizer is None else self.kernel_quantizer(self.weight)
+
+
+class BinaryConv2d(_QuantizedLayer):
     """Convolve binarized input with binarized latent weights, no bias (Larq ``QuantConv2D``).
 
     Input float ``[N, C_in, H, W]`` -> output float ``[N, C_out, H_out, W_out]``:
@@ -81,21 +104,9 @@ class BinaryConv2d(nn.Module):
         self.pad_value = float(pad_value)
         self.input_quantizer_name = input_quantizer if isinstance(input_quantizer, str) else None
         self.kernel_quantizer_name = kernel_quantizer if isinstance(kernel_quantizer, str) else None
-        self.input_quantizer = get_quantizer(input_quantizer)
-        self.kernel_quantizer = get_quantizer(kernel_quantizer)
-        self.clip_value = None if clip_value is None else float(clip_value)
+        self._set_quantizers(input_quantizer, kernel_quantizer, clip_value)
         self.weight = nn.Parameter(torch.empty(out_channels, in_channels, *self.kernel_size))
         self.reset_parameters()
-
-    @property
-    def binary_input(self) -> bool:
-        """True when the input is binarized."""
-        return self.input_quantizer is not None
-
-    @property
-    def binary_kernel(self) -> bool:
-        """True when the weights are binarized."""
-        return self.kernel_quantizer is not None
 
     def reset_parameters(self) -> None:
         """Initialise latent weights Glorot-uniform (Keras default), clipped to the clip range."""
@@ -103,10 +114,6 @@ class BinaryConv2d(nn.Module):
         if self.clip_value is not None:
             with torch.no_grad():
                 self.weight.clamp_(-self.clip_value, self.clip_value)
-
-    def quantized_weight(self) -> torch.Tensor:
-        """Return the weights as used in the forward pass, ``[C_out, C_in, KH, KW]``."""
-        return self.weight if self.kernel_quantizer is None else self.kernel_quantizer(self.weight)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or x.shape[1] != self.in_channels:
@@ -124,7 +131,7 @@ class BinaryConv2d(nn.Module):
                 f"binary_input={self.binary_input}, binary_kernel={self.binary_kernel}")
 
 
-class BinaryDense(nn.Module):
+class BinaryDense(_QuantizedLayer):
     """Multiply binarized input by binarized latent weights, no bias (Larq ``QuantDense``).
 
     Input float ``[N, in_features]`` -> ``[N, out_features]``: ``y = q_in(x) @ q_k(W).T``,
@@ -138,27 +145,14 @@ class BinaryDense(nn.Module):
         super().__init__()
         self.in_features = int(in_features)
         self.out_features = int(out_features)
-        self.input_quantizer = get_quantizer(input_quantizer)
-        self.kernel_quantizer = get_quantizer(kernel_quantizer)
-        self.clip_value = None if clip_value is None else float(clip_value)
+        self._set_quantizers(input_quantizer, kernel_quantizer, clip_value)
         self.weight = nn.Parameter(torch.empty(out_features, in_features))
         nn.init.xavier_uniform_(self.weight)
-
-    @property
-    def binary_input(self) -> bool:
-        """True when the input is binarized."""
-        return self.input_quantizer is not None
-
-    @property
-    def binary_kernel(self) -> bool:
-        """True when the weights are binarized."""
-        return self.kernel_quantizer is not None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.input_quantizer is not None:
             x = self.input_quantizer(x)
-        w = self.weight if self.kernel_quantizer is None else self.kernel_quantizer(self.weight)
-        return F.linear(x, w)
+        return F.linear(x, self.quantized_weight())
 
     def extra_repr(self) -> str:
         return (f"{self.in_features}, {self.out_features}, binary_input={self.binary_input}, "
