@@ -707,14 +707,16 @@ def _bconv_pixel_quad(xpad, n, ys, xs, kh, kw, filt, patch, acc):
     Same sum as ``_bconv_pixel_pair``; four pixels share every filter load.
     """
     n_taps, o_ch = filt.shape
-    words = xpad.shape[3]
+    wp, words = xpad.shape[2], xpad.shape[3]
+    run = kw * words  # one kernel row of the patch: contiguous in xpad
+    img = xpad[n].reshape(xpad.shape[1] * wp * words)
     for k in range(4):
-        t = 0
+        prow = patch[k]
         for ky in range(kh):
-            for kx in range(kw):
-                for wd in range(words):
-                    patch[k, t] = xpad[n, ys[k] + ky, xs[k] + kx, wd]
-                    t += 1
+            src = np.uint64(((ys[k] + ky) * wp + xs[k]) * words)  # >= 0: no wraparound checks
+            dst = np.uint64(ky * run)
+            for j in range(np.uint64(run)):
+                prow[dst + j] = img[src + j]
     for k in range(4):
         for o in range(o_ch):
             acc[k, o] = 0
