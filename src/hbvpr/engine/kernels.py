@@ -900,7 +900,16 @@ def _depthwise_bconv1x1(x, pad_top, pad_left, weights, bias, stride_h, stride_w,
         oy = l0 // row_len
         ox = l0 % row_len
         for li in range(tile):
-            if oy < oh and ox < ow:
+            if oy < oh and ox < ow and words == 2:  # one pass: both words, clamp, store
+                b0 = bits[0, li]
+                b1 = bits[1, li]
+                f0 = filt[0]
+                f1 = filt[1]
+                row = dst[n, oy, ox]
+                for o in range(o_ch):
+                    p = _popcount(b0 ^ f0[o]) + _popcount(b1 ^ f1[o])
+                    row[o] = min(max(2 * p, x_lo), x_hi)
+            elif oy < oh and ox < ow:
                 for o in range(o_ch):
                     popc[o] = 0
                 for wd in range(words):
