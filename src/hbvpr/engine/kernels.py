@@ -160,7 +160,7 @@ def _pad_nhwc(x, pad_top, pad_left, out):
 # ---------------------------------------------------------------------------------------------
 # first-stage float convolutions
 # ---------------------------------------------------------------------------------------------
-DW_TILE = 256  # flat output positions per depthwise tile (a multiple of 64)
+DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
 
 
 @njit(inline="always", **_JIT)
