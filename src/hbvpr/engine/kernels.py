@@ -160,7 +160,7 @@ def _pad_nhwc(x, pad_top, pad_left, out):
 # ---------------------------------------------------------------------------------------------
 # first-stage float convolutions
 # ---------------------------------------------------------------------------------------------
-DW_TILE = 256  # flat output positions per depthwise tile (a multiple of 64)
+DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
 
 
 @njit(inline="always", **_JIT)
@@ -707,14 +707,16 @@ def _bconv_pixel_quad(xpad, n, ys, xs, kh, kw, filt, patch, acc):
     Same sum as ``_bconv_pixel_pair``; four pixels share every filter load.
     """
     n_taps, o_ch = filt.shape
-    words = xpad.shape[3]
+    wp, words = xpad.shape[2], xpad.shape[3]
+    run = kw * words  # one kernel row of the patch: contiguous in xpad
+    img = xpad[n].reshape(xpad.shape[1] * wp * words)
     for k in range(4):
-        t = 0
+        prow = patch[k]
         for ky in range(kh):
-            for kx in range(kw):
-                for wd in range(words):
-                    patch[k, t] = xpad[n, ys[k] + ky, xs[k] + kx, wd]
-                    t += 1
+            src = np.uint64(((ys[k] + ky) * wp + xs[k]) * words)  # >= 0: no wraparound checks
+            dst = np.uint64(ky * run)
+            for j in range(np.uint64(run)):
+                prow[dst + j] = img[src + j]
     for k in range(4):
         for o in range(o_ch):
             acc[k, o] = 0
@@ -898,7 +900,16 @@ def _depthwise_bconv1x1(x, pad_top, pad_left, weights, bias, stride_h, stride_w,
         oy = l0 // row_len
         ox = l0 % row_len
         for li in range(tile):
-            if oy < oh and ox < ow:
+            if oy < oh and ox < ow and words == 2:  # one pass: both words, clamp, store
+                b0 = bits[0, li]
+                b1 = bits[1, li]
+                f0 = filt[0]
+                f1 = filt[1]
+                row = dst[n, oy, ox]
+                for o in range(o_ch):
+                    p = _popcount(b0 ^ f0[o]) + _popcount(b1 ^ f1[o])
+                    row[o] = min(max(2 * p, x_lo), x_hi)
+            elif oy < oh and ox < ow:
                 for o in range(o_ch):
                     popc[o] = 0
                 for wd in range(words):
