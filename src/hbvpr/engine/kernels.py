@@ -520,6 +520,32 @@ def _quantize(x, dst, dst_top, dst_left):
                 dst[n, y + dst_top, xx + dst_left, wd] = np.int32(v)
 
 
+@njit(inline="always", **_JIT)
+def _scale_shift_pixel(res, c, scale, shift, do_mul, do_add):
+    """In place on res f32 [>= c]: v = ftz(v); v = ftz(v*scale) if do_mul; v = ftz(v+shift) if do_add.
+
+    MUL and ADD round separately (LCE runs them as two ops), never as one FMA.
+    """
+    for ch in range(c):
+        v = _ftz(res[ch])
+        if do_mul:
+            v = _ftz(v * scale[ch])
+        if do_add:
+            v = _ftz(v + shift[ch])
+        res[ch] = v
+
+
+@njit(inline="always", **_JIT)
+def _pack_pixel(res, c, dst, n, y, x):
+    """Sign-pack res[:c] into dst int32 [n, y, x, :]: bit b of word w is 1 iff res[32w+b] <= -FLT_MIN."""
+    for wd in range(dst.shape[3]):
+        u = np.uint32(0)
+        for b in range(min(32, c - wd * 32)):
+            if res[wd * 32 + b] <= -FLT_MIN:
+                u |= np.uint32(1) << np.uint32(b)
+        dst[n, y, x, wd] = np.int32(u)
+
+
 @njit(**_JIT)
 def _pool_pixel(x, n, oy, ox, fh, fw, sh, sw, pad_top, pad_left, res):
     """Max over one pool window into res [C] (std::max from the lowest float; padded cells skipped)."""
@@ -575,26 +601,14 @@ def _pool_bn_quantize(x, fh, fw, sh, sw, pad_top, pad_left, oh, ow, scale, shift
                       dst, dst_top, dst_left):
     """Fused max-pool -> [mul] -> [add] -> sign-pack: x float32 [N,H,W,C] -> dst int32 at offset."""
     n_img, c = x.shape[0], x.shape[3]
-    words = dst.shape[3]
     for t in prange(n_img * oh):
         n = t // oh
         oy = t % oh
         res = np.empty(c, np.float32)
         for ox in range(ow):
             _pool_pixel(x, n, oy, ox, fh, fw, sh, sw, pad_top, pad_left, res)
-            for ch in range(c):
-                v = _ftz(res[ch])
-                if do_mul:
-                    v = _ftz(v * scale[ch])
-                if do_add:
-                    v = _ftz(v + shift[ch])
-                res[ch] = v
-            for wd in range(words):
-                u = np.uint32(0)
-                for b in range(min(32, c - wd * 32)):
-                    if res[wd * 32 + b] <= -FLT_MIN:
-                        u |= np.uint32(1) << np.uint32(b)
-                dst[n, oy + dst_top, ox + dst_left, wd] = np.int32(u)
+            _scale_shift_pixel(res, c, scale, shift, do_mul, do_add)
+            _pack_pixel(res, c, dst, n, oy + dst_top, ox + dst_left)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -778,7 +792,6 @@ def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo
     """
     n_img = xpad.shape[0]
     n_taps, o_ch = filt.shape
-    words = dst.shape[3]
     for t in prange(n_img * oh):
         n = t // oh
         py = t % oh
@@ -811,20 +824,9 @@ def _bconv_pool(xpad, kh, kw, filt, stride_h, stride_w, out_mult, out_bias, x_lo
                         v = val[k, 0, 0, o]
                         res[o] = v if res[o] < v else res[o]
             if do_mul or do_add:
-                for o in range(o_ch):
-                    v = _ftz(res[o])
-                    if do_mul:
-                        v = _ftz(v * scale[o])
-                    if do_add:
-                        v = _ftz(v + shift[o])
-                    res[o] = v
+                _scale_shift_pixel(res, o_ch, scale, shift, do_mul, do_add)
             if do_quant:
-                for wd in range(words):
-                    u = np.uint32(0)
-                    for b in range(min(32, o_ch - wd * 32)):
-                        if res[wd * 32 + b] <= -FLT_MIN:
-                            u |= np.uint32(1) << np.uint32(b)
-                    dst[n, py + dst_top, px + dst_left, wd] = np.int32(u)
+                _pack_pixel(res, o_ch, dst, n, py + dst_top, px + dst_left)
             else:
                 for o in range(o_ch):
                     out[n, py, px, o] = res[o]
@@ -935,7 +937,6 @@ def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, 
     then v = ftz(v), v = ftz(v*scale), v = ftz(v + shift), bit = v <= -FLT_MIN (as ``_pool_bn_quantize``).
     """
     n_img, h, w, c = xs.shape
-    words = dst.shape[3]
     for t in prange(n_img * oh):
         n = t // oh
         oy = t % oh
@@ -961,16 +962,6 @@ def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, 
                         lo[ch] = min(lo[ch], v)
             for ch in range(c):
                 q = lo[ch] if use_min[ch] else hi[ch]
-                v = np.float32(q) * out_mult[ch] + out_bias[ch]
-                v = _ftz(v)
-                if do_mul:
-                    v = _ftz(v * scale[ch])
-                if do_add:
-                    v = _ftz(v + shift[ch])
-                res[ch] = v
-            for wd in range(words):
-                u = np.uint32(0)
-                for b in range(min(32, c - wd * 32)):
-                    if res[wd * 32 + b] <= -FLT_MIN:
-                        u |= np.uint32(1) << np.uint32(b)
-                dst[n, oy + dst_top, ox + dst_left, wd] = np.int32(u)
+                res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
+            _scale_shift_pixel(res, c, scale, shift, do_mul, do_add)
+            _pack_pixel(res, c, dst, n, oy + dst_top, ox + dst_left)
