@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import HbvprError
+from ..vpr.plots import save_figure
 from .machine import machine_summary
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 
@@ -196,15 +197,6 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path, plt) -> None:
-    try:
-        fig.savefig(path, bbox_inches="tight")
-    except OSError as exc:
-        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
-
-
 def plot_ep_vs_time(result, path: Path) -> None:
     """Write EP vs T_i total (1 thread), circle area proportional to E_i (paper Fig. 6)."""
     plt = _pyplot()
@@ -236,7 +228,7 @@ def plot_ep_vs_time(result, path: Path) -> None:
         pad = max(0.02, (max(ys) - min(ys)) * 0.2)
         ax.set_ylim(min(ys) - pad, max(ys) + pad)
         ax.set_xlim(0, max(r["total_ms_1t"] for r in rows) * 1.25)
-    _save(fig, path, plt)
+    save_figure(fig, path, plt)
 
 
 def plot_layer_time(result, path: Path) -> None:
@@ -270,7 +262,7 @@ def plot_layer_time(result, path: Path) -> None:
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, -0.17),
                title="bar = median T_i total; red = first-stage share x T_i", title_fontsize=8)
-    _save(fig, path, plt)
+    save_figure(fig, path, plt)
 
 
 def write_plots(result, out_dir: Path) -> None:

@@ -45,11 +45,16 @@ def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower left", fontsize=8)
         path = out_dir / f"pr_{_safe(dataset)}.png"
-        try:
-            fig.savefig(path, bbox_inches="tight")
-        except OSError as exc:
-            raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
-        finally:
-            plt.close(fig)
+        save_figure(fig, path, plt)
         written.append(path)
     return written
+
+
+def save_figure(fig, path: Path, plt) -> None:
+    """Write ``fig`` to ``path`` (tight bounding box) and close it; an OSError becomes an HbvprError."""
+    try:
+        fig.savefig(path, bbox_inches="tight")
+    except OSError as exc:
+        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)
