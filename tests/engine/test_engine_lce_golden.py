@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from hbvpr.engine import load_model
+from hbvpr.engine.amx import amx_available
 
 MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
 
@@ -21,9 +22,12 @@ def inputs(golden):
     return (golden["inputs_uint8"] / np.float32(255)).astype(np.float32)
 
 
+@pytest.mark.parametrize("use_amx", [False, True], ids=["avx512", "amx"])
 @pytest.mark.parametrize("name", MODELS)
-def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, lce_model_path, golden, inputs):
-    model = load_model(lce_model_path(name), threads=1)
+def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, use_amx, lce_model_path, golden, inputs):
+    if use_amx and not amx_available():
+        pytest.skip("no AMX tiles on this CPU/OS")
+    model = load_model(lce_model_path(name), threads=1, use_amx=use_amx)
     ref = golden[name]
     assert ref.shape == (11, 6, 6, 256)
     out = model.forward(inputs)

@@ -54,6 +54,7 @@ _JIT = {"cache": True, "nogil": True}
 _PJIT = {"cache": True, "nogil": True, "parallel": True}
 
 SERIAL: dict = {}  # name -> single-threaded twin of each parallel kernel (prange runs as range)
+PARALLEL: dict = {}  # name -> the parallel kernel (also those defined in engine/amx.py)
 
 
 def _pkernel(func):
@@ -68,14 +69,13 @@ def _pkernel(func):
     twin.__doc__ = func.__doc__
     twin.__module__ = func.__module__
     SERIAL[func.__name__] = njit(**_JIT)(twin)
-    return njit(**_PJIT)(func)
+    PARALLEL[func.__name__] = njit(**_PJIT)(func)
+    return PARALLEL[func.__name__]
 
 
 def kernel_set(parallel: bool) -> pytypes.SimpleNamespace:
     """Return the parallel kernels (``parallel=True``) or their serial twins as attributes by name."""
-    if parallel:
-        return pytypes.SimpleNamespace(**{name: globals()[name] for name in SERIAL})
-    return pytypes.SimpleNamespace(**SERIAL)
+    return pytypes.SimpleNamespace(**(PARALLEL if parallel else SERIAL))
 
 
 @intrinsic

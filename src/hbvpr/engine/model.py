@@ -44,14 +44,18 @@ class EngineModel:
     ``fuse_stages=True`` lets kernel fusion cross the first/rest stage boundary (HB-DS's 1x1 binary
     conv is then timed together with pool1/bn2 as a "first" step). Since the default plan passes the
     1x1 conv's small integers across the boundary (see runner.py) it is no faster for HB12-FN.
+    ``use_amx``: run the binary convs on Intel AMX int8 tiles (``engine/amx.py``) where the CPU and OS
+    allow it (None, the default: whenever available; False: always the AVX-512/popcount kernels).
+    Results are identical either way.
     """
 
     kind = "BNN"
 
     def __init__(self, graph: EngineGraph, threads: int = 1, name: str | None = None,
-                 fuse_stages: bool = False):
+                 fuse_stages: bool = False, use_amx: bool | None = None):
         self.shapes = graph.validate()
         self.fuse_stages = bool(fuse_stages)
+        self.use_amx = use_amx
         self.graph = graph
         self.name = name or graph.name
         self.threads = threads
@@ -101,7 +105,7 @@ class EngineModel:
         key = (batch, parallel, worker)
         plan = self._plans.get(key)
         if plan is None:
-            plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel)
+            plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel, use_amx=self.use_amx)
             self._plans[key] = plan
             while len(self._plans) > _MAX_PLANS + self._threads:
                 self._plans.popitem(last=False)
@@ -287,13 +291,14 @@ def resolve_model_path(source) -> Path:
                      + " (set HBVPR_MODELS to the directory holding the models)")
 
 
-def load_model(source, threads: int = 1, fuse_stages: bool = False) -> EngineModel:
+def load_model(source, threads: int = 1, fuse_stages: bool = False, use_amx: bool | None = None) -> EngineModel:
     """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``.
 
-    ``fuse_stages``: see ``EngineModel`` (per-stage times are then no longer separable).
+    ``fuse_stages``, ``use_amx``: see ``EngineModel`` (with fused stages per-stage times are no longer
+    separable; AMX tiles are used by default where available).
     """
     if isinstance(source, EngineGraph):
-        return EngineModel(source, threads=threads, fuse_stages=fuse_stages)
+        return EngineModel(source, threads=threads, fuse_stages=fuse_stages, use_amx=use_amx)
     if not isinstance(source, (str, os.PathLike)):
         raise HbvprError(f"load_model expects a path or a model name, got {type(source).__name__}")
     path = resolve_model_path(source)
@@ -308,4 +313,4 @@ def load_model(source, threads: int = 1, fuse_stages: bool = False) -> EngineMod
     else:
         raise HbvprError(f"unsupported model file type {path.suffix!r} ({path}); expected .tflite or .hbvpr")
     name = path.stem if path.suffix.lower() == ".tflite" else (graph.name or path.stem)
-    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages)
+    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages, use_amx=use_amx)

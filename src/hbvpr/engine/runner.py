@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import amx
 from . import kernels as K
 from .graph import EngineGraph
 from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry
@@ -36,12 +37,16 @@ _DUMMY_F4 = np.zeros((1, 1, 1, 1), np.float32)
 
 @dataclass
 class Step:
-    """One executed kernel call: ``name`` (op names joined by '+'), ``kind``, ``stage``, ``run()``."""
+    """One executed kernel call: ``name`` (op names joined by '+'), ``kind``, ``stage``, ``run()``.
+
+    ``amx``: the step runs on AMX tiles (see ``engine/amx.py``).
+    """
 
     name: str
     kind: str
     stage: str
     run: object
+    amx: bool = False
 
 
 class _Tensor:
@@ -57,11 +62,14 @@ class Plan:
     """Fused kernels with preallocated buffers for ``graph`` at batch size ``batch``.
 
     ``parallel=False`` runs the serial twins of the kernels (one thread, the caller's; nogil, so several
-    plans can run at once on different Python threads).
+    plans can run at once on different Python threads). ``use_amx`` (default: when available) runs
+    the stride-1 binary convs that feed a max-pool on AMX int8 tiles (``engine/amx.py``; same results).
     """
 
-    def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False, parallel: bool = True):
+    def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False, parallel: bool = True,
+                 use_amx: bool | None = None):
         self.graph = graph
+        self.use_amx = amx.amx_available() if use_amx is None else (use_amx and amx.amx_available())
         self.batch = batch
         self.fuse_stages = fuse_stages
         self.parallel = parallel
@@ -114,9 +122,9 @@ class Plan:
     def _float_buffer(self, h: int, w: int, c: int) -> _Tensor:
         return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
 
-    def _add(self, ops: list, run) -> None:
+    def _add(self, ops: list, run, amx: bool = False) -> None:
         stage = "first" if any(o.stage == "first" for o in ops) else "rest"
-        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run))
+        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run, amx))
 
     # ---- compilation ------------------------------------------------------------------------
     def _compile(self, i: int, cur: _Tensor):
@@ -312,6 +320,21 @@ class Plan:
             out = self._float_buffer(qh, qw, o)
             dst, fout = _DUMMY_BITS, out.array
         top, left = out.top, out.left
+        if self.use_amx and amx.amx_supports(fb, p["channels_in"], p["stride"]):
+            c_in = p["channels_in"]
+            b_tiles = amx.aligned_zeros(amx.amx_filter(fb, c_in).shape, np.int8)
+            b_tiles[...] = amx.amx_filter(fb, c_in)
+            _, hp, wp, _ = x.shape
+            length = -(-amx.unpacked_length(hp, wp, c_in, kh, kw, oh, fh, ph, qt, qh) // 64) * 64
+            x_i8 = amx.aligned_zeros((self.batch, 2 if amx.parity_split(c_in) else 1, length), np.int8)
+            cfg = amx.TILE_CONFIG
+
+            def run_amx():
+                k._unpack_pm1(x, c_in, amx.BYTE_TABLE, x_i8)
+                k._amx_bconv_pool(x_i8, wp, c_in, kh, kw, b_tiles, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql,
+                                  qh, qw, scale, shift, do_mul, do_add, do_quant, cfg, fout, dst, top, left)
+            self._add([op, pop, *tail], run_amx, amx=True)
+            return i + 2 + len(tail), out
 
         def run():
             k._bconv_pool(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
