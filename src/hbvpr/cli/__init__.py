@@ -9,6 +9,7 @@ and ``run(args) -> int``. ``run`` parses nothing itself: it calls one library fu
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from importlib import import_module
 
@@ -39,5 +40,21 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def entry() -> None:  # pragma: no cover - the console script; exercised by the subprocess tests
+    """Run ``main()`` as the ``hbvpr`` command and exit with its status.
+
+    Once numba is loaded, a normal interpreter exit spends ~0.4 s tearing down LLVM's compiled modules.
+    Everything the command writes is closed and flushed when ``main`` returns (cache writes are joined,
+    result files are written atomically), so the process then ends with ``os._exit`` after flushing
+    stdout/stderr; ``HBVPR_FAST_EXIT=0`` restores the normal exit.
+    """
+    code = main()
+    if "numba" in sys.modules and os.environ.get("HBVPR_FAST_EXIT", "1") != "0":
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

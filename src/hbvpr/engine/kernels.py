@@ -540,9 +540,8 @@ def _pack_pixel(res, c, dst, n, y, x):
     """Sign-pack res[:c] into dst int32 [n, y, x, :]: bit b of word w is 1 iff res[32w+b] <= -FLT_MIN."""
     for wd in range(dst.shape[3]):
         u = np.uint32(0)
-        for b in range(min(32, c - wd * 32)):
-            if res[wd * 32 + b] <= -FLT_MIN:
-                u |= np.uint32(1) << np.uint32(b)
+        for b in range(min(32, c - wd * 32)):  # branch-free: LLVM turns it into a vector compare + reduce
+            u |= np.uint32(res[wd * 32 + b] <= -FLT_MIN) << np.uint32(b)
         dst[n, y, x, wd] = np.int32(u)
 
 

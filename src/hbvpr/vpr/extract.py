@@ -37,7 +37,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from .cache import CacheEntry, DescriptorCache
-from .images import BadImageError, read_rgb
+from .images import BadImageError, opencv_single_threaded, read_rgb
 
 LOOKAHEAD_BATCHES = 2
 TIMING_SAMPLES = 10  # batch-1 calls timed per run (plus one untimed warm-up); T_i = their median
@@ -266,12 +266,13 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
                 raise BadImageError(entry.bad_files[0], "not a decodable image (recorded in the descriptor cache)")
             return Extraction(entry.descriptors, entry.keep, entry.bad_files, time.perf_counter() - t0, True)
     workers = _replica_workers(describer, threads)
-    if workers is not None:
-        desc, keep, bad = _extract_replicas(workers, files, batch_size=batch_size,
-                                            skip_bad_images=skip_bad_images, progress=progress, label=label)
-    else:
-        desc, keep, bad = _extract_files(describer, files, batch_size=batch_size, threads=threads,
-                                         skip_bad_images=skip_bad_images, progress=progress, label=label)
+    with opencv_single_threaded():
+        if workers is not None:
+            desc, keep, bad = _extract_replicas(workers, files, batch_size=batch_size,
+                                                skip_bad_images=skip_bad_images, progress=progress, label=label)
+        else:
+            desc, keep, bad = _extract_files(describer, files, batch_size=batch_size, threads=threads,
+                                             skip_bad_images=skip_bad_images, progress=progress, label=label)
     if cache is not None and store_in_background:
         cache.store_in_background(key, CacheEntry(desc, keep, bad))
     elif cache is not None:

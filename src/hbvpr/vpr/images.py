@@ -8,6 +8,7 @@ The content decides the format, not the name (Nordland sample PNGs are named ``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 from pathlib import Path
@@ -67,6 +68,24 @@ def read_rgb(path) -> np.ndarray:
     if _truncated_png(data):
         raise BadImageError(path, "truncated PNG (no IEND chunk)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+@contextlib.contextmanager
+def opencv_single_threaded():
+    """Run OpenCV calls inside on the calling thread only (cv2.setNumThreads(1)), restoring it after.
+
+    Extraction parallelises over images itself; OpenCV's own pool would otherwise split every small
+    resize over all cores and spin, taking CPU from the other workers (measured: 3.9 ms of CPU per
+    64x32 Nordland image on one worker instead of 2.3).
+    """
+    import cv2
+
+    previous = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(previous)
 
 
 def _truncated_png(data: np.ndarray) -> bool:

@@ -19,6 +19,7 @@ toward the lowest reference index, top-k lists are ordered by (score descending,
 
 from __future__ import annotations
 
+import itertools
 import os
 import threading
 import time
@@ -32,6 +33,7 @@ from ..errors import HbvprError
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
 DEFAULT_TOPK = 20
 MATCHERS = ("auto", "dense", "blocked", "faiss-flat", "faiss-hnsw")
+BANDS_PER_THREAD = 4  # dense matching: row bands per thread, taken in turn
 PARALLEL_MIN_ROWS = 256  # dense matching splits the query rows over threads in bands of at least this
 
 
@@ -225,7 +227,8 @@ def _cpu_count() -> int:
 def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray:
     """Return the dense [n_q, n_r] similarity of a cosine/hamming ``_Similarity``, rows split over threads.
 
-    Each of ``threads`` Python threads computes a band of query rows with single-threaded BLAS
+    ``threads`` Python threads take bands of query rows in turn (``BANDS_PER_THREAD`` per thread, so a
+    thread slowed by other work just takes fewer) and compute each with single-threaded BLAS
     (``S[a:b] = Q[a:b] @ R.T``, written in place). Each entry is the same dot product, in the same
     order, as in one multi-threaded GEMM (OpenBLAS splits the output, not the sum), so the values are
     identical; but no BLAS thread pool is left spinning afterwards (it would slow the engine's timed
@@ -240,23 +243,25 @@ def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray
         from threadpoolctl import threadpool_limits
     except ImportError:  # pragma: no cover - threadpoolctl is a dependency
         return sim.block(0, n_q, 0, n_r, ref_block)
-    bands = min(threads, n_q // PARALLEL_MIN_ROWS)
+    workers_n = min(threads, n_q // PARALLEL_MIN_ROWS)
+    bands = min(BANDS_PER_THREAD * workers_n, n_q // PARALLEL_MIN_ROWS)
     bounds = [n_q * i // bands for i in range(bands + 1)]
     out = np.empty((n_q, n_r), np.float32)
     errors: list[BaseException] = []
+    claim = itertools.count()  # next(claim) is atomic under the GIL: each thread takes the next band
 
-    def band(a: int, b: int) -> None:
+    def work() -> None:
         try:
-            out[a:b] = sim.block(a, b, 0, n_r, ref_block)
+            while not errors and (i := next(claim)) < bands:
+                out[bounds[i]:bounds[i + 1]] = sim.block(bounds[i], bounds[i + 1], 0, n_r, ref_block)
         except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
             errors.append(exc)
 
     with threadpool_limits(limits=1, user_api="blas"):
-        workers = [threading.Thread(target=band, args=(bounds[i], bounds[i + 1]), name=f"hbvpr-match-{i}")
-                   for i in range(1, bands)]
+        workers = [threading.Thread(target=work, name=f"hbvpr-match-{i}") for i in range(1, workers_n)]
         for w in workers:
             w.start()
-        band(bounds[0], bounds[1])
+        work()
         for w in workers:
             w.join()
     if errors:

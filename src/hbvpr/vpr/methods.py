@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import os
+import threading
 from dataclasses import dataclass
 from importlib import import_module
 from pathlib import Path
@@ -74,30 +76,52 @@ class EngineDescriber:
     ``prepare_into`` (prepare straight into a batch buffer), ``replicas(n)`` (n describers sharing the
     weights, each running the engine on one thread, for n concurrent extraction workers) and
     ``warm_up`` (one untimed forward, so the compiled kernels are loaded before they are timed).
+
+    The engine (numba, ~1 s to import and load its compiled kernels) is loaded on first use of
+    ``model``, so a run whose descriptors all come from the cache can match them while ``warm_up``
+    loads it in the background. ``model``: an already loaded engine model, or None to load ``source``.
     """
 
     kind = "BNN"
 
-    def __init__(self, name: str, model, model_file: Path | None, weights_sha256: str | None = None):
-        from hbvpr.engine.preprocess import prepare_image
-
+    def __init__(self, name: str, model=None, model_file: Path | None = None, weights_sha256: str | None = None,
+                 *, source: str | None = None, threads: int = 1):
         self.name = name
-        self.model = model
-        self._prepare_image = prepare_image
+        self._model = model
+        self._source = source
+        self._threads = threads
+        self._lock = threading.Lock()
+        if model is None and (source is None or model_file is None):
+            raise HbvprError(f"method {name}: no engine model and no model file to load it from")
         if weights_sha256 is None and model_file is not None:
             weights_sha256 = sha256_file(model_file)
         self._weights_sha256 = weights_sha256
+        # the engine's model name without loading it: a .tflite file's stem (as load_model names it)
+        self._model_name = model.name if model is not None else (
+            model_file.stem if model_file.suffix.lower() == ".tflite" else None)
         self._replicas: list[EngineDescriber] = []
+
+    @property
+    def model(self):
+        """The engine model (``hbvpr.engine.EngineModel``), loaded on first access (thread-safe)."""
+        if self._model is None:
+            with self._lock:
+                if self._model is None:
+                    self._model = import_module("hbvpr.engine.model").load_model(self._source, threads=self._threads)
+        return self._model
 
     def cache_key(self) -> dict:
         """Return the method, weights hash and preprocessing parameters."""
+        model_name = self._model_name or getattr(self.model, "name", self.name)
         return {"method": self.name, "kind": "BNN", "weights_sha256": self._weights_sha256,
-                "model": getattr(self.model, "name", self.name),
+                "model": model_name,
                 "preprocess": "rgb cv2.INTER_LINEAR 227x227 /255 float32", "descriptor": "pool5 flatten l2"}
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Return float32 [227, 227, 3] in [0, 1] from RGB uint8 [H, W, 3]."""
-        return self._prepare_image(image_rgb)
+        from hbvpr.engine.preprocess import prepare_image
+
+        return prepare_image(image_rgb, self.model.input_shape[:2])
 
     def prepare_into(self, image_rgb: np.ndarray, out: np.ndarray) -> None:
         """Write ``prepare(image_rgb)`` into ``out`` float32 [227, 227, 3] (same values, no temporaries).
@@ -125,8 +149,9 @@ class EngineDescriber:
         return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)
 
     def warm_up(self) -> None:
-        """Run one untimed batch-1 forward on zeros (loads the compiled kernels and the batch-1 plan)."""
-        self.model.forward(np.zeros((1, *self.model.input_shape), np.float32))
+        """Load the engine and run one untimed batch-1 forward on zeros (compiled kernels, batch-1 plan)."""
+        model = self.model
+        model.forward(np.zeros((1, *model.input_shape), np.float32))
 
     def replicas(self, n: int) -> list[EngineDescriber]:
         """Return ``n`` describers with this one's weights, each on its own 1-thread engine model.
@@ -144,19 +169,24 @@ class EngineDescriber:
         return self._replicas[:n]
 
 
+def _engine_threads() -> int:
+    """Return the default engine thread count (usable CPUs, at most NUMBA_NUM_THREADS) without importing numba."""
+    from .extract import default_threads
+
+    limit = os.environ.get("NUMBA_NUM_THREADS", "")
+    return min(default_threads(), int(limit)) if limit.isdigit() and int(limit) > 0 else default_threads()
+
+
 def _engine_describer(name: str, source: str, threads: int | None) -> EngineDescriber:
-    try:
-        engine_model = import_module("hbvpr.engine.model")
-    except ImportError as exc:
-        raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
-    if threads is None:
-        import numba
-
-        from .extract import default_threads
-
-        threads = min(default_threads(), int(numba.config.NUMBA_NUM_THREADS))
-    model = engine_model.load_model(source, threads=int(threads))
-    return EngineDescriber(name, model, _model_file(source))
+    threads = _engine_threads() if threads is None else int(threads)
+    model_file = _model_file(source)
+    if model_file is None:  # load now, so a missing or bad model is reported before any work
+        try:
+            engine_model = import_module("hbvpr.engine.model")
+        except ImportError as exc:
+            raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
+        return EngineDescriber(name, engine_model.load_model(source, threads=threads), None)
+    return EngineDescriber(name, None, model_file, source=source, threads=threads)
 
 
 def _lookup(name: str) -> tuple[str, MethodSpec] | None:
