@@ -848,24 +848,26 @@ def _fill_band(x, n, l0, pad_top, pad_left, row_len, lp):
     """
     _, c, sh, sw, span = lp.shape
     h, w = x.shape[1], x.shape[2]
-    lp[:] = 0.0
-    for i in range(l0 // row_len, (l0 + span - 1) // row_len + 1):
+    for i in range(l0 // row_len, (l0 + span - 1) // row_len + 1):  # rows i cover q = 0 .. span-1 once
         q0 = i * row_len - l0
         j_lo = max(0, -q0)
         j_hi = min(row_len, span - q0)
         for ry in range(sh):
             iy = i * sh + ry - pad_top
-            if iy < 0 or iy >= h:
-                continue
-            src = x[n, iy].reshape(w * c)  # one image row, (column, channel) order
+            inside = 0 <= iy < h
+            src = x[n, min(max(iy, 0), h - 1)].reshape(w * c)  # one image row, (column, channel) order
             for rx in range(sw):
                 ja = max(j_lo, (pad_left - rx + sw - 1) // sw)
                 jb = min(j_hi, (w - 1 + pad_left - rx) // sw + 1)
-                if jb <= ja:
-                    continue
+                if not inside or jb <= ja:
+                    ja = jb = j_hi
                 step = np.uint64(sw * c)
                 for ch in range(c):
                     dst = lp[0, ch, ry, rx]
+                    for q in range(q0 + j_lo, q0 + ja):  # every cell is written once: zero outside x
+                        dst[q] = 0.0
+                    for q in range(q0 + jb, q0 + j_hi):
+                        dst[q] = 0.0
                     d0 = np.uint64(q0 + ja)  # >= 0: unsigned indices, no wraparound checks
                     s0 = np.uint64((ja * sw + rx - pad_left) * c + ch)
                     for jj in range(np.uint64(jb - ja)):

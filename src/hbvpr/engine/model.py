@@ -100,10 +100,12 @@ class EngineModel:
 
         ``parallel``: prange kernels or their serial twins; ``worker``: which batch part's thread owns it.
         """
-        from .runner import Plan
-
         key = (batch, parallel, worker)
         plan = self._plans.get(key)
+        if plan is not None and next(reversed(self._plans)) == key:  # the common repeated call
+            return plan
+        from .runner import Plan
+
         if plan is None:
             plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel, use_amx=self.use_amx)
             self._plans[key] = plan
@@ -137,7 +139,11 @@ class EngineModel:
         n = x.shape[0]
         out = np.empty((n, *self.output_shape), np.float32)
         with self._lock:
-            if self._threads == 1:
+            if self._threads == 1 and n == 1:  # the latency path: no per-image loop around the plan
+                plan = self._plan(1, parallel=False, worker=0)
+                plan.run(x, out)
+                self._last = (plan.steps, list(plan.times_ms))
+            elif self._threads == 1:
                 self._plan(1, parallel=False, worker=0)
                 self._last = self._run_part(x, out, itertools.count(), 0)
             elif n >= self._threads:

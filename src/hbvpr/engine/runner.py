@@ -381,10 +381,13 @@ class Plan:
             raise ValueError("plan input must be C-contiguous float32 of the planned shape")
         self._input[0] = x
         clock = time.perf_counter
+        times = self.times_ms
+        t0 = clock()
         for k, step in enumerate(self.steps):
-            t0 = clock()
             step.run()
-            self.times_ms[k] = (clock() - t0) * 1e3
+            t1 = clock()
+            times[k] = (t1 - t0) * 1e3
+            t0 = t1
         if out is None:
             return self.output.copy()
         out[...] = self.output
