@@ -288,8 +288,10 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
     """Fused binary conv (stride 1, on AMX tiles) -> max-pool -> [mul] -> [add] -> [sign-pack].
 
     Same results as ``kernels._bconv_pool``: per pooled row, the conv rows of its windows are computed
-    as one band of 16-pixel tiles (2 x 2 output tiles per pass over K), then each cell's
-    T(clamp(K - dot)) is max-pooled in (fy, fx) order. x_i8 int8 [N, L] from ``_unpack_pm1``,
+    as one band of 16-pixel tiles (2 x 2 output tiles per pass over K). The pool takes the max of
+    y = T(clamp(K - dot)) over a window's cells; y is monotone in dot per channel (non-increasing for
+    mult' >= 0, non-decreasing for mult' < 0, float rounding keeps the order), so it is computed once per
+    pooled pixel from the window's min (or max) dot, as the first stage's pooled ints (kernels.py). x_i8 int8 [N, L] from ``_unpack_pm1``,
     b_tiles from ``amx_filter``; outputs as ``_bconv_pool``.
     """
     n_img = x_i8.shape[0]
@@ -314,6 +316,8 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
         a0 = ((-_address(raw)) % 64) // 4
         acc = raw[a0:a0 + blocks * 16 * o_ch].reshape(blocks * 16, o_ch)
         res = np.empty(o_ch, np.float32)
+        lo = np.empty(o_ch, np.int32)
+        hi = np.empty(o_ch, np.int32)
         img = x_i8[n]
         m0 = r0 * wp
         _tile_config(cfg)
@@ -346,7 +350,8 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
         _tile_release()
         for px in range(ow):
             for o in range(o_ch):
-                res[o] = K.FLT_LOWEST
+                lo[o] = 2147483647
+                hi[o] = -2147483647
             for fy in range(fh):
                 cy = py * ph + fy - pad_top
                 if cy < 0 or cy >= conv_h:
@@ -357,9 +362,12 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
                         continue
                     cell = acc[(cy - r0) * wp + cx]
                     for o in range(o_ch):
-                        v = min(max(np.int32(k_total) - cell[o], np.int32(x_lo)), np.int32(x_hi))
-                        y = np.float32(v) * out_mult[o] + out_bias[o]
-                        res[o] = y if res[o] < y else res[o]
+                        lo[o] = min(lo[o], cell[o])
+                        hi[o] = max(hi[o], cell[o])
+            for o in range(o_ch):  # y = T(clamp(K - dot)) is monotone in dot: pool the dots (see docstring)
+                d = hi[o] if out_mult[o] < 0 else lo[o]
+                v = min(max(np.int32(k_total) - d, np.int32(x_lo)), np.int32(x_hi))
+                res[o] = np.float32(v) * out_mult[o] + out_bias[o]
             if do_mul or do_add:
                 K._scale_shift_pixel(res, o_ch, scale, shift, do_mul, do_add)
             if do_quant:
