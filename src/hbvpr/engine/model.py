@@ -32,6 +32,22 @@ _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 # - T > 1 threads and N < T (batch 1): the kernels' prange loops split each op over the threads.
 
 
+def l2_normalize_rows(out: np.ndarray) -> np.ndarray:
+    """Divide each row of float32 out [N, D] by its L2 norm, in place; return out (zero rows stay zero).
+
+    d = f32(x / sqrt(sum(f64(x)^2))) computed in float64, one row at a time: the float64 temporaries of
+    a whole batch (~8 MB for 32 descriptors) would be fresh memory maps on every call, and on a VM their
+    page faults cost more than the arithmetic.
+    """
+    tmp = np.empty(out.shape[1], np.float64)
+    for row in out:
+        np.multiply(row, row, out=tmp, dtype=np.float64)
+        norm = np.sqrt(np.sum(tmp))
+        np.divide(row, norm if norm > 0 else 1.0, out=tmp, dtype=np.float64)
+        row[...] = tmp
+    return out
+
+
 def _max_threads() -> int:
     import numba
 
@@ -252,9 +268,7 @@ class EngineModel:
             if not items:
                 raise HbvprError(f"{self.name}: describe got no images")
             batch = np.stack([self.prepare(img) for img in items])
-        out = self.forward(batch).reshape(batch.shape[0], -1)
-        norms = np.sqrt(np.sum(out.astype(np.float64) ** 2, axis=1, keepdims=True))
-        return (out / np.where(norms > 0, norms, 1.0)).astype(np.float32)
+        return l2_normalize_rows(self.forward(batch).reshape(batch.shape[0], -1))
 
     # ---- timing -------------------------------------------------------------------------------
     def layer_times(self) -> list:

@@ -22,6 +22,8 @@ the cache, so a cached run still reports the describer's speed on this machine.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import os
 import statistics
 import sys
@@ -64,6 +66,23 @@ def default_threads() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - non-Linux
         return max(1, os.cpu_count() or 1)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """Pause Python's cyclic garbage collector (as ``timeit`` does) while images are described.
+
+    Each image allocates a few hundred small objects (kernel-call argument tuples) and every ~700 of
+    them trigger a collection that walks the interpreter's (numba-sized) heap: ~4% of extraction time in
+    a profile. Reference counting still frees everything that is not in a cycle.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _prepare(describer, path: Path):
@@ -266,7 +285,7 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
                 raise BadImageError(entry.bad_files[0], "not a decodable image (recorded in the descriptor cache)")
             return Extraction(entry.descriptors, entry.keep, entry.bad_files, time.perf_counter() - t0, True)
     workers = _replica_workers(describer, threads)
-    with opencv_single_threaded():
+    with opencv_single_threaded(), _gc_paused():
         if workers is not None:
             desc, keep, bad = _extract_replicas(workers, files, batch_size=batch_size,
                                                 skip_bad_images=skip_bad_images, progress=progress, label=label)

@@ -142,11 +142,8 @@ class EngineDescriber:
         out[...] = self.prepare(image_rgb)
 
     def describe(self, batch: np.ndarray) -> np.ndarray:
-        """Return float32 [N, 9216]: ``normalize(forward(batch).reshape(N, -1))``."""
-        out = np.asarray(self.model.forward(np.ascontiguousarray(batch, dtype=np.float32)), dtype=np.float32)
-        out = out.reshape(len(batch), -1)
-        norm = np.sqrt(np.sum(out.astype(np.float64) ** 2, axis=1, keepdims=True))
-        return (out / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+        """Return float32 [N, 9216]: ``normalize(forward(batch).reshape(N, -1))`` (``EngineModel.describe``)."""
+        return self.model.describe(np.ascontiguousarray(batch, dtype=np.float32))
 
     def warm_up(self) -> None:
         """Load the engine and run one untimed batch-1 forward on zeros (compiled kernels, batch-1 plan)."""
