@@ -107,7 +107,7 @@ if numba_config.DISABLE_JIT:  # pure-Python fallback (coverage runs with NUMBA_D
         return np.int32(bin(int(x) & 0xFFFFFFFF).count("1"))
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _ftz(v):
     """Flush a float32 subnormal to a signed zero (LCE-x86 runs with FTZ/DAZ)."""
     if abs(v) < FLT_MIN:
@@ -545,7 +545,7 @@ def _pack_pixel(res, c, dst, n, y, x):
         dst[n, y, x, wd] = np.int32(u)
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _pool_pixel(x, n, oy, ox, fh, fw, sh, sw, pad_top, pad_left, res):
     """Max over one pool window into res [C] (std::max from the lowest float; padded cells skipped)."""
     h, w, c = x.shape[1], x.shape[2], x.shape[3]
@@ -685,7 +685,7 @@ def _bconv_pixel_pair(xpad, n, iy0, ix0, ix1, kh, kw, filt, patch, acc0, acc1):
             acc1[o] += _popcount(b0 ^ f0)
 
 
-@njit(**_JIT)
+@njit(inline="always", **_JIT)
 def _bconv_transform(acc, out_mult, out_bias, x_lo, x_hi, dst, n, y, x):
     """LCE float output transform: dst[n,y,x,:] = f32(f32(clamp(2*popc, x_lo, x_hi)) * mult' + bias')."""
     for o in range(acc.shape[0]):
@@ -944,25 +944,40 @@ def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, 
         hi = np.empty(c, np.int32)
         lo = np.empty(c, np.int32)
         res = np.empty(c, np.float32)
+        iy0 = oy * sh - pad_top
         for ox in range(ow):
-            for ch in range(c):
-                hi[ch] = -2147483647
-                lo[ch] = 2147483647
-            for fy in range(fh):
-                iy = oy * sh + fy - pad_top
-                if iy < 0 or iy >= h:
-                    continue
-                for fx in range(fw):
-                    ix = ox * sw + fx - pad_left
-                    if ix < 0 or ix >= w:
+            ix0 = ox * sw - pad_left
+            if fh == 2 and fw == 2 and iy0 >= 0 and ix0 >= 0 and iy0 + 1 < h and ix0 + 1 < w:
+                # the paper's 2x2 pool, window inside: one pass per channel, no hi/lo arrays
+                r00 = xs[n, iy0, ix0]
+                r01 = xs[n, iy0, ix0 + 1]
+                r10 = xs[n, iy0 + 1, ix0]
+                r11 = xs[n, iy0 + 1, ix0 + 1]
+                for ch in range(c):
+                    a, b, d, e = np.int32(r00[ch]), np.int32(r01[ch]), np.int32(r10[ch]), np.int32(r11[ch])
+                    top = max(max(a, b), max(d, e))
+                    bot = min(min(a, b), min(d, e))
+                    q = bot if use_min[ch] else top
+                    res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
+            else:
+                for ch in range(c):
+                    hi[ch] = -2147483647
+                    lo[ch] = 2147483647
+                for fy in range(fh):
+                    iy = iy0 + fy
+                    if iy < 0 or iy >= h:
                         continue
-                    row = xs[n, iy, ix]
-                    for ch in range(c):
-                        v = np.int32(row[ch])
-                        hi[ch] = max(hi[ch], v)
-                        lo[ch] = min(lo[ch], v)
-            for ch in range(c):
-                q = lo[ch] if use_min[ch] else hi[ch]
-                res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
+                    for fx in range(fw):
+                        ix = ix0 + fx
+                        if ix < 0 or ix >= w:
+                            continue
+                        row = xs[n, iy, ix]
+                        for ch in range(c):
+                            v = np.int32(row[ch])
+                            hi[ch] = max(hi[ch], v)
+                            lo[ch] = min(lo[ch], v)
+                for ch in range(c):
+                    q = lo[ch] if use_min[ch] else hi[ch]
+                    res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
             _scale_shift_pixel(res, c, scale, shift, do_mul, do_add)
             _pack_pixel(res, c, dst, n, oy + dst_top, ox + dst_left)
