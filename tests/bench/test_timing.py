@@ -61,6 +61,21 @@ def test_interleaved_rounds_and_separate_budgets():
     assert len(out[1].samples_ms) == timing.MIN_REPEATS  # slow: budget spent after 3 calls (36 ms > 30 ms)
 
 
+def test_min_seconds_keeps_sampling_a_fast_call_until_its_time_is_spent():
+    import time
+
+    def call():
+        time.sleep(0.002)
+
+    (t,) = timing.time_interleaved([timing.Series(call)], warmup=0, repeats=3, max_seconds=10, min_seconds=0.03)
+    assert len(t.samples_ms) >= 10 and sum(t.samples_ms) >= 30  # repeats reached early, then 30 ms of calls
+    assert sum(t.samples_ms) < 30 + 3 * 10  # stops within a block once the time is spent
+    (t,) = timing.time_interleaved([timing.Series(call)], warmup=0, repeats=3, max_seconds=0.01, min_seconds=5)
+    assert sum(t.samples_ms) < 40  # max_seconds still caps it
+    (t,) = timing.time_interleaved([timing.Series(call)], warmup=0, repeats=4, max_seconds=10)
+    assert len(t.samples_ms) == 4  # min_seconds defaults to 0: exactly the repeats
+
+
 def test_interleaved_energy_uses_only_timed_calls():
     from hbvpr.bench.energy import choose_energy_source
 

@@ -64,10 +64,15 @@ class Series:
     energy_j: float = 0.0
     energy_s: float = 0.0
 
-    def finished(self, repeats: int, max_seconds: float) -> bool:
-        """True after ``repeats`` calls, or after ``max_seconds`` of call time and at least MIN_REPEATS calls."""
+    def finished(self, repeats: int, max_seconds: float, min_seconds: float = 0.0) -> bool:
+        """True after ``repeats`` calls and ``min_seconds`` of call time, or after ``max_seconds`` of call
+        time and at least MIN_REPEATS calls (``min_seconds`` spreads a fast call's samples over time, so
+        one burst of load on a shared host does not decide its median)."""
         n = len(self.samples_ms)
-        return n >= repeats or (n >= min(MIN_REPEATS, repeats) and sum(self.samples_ms) / 1e3 > max_seconds)
+        spent_s = sum(self.samples_ms) / 1e3
+        if n >= min(MIN_REPEATS, repeats) and spent_s > max_seconds:
+            return True
+        return n >= repeats and spent_s >= min(min_seconds, max_seconds)
 
     def timing(self) -> Timing:
         """Return the Timing; power = energy of the timed calls / their duration (None without a meter)."""
@@ -79,7 +84,7 @@ BLOCK_CALLS = 5
 
 
 def time_interleaved(series: list[Series], warmup: int, repeats: int, max_seconds: float,
-                     energy: EnergySource | None = None) -> list[Timing]:
+                     energy: EnergySource | None = None, min_seconds: float = 0.0) -> list[Timing]:
     """Time several callables round-robin: each round runs a block of calls of every unfinished series.
 
     A block is one untimed call (it refills the caches the previous series evicted; skipped with a
@@ -88,7 +93,8 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
 
     Interleaving makes background-load drifts hit every model alike, so ratios between series of one
     round are fair on a shared machine. Per series: ``warmup`` untimed calls first (stopping after
-    ``max_seconds / 2``, at least one), then timed calls until :meth:`Series.finished`.
+    ``max_seconds / 2``, at least one), then timed calls until :meth:`Series.finished` (``repeats``
+    calls and ``min_seconds`` of call time, or the ``max_seconds`` budget).
     ``perf_counter_ns`` brackets the call only; ``layer_times()`` is read after it; the energy
     meter, when given, brackets each timed call. Python's garbage collector is paused during the
     rounds (as ``timeit`` does).
@@ -114,7 +120,7 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
                 if len(series) > 1:
                     s.call()  # untimed: refills the caches the previous series evicted
                 for _ in range(BLOCK_CALLS):
-                    if s.finished(repeats, max_seconds):
+                    if s.finished(repeats, max_seconds, min_seconds):
                         break
                     if meter is not None:
                         meter.start()
@@ -130,7 +136,7 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
                         lt = s.layer_times()
                         if lt:
                             s.layer_samples.append(lt)
-            pending = [s for s in pending if not s.finished(repeats, max_seconds)]
+            pending = [s for s in pending if not s.finished(repeats, max_seconds, min_seconds)]
     finally:
         if gc_was_enabled:
             gc.enable()
@@ -300,6 +306,7 @@ def run_benchmark(
     repeats: int = 20,
     warmup: int = 3,
     max_seconds: float = 2.0,
+    min_seconds: float = 0.0,
     cold_start: bool = True,
     power_watts: float | None = None,
     map_size: int = 100,
@@ -324,6 +331,8 @@ def run_benchmark(
         raise HbvprError(f"unknown --backend {', '.join(unknown)} (choose from {', '.join(BACKENDS)})")
     if max_seconds <= 0:
         raise HbvprError(f"--max-seconds must be > 0, got {max_seconds}")
+    if min_seconds < 0:
+        raise HbvprError(f"--min-seconds must be >= 0, got {min_seconds}")
     if repeats < 1 or warmup < 0:
         raise HbvprError(f"--repeats must be >= 1 and --warmup >= 0, got {repeats} and {warmup}")
     energy = choose_energy_source(power_watts)
@@ -337,6 +346,7 @@ def run_benchmark(
             "repeats": repeats,
             "warmup": warmup,
             "max_seconds": max_seconds,
+            "min_seconds": min_seconds,
             "min_repeats": MIN_REPEATS,
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
@@ -372,7 +382,7 @@ def run_benchmark(
                 if not prepared:
                     continue
                 time.sleep(RUNTIME_SWITCH_PAUSE_S)  # let the previous runtime's spinning threads go idle
-                timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy)
+                timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy, min_seconds)
                 for (runner, _), timing in zip(prepared, timings):
                     row = summarize(runner, t, b, timing)
                     result.results.append(row)

@@ -45,10 +45,14 @@ def add_parser(sub):
     p.add_argument("--batch", type=int_list, default=[1], metavar="N[,N]", help="batch sizes (default 1)")
     p.add_argument("--backend", type=name_list, default=None, metavar="B[,B]",
                    help="BNN backends: engine,torch_fp32,lce (default all; lce skipped when not installed)")
-    p.add_argument("--repeats", type=int, default=20, help="timed calls per configuration (default 20)")
+    p.add_argument("--repeats", type=int, default=50,
+                   help="timed calls per configuration (default 50; --max-seconds caps slow ones)")
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up calls (default 3)")
     p.add_argument("--max-seconds", type=float, default=2.0,
                    help="stop a configuration's timed loop after this many seconds (min 3 calls; default 2)")
+    p.add_argument("--min-seconds", type=float, default=1.0,
+                   help="keep timing a fast configuration until its calls took this many seconds, so its "
+                        "samples span more than one burst of load on a shared machine (default 1)")
     p.add_argument("--map-size", type=int, default=100,
                    help="map size for CoHOG's per-query matching time (default 100)")
     p.add_argument("--no-cold-start", action="store_true",
@@ -74,6 +78,7 @@ def run(args) -> int:
         repeats=args.repeats,
         warmup=args.warmup,
         max_seconds=args.max_seconds,
+        min_seconds=args.min_seconds,
         cold_start=not args.no_cold_start,
         power_watts=args.power_watts,
         map_size=args.map_size,
