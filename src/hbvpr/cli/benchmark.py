@@ -50,9 +50,9 @@ def add_parser(sub):
     p.add_argument("--warmup", type=int, default=3, help="untimed warm-up calls (default 3)")
     p.add_argument("--max-seconds", type=float, default=2.0,
                    help="stop a configuration's timed loop after this many seconds (min 3 calls; default 2)")
-    p.add_argument("--min-seconds", type=float, default=1.0,
+    p.add_argument("--min-seconds", type=float, default=2.0,
                    help="keep timing a fast configuration until its calls took this many seconds, so its "
-                        "samples span more than one burst of load on a shared machine (default 1)")
+                        "samples span more than one burst of load on a shared machine (default 2; capped by --max-seconds)")
     p.add_argument("--map-size", type=int, default=100,
                    help="map size for CoHOG's per-query matching time (default 100)")
     p.add_argument("--no-cold-start", action="store_true",
