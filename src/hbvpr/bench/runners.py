@@ -81,9 +81,17 @@ class Runner:
         """Return a zero-argument callable that runs one timed call with these settings."""
         raise NotImplementedError
 
+    # settings (threads x batch) of this runtime may be timed interleaved in one round-robin: true when
+    # each setting owns its model and thread pool, so calls of different settings do not disturb each other
+    interleave_settings = False
+
     def layer_times(self) -> list[dict] | None:
         """Return [{name, kind, stage, ms}] of the last call, or None when not available."""
         return None
+
+    def layer_times_for(self, threads: int, batch: int) -> Callable[[], list[dict] | None]:
+        """Return the layer-times reader of the call ``prepare(threads, batch)`` returned."""
+        return self.layer_times
 
     def extra_fields(self, threads: int, batch: int) -> dict:
         """Return additional result-row fields (e.g. matching time); measured here if needed."""
@@ -112,6 +120,8 @@ class EngineRunner(Runner):
             self._models[threads] = self._load(self.source, threads=threads)
         return self._models[threads]
 
+    interleave_settings = True  # one EngineModel per thread count; batch 1 x T uses numba's own pool
+
     def prepare(self, threads, batch):
         model = self._load_model(threads)
         self._current = model
@@ -120,6 +130,9 @@ class EngineRunner(Runner):
 
     def layer_times(self):
         return self._current.layer_times() if self._current is not None else None
+
+    def layer_times_for(self, threads, batch):
+        return self._load_model(threads).layer_times
 
     def close(self):
         self._models.clear()

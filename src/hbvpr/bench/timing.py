@@ -1,10 +1,12 @@
 """The benchmark behind ``hbvpr benchmark``: latency per model x backend x threads x batch, in one run.
 
-For every threads x batch setting and every thread runtime (engine, torch_fp32, lce, each baseline:
-different OpenMP pools spin-wait and slow each other several-fold when alternated, so runtimes run one
-after another), the runners are timed interleaved (round-robin in blocks of ``BLOCK_CALLS`` consecutive calls after
-one untimed cache-refill call, so a shared machine's load drifts hit HB12-FN and FloppyNet alike while
-each model is timed warm): warm-up calls, then up to
+For every thread runtime (engine, torch_fp32, lce, each baseline: different OpenMP pools spin-wait and
+slow each other several-fold when alternated, so runtimes run one after another) and every threads x
+batch setting, the runners are timed interleaved (round-robin in blocks of ``BLOCK_CALLS`` consecutive
+calls after one untimed cache-refill call, so a shared machine's load drifts hit HB12-FN and FloppyNet
+alike while each model is timed warm). The engine, whose settings each own their model and threads
+(``Runner.interleave_settings``), times all its threads x batch settings in one round-robin, so ratios
+between thread counts or batch sizes see the same load too. Per series: warm-up calls, then up to
 ``repeats`` timed calls each (``time.perf_counter_ns`` around the call only; inputs are made before;
 Python's garbage collector paused, as ``timeit`` does), a runner stopping early once ``max_seconds``
 of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported per row:
@@ -350,8 +352,9 @@ def run_benchmark(
             "min_repeats": MIN_REPEATS,
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
-            "order": "per threads x batch and per thread runtime (engine, torch_fp32, lce, each baseline), "
-                     f"the models interleaved round-robin in blocks of {BLOCK_CALLS} timed calls after one untimed "
+            "order": "per thread runtime (engine, torch_fp32, lce, each baseline) and, except for the engine, "
+                     "per threads x batch (the engine times all its threads x batch settings together), the "
+                     f"models interleaved round-robin in blocks of {BLOCK_CALLS} timed calls after one untimed "
                      "cache-refill call, so background load affects them alike and each is timed warm; "
                      f"runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
                      "spin-waiting thread pools slow each other when alternated); garbage collector paused",
@@ -369,25 +372,33 @@ def run_benchmark(
     groups: dict[str, list[Runner]] = {}
     for runner in runners:
         groups.setdefault(runner.runtime, []).append(runner)
-    for t in threads:
-        for b in batches:
-            for group in groups.values():
-                prepared: list[tuple[Runner, Series]] = []
-                for runner in list(group):
-                    try:
-                        prepared.append((runner, Series(runner.prepare(t, b), runner.layer_times)))
-                    except SkipBackend as skip:
-                        result.notes.append(f"{skip} -- skipped")
-                        group.remove(runner)
-                if not prepared:
-                    continue
-                time.sleep(RUNTIME_SWITCH_PAUSE_S)  # let the previous runtime's spinning threads go idle
-                timings = time_interleaved([s for _, s in prepared], warmup, repeats, max_seconds, energy, min_seconds)
-                for (runner, _), timing in zip(prepared, timings):
-                    row = summarize(runner, t, b, timing)
-                    result.results.append(row)
-                    if log is not None:
-                        log(format_row(row))
+    settings = [(t, b) for t in threads for b in batches]
+    rounds = []  # (group, the settings timed together): all of them for runtimes that allow it
+    for t, b in settings:
+        for group in groups.values():
+            if not group[0].interleave_settings:
+                rounds.append((group, [(t, b)]))
+            elif (t, b) == settings[0]:
+                rounds.append((group, settings))
+    for group, together in rounds:
+        prepared: list[tuple[Runner, int, int, Series]] = []
+        for t, b in together:
+            for runner in list(group):
+                try:
+                    call = runner.prepare(t, b)
+                    prepared.append((runner, t, b, Series(call, runner.layer_times_for(t, b))))
+                except SkipBackend as skip:
+                    result.notes.append(f"{skip} -- skipped")
+                    group.remove(runner)
+        if not prepared:
+            continue
+        time.sleep(RUNTIME_SWITCH_PAUSE_S)  # let the previous runtime's spinning threads go idle
+        timings = time_interleaved([p[3] for p in prepared], warmup, repeats, max_seconds, energy, min_seconds)
+        for (runner, t, b, _), timing in zip(prepared, timings):
+            row = summarize(runner, t, b, timing)
+            result.results.append(row)
+            if log is not None:
+                log(format_row(row))
     low = sorted({f"{r['model']} {r['backend']} batch {r['batch']}" for r in result.results
                   if r["layer_coverage"] is not None and r["layer_coverage"] < LOW_LAYER_COVERAGE})
     if low:
