@@ -169,6 +169,7 @@ def run_study(
     repeats: int = 30,
     warmup: int = 5,
     max_seconds: float = 1.5,
+    min_seconds: float = 1.0,
     log: Callable[[str], None] | None = None,
 ) -> StudyResult:
     """Run complexity, benchmark and evaluate for every model and write the report files to ``out_dir``.
@@ -205,8 +206,8 @@ def run_study(
     complexity = {label: study_complexity(label) for label in labels}
     say("benchmark ...")
     bench = run_benchmark(sources, threads=threads, batches=[1], backends=["engine"], repeats=repeats,
-                          warmup=warmup, max_seconds=max_seconds, cold_start=False, power_watts=power_watts,
-                          log=log)
+                          warmup=warmup, max_seconds=max_seconds, min_seconds=min_seconds, cold_start=False,
+                          power_watts=power_watts, log=log)
     say("evaluate ...")
     with tempfile.TemporaryDirectory(prefix="hbvpr-study-") as tmp:
         evaluation = evaluate(methods=sources, dataset=dataset, plot_dir=tmp, progress=False)

@@ -31,6 +31,8 @@ def add_parser(sub):
                         "when readable, else energy is reported as unavailable")
     p.add_argument("--repeats", type=int, default=30, help="timed calls per configuration (default 30)")
     p.add_argument("--warmup", type=int, default=5, help="warm-up calls (default 5)")
+    p.add_argument("--min-seconds", type=float, default=1.0,
+                   help="time each model/thread setting for at least this many seconds (default 1; see benchmark)")
     p.set_defaults(func=run)
     return p
 
@@ -47,6 +49,7 @@ def run(args) -> int:
         power_watts=args.power_watts,
         repeats=args.repeats,
         warmup=args.warmup,
+        min_seconds=args.min_seconds,
         log=lambda line: print(line, file=sys.stderr, flush=True),
     )
     print((args.out / "report.md").read_text())
