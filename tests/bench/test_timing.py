@@ -265,3 +265,30 @@ def test_runtimes_are_timed_one_after_another(monkeypatch):
     assert log == ["HB1-FN"] * 4 + ["FloppyNet"] * 4 + ["X"] * 3
     assert [r["model"] for r in res.results] == ["HB1-FN", "FloppyNet", "X"]
     assert res.ratios[0]["description"] == "HB1-FN / FloppyNet time (engine)"
+
+
+class SettingRunner(RecordingRunner):
+    """Logs (model, threads, batch); engine-like rounds: OpenMP settings (batch < threads) apart."""
+
+    def prepare(self, threads, batch):
+        return lambda: self._log.append((self.model, threads, batch))
+
+    def setting_round(self, threads, batch):
+        return "openmp" if threads > 1 and batch < threads else "plain"
+
+
+def test_engine_settings_share_rounds_except_openmp_ones(monkeypatch):
+    log = []
+    made = [SettingRunner("HB1-FN", "numba", log), RecordingRunner("X", "torch", log)]
+    monkeypatch.setattr(timing, "make_runners", lambda *a, **k: (made, []))
+    monkeypatch.setattr(timing, "RUNTIME_SWITCH_PAUSE_S", 0.0)
+    res = timing.run_benchmark(["HB1-FN", "X"], threads=[1, 2], batches=[1, 4], repeats=2, warmup=0,
+                               cold_start=False)
+    numba = [e for e in log if isinstance(e, tuple)]
+    # round 1: (1,1), (1,4), (2,4) round-robin (1 refill + 2 timed each); round 2: (2,1) alone (2 timed)
+    first = [("HB1-FN", 1, 1)] * 3 + [("HB1-FN", 1, 4)] * 3 + [("HB1-FN", 2, 4)] * 3
+    assert numba == first + [("HB1-FN", 2, 1)] * 2
+    assert log.index(("HB1-FN", 2, 1)) > log.index("X")  # the torch runner's first setting ran in between
+    assert sorted((r["model"], r["threads"], r["batch"]) for r in res.results if r["model"] == "HB1-FN") == [
+        ("HB1-FN", 1, 1), ("HB1-FN", 1, 4), ("HB1-FN", 2, 1), ("HB1-FN", 2, 4)]
+    assert RecordingRunner("Y", "torch", []).setting_round(1, 1) is None  # the default: on its own

@@ -81,9 +81,14 @@ class Runner:
         """Return a zero-argument callable that runs one timed call with these settings."""
         raise NotImplementedError
 
-    # settings (threads x batch) of this runtime may be timed interleaved in one round-robin: true when
-    # each setting owns its model and thread pool, so calls of different settings do not disturb each other
-    interleave_settings = False
+    def setting_round(self, threads: int, batch: int) -> str | None:
+        """Name the round-robin this setting may share with other settings of the runtime, or None.
+
+        Settings with the same name are timed interleaved (each owns its model and threads, so their
+        calls do not disturb each other); None times the setting on its own, as runtimes whose thread
+        pool is process-wide (torch, LCE) need.
+        """
+        return None
 
     def layer_times(self) -> list[dict] | None:
         """Return [{name, kind, stage, ms}] of the last call, or None when not available."""
@@ -120,7 +125,11 @@ class EngineRunner(Runner):
             self._models[threads] = self._load(self.source, threads=threads)
         return self._models[threads]
 
-    interleave_settings = True  # one EngineModel per thread count; batch 1 x T uses numba's own pool
+    def setting_round(self, threads, batch):
+        # one EngineModel per thread count. Batches of at least T images run on Python threads (idle
+        # between calls); smaller ones use numba's OpenMP pool, whose workers spin-wait after each
+        # call, so those settings get a round of their own
+        return "openmp" if threads > 1 and batch < threads else "plain"
 
     def prepare(self, threads, batch):
         model = self._load_model(threads)

@@ -5,8 +5,9 @@ slow each other several-fold when alternated, so runtimes run one after another)
 batch setting, the runners are timed interleaved (round-robin in blocks of ``BLOCK_CALLS`` consecutive
 calls after one untimed cache-refill call, so a shared machine's load drifts hit HB12-FN and FloppyNet
 alike while each model is timed warm). The engine, whose settings each own their model and threads
-(``Runner.interleave_settings``), times all its threads x batch settings in one round-robin, so ratios
-between thread counts or batch sizes see the same load too. Per series: warm-up calls, then up to
+(``Runner.setting_round``), times its threads x batch settings together in one round-robin (those on
+numba's spin-waiting OpenMP pool, batch < threads, in a second one), so ratios between thread counts
+or batch sizes see the same load too. Per series: warm-up calls, then up to
 ``repeats`` timed calls each (``time.perf_counter_ns`` around the call only; inputs are made before;
 Python's garbage collector paused, as ``timeit`` does), a runner stopping early once ``max_seconds``
 of its call time are spent (never fewer than ``MIN_REPEATS`` calls). Reported per row:
@@ -353,7 +354,8 @@ def run_benchmark(
             "map_size": map_size,
             "timer": "time.perf_counter_ns around the call; inputs prepared before timing",
             "order": "per thread runtime (engine, torch_fp32, lce, each baseline) and, except for the engine, "
-                     "per threads x batch (the engine times all its threads x batch settings together), the "
+                     "per threads x batch (the engine times its threads x batch settings together, those on "
+                     "its OpenMP pool (batch < threads) in a second round), the "
                      f"models interleaved round-robin in blocks of {BLOCK_CALLS} timed calls after one untimed "
                      "cache-refill call, so background load affects them alike and each is timed warm; "
                      f"runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
@@ -373,13 +375,18 @@ def run_benchmark(
     for runner in runners:
         groups.setdefault(runner.runtime, []).append(runner)
     settings = [(t, b) for t in threads for b in batches]
-    rounds = []  # (group, the settings timed together): all of them for runtimes that allow it
+    rounds = []  # (group, the settings timed together), in first-setting order
+    shared: dict[tuple, list] = {}
     for t, b in settings:
-        for group in groups.values():
-            if not group[0].interleave_settings:
+        for name, group in groups.items():
+            key = group[0].setting_round(t, b)
+            if key is None:
                 rounds.append((group, [(t, b)]))
-            elif (t, b) == settings[0]:
-                rounds.append((group, settings))
+            elif (name, key) in shared:
+                shared[(name, key)].append((t, b))
+            else:
+                shared[(name, key)] = [(t, b)]
+                rounds.append((group, shared[(name, key)]))
     for group, together in rounds:
         prepared: list[tuple[Runner, int, int, Series]] = []
         for t, b in together:
