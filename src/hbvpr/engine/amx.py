@@ -349,21 +349,7 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
                 _tile_store(3, acc, c_off + a_second * out_b + 64, c_stride)
         _tile_release()
         for px in range(ow):
-            for o in range(o_ch):
-                lo[o] = 2147483647
-                hi[o] = -2147483647
-            for fy in range(fh):
-                cy = py * ph + fy - pad_top
-                if cy < 0 or cy >= conv_h:
-                    continue
-                for fx in range(fw):
-                    cx = px * pw + fx - pad_left
-                    if cx < 0 or cx >= conv_w:
-                        continue
-                    cell = acc[(cy - r0) * wp + cx]
-                    for o in range(o_ch):
-                        lo[o] = min(lo[o], cell[o])
-                        hi[o] = max(hi[o], cell[o])
+            K._window_min_max(acc, wp, r0, py * ph - pad_top, px * pw - pad_left, fh, fw, conv_h, conv_w, lo, hi)
             for o in range(o_ch):  # y = T(clamp(K - dot)) is monotone in dot: pool the dots (see docstring)
                 d = hi[o] if out_mult[o] < 0 else lo[o]
                 v = min(max(np.int32(k_total) - d, np.int32(x_lo)), np.int32(x_hi))

@@ -546,6 +546,26 @@ def _pack_pixel(res, c, dst, n, y, x):
 
 
 @njit(inline="always", **_JIT)
+def _window_min_max(cells, pitch, row0, y0, x0, fh, fw, h, w, lo, hi):
+    """Per channel min and max (int32) over a pool window of integer rows into lo/hi [C].
+
+    Window cells (y, x) for y in [y0, y0+FH), x in [x0, x0+FW) inside [0, h) x [0, w) (padded cells
+    skipped); cell (y, x) is the row cells[(y - row0) * pitch + x] of the 2-D array cells [*, C].
+    """
+    c = lo.shape[0]
+    for ch in range(c):
+        lo[ch] = 2147483647
+        hi[ch] = -2147483647
+    for y in range(max(y0, 0), min(y0 + fh, h)):
+        for x in range(max(x0, 0), min(x0 + fw, w)):
+            row = cells[(y - row0) * pitch + x]
+            for ch in range(c):
+                v = np.int32(row[ch])
+                lo[ch] = min(lo[ch], v)
+                hi[ch] = max(hi[ch], v)
+
+
+@njit(inline="always", **_JIT)
 def _pool_pixel(x, n, oy, ox, fh, fw, sh, sw, pad_top, pad_left, res):
     """Max over one pool window into res [C] (std::max from the lowest float; padded cells skipped)."""
     h, w, c = x.shape[1], x.shape[2], x.shape[3]
@@ -944,6 +964,7 @@ def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, 
         hi = np.empty(c, np.int32)
         lo = np.empty(c, np.int32)
         res = np.empty(c, np.float32)
+        cells = xs[n].reshape(h * w, c)
         iy0 = oy * sh - pad_top
         for ox in range(ow):
             ix0 = ox * sw - pad_left
@@ -960,22 +981,7 @@ def _xpool_bn_quantize(xs, fh, fw, sh, sw, pad_top, pad_left, oh, ow, out_mult, 
                     q = bot if use_min[ch] else top
                     res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
             else:
-                for ch in range(c):
-                    hi[ch] = -2147483647
-                    lo[ch] = 2147483647
-                for fy in range(fh):
-                    iy = iy0 + fy
-                    if iy < 0 or iy >= h:
-                        continue
-                    for fx in range(fw):
-                        ix = ix0 + fx
-                        if ix < 0 or ix >= w:
-                            continue
-                        row = xs[n, iy, ix]
-                        for ch in range(c):
-                            v = np.int32(row[ch])
-                            hi[ch] = max(hi[ch], v)
-                            lo[ch] = min(lo[ch], v)
+                _window_min_max(cells, w, 0, iy0, ix0, fh, fw, h, w, lo, hi)
                 for ch in range(c):
                     q = lo[ch] if use_min[ch] else hi[ch]
                     res[ch] = np.float32(q) * out_mult[ch] + out_bias[ch]
