@@ -39,7 +39,8 @@ def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
-SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vpopcntdq", "neon", "asimd")
+SIMD_FLAGS = ("sse4_2", "avx", "avx2", "fma", "avx512f", "avx512bw", "avx512_vpopcntdq", "amx_tile", "amx_int8",
+              "neon", "asimd")
 
 
 def cpu_simd_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> list[str]:
@@ -85,8 +86,18 @@ def describe_machine() -> dict:
         "os": f"{platform.system()} {platform.release()}",
         "python": sys.version.split()[0],
         "numba_num_threads_env": os.environ.get("NUMBA_NUM_THREADS"),
+        "engine_amx": engine_uses_amx(),
         "libraries": library_versions(),
     }
+
+
+def engine_uses_amx() -> bool | None:
+    """True if the engine runs its binary convs on AMX tiles here (CPU, OS, HBVPR_AMX); None if unknown."""
+    try:
+        from ..engine.amx import amx_available
+    except ImportError:
+        return None
+    return amx_available()
 
 
 def machine_summary(machine: dict) -> str:
@@ -95,6 +106,7 @@ def machine_summary(machine: dict) -> str:
     shown = ", ".join(f"{k} {v}" for k, v in libs.items() if v is not None)
     return (
         f"{machine.get('cpu_model')} ({machine.get('usable_cores')} usable of "
-        f"{machine.get('logical_cores')} logical cores, {machine.get('architecture')}), "
+        f"{machine.get('logical_cores')} logical cores, {machine.get('architecture')}"
+        f"{', engine on AMX tiles' if machine.get('engine_amx') else ''}), "
         f"{machine.get('os')}, Python {machine.get('python')}; {shown}"
     )
