@@ -50,8 +50,11 @@ def entry() -> None:  # pragma: no cover - the console script; exercised by the 
     """
     code = main()
     if "numba" in sys.modules and os.environ.get("HBVPR_FAST_EXIT", "1") != "0":
-        sys.stdout.flush()
-        sys.stderr.flush()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):  # a closed pipe (``hbvpr ... | head``): nothing left to write
+                pass
         os._exit(code)
     sys.exit(code)
 
