@@ -348,12 +348,27 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
                 _tile_store(2, acc, c_off + a_second * out_b, c_stride)
                 _tile_store(3, acc, c_off + a_second * out_b + 64, c_stride)
         _tile_release()
+        y0 = py * ph - pad_top
+        kt, xl, xh = np.int32(k_total), np.int32(x_lo), np.int32(x_hi)
         for px in range(ow):
-            K._window_min_max(acc, wp, r0, py * ph - pad_top, px * pw - pad_left, fh, fw, conv_h, conv_w, lo, hi)
-            for o in range(o_ch):  # y = T(clamp(K - dot)) is monotone in dot: pool the dots (see docstring)
-                d = hi[o] if out_mult[o] < 0 else lo[o]
-                v = min(max(np.int32(k_total) - d, np.int32(x_lo)), np.int32(x_hi))
-                res[o] = np.float32(v) * out_mult[o] + out_bias[o]
+            x0 = px * pw - pad_left
+            if fh == 2 and fw == 2 and y0 >= 0 and x0 >= 0 and y0 + 1 < conv_h and x0 + 1 < conv_w:
+                # the paper's 2x2 pool, window inside: one pass over the channels
+                c00 = acc[(y0 - r0) * wp + x0]
+                c01 = acc[(y0 - r0) * wp + x0 + 1]
+                c10 = acc[(y0 + 1 - r0) * wp + x0]
+                c11 = acc[(y0 + 1 - r0) * wp + x0 + 1]
+                for o in range(o_ch):
+                    v00, v01, v10, v11 = c00[o], c01[o], c10[o], c11[o]
+                    d = max(max(v00, v01), max(v10, v11)) if out_mult[o] < 0 else min(min(v00, v01), min(v10, v11))
+                    v = min(max(kt - d, xl), xh)
+                    res[o] = np.float32(v) * out_mult[o] + out_bias[o]
+            else:
+                K._window_min_max(acc, wp, r0, y0, x0, fh, fw, conv_h, conv_w, lo, hi)
+                for o in range(o_ch):  # y = T(clamp(K - dot)) is monotone in dot: pool the dots (docstring)
+                    d = hi[o] if out_mult[o] < 0 else lo[o]
+                    v = min(max(kt - d, xl), xh)
+                    res[o] = np.float32(v) * out_mult[o] + out_bias[o]
             if do_mul or do_add:
                 K._scale_shift_pixel(res, o_ch, scale, shift, do_mul, do_add)
             if do_quant:
