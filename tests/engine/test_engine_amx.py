@@ -1,12 +1,15 @@
 """The AMX int8-tile binary conv (engine/amx.py) gives exactly the popcount kernels' and the naive results."""
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 import naive
 from hbvpr.engine import EngineGraph, EngineModel, Op
 from hbvpr.engine import amx
-from hbvpr.engine.runner import Plan
 
 RNG = np.random.default_rng(11)
 
@@ -105,11 +108,8 @@ def test_unpack_writes_signs_and_the_shifted_plane(c, planes):
         assert np.array_equal(out[:, 1, :-32], out[:, 0, 32:])
 
 
-def test_hbvpr_amx_0_turns_the_path_off(tmp_path):
-    import subprocess
-    import sys
-
+def test_hbvpr_amx_0_turns_the_path_off():
     code = "from hbvpr.engine import amx; print(amx.amx_available())"
-    env = {**__import__("os").environ, "HBVPR_AMX": "0"}
+    env = {**os.environ, "HBVPR_AMX": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

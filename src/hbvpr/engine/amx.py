@@ -6,16 +6,17 @@ so 2*popc = K - dot exactly. AMX's ``TDPBSSD`` multiplies a 16x64 int8 tile by a
 16x16 int32 in one instruction, twice the binary MACs per cycle of AVX-512 XOR + VPOPCNTD here.
 
 Layout (stride 1 only): the packed input [N, Hp, Wp, words] (already padded with zero words = +1) is
-unpacked into int8 ``x_i8`` [N, L] with x_i8[n, (y*Wp + x)*C + c] = +-1. For a fixed kernel row ky the
+unpacked into int8 ``x_i8`` [N, P, L] with x_i8[n, 0, (y*Wp + x)*C + c] = +-1 (P = 2 adds a copy shifted
+by 32 bytes, see ``parity_split``). For a fixed kernel row ky the
 patch of output pixel m = y*Wp + x, (kx, c) in order, is the contiguous run of KW*C bytes at
 (m + ky*Wp)*C, and consecutive m are C bytes apart: one tile load with row stride C reads 16 pixels'
 64-byte chunk j of that run (an implicit GEMM, no im2col). Pixels with x >= OW read into the next row
 and are discarded. The last chunk of a run may be short: its filter rows beyond the run are zero, so
 the extra input bytes (inside the buffer's slack) add 0.
 
-Filter layout ``amx_filter``: int8 [KH, J, O/16, 16, 64] with
-B[ky, j, nb, r, 4*n + q] = w[16*nb + n, ky, k] for k = 64*j + 4*r + q < KW*C (else 0), the VNNI
-order TDPBSSD expects.
+Filter layout ``amx_filter``: int8 [O/32, KH, J, 2, 16, 64] with
+B[p, ky, j, h, r, 4*n + q] = w[32*p + 16*h + n, ky, k] for k = 64*j + 4*r + q < KW*C (else 0), the
+VNNI order TDPBSSD expects.
 
 The kernels need the OS to grant AMX tile data (``arch_prctl(ARCH_REQ_XCOMP_PERM)``), which
 ``amx_available()`` requests; executing a tile instruction without it is SIGILL, so every caller
@@ -291,8 +292,8 @@ def _amx_bconv_pool(x_i8, wp, c, kh, kw, b_tiles, out_mult, out_bias, x_lo, x_hi
     as one band of 16-pixel tiles (2 x 2 output tiles per pass over K). The pool takes the max of
     y = T(clamp(K - dot)) over a window's cells; y is monotone in dot per channel (non-increasing for
     mult' >= 0, non-decreasing for mult' < 0, float rounding keeps the order), so it is computed once per
-    pooled pixel from the window's min (or max) dot, as the first stage's pooled ints (kernels.py). x_i8 int8 [N, L] from ``_unpack_pm1``,
-    b_tiles from ``amx_filter``; outputs as ``_bconv_pool``.
+    pooled pixel from the window's min (or max) dot, as the first stage's pooled ints (kernels.py).
+    x_i8 int8 [N, P, L] from ``_unpack_pm1``, b_tiles from ``amx_filter``; outputs as ``_bconv_pool``.
     """
     n_img = x_i8.shape[0]
     length = x_i8.shape[2]

@@ -122,9 +122,9 @@ class Plan:
     def _float_buffer(self, h: int, w: int, c: int) -> _Tensor:
         return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
 
-    def _add(self, ops: list, run, amx: bool = False) -> None:
+    def _add(self, ops: list, run, on_amx: bool = False) -> None:
         stage = "first" if any(o.stage == "first" for o in ops) else "rest"
-        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run, amx))
+        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run, on_amx))
 
     # ---- compilation ------------------------------------------------------------------------
     def _compile(self, i: int, cur: _Tensor):
@@ -322,8 +322,9 @@ class Plan:
         top, left = out.top, out.left
         if self.use_amx and amx.amx_supports(fb, p["channels_in"], p["stride"]):
             c_in = p["channels_in"]
-            b_tiles = amx.aligned_zeros(amx.amx_filter(fb, c_in).shape, np.int8)
-            b_tiles[...] = amx.amx_filter(fb, c_in)
+            tiles = amx.amx_filter(fb, c_in)
+            b_tiles = amx.aligned_zeros(tiles.shape, np.int8)  # tile loads want 64-byte-aligned rows
+            b_tiles[...] = tiles
             _, hp, wp, _ = x.shape
             length = -(-amx.unpacked_length(hp, wp, c_in, kh, kw, oh, fh, ph, qt, qh) // 64) * 64
             x_i8 = amx.aligned_zeros((self.batch, 2 if amx.parity_split(c_in) else 1, length), np.int8)
@@ -333,7 +334,7 @@ class Plan:
                 k._unpack_pm1(x, c_in, amx.BYTE_TABLE, x_i8)
                 k._amx_bconv_pool(x_i8, wp, c_in, kh, kw, b_tiles, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql,
                                   qh, qw, scale, shift, do_mul, do_add, do_quant, cfg, fout, dst, top, left)
-            self._add([op, pop, *tail], run_amx, amx=True)
+            self._add([op, pop, *tail], run_amx, on_amx=True)
             return i + 2 + len(tail), out
 
         def run():
