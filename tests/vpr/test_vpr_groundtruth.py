@@ -112,7 +112,7 @@ def test_csv_pairs_by_index_and_name(tmp_path):
     gt = g.load_csv(path, ["a.png", "b.png"], ["a.png", "b.png", "c.png"])
     assert [gt.refs(q).tolist() for q in range(2)] == [[1], [0, 2]]
     path.write_text("0,7\n")
-    with pytest.raises(HbvprError, match="line 1: reference index 7"):
+    with pytest.raises(HbvprError, match="line 1: .7. is no reference file name, stem or index 0..1"):
         g.load_csv(path, ["a"], ["a", "b"])
 
 

@@ -28,6 +28,11 @@ def add_parser(sub):
     src.add_argument("--gt", type=Path, metavar="FILE",
                      help="ground truth: VPR-Bench ground_truth_new.npy, VPR_Tutorial GT.npz, CSV query,ref "
                           "pairs, or a bool .npy [n_query, n_ref]")
+    src.add_argument("--gt-meters", type=float, metavar="M",
+                     help="with --ref/--query: correct when the positions are within M metres (e.g. 25, as "
+                          "VPR-methods-evaluation); positions from --gt-positions or @UTM_east@UTM_north@ file names")
+    src.add_argument("--gt-positions", type=Path, metavar="FILE.csv",
+                     help="CSV name,x,y (metres, e.g. UTM east/north) for the images of both folders")
     src.add_argument("--vprbench", type=Path, metavar="DIR", help="VPR-Bench dataset folder (ref/, query/, "
                      "ground_truth_new.npy)")
     src.add_argument("--similarity", type=Path, metavar="S.npy",
@@ -114,7 +119,8 @@ def run(args) -> int:
         vprbench=args.vprbench, similarity=args.similarity, binary=args.binary, threads=args.threads,
         batch_size=args.batch_size, skip_bad_images=args.skip_bad_images, weights=args.weights,
         allow_random_weights=args.allow_random_weights, use_cache=not args.no_cache, plot_dir=args.plot,
-        matcher=args.matcher, recall_denominator=args.recall_denominator, progress=not args.quiet)
+        matcher=args.matcher, recall_denominator=args.recall_denominator, progress=not args.quiet,
+        gt_meters=args.gt_meters, gt_positions=args.gt_positions)
     print(format_table(results))
     for r in results:
         if r.get("skipped_images"):

@@ -24,6 +24,7 @@ from .. import paths
 from ..errors import HbvprError
 from . import groundtruth as gtmod
 from .images import list_images
+from .positions import image_positions
 
 
 @dataclass
@@ -178,21 +179,35 @@ def load_dataset(name: str) -> Dataset:
     return _build(DATASETS[name], root)
 
 
-def custom_dataset(ref, query, *, tolerance: int | None = None, gt=None, name: str | None = None) -> Dataset:
-    """Return a dataset from two folders with GT from ``tolerance`` (sorted positions) or a ``gt`` file."""
+def custom_dataset(ref, query, *, tolerance: int | None = None, gt=None, name: str | None = None,
+                   gt_meters: float | None = None, gt_positions=None) -> Dataset:
+    """Return a dataset from two folders; GT from ``tolerance`` (sorted positions), a ``gt`` file, or positions.
+
+    Positions: ``gt_meters`` (e.g. 25) with ``gt_positions`` (a CSV ``name,x,y`` in metres) or, without it,
+    UTM east/north read from the file names (``@UTM_east@UTM_north@...``; see :mod:`hbvpr.vpr.positions`).
+    """
     ref, query = Path(ref), Path(query)
     refs = list_images(ref, "reference folder (--ref)")
     queries = list_images(query, "query folder (--query)")
+    if gt_positions is not None and gt_meters is None:
+        raise HbvprError("--gt-positions needs --gt-meters M (correct when within M metres, e.g. 25)")
+    given = [o for o, v in (("--tolerance", tolerance), ("--gt", gt), ("--gt-meters", gt_meters)) if v is not None]
+    if len(given) > 1:
+        raise HbvprError(f"give one ground-truth rule, not {' and '.join(given)}")
     if gt is not None:
-        if tolerance is not None:
-            raise HbvprError("give either --tolerance or --gt, not both")
         truth = gtmod.load_gt_file(gt, [p.name for p in queries], [p.name for p in refs])
         rule = f"ground truth {gt}"
+    elif gt_meters is not None:
+        query_xy, ref_xy = image_positions(queries, refs, gt_positions)
+        truth = gtmod.GroundTruth.from_dense(gtmod.gt_from_positions(query_xy, ref_xy, gt_meters))
+        where = f"positions {gt_positions}" if gt_positions is not None else "UTM in file names"
+        rule = f"||xy_q - xy_r|| <= {gt_meters:g} m ({where})"
     elif tolerance is not None:
         truth = gtmod.from_tolerance(np.arange(len(queries)), np.arange(len(refs)), int(tolerance))
         rule = _rule_text("index", int(tolerance))
     else:
-        raise HbvprError("--ref/--query need --tolerance N (aligned by sorted file position) or --gt FILE")
+        raise HbvprError("--ref/--query need --tolerance N (aligned by sorted file position), --gt FILE, or "
+                         "--gt-meters M (positions from --gt-positions FILE.csv or UTM file names)")
     return Dataset(name or f"{query.name}->{ref.name}", refs, queries, truth, rule,
                    {"ref_dir": str(ref), "query_dir": str(query)})
 

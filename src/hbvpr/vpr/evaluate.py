@@ -71,20 +71,23 @@ def load_similarity(path) -> np.ndarray:
     return s
 
 
-def _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench) -> list[dsmod.Dataset]:
+def _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench, gt_meters=None,
+                      gt_positions=None) -> list[dsmod.Dataset]:
     names = _split(dataset)
     sources = sum([bool(names), ref is not None or query is not None, vprbench is not None])
     if sources != 1:
         raise HbvprError("give exactly one image source: --dataset NAME, --ref DIR --query DIR, or --vprbench DIR")
     if names:
-        if gt is not None or tolerance is not None:
-            raise HbvprError("--gt/--tolerance apply to --ref/--query (built-in datasets carry their ground truth)")
+        if gt is not None or tolerance is not None or gt_meters is not None or gt_positions is not None:
+            raise HbvprError("--gt/--tolerance/--gt-meters apply to --ref/--query (built-in datasets carry their "
+                             "ground truth)")
         return [dsmod.load_dataset(n) for n in names]
     if vprbench is not None:
         return [dsmod.vprbench_dataset(vprbench)]
     if ref is None or query is None:
         raise HbvprError("--ref and --query must be given together")
-    return [dsmod.custom_dataset(ref, query, tolerance=tolerance, gt=gt)]
+    return [dsmod.custom_dataset(ref, query, tolerance=tolerance, gt=gt, gt_meters=gt_meters,
+                                 gt_positions=gt_positions)]
 
 
 def pr_curve_points(curve) -> dict:
@@ -245,12 +248,12 @@ def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int
              vprbench=None, similarity=None, binary: bool = False, threads: int | None = None, batch_size: int = 32,
              skip_bad_images: bool = False, weights=None, allow_random_weights: bool = False, use_cache: bool = True,
              plot_dir=None, matcher: str = "auto", recall_denominator: str = "correct",
-             progress: bool = True) -> list[dict]:
+             progress: bool = True, gt_meters: float | None = None, gt_positions=None) -> list[dict]:
     """Evaluate methods on datasets (or precomputed scores); return one result dict per (dataset, method).
 
     ``methods``: names (``"HB12-FN"``, comma-separated allowed), model paths, or Describer objects.
-    Image source: ``dataset`` (built-in names), ``ref``/``query`` with ``tolerance`` or ``gt``, or
-    ``vprbench``; or ``similarity`` (a [n_query, n_ref] score file) with ``gt``.
+    Image source: ``dataset`` (built-in names), ``ref``/``query`` with ``tolerance``, ``gt`` or ``gt_meters``
+    (positions from ``gt_positions`` CSV or UTM file names), or ``vprbench``; or ``similarity`` (a [n_query, n_ref] score file) with ``gt``.
     """
     if matcher not in MATCHERS:
         raise HbvprError(f"unknown --matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
@@ -274,7 +277,7 @@ def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int
     else:
         if not method_list:
             raise HbvprError("give at least one --method (e.g. --method HB12-FN)")
-        data = _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench)
+        data = _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench, gt_meters, gt_positions)
         cache = DescriptorCache() if use_cache else None
         from .methods import get_describer, method_kind
 

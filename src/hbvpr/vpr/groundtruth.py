@@ -8,13 +8,16 @@ Loaders (all return a ``GroundTruth`` of shape [n_query, n_ref] checked against 
 
 - :func:`from_tolerance`: ``|key_q - key_r| <= tolerance`` (inclusive, clipped to the references; keys are
   frame numbers or sorted file positions).
+- :func:`gt_from_positions`: ``||xy_q - xy_r||_2 <= meters`` (VPR-methods-evaluation's rule, 25 m by default
+  there; positions e.g. UTM east/north in metres, see :mod:`hbvpr.vpr.positions`).
 - :func:`load_vprbench_npy`: VPR-Bench ``ground_truth_new.npy``, an object array of rows
   ``[query_index, [ref indices]]`` (``-1`` = no match), read with a restricted unpickler that only builds
   numpy arrays, dtypes and integer scalars: any other global (``os.system``, ...) is refused *before* it is
   called.
 - :func:`load_tutorial_npz`: VPR_Tutorial ``GT.npz``; ``GThard`` [n_ref, n_query] is used, ``GTsoft`` is
   ignored (soft-only pairs are neither rewarded nor penalised in single-match VPR).
-- :func:`load_csv`: ``query,ref`` pairs, one per line, as integer positions or file names; optional header.
+- :func:`load_csv`: query/reference pairs, one per line (``query,ref``, or either order under a header),
+  as file names, stems or 0-based positions.
 - a plain ``.npy`` bool matrix [n_query, n_ref].
 """
 
@@ -138,6 +141,30 @@ def from_tolerance(query_keys, ref_keys, tolerance: int) -> GroundTruth:
     return GroundTruth.from_lists((order[a:b] for a, b in zip(lo, hi)), len(rk))
 
 
+def gt_from_positions(query_xy, ref_xy, meters: float, block_rows: int = 1024) -> np.ndarray:
+    """Return bool [n_query, n_ref]: reference r is correct for query q when ``||xy_q - xy_r||_2 <= meters``.
+
+    ``query_xy`` float [n_query, 2], ``ref_xy`` float [n_ref, 2] (metres, e.g. UTM east/north). The bound is
+    inclusive, as sklearn's ``radius_neighbors`` used by VPR-methods-evaluation. Computed in float64 in
+    blocks of ``block_rows`` queries (memory O(block_rows * n_ref)).
+    """
+    meters = float(meters)
+    if not np.isfinite(meters) or meters < 0:
+        raise HbvprError(f"--gt-meters must be a finite distance >= 0, got {meters}")
+    q = np.asarray(query_xy, dtype=np.float64)
+    r = np.asarray(ref_xy, dtype=np.float64)
+    for what, a in (("query", q), ("reference", r)):
+        if a.ndim != 2 or a.shape[1] != 2:
+            raise HbvprError(f"{what} positions must be [n, 2] (east, north), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise HbvprError(f"{what} positions contain NaN or infinite values")
+    out = np.zeros((len(q), len(r)), dtype=bool)
+    for a in range(0, len(q), block_rows):
+        b = min(a + block_rows, len(q))
+        out[a:b] = np.hypot(q[a:b, 0, None] - r[None, :, 0], q[a:b, 1, None] - r[None, :, 1]) <= meters
+    return out
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     """Unpickler that builds only numpy arrays, dtypes and scalars; every other global is refused."""
 
@@ -251,43 +278,98 @@ def load_tutorial_npz(path: Path, n_query: int, n_ref: int) -> GroundTruth:
     return GroundTruth.from_dense(hard.T)
 
 
-def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> GroundTruth:
-    """Load ``query,ref`` pairs (integer positions or file names) as GT [len(query_names), len(ref_names)]."""
-    path = Path(path)
-    n_query, n_ref = len(query_names), len(ref_names)
-    qpos = {n: i for i, n in enumerate(query_names)}
-    rpos = {n: i for i, n in enumerate(ref_names)}
-    lists: list[list[int]] = [[] for _ in range(n_query)]
+class NameLookup:
+    """Resolve a CSV token to a position in a sorted image list: file name, then unique stem, then index.
 
-    def index(token: str, names: dict, n: int, what: str, lineno: int) -> int:
+    ``names``: file names (``"17901.jpg"``) in list order. An integer token that is neither a name nor a
+    stem is a 0-based position (``-1`` = none, only where ``allow_none``).
+    """
+
+    def __init__(self, names: list[str], what: str):
+        self.what = what
+        self.n = len(names)
+        self.by_name = {n: i for i, n in enumerate(names)}
+        stems: dict[str, int] = {}
+        for i, n in enumerate(names):
+            stem = Path(n).stem
+            stems[stem] = -2 if stem in stems else i  # -2 = ambiguous stem
+        self.by_stem = stems
+
+    def find(self, token: str, *, indices_only: bool = False) -> int | None:
+        """Return the position of ``token`` (None when it names no image); ``-1`` for index -1."""
         token = token.strip()
+        if not indices_only:
+            if token in self.by_name:
+                return self.by_name[token]
+            if self.by_stem.get(token, -1) >= 0:
+                return self.by_stem[token]
         try:
             i = int(token)
         except ValueError:
-            if token not in names:
-                raise HbvprError(f"ground truth {path} line {lineno}: unknown {what} {token!r}") from None
-            return names[token]
-        if not -1 <= i < n:
-            raise HbvprError(f"ground truth {path} line {lineno}: {what} index {i} outside 0..{n - 1}")
-        return i
+            return None
+        return i if -1 <= i < self.n else None
 
+
+_QUERY_COLUMNS = ("query", "q", "query_index", "query_name", "query_image")
+_REF_COLUMNS = ("ref", "r", "reference", "ref_index", "ref_name", "ref_image", "db", "database")
+
+
+def _csv_header(row: list[str], path: Path) -> tuple[int, int, bool, bool] | None:
+    """Return (query column, ref column, query by index, ref by index) for a header row, else None."""
+    cells = [c.strip().lower() for c in row]
+    q_col = next((i for i, c in enumerate(cells) if c in _QUERY_COLUMNS), None)
+    r_col = next((i for i, c in enumerate(cells) if c in _REF_COLUMNS), None)
+    if q_col is None and r_col is None:
+        return None
+    if q_col is None or r_col is None:
+        raise HbvprError(f"ground truth {path} line 1: a header needs a query column ({', '.join(_QUERY_COLUMNS)}) "
+                         f"and a reference column ({', '.join(_REF_COLUMNS)}), got {', '.join(row)}")
+    return q_col, r_col, cells[q_col].endswith("_index"), cells[r_col].endswith("_index")
+
+
+def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> GroundTruth:
+    """Load CSV pairs (one correct query/reference pair per line) as GT [len(query_names), len(ref_names)].
+
+    Without a header the columns are ``query,ref``. A header row names the columns in either order
+    (``query``/``q``/``query_index``/... and ``ref``/``reference``/``db``/``ref_index``/...; extra columns
+    are ignored). A cell is a file name, else a unique file stem, else a 0-based position in the sorted
+    list (``*_index`` columns: positions only; ``-1`` = no match). ``#`` lines are comments.
+    """
+    path = Path(path)
+    n_query, n_ref = len(query_names), len(ref_names)
+    lookups = (NameLookup(query_names, "query"), NameLookup(ref_names, "reference"))
+    lists: list[list[int]] = [[] for _ in range(n_query)]
+    columns, by_index = (0, 1), (False, False)
     try:
         with open(path, newline="") as fh:
+            seen_row = False
             for lineno, row in enumerate(csv.reader(fh), start=1):
-                if not row or row[0].strip().startswith("#"):
+                if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
                     continue
-                if len(row) < 2:
-                    raise HbvprError(f"ground truth {path} line {lineno}: expected 'query,ref'")
-                if lineno == 1 and row[0].strip().lower() in ("query", "query_index", "q"):
-                    continue
-                q = index(row[0], qpos, n_query, "query", lineno)
-                r = index(row[1], rpos, n_ref, "reference", lineno)
-                if q >= 0 and r >= 0:
-                    lists[q].append(r)
+                if not seen_row:
+                    seen_row = True
+                    header = _csv_header(row, path)
+                    if header is not None:
+                        columns, by_index = header[:2], header[2:]
+                        continue
+                if len(row) <= max(columns):
+                    raise HbvprError(f"ground truth {path} line {lineno}: expected {max(columns) + 1} "
+                                     "comma-separated columns (query and reference)")
+                pair = []
+                for col, lookup, only_index, n in zip(columns, lookups, by_index, (n_query, n_ref)):
+                    pos = lookup.find(row[col], indices_only=only_index)
+                    if pos is None:
+                        raise HbvprError(f"ground truth {path} line {lineno}: {row[col].strip()[:80]!r} is no "
+                                         f"{lookup.what} file name, stem or index 0..{n - 1}")
+                    pair.append(pos)
+                if pair[0] >= 0 and pair[1] >= 0:
+                    lists[pair[0]].append(pair[1])
     except OSError as exc:
         raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
         raise HbvprError(f"ground truth {path} is not a text CSV file") from None
+    except csv.Error as exc:
+        raise HbvprError(f"ground truth {path} is not a readable CSV file: {exc}") from None
     return GroundTruth.from_lists(lists, n_ref)
 
 
