@@ -154,3 +154,44 @@ def run_graph(graph, x):
         x = run_op(op, x)
         outs.append(x)
     return outs
+
+
+def sequence_similarity(S, length, mode="causal", contrast=None, velocities=(1.0,)):
+    """Sequence scores [n_query, n_ref] by the formula of hbvpr.vpr.sequence, one score at a time (float64)."""
+    import math
+
+    S = np.asarray(S, np.float64)
+    n_q, n_r = S.shape
+    C = S.copy()
+    if contrast is not None:
+        h = contrast // 2
+        for q in range(n_q):
+            for r in range(n_r):
+                win = [float(S[q, k]) for k in range(max(0, r - h), min(n_r - 1, r + h) + 1)]
+                mu = 0.0
+                for v in win:
+                    mu += v
+                mu /= len(win)
+                ss = 0.0
+                for v in win:
+                    ss += (v - mu) * (v - mu)
+                if len(win) < 2 or ss <= 1e-20 * len(win) * mu * mu:
+                    C[q, r] = 0.0
+                else:
+                    C[q, r] = (float(S[q, r]) - mu) / math.sqrt(ss / (len(win) - 1))
+    a = length - 1 if mode == "causal" else length // 2
+    out = np.empty((n_q, n_r), np.float32)
+    for q in range(n_q):
+        for r in range(n_r):
+            best = -math.inf
+            for v in velocities:
+                total, count = 0.0, 0
+                for j in range(length):
+                    qq = q - a + j
+                    rr = r + math.floor(j * v + 1e-9) - math.floor(a * v + 1e-9)
+                    if 0 <= qq < n_q and 0 <= rr < n_r:
+                        total += C[qq, rr]
+                        count += 1
+                best = max(best, total / count)
+            out[q, r] = best
+    return out
