@@ -1,4 +1,4 @@
-"""CNN references: architectures (shapes, parameter counts, torchvision keys), weight files, describers."""
+"""CNN references: architectures (shapes, parameter counts, torchvision keys), weight files (incl. .caffemodel), describers."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import torch
 
 import hbvpr
 from hbvpr.errors import HbvprError
+from hbvpr.fileio import sha256_file
+from hbvpr.models import reference_describers as rd
 from hbvpr.models import references as refs
 
 
@@ -61,12 +63,12 @@ def test_lrn_is_caffe_across_channel_lrn():
 def test_no_weights_refuses_unless_random_is_allowed():
     for name in refs.ARCHS:
         with pytest.raises(HbvprError, match="needs real weights"):
-            refs.create_describer(name)
-    describer = refs.create_describer("calc", allow_random_weights=True)
+            rd.create_describer(name)
+    describer = rd.create_describer("calc", allow_random_weights=True)
     assert describer.name == "CALC" and describer.kind == "CNN" and describer.random_weights
     assert describer.cache_key()["weights_sha256"] == "random-seed-0"
     with pytest.raises(HbvprError, match="unknown reference CNN 'ResNet'"):
-        refs.create_describer("ResNet")
+        rd.create_describer("ResNet")
 
 
 def _random_state(model: torch.nn.Module, seed: int) -> dict:
@@ -80,11 +82,11 @@ def test_weights_round_trip_from_a_places365_style_checkpoint(tmp_path):
     wrapped["state_dict"]["module.classifier.6.weight"] = torch.zeros(365, 4096)  # ignored
     path = tmp_path / "alexnet_places365.pth.tar"
     torch.save(wrapped, path)
-    describer = refs.create_describer("AlexNet", weights=path)
+    describer = rd.create_describer("AlexNet", weights=path)
     assert not describer.random_weights
     for key, value in describer.network.state_dict().items():
         torch.testing.assert_close(value, state[key], rtol=0, atol=0)
-    assert describer.cache_key()["weights_sha256"] == refs.sha256_file(path)
+    assert describer.cache_key()["weights_sha256"] == sha256_file(path)
 
     rgb = np.random.default_rng(0).integers(0, 256, (100, 180, 3), dtype=np.uint8)
     x = describer.prepare(rgb)
@@ -104,7 +106,7 @@ def test_weights_round_trip_from_a_places365_style_checkpoint(tmp_path):
 def test_calc_describer_preprocessing_and_unit_norm(tmp_path):
     path = tmp_path / "calc_encoder.pt"
     torch.save(_random_state(refs.calc_encoder(), 3), path)
-    describer = refs.create_describer("CALC", weights=path)
+    describer = rd.create_describer("CALC", weights=path)
     # two grey levels: equalizeHist stretches them to 0 and 255, so the 160x120 input spans [0, 1]
     rgb = np.full((240, 320, 3), 100, np.uint8)
     rgb[:, 160:] = 110
@@ -119,32 +121,32 @@ def test_calc_describer_preprocessing_and_unit_norm(tmp_path):
 def test_bad_weight_files_name_the_file_and_key(tmp_path):
     missing = tmp_path / "nope.pth"
     with pytest.raises(HbvprError, match="CALC weights file not found: .*nope.pth"):
-        refs.create_describer("CALC", weights=missing)
+        rd.create_describer("CALC", weights=missing)
     garbage = tmp_path / "garbage.pth"
     garbage.write_bytes(b"this is not a checkpoint")
     with pytest.raises(HbvprError, match="cannot read VGG16 weights file .*garbage.pth"):
-        refs.create_describer("VGG16", weights=garbage)
+        rd.create_describer("VGG16", weights=garbage)
     state = _random_state(refs.calc_encoder(), 1)
     del state["conv2.bias"]
     partial = tmp_path / "partial.pt"
     torch.save(state, partial)
     with pytest.raises(HbvprError, match="partial.pt has no key 'conv2.bias'"):
-        refs.create_describer("CALC", weights=partial)
+        rd.create_describer("CALC", weights=partial)
     state = _random_state(refs.calc_encoder(), 1)
     state["conv3.weight"] = torch.zeros(8, 128, 3, 3)
     wrong = tmp_path / "wrong.pt"
     torch.save(state, wrong)
     shapes = r"wrong.pt: key 'conv3.weight' has shape \(8, 128, 3, 3\), expected \(4, 128, 3, 3\)"
     with pytest.raises(HbvprError, match=shapes):
-        refs.create_describer("CALC", weights=wrong)
+        rd.create_describer("CALC", weights=wrong)
     listed = tmp_path / "list.pt"
     torch.save([1, 2, 3], listed)
     with pytest.raises(HbvprError, match="holds a list, not a state dict"):
-        refs.create_describer("AlexNet", weights=listed)
+        rd.create_describer("AlexNet", weights=listed)
 
 
 def test_vgg16_describer_with_random_weights():
-    describer = refs.create_describer("VGG16", allow_random_weights=True)
+    describer = rd.create_describer("VGG16", allow_random_weights=True)
     rgb = np.random.default_rng(1).integers(0, 256, (60, 80, 3), dtype=np.uint8)
     desc = describer.describe(describer.prepare(rgb)[None])
     assert desc.shape == (1, 25088) and describer.descriptor_dim == 25088
@@ -204,10 +206,10 @@ def test_calc_weights_from_a_caffemodel(tmp_path, v1, legacy_blobs):
     state = _random_state(refs.calc_encoder(), 11)
     path = tmp_path / "calc.caffemodel"
     path.write_bytes(_caffemodel(state, v1=v1, legacy_blobs=legacy_blobs))
-    describer = refs.create_describer("CALC", weights=path)
+    describer = rd.create_describer("CALC", weights=path)
     for key, value in describer.network.state_dict().items():
         torch.testing.assert_close(value, state[key], rtol=0, atol=0)
-    assert describer.cache_key()["weights_sha256"] == refs.sha256_file(path)
+    assert describer.cache_key()["weights_sha256"] == sha256_file(path)
 
 
 def test_bad_caffemodels_raise_hbvpr_errors(tmp_path):
@@ -216,10 +218,10 @@ def test_bad_caffemodels_raise_hbvpr_errors(tmp_path):
     truncated = tmp_path / "cut.caffemodel"
     truncated.write_bytes(good[: len(good) // 2])
     with pytest.raises(HbvprError, match="cut.caffemodel is not a readable Caffe model"):
-        refs.create_describer("CALC", weights=truncated)
+        rd.create_describer("CALC", weights=truncated)
     one_blob = tmp_path / "oneblob.caffemodel"  # conv1 with a single blob, no other layers
     one_blob.write_bytes(_field(1, b"x") + _field(100, _field(1, b"conv1") + _field(7, _blob(np.ones(3), False))))
     with pytest.raises(HbvprError, match="has no layer 'conv1' with weight and bias"):
-        refs.create_describer("CALC", weights=one_blob)
+        rd.create_describer("CALC", weights=one_blob)
     with pytest.raises(HbvprError, match="read for CALC only"):
-        refs.create_describer("VGG16", weights=truncated)
+        rd.create_describer("VGG16", weights=truncated)

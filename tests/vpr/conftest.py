@@ -9,8 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
+from hbvpr.vpr.describers import BaseDescriber
 
-class TinyDescriber:
+
+class TinyDescriber(BaseDescriber):
     """A real, cheap describer: grayscale thumbnail 16x8, zero-mean, L2-normalized (128-D)."""
 
     kind = "trainless"
@@ -38,6 +40,8 @@ class TinyDescriber:
 
 class PairwiseDescriber(TinyDescriber):
     """TinyDescriber with its own ``similarity`` (negative L1 distance), like CoHOG's matcher."""
+
+    hooks = frozenset({"similarity"})
 
     def similarity(self, query: np.ndarray, ref: np.ndarray) -> np.ndarray:
         return -np.abs(query[:, None, :] - ref[None, :, :]).sum(axis=2)

@@ -15,7 +15,7 @@ from hbvpr.vpr.extract import extract
 from hbvpr.vpr.groundtruth import GroundTruth
 from hbvpr.vpr.datasets import load_dataset
 from hbvpr.vpr.matching import matches_from_similarity
-from hbvpr.vpr.methods import get_describer
+from hbvpr.vpr.describers import get_describer
 from hbvpr.vpr.cache import DescriptorCache
 from hbvpr.vpr.metrics import compute_metrics
 
@@ -60,7 +60,7 @@ def test_vpr_and_engine_run_without_torch(small_folders, models_dir, tmp_path, l
     ref, query = small_folders
     code = (
         "import sys, json\n"
-        "import hbvpr.vpr, hbvpr.vpr.evaluate, hbvpr.vpr.methods, hbvpr.engine, hbvpr.engine.model\n"
+        "import hbvpr.vpr, hbvpr.vpr.evaluate, hbvpr.vpr.describers, hbvpr.engine, hbvpr.engine.model\n"
         "from hbvpr.cli import main\n"
         f"rc = main(['evaluate', '-m', 'HB12-FN', '--ref', {str(ref)!r}, '--query', {str(query)!r},"
         f" '--tolerance', '1', '--no-cache', '--quiet', '--json', {str(tmp_path / 'o.json')!r}])\n"

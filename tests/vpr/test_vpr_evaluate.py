@@ -10,6 +10,7 @@ import pytest
 
 import hbvpr
 from hbvpr.cli import main
+from hbvpr.vpr.describers import BaseDescriber
 from hbvpr.vpr.evaluate import evaluate
 
 CORRIDOR = {  # spec section 1.5: TP%, AUC, EP, R@1, R@5
@@ -144,7 +145,7 @@ def test_list_and_recall_denominator(capsys, data_dir, tmp_path):
 def test_binary_warns_when_signs_carry_nothing(small_folders, cache_env):
     ref, query = small_folders
 
-    class Positive:
+    class Positive(BaseDescriber):
         name, kind = "positive", "trainless"
 
         def cache_key(self):

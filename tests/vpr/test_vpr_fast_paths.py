@@ -25,6 +25,8 @@ def _replicated_class(tiny_class):
     class ReplicatedTiny(tiny_class):
         """The conftest's TinyDescriber offering ``replicas(n)``; can fail on a given call."""
 
+        hooks = frozenset({"replicas"})
+
         def __init__(self, name: str = "tiny", fail_on_call: int | None = None):
             super().__init__(name)
             self.fail_on_call = fail_on_call
@@ -96,7 +98,7 @@ def test_replica_worker_error_reaches_the_caller(small_folders, replicated):
 def test_engine_replicas_and_prepare_into_are_exact(small_folders, models_dir, monkeypatch, lce_model_path):
     lce_model_path("HB12-FN")
     monkeypatch.setenv("HBVPR_MODELS", str(models_dir))
-    from hbvpr.vpr.methods import get_describer
+    from hbvpr.vpr.describers import get_describer
 
     d = get_describer("HB12-FN", threads=2)
     files = _files(small_folders)[:6]
@@ -126,16 +128,24 @@ def test_cache_reads_are_read_only_maps_and_background_writes_complete(small_fol
     assert isinstance(again.descriptors, np.memmap) and not again.descriptors.flags.writeable
 
 
-def test_warm_up_runs_in_background_and_ignores_errors():
+def test_warm_up_runs_in_background_and_ignores_errors(tiny_class):
     calls = []
 
-    class Warm:
+    class Warm(tiny_class):
+        hooks = frozenset({"warm_up"})
+
         def warm_up(self):
             calls.append(threading.current_thread().name)
 
-    class Broken:
+    class Broken(tiny_class):
+        hooks = frozenset({"warm_up"})
+
         def warm_up(self):
             raise RuntimeError("no kernels")
+
+    class Undeclared(tiny_class):
+        def warm_up(self):  # not in hooks: never called
+            calls.append("undeclared")
 
     w = _WarmUp(Warm())
     assert calls == []  # started by start() (or wait()), not on construction
@@ -144,7 +154,9 @@ def test_warm_up_runs_in_background_and_ignores_errors():
     w.wait()
     assert calls == ["hbvpr-warm-up"]
     _WarmUp(Broken()).wait()  # the real describe call reports such errors
-    _WarmUp(object()).wait()  # no warm_up: nothing to do
+    _WarmUp(tiny_class()).wait()  # no warm_up hook: nothing to do
+    _WarmUp(Undeclared()).wait()
+    assert calls == ["hbvpr-warm-up"]
 
 
 def test_results_carry_the_pr_curve_the_auc_integrates(small_folders, cache_env, tiny):
@@ -179,7 +191,7 @@ def test_json_text_round_trips_with_number_lists_on_one_line():
 
 def test_cli_json_has_the_curve_on_two_lines(small_folders, cache_env, tmp_path, monkeypatch, tiny_class):
     from hbvpr.cli import main
-    from hbvpr.vpr import methods
+    from hbvpr.vpr.describers import registry as methods
 
     ref, query = small_folders
     monkeypatch.setattr(methods, "get_describer", lambda name, **_: tiny_class(name))

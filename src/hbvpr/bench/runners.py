@@ -12,7 +12,7 @@
   use_xnnpack=True)`` (its fastest x86 options; flags recorded per row) when ``larq_compute_engine``
   is importable (TensorFlow not needed, see ``import_lce_interpreter``); otherwise skipped with a note.
 - ``describe``: a baseline describer (HOG, CoHOG, VGG16, AlexNet, CALC, ...) from
-  ``hbvpr.vpr.methods.get_describer``: ``describe(batch)`` on stacked ``prepare()`` outputs of real
+  ``hbvpr.vpr.describers.get_describer``: ``describe(batch)`` on stacked ``prepare()`` outputs of real
   dataset images (nordland_sample when present, else seeded noise images, noted), CNNs with random
   weights. CoHOG-like describers (with ``similarity``) also get their matching time per query against
   a map of ``map_size`` references.
@@ -400,16 +400,16 @@ class DescriberRunner(Runner):
 
     def __init__(self, source: str, map_size: int, max_batch: int):
         super().__init__(source)
-        from ..vpr.methods import get_describer
+        from ..vpr.describers import base, get_describer
 
         self.describer = get_describer(source, allow_random_weights=True)
-        self.type = getattr(self.describer, "kind", "?")
+        self.type = self.describer.kind
         self.weights = RANDOM_WEIGHTS if self.type == "CNN" else "none (trainless)"
         images, note = benchmark_images(max(max_batch, 1))
         self.notes.append(f"{self.model}: describe() timed on prepare()d {note}; decoding and resizing untimed")
         self._prepared = [self.describer.prepare(img) for img in images]
         self.map_size = int(map_size)
-        self.has_matcher = callable(getattr(self.describer, "similarity", None))
+        self.has_matcher = base.has_hook(self.describer, "similarity")
         self._threads = 1
 
     def prepare(self, threads, batch):

@@ -95,7 +95,7 @@ def format_table(results: list[dict]) -> str:
 
 def _list() -> str:
     from ..vpr.datasets import DATASETS, list_datasets
-    from ..vpr.methods import METHODS
+    from ..vpr.describers import METHODS
 
     lines = ["methods (or a .tflite/.hbvpr path):"]
     lines += [f"  {name:<16} {spec.kind}" for name, spec in METHODS.items()]

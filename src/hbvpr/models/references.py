@@ -14,17 +14,12 @@ Networks (``torch.nn``, no torchvision needed; NCHW float):
   rounds pooling up, so ``ceil_mode=True``: input ``[N, 1, 120, 160]`` gray in [0, 1] -> ``[4, 14, 19]`` =
   1064-D (floor mode would give 936-D). Keys ``conv{1,2,3}.{weight,bias}``.
 
-Describers (``create_describer``): VGG16/AlexNet resize the whole RGB image to 224x224 (cv2 bilinear, aspect
-not kept, as the BNNs' 227x227 path; no centre crop) and scale to [0, 1]; CALC follows VPR-Bench's
-``CALC.py``: BGR -> YUV, ``equalizeHist`` on Y, back to BGR, to gray, ``resize(160x120, INTER_CUBIC)``,
-``/ 255``. The descriptor is the flattened layer output divided by its L2 norm (cosine matching).
+Their describers (preprocessing, L2-normalised descriptors) are in :mod:`hbvpr.models.reference_describers`.
 
 Weights come from a user file: a torchvision-format state dict for VGG16/AlexNet (a Places365
 ``*.pth.tar`` checkpoint with ``state_dict`` and ``module.`` prefixes is accepted; classifier keys are
 ignored); for CALC a converted encoder state dict or the original ``calc.caffemodel`` itself (from
-``calc.tar.gz``; read with a minimal protobuf decoder, no Caffe needed). Without a file,
-``create_describer`` refuses unless ``allow_random_weights=True`` (latency measurements only: timing does
-not depend on weight values).
+``calc.tar.gz``; read by :mod:`hbvpr.formats.caffemodel`, no Caffe needed).
 Importing this module registers the three networks in :mod:`hbvpr.models.registry`.
 """
 
@@ -32,22 +27,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 from torch import nn
 
 from ..errors import HbvprError
-from ..fileio import sha256_file
+from ..formats.caffemodel import read_caffemodel_blobs
 from .registry import register_model
 
 ARCHS = ("VGG16", "AlexNet", "CALC")
+RANDOM_SEED = 0  # the seeded initialisation of a network built without weights
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 IMAGENET_SIZE_PX = 224
 CALC_WIDTH_PX, CALC_HEIGHT_PX = 160, 120
 _VGG16_CFG = (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M", 512, 512, 512, "M")
-_RANDOM_SEED = 0
 
 
 class ImageNetFeatures(nn.Module):
@@ -160,103 +153,27 @@ def calc_encoder() -> CalcEncoder:
     return CalcEncoder(ceil_mode=True)
 
 
-# --- Caffe .caffemodel (binary protobuf NetParameter) -> {layer name: [blobs]}, no caffe/protobuf needed ---
-# Field numbers from caffe.proto: NetParameter.layer = 100 (LayerParameter: name 1, blobs 7) and the legacy
-# NetParameter.layers = 2 (V1LayerParameter: name 4, blobs 6); BlobProto: shape 7 (BlobShape.dim 1),
-# data 5 (packed float), legacy num/channels/height/width 1-4.
-_NET_LAYER, _NET_V1_LAYERS = 100, 2
-_LAYER_FIELDS = {_NET_LAYER: (1, 7), _NET_V1_LAYERS: (4, 6)}  # container field -> (name field, blobs field)
+def canonical_arch(arch: str) -> str:
+    """Return the canonical architecture name (case-insensitive match), or raise HbvprError."""
+    for name in ARCHS:
+        if str(arch).lower() == name.lower():
+            return name
+    raise HbvprError(f"unknown reference CNN {arch!r}; choose one of {', '.join(ARCHS)}")
 
 
-def _varint(buf: memoryview, pos: int) -> tuple[int, int]:
-    """Decode a protobuf varint at ``pos``: return (value, next position)."""
-    value = shift = 0
-    while True:
-        if pos >= len(buf) or shift > 63:
-            raise ValueError("truncated varint")
-        byte = buf[pos]
-        pos += 1
-        value |= (byte & 0x7F) << shift
-        if byte < 0x80:
-            return value, pos
-        shift += 7
-
-
-def _fields(buf: memoryview):
-    """Yield (field number, wire type, value) of one protobuf message; value is an int or a memoryview."""
-    pos = 0
-    while pos < len(buf):
-        key, pos = _varint(buf, pos)
-        field, wire = key >> 3, key & 7
-        if wire == 0:
-            value, pos = _varint(buf, pos)
-        elif wire == 1:
-            value, pos = buf[pos:pos + 8], pos + 8
-        elif wire == 2:
-            size, pos = _varint(buf, pos)
-            value, pos = buf[pos:pos + size], pos + size
-        elif wire == 5:
-            value, pos = buf[pos:pos + 4], pos + 4
-        else:
-            raise ValueError(f"unsupported protobuf wire type {wire}")
-        if pos > len(buf):
-            raise ValueError("truncated message")
-        yield field, wire, value
-
-
-def _blob(buf: memoryview) -> np.ndarray:
-    """Decode a BlobProto into a float32 array shaped by ``shape`` (or the legacy num/channels/height/width)."""
-    data: list[bytes] = []
-    dims: list[int] = []
-    legacy = {}
-    for field, wire, value in _fields(buf):
-        if field == 5 and wire in (2, 5):  # packed run, or one unpacked float
-            data.append(bytes(value))
-        elif field == 7 and wire == 2:
-            for sub, sub_wire, sub_value in _fields(value):
-                if sub == 1 and sub_wire == 2:
-                    pos = 0
-                    while pos < len(sub_value):
-                        dim, pos = _varint(sub_value, pos)
-                        dims.append(dim)
-                elif sub == 1 and sub_wire == 0:
-                    dims.append(int(sub_value))
-        elif field in (1, 2, 3, 4) and wire == 0:
-            legacy[field] = int(value)
-    raw = b"".join(data)
-    if len(raw) % 4:
-        raise ValueError("blob data is not a whole number of float32 values")
-    values = np.frombuffer(raw, dtype="<f4").astype(np.float32)
-    if not dims and legacy:
-        dims = [legacy.get(f, 1) or 1 for f in (1, 2, 3, 4)]
-    if dims and int(np.prod(dims)) != values.size:
-        raise ValueError(f"blob shape {dims} does not hold its {values.size} values")
-    return values.reshape(dims) if dims else values
-
-
-def read_caffemodel_blobs(path: Path) -> dict[str, list[np.ndarray]]:
-    """Read a ``.caffemodel``: {layer name: [float32 blobs]} for every layer that carries blobs."""
-    try:
-        buf = memoryview(path.read_bytes())
-    except OSError as exc:
-        raise HbvprError(f"cannot read Caffe model {path}: {exc}") from exc
-    layers: dict[str, list[np.ndarray]] = {}
-    try:
-        for field, wire, value in _fields(buf):
-            if field not in _LAYER_FIELDS or wire != 2:
-                continue
-            name_field, blobs_field = _LAYER_FIELDS[field]
-            name, blobs = "", []
-            for sub, sub_wire, sub_value in _fields(value):
-                if sub == name_field and sub_wire == 2:
-                    name = bytes(sub_value).decode("utf-8", "replace")
-                elif sub == blobs_field and sub_wire == 2:
-                    blobs.append(_blob(sub_value))
-            if blobs:
-                layers[name] = blobs
-    except ValueError as exc:
-        raise HbvprError(f"{path} is not a readable Caffe model (binary NetParameter): {exc}") from exc
-    return layers
+def build_network(arch: str, layer: str | None) -> tuple[nn.Module, str]:
+    """Return a randomly initialised network (seeded, global RNG untouched) and its descriptor layer name."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(RANDOM_SEED)
+        if arch == "VGG16":
+            layer = layer or "pool5"
+            return vgg16_features(layer), layer
+        if arch == "AlexNet":
+            layer = layer or "pool5"
+            return alexnet_features(layer), layer
+        if layer not in (None, "relu3"):
+            raise HbvprError(f"unknown CALC descriptor layer {layer!r}; CALC's descriptor is relu3")
+        return calc_encoder(), "relu3"
 
 
 def calc_state_dict_from_caffemodel(path: Path) -> dict[str, torch.Tensor]:
@@ -323,117 +240,6 @@ def load_weights(model: nn.Module, path: Path, arch: str) -> None:
             raise HbvprError(f"{arch} weights file {path}: key {key!r} holds NaN or infinite values")
         with torch.no_grad():
             target.copy_(value.to(torch.float32))
-
-
-def _calc_input(image_rgb: np.ndarray) -> np.ndarray:
-    """Preprocess for CALC: uint8 RGB [H, W, 3] -> float32 [1, 120, 160] (VPR-Bench ``CALC.py``)."""
-    yuv = cv2.cvtColor(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR), cv2.COLOR_BGR2YUV)
-    yuv[:, :, 0] = cv2.equalizeHist(np.ascontiguousarray(yuv[:, :, 0]))
-    gray = cv2.cvtColor(cv2.cvtColor(yuv, cv2.COLOR_YUV2BGR), cv2.COLOR_BGR2GRAY)
-    small = cv2.resize(gray, (CALC_WIDTH_PX, CALC_HEIGHT_PX), interpolation=cv2.INTER_CUBIC)
-    return (small.astype(np.float32) * np.float32(1.0 / 255.0))[None]
-
-
-def _imagenet_input(image_rgb: np.ndarray) -> np.ndarray:
-    """Preprocess for VGG16/AlexNet: uint8 RGB [H, W, 3] -> float32 [3, 224, 224] in [0, 1] (bilinear resize)."""
-    small = cv2.resize(image_rgb, (IMAGENET_SIZE_PX, IMAGENET_SIZE_PX), interpolation=cv2.INTER_LINEAR)
-    return np.ascontiguousarray(small.transpose(2, 0, 1), dtype=np.float32) * np.float32(1.0 / 255.0)
-
-
-class CnnDescriber:
-    """Describer: a reference CNN's flattened, L2-normalised layer output (float32 [N, D]); cosine matching."""
-
-    kind = "CNN"
-
-    def __init__(self, name: str, network: nn.Module, layer: str, weights_path: Path | None, weights_sha256: str):
-        self.name = name
-        self.network = network.eval()
-        self.layer = layer
-        self.weights_path = weights_path
-        self.weights_sha256 = weights_sha256
-        self.random_weights = weights_path is None
-        self.input_shape = tuple(network.input_shape)
-        self.descriptor_dim = int(np.prod(network.output_shape))
-
-    def cache_key(self) -> dict:
-        """Return the method, layer, weights hash and preprocessing (JSON-able)."""
-        preprocessing = (
-            "bgr>yuv equalizeHist(y)>gray resize 160x120 cubic /255" if self.name == "CALC"
-            else "rgb resize 224x224 bilinear /255 imagenet mean/std"
-        )
-        return {
-            "method": self.name, "layer": self.layer, "weights_sha256": self.weights_sha256,
-            "random_weights": self.random_weights, "preprocessing": preprocessing, "normalise": "l2",
-        }
-
-    def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
-        """Resize/convert an RGB image: uint8 [H, W, 3] -> float32 ``input_shape`` (untimed)."""
-        image = np.asarray(image_rgb)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise HbvprError(f"{self.name}: expected an RGB uint8 image [H, W, 3], got {image.dtype} {image.shape}")
-        return _calc_input(image) if self.name == "CALC" else _imagenet_input(image)
-
-    def describe(self, batch: np.ndarray) -> np.ndarray:
-        """Run the network: float32 [N, *input_shape] -> float32 [N, D], each row divided by its L2 norm."""
-        batch = np.asarray(batch)
-        if batch.ndim != 4 or tuple(batch.shape[1:]) != self.input_shape:
-            raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as "
-                f"[N, {', '.join(map(str, self.input_shape))}], "
-                f"got {batch.shape}"
-            )
-        with torch.inference_mode():
-            features = self.network(torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)))
-            flat = features.reshape(features.shape[0], -1)
-            norm = flat.norm(dim=1, keepdim=True).clamp_min(torch.finfo(torch.float32).tiny)
-            return (flat / norm).numpy().astype(np.float32, copy=False)
-
-
-def _canonical_arch(arch: str) -> str:
-    """Return the canonical architecture name (case-insensitive match), or raise HbvprError."""
-    for name in ARCHS:
-        if str(arch).lower() == name.lower():
-            return name
-    raise HbvprError(f"unknown reference CNN {arch!r}; choose one of {', '.join(ARCHS)}")
-
-
-def _build(arch: str, layer: str | None) -> tuple[nn.Module, str]:
-    """Build a randomly initialised network (seeded, without touching the global RNG) and its layer name."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(_RANDOM_SEED)
-        if arch == "VGG16":
-            layer = layer or "pool5"
-            return vgg16_features(layer), layer
-        if arch == "AlexNet":
-            layer = layer or "pool5"
-            return alexnet_features(layer), layer
-        if layer not in (None, "relu3"):
-            raise HbvprError(f"unknown CALC descriptor layer {layer!r}; CALC's descriptor is relu3")
-        return calc_encoder(), "relu3"
-
-
-def create_describer(arch: str, weights: str | Path | None = None, allow_random_weights: bool = False,
-                     layer: str | None = None) -> CnnDescriber:
-    """Return the describer of a reference CNN ("VGG16", "AlexNet", "CALC") with weights from a file.
-
-    ``weights=None`` raises HbvprError (accuracy needs real weights) unless ``allow_random_weights`` is set;
-    then the network keeps its seeded random initialisation and ``describer.random_weights`` is True.
-    """
-    name = _canonical_arch(arch)
-    network, layer = _build(name, layer)
-    if weights is None:
-        if not allow_random_weights:
-            raise HbvprError(
-                f"{name} needs real weights for accuracy: pass --weights FILE "
-                + ("(calc.caffemodel from calc.tar.gz, or a converted encoder state dict with conv1/conv2/conv3 "
-                   "weight and bias)" if name == "CALC"
-                   else "(a torchvision-format state dict, e.g. a Places365 conversion)")
-                + "; random weights are only allowed for latency benchmarks"
-            )
-        return CnnDescriber(name, network, layer, None, f"random-seed-{_RANDOM_SEED}")
-    path = Path(weights).expanduser()
-    load_weights(network, path, name)
-    return CnnDescriber(name, network, layer, path, sha256_file(path))
 
 
 register_model("VGG16", vgg16_features)

@@ -1,6 +1,6 @@
 """VPR evaluation: datasets + ground truth, descriptor extraction and cache, matching, VPR-Bench metrics.
 
-No torch and no engine at import time: methods are created lazily by :mod:`hbvpr.vpr.methods`.
+No torch and no engine at import time: methods are created lazily by :mod:`hbvpr.vpr.describers`.
 Entry point: :func:`hbvpr.vpr.evaluate.evaluate` (also ``hbvpr.evaluate``).
 """
 
@@ -12,8 +12,8 @@ _LAZY = {
     "evaluate": "hbvpr.vpr.evaluate",
     "compute_metrics": "hbvpr.vpr.metrics",
     "load_dataset": "hbvpr.vpr.datasets",
-    "get_describer": "hbvpr.vpr.methods",
-    "list_methods": "hbvpr.vpr.methods",
+    "get_describer": "hbvpr.vpr.describers",
+    "list_methods": "hbvpr.vpr.describers",
 }
 
 __all__ = list(_LAZY)

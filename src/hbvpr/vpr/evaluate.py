@@ -25,6 +25,7 @@ from ..errors import HbvprError
 from . import datasets as dsmod
 from . import groundtruth as gtmod
 from .cache import DescriptorCache
+from .describers import base, registry
 from .extract import extract, measure_describe_ms
 from .matching import MATCHERS, match, matches_from_similarity, pack_signs
 from .metrics import RECALL_DENOMINATORS, RECALL_NS, compute_metrics
@@ -148,7 +149,7 @@ def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
 
 
 class _WarmUp:
-    """Run ``describer.warm_up()`` (if it has one) in a background thread; ``wait()`` joins it.
+    """Run ``describer.warm_up()`` (if it declares the hook) in a background thread; ``wait()`` joins it.
 
     Loading compiled kernels takes ~1 s for an engine model; overlapped with the cache reads or the
     extraction it is off the critical path. Errors are ignored here: the timed calls repeat the work
@@ -156,20 +157,20 @@ class _WarmUp:
     """
 
     def __init__(self, describer):
-        self._warm_up = getattr(describer, "warm_up", None)
+        self._describer = describer if base.has_hook(describer, "warm_up") else None
         self._thread = None
 
     def start(self) -> None:
         """Start the warm-up thread (once; later calls do nothing)."""
-        if self._thread is None and callable(self._warm_up):
-            self._thread = threading.Thread(target=self._run, args=(self._warm_up,), name="hbvpr-warm-up",
+        if self._thread is None and self._describer is not None:
+            self._thread = threading.Thread(target=self._run, args=(self._describer,), name="hbvpr-warm-up",
                                             daemon=True)
             self._thread.start()
 
     @staticmethod
-    def _run(warm_up) -> None:
+    def _run(describer) -> None:
         try:
-            warm_up()
+            base.warm_up(describer)
         except Exception:  # noqa: BLE001 - re-raised by the real call (see class docstring)
             pass
 
@@ -209,8 +210,8 @@ def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, reca
                      threads):
     skipped = ref.bad_files + qry.bad_files
     gt = ds.gt.subset(qry.keep, ref.keep) if skipped else ds.gt
-    own = getattr(describer, "similarity", None)
-    if callable(own):
+    own = base.own_similarity(describer)
+    if own is not None:
         metric, n_bits, mode = own, None, "describer"
         q_desc, r_desc = qry.descriptors, ref.descriptors
         bytes_per_image = int(r_desc[0].nbytes)
@@ -279,16 +280,14 @@ def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int
             raise HbvprError("give at least one --method (e.g. --method HB12-FN)")
         data = _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench, gt_meters, gt_positions)
         cache = DescriptorCache() if use_cache else None
-        from .methods import get_describer, method_kind
-
         describers = []  # (describer, kind, warm-up)
         for m in method_list:
             if isinstance(m, (str, Path)):
-                d = get_describer(str(m), weights=weights, allow_random_weights=allow_random_weights,
+                d = registry.get_describer(str(m), weights=weights, allow_random_weights=allow_random_weights,
                                   threads=threads)
-                describers.append((d, method_kind(str(m)), _WarmUp(d)))
+                describers.append((d, registry.method_kind(str(m)), _WarmUp(d)))
             else:
-                describers.append((m, getattr(m, "kind", "custom"), _WarmUp(m)))
+                describers.append((base.check_describer(m), m.kind, _WarmUp(m)))
         for ds in data:
             for d, kind, warm in describers:
                 res, met = _evaluate_one(d, kind, ds, binary=binary, threads=threads, batch_size=batch_size,

@@ -2,10 +2,10 @@
 
 Two schedules, same results:
 
-- **replicas** (describers with ``replicas(n)``, e.g. the engine BNNs): ``threads`` workers (the calling
+- **replicas** (describers declaring the ``replicas`` hook, e.g. the engine BNNs): ``threads`` workers (the calling
   thread and ``threads - 1`` others), each with its own single-threaded replica and its own preallocated
   [batch_size, ...] input buffer, take the next batch, decode it, prepare it into the buffer
-  (``prepare_into`` when the describer has it) and describe it. No worker waits on another (no
+  (``prepare_into`` when the describer declares it) and describe it. No worker waits on another (no
   fork/join per layer, no oversubscription), which on a small machine shared with other processes is
   faster than one multi-threaded describe fed by decode threads.
 - **pipeline** (any other describer): images are decoded (OpenCV releases the GIL) and passed through
@@ -39,6 +39,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from .cache import CacheEntry, DescriptorCache
+from .describers import base
 from .images import BadImageError, opencv_single_threaded, read_rgb
 
 LOOKAHEAD_BATCHES = 2
@@ -158,23 +159,8 @@ def _extract_files(describer, files: list[Path], *, batch_size: int, threads: in
 
 
 def _replica_workers(describer, threads: int) -> list | None:
-    make = getattr(describer, "replicas", None)
-    if threads < 2 or not callable(make):
-        return None
-    workers = list(make(threads))
-    return workers if len(workers) > 1 else None
-
-
-def _prepare_into(describer, image: np.ndarray, out: np.ndarray) -> None:
-    into = getattr(describer, "prepare_into", None)
-    if callable(into):
-        into(image, out)
-        return
-    x = describer.prepare(image)
-    if np.shape(x) != out.shape:
-        raise HbvprError(f"describer {describer.name} prepared images of different shapes "
-                         f"({list(out.shape)} and {list(np.shape(x))}); cannot batch them")
-    out[...] = x
+    workers = base.replicas(describer, threads) if threads >= 2 else None
+    return workers if workers is not None and len(workers) > 1 else None
 
 
 def _extract_replicas(workers: list, files: list[Path], *, batch_size: int, skip_bad_images: bool,
@@ -223,7 +209,7 @@ def _extract_replicas(workers: list, files: list[Path], *, batch_size: int, skip
                         buf = np.empty((batch_size, *first.shape), dtype=first.dtype)
                         buf[0] = first
                     else:
-                        _prepare_into(describer, image, buf[len(rows)])
+                        base.prepare_into(describer, image, buf[len(rows)])
                     rows.append(i)
                 if rows:
                     desc = _check_output(describer, describer.describe(buf[: len(rows)]), len(rows))
@@ -270,6 +256,7 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
     Unreadable images raise :class:`~hbvpr.vpr.images.BadImageError` naming the file, or are skipped
     (``keep[i] = False``) with ``skip_bad_images``.
     """
+    base.check_describer(describer)
     if batch_size < 1:
         raise HbvprError(f"--batch-size must be >= 1, got {batch_size}")
     threads = default_threads() if threads is None else int(threads)

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from hbvpr.errors import HbvprError
+from ...errors import HbvprError
+from .base import BaseDescriber
 
 VARIANTS = ("paper", "vprbench")
 
@@ -64,7 +65,7 @@ def _check_config(config: HogConfig) -> None:
         )
 
 
-class HogDescriber:
+class HogDescriber(BaseDescriber):
     """Describer: resized image -> OpenCV HOG vector (float32 [N, D]); matched by cosine similarity."""
 
     kind = "trainless"

@@ -39,7 +39,8 @@ import cv2
 import numpy as np
 from numba import njit
 
-from hbvpr.errors import HbvprError
+from ...errors import HbvprError
+from .base import BaseDescriber
 
 VARIANTS = ("authors", "vprbench")
 _ENTROPY_SIZE_PX = 100
@@ -206,10 +207,11 @@ def describe_image(gray: np.ndarray, config: CohogConfig) -> tuple[np.ndarray, n
     return regions, mask
 
 
-class CohogDescriber:
+class CohogDescriber(BaseDescriber):
     """Describer: gray S x S image -> [regions | entropy mask] (float32 [N, 33 R]) with its own matcher."""
 
     kind = "trainless"
+    hooks = frozenset({"similarity"})
 
     def __init__(self, name: str, config: CohogConfig):
         _check_config(config)

@@ -1,61 +1,28 @@
-"""Method name -> describer (the Describer protocol of docs/ARCHITECTURE.md); one table, ``METHODS``.
+"""The engine describer (kind "BNN"): a bit-packed engine model's L2-normalised flattened pool5.
 
-- BNNs (``HB1-FN`` ... ``HB48-FN``, ``FloppyNet``, or a path to a ``.tflite``/``.hbvpr`` file) run on the
-  bit-packed engine (``hbvpr.engine.load_model``); descriptor = L2-normalized flattened ``pool5``
-  [6, 6, 256] = 9216-D; input ``hbvpr.engine.preprocess.prepare_image`` (RGB, cv2 INTER_LINEAR to
-  227x227, / 255).
-- Baselines and CNN references are created by the factories named in the table, imported only when used
-  (so ``import hbvpr.vpr`` pulls in neither torch nor the engine).
+BNNs (``HB1-FN`` ... ``HB48-FN``, ``FloppyNet``, or a path to a ``.tflite``/``.hbvpr`` file) run on the
+bit-packed engine (``hbvpr.engine.load_model``); descriptor = L2-normalized flattened ``pool5``
+[6, 6, 256] = 9216-D; input ``hbvpr.engine.preprocess.prepare_image`` (RGB, cv2 INTER_LINEAR to
+227x227, / 255). The engine is imported on first use, so ``import hbvpr.vpr`` does not load numba.
 """
 
 from __future__ import annotations
 
 import os
 import threading
-from dataclasses import dataclass
 from importlib import import_module
 from pathlib import Path
 
 import numpy as np
 
-from .. import paths
-from ..errors import HbvprError
-from ..fileio import sha256_file
-
-
-@dataclass(frozen=True)
-class MethodSpec:
-    """A built-in method: kind, factory (``"module:function"`` or ``"engine"``) and its argument."""
-
-    kind: str
-    factory: str
-    arg: str | None = None
-
-
-_BNN = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
-_HOG = "hbvpr.vpr.baselines.hog:create"
-_COHOG = "hbvpr.vpr.baselines.cohog:create"
-_REFS = "hbvpr.models.references:create_describer"
-
-METHODS: dict[str, MethodSpec] = {
-    **{name: MethodSpec("BNN", "engine") for name in _BNN},
-    "HOG": MethodSpec("trainless", _HOG, "paper"),
-    "HOG-vprbench": MethodSpec("trainless", _HOG, "vprbench"),
-    "CoHOG": MethodSpec("trainless", _COHOG, "authors"),
-    "CoHOG-vprbench": MethodSpec("trainless", _COHOG, "vprbench"),
-    "VGG16": MethodSpec("CNN", _REFS, "VGG16"),
-    "AlexNet": MethodSpec("CNN", _REFS, "AlexNet"),
-    "CALC": MethodSpec("CNN", _REFS, "CALC"),
-}
+from ... import paths
+from ...errors import HbvprError
+from ...fileio import sha256_file
+from .base import BaseDescriber
 
 MODEL_SUFFIXES = (".tflite", ".hbvpr")
 # uint8 pixel value v -> f32(v) / f32(255), the engine's input scaling (prepare_image), as a cv2.LUT table
 _DIVIDE_BY_255 = (np.arange(256, dtype=np.float32) / np.float32(255.0)).reshape(1, 256)
-
-
-def list_methods() -> list[str]:
-    """Return the built-in method names (a ``.tflite``/``.hbvpr`` path is accepted too)."""
-    return list(METHODS)
 
 
 def _model_file(source: str) -> Path | None:
@@ -69,13 +36,12 @@ def _model_file(source: str) -> Path | None:
     return None
 
 
-class EngineDescriber:
+class EngineDescriber(BaseDescriber):
     """Adapter: engine model -> Describer (kind "BNN"); descriptor = L2-normalized flattened pool5.
 
-    Besides the Describer protocol it offers what ``hbvpr.vpr.extract`` uses when present:
-    ``prepare_into`` (prepare straight into a batch buffer), ``replicas(n)`` (n describers sharing the
-    weights, each running the engine on one thread, for n concurrent extraction workers) and
-    ``warm_up`` (one untimed forward, so the compiled kernels are loaded before they are timed).
+    Besides the Describer protocol it declares the hooks ``prepare_into`` (prepare straight into a batch
+    buffer), ``replicas(n)`` (n describers sharing the weights, each running the engine on one thread, for
+    n concurrent extraction workers) and ``warm_up`` (one untimed forward, so the compiled kernels are loaded before they are timed).
 
     The engine (numba, ~1 s to import and load its compiled kernels) is loaded on first use of
     ``model``, so a run whose descriptors all come from the cache can match them while ``warm_up``
@@ -83,6 +49,7 @@ class EngineDescriber:
     """
 
     kind = "BNN"
+    hooks = frozenset({"prepare_into", "replicas", "warm_up"})
 
     def __init__(self, name: str, model=None, model_file: Path | None = None, weights_sha256: str | None = None,
                  *, source: str | None = None, threads: int = 1):
@@ -168,13 +135,18 @@ class EngineDescriber:
 
 def _engine_threads() -> int:
     """Return the default engine thread count (usable CPUs, at most NUMBA_NUM_THREADS) without importing numba."""
-    from .extract import default_threads
+    from ..extract import default_threads
 
     limit = os.environ.get("NUMBA_NUM_THREADS", "")
     return min(default_threads(), int(limit)) if limit.isdigit() and int(limit) > 0 else default_threads()
 
 
-def _engine_describer(name: str, source: str, threads: int | None) -> EngineDescriber:
+def create(name: str, *, weights=None, threads: int | None = None) -> EngineDescriber:
+    """Return the engine describer of a model: ``weights`` (a model file) or the model named ``name``.
+
+    ``threads``: the engine's thread count (default: the usable CPUs, at most NUMBA_NUM_THREADS).
+    """
+    source = str(weights) if weights is not None else name
     threads = _engine_threads() if threads is None else int(threads)
     model_file = _model_file(source)
     if model_file is None:  # load now, so a missing or bad model is reported before any work
@@ -184,49 +156,3 @@ def _engine_describer(name: str, source: str, threads: int | None) -> EngineDesc
             raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
         return EngineDescriber(name, engine_model.load_model(source, threads=threads), None)
     return EngineDescriber(name, None, model_file, source=source, threads=threads)
-
-
-def _lookup(name: str) -> tuple[str, MethodSpec] | None:
-    if name in METHODS:
-        return name, METHODS[name]
-    folded = {k.lower(): k for k in METHODS}
-    key = folded.get(name.lower())
-    return (key, METHODS[key]) if key else None
-
-
-def get_describer(name: str, *, weights=None, allow_random_weights: bool = False, threads: int | None = None):
-    """Return the describer for a method name or a ``.tflite``/``.hbvpr`` path.
-
-    ``weights``: a model file for a BNN name, or the weights of a CNN reference; ``threads`` the engine's
-    thread count (BNNs only).
-    """
-    if Path(str(name)).suffix.lower() in MODEL_SUFFIXES:
-        if not Path(name).is_file():
-            raise HbvprError(f"model file not found: {name}")
-        return _engine_describer(Path(name).stem, str(name), threads)
-    found = _lookup(str(name))
-    if found is None:
-        raise HbvprError(f"unknown method '{name}' (built-in: {', '.join(METHODS)}; or a .tflite/.hbvpr path)")
-    key, spec = found
-    if spec.factory == "engine":
-        return _engine_describer(key, str(weights) if weights is not None else key, threads)
-    module_name, func_name = spec.factory.split(":")
-    try:
-        factory = getattr(import_module(module_name), func_name)
-    except (ImportError, AttributeError) as exc:
-        raise HbvprError(f"method {key} is not available ({exc})") from None
-    if spec.factory == _REFS:
-        return factory(spec.arg, weights=weights, allow_random_weights=allow_random_weights)
-    if weights is not None:
-        raise HbvprError(f"method {key} has no weights (--weights applies to BNN and CNN methods)")
-    return factory(spec.arg)
-
-
-def method_kind(name: str) -> str:
-    """Return the kind ("BNN" | "CNN" | "trainless") of a method name or model path."""
-    if Path(str(name)).suffix.lower() in MODEL_SUFFIXES:
-        return "BNN"
-    found = _lookup(str(name))
-    if found is None:
-        raise HbvprError(f"unknown method '{name}'")
-    return found[1].kind

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hbvpr.errors import HbvprError
-from hbvpr.vpr.baselines import hog
+from hbvpr.vpr.describers import hog
 
 
 def slow_opencv_hog(image: np.ndarray, win: int, block: int, stride: int, cell: int, nbins: int) -> np.ndarray:

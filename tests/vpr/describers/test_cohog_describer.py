@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from hbvpr.errors import HbvprError
-from hbvpr.vpr.baselines import cohog
+from hbvpr.vpr.describers import cohog
 
 pytest.importorskip("skimage")
 from skimage.filters.rank import entropy  # noqa: E402
