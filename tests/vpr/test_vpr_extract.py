@@ -139,9 +139,9 @@ def test_bad_images_fail_by_name_or_skip(tiny, small_folders, cache_env):
 
 def test_bad_options_and_outputs(tiny, small_folders):
     files = list_images(small_folders[0])
-    with pytest.raises(HbvprError, match="--batch-size"):
+    with pytest.raises(HbvprError, match="batch_size"):
         extract(tiny, files, batch_size=0)
-    with pytest.raises(HbvprError, match="--threads"):
+    with pytest.raises(HbvprError, match="threads must"):
         extract(tiny, files, threads=0)
 
     class Broken(type(tiny)):

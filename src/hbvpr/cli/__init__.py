@@ -3,7 +3,8 @@
 Every subcommand module in ``COMMANDS`` defines
 ``add_parser(subparsers) -> argparse.ArgumentParser`` (which sets ``func=run`` via set_defaults)
 and ``run(args) -> int``. ``run`` parses nothing itself: it calls one library function and prints.
-``HbvprError`` is reported as ``hbvpr: error: ...`` with exit status 2, never a traceback.
+``HbvprError`` is reported as ``hbvpr: error: ...`` with exit status 2, never a traceback; a
+``ConfigError`` (a bad setting, named by its config field) is shown with the command-line flags.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import os
 import sys
 from importlib import import_module
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 
 COMMANDS = ["complexity", "benchmark", "evaluate", "study", "train", "export", "demo"]
 
@@ -32,6 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
+    except ConfigError as exc:  # settings named by their command-line flags
+        print(f"hbvpr: error: {exc.render(getattr(args, 'config_flags', None) or {})}", file=sys.stderr)
+        return 2
     except HbvprError as exc:
         print(f"hbvpr: error: {exc}", file=sys.stderr)
         return 2

@@ -6,6 +6,8 @@ import math
 from pathlib import Path
 
 from ..errors import HbvprError
+from ..vpr.config import EvaluateConfig
+from ._options import add_config_options, config_from_args
 
 TABLE_COLUMNS = ["method", "type", "T_i [ms]", "EP", "AUC", "TP%", "R@1", "R@5", "R@10"]
 
@@ -14,49 +16,9 @@ def add_parser(sub):
     p = sub.add_parser("evaluate", help="evaluate place-recognition methods on a dataset (TP%%, EP, AUC, R@N)",
                        description="Describe the reference and query images with each method, match each query "
                                    "to its best reference, and report VPR-Bench metrics.")
-    p.add_argument("--method", "-m", action="append", metavar="NAME",
-                   help="method name (HB12-FN, FloppyNet, HOG, CoHOG, VGG16, ...) or a .tflite/.hbvpr path; "
-                        "repeatable and comma-separated")
-    src = p.add_argument_group("images and ground truth")
-    src.add_argument("--dataset", "-d", action="append", metavar="NAME",
-                     help="built-in dataset (nordland_sample, nordland_64x32, gardens_point, sped, "
-                          "robotcar_seasons, nordland, old_city, combined); repeatable")
-    src.add_argument("--ref", type=Path, metavar="DIR", help="reference (map) image folder")
-    src.add_argument("--query", type=Path, metavar="DIR", help="query image folder")
-    src.add_argument("--tolerance", type=int, metavar="N",
-                     help="with --ref/--query: correct when sorted positions differ by <= N")
-    src.add_argument("--gt", type=Path, metavar="FILE",
-                     help="ground truth: VPR-Bench ground_truth_new.npy, VPR_Tutorial GT.npz, CSV query,ref "
-                          "pairs, or a bool .npy [n_query, n_ref]")
-    src.add_argument("--gt-meters", type=float, metavar="M",
-                     help="with --ref/--query: correct when the positions are within M metres (e.g. 25, as "
-                          "VPR-methods-evaluation); positions from --gt-positions or @UTM_east@UTM_north@ file names")
-    src.add_argument("--gt-positions", type=Path, metavar="FILE.csv",
-                     help="CSV name,x,y (metres, e.g. UTM east/north) for the images of both folders")
-    src.add_argument("--vprbench", type=Path, metavar="DIR", help="VPR-Bench dataset folder (ref/, query/, "
-                     "ground_truth_new.npy)")
-    src.add_argument("--similarity", type=Path, metavar="S.npy",
-                     help="precomputed scores [n_query, n_ref], higher = more similar (needs --gt)")
-    mt = p.add_argument_group("matching")
-    mt.add_argument("--binary", action="store_true",
-                    help="match sign bits by Hamming similarity (1,152 bytes per 9216-D descriptor)")
-    mt.add_argument("--matcher", default="auto", choices=["auto", "dense", "blocked", "faiss-flat", "faiss-hnsw"],
-                    help="auto: dense matrix for small maps, blocked top-k for large ones (default)")
-    mt.add_argument("--recall-denominator", default="correct", choices=["correct", "queries"],
-                    help="PR recall over correct best matches (VPR-Bench, default) or over queries with a match")
-    run_g = p.add_argument_group("run")
-    run_g.add_argument("--threads", type=int, metavar="N", help="decode and engine threads (default: all CPUs)")
-    run_g.add_argument("--batch-size", type=int, default=32, metavar="N", help="images per describe call")
-    run_g.add_argument("--skip-bad-images", action="store_true",
-                       help="skip unreadable images (ground truth re-indexed) instead of failing")
-    run_g.add_argument("--weights", metavar="FILE", help="weights/model file for the method")
-    run_g.add_argument("--allow-random-weights", action="store_true",
-                       help="CNN references: run with random weights when no pretrained file exists")
-    run_g.add_argument("--no-cache", action="store_true", help="neither read nor write the descriptor cache")
-    run_g.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
-    out = p.add_argument_group("output")
+    groups = add_config_options(p, EvaluateConfig)
+    out = groups["output"]
     out.add_argument("--json", type=Path, metavar="FILE", help='write {"results": [...]} as JSON')
-    out.add_argument("--plot", type=Path, metavar="DIR", help="write PR curves (one PNG per dataset)")
     out.add_argument("--list", action="store_true", help="list the built-in methods and datasets, then exit")
     p.set_defaults(func=run)
     return p
@@ -114,13 +76,7 @@ def run(args) -> int:
         print(_list())
         return 0
 
-    results = evaluate(
-        args.method, args.dataset, ref=args.ref, query=args.query, tolerance=args.tolerance, gt=args.gt,
-        vprbench=args.vprbench, similarity=args.similarity, binary=args.binary, threads=args.threads,
-        batch_size=args.batch_size, skip_bad_images=args.skip_bad_images, weights=args.weights,
-        allow_random_weights=args.allow_random_weights, use_cache=not args.no_cache, plot_dir=args.plot,
-        matcher=args.matcher, recall_denominator=args.recall_denominator, progress=not args.quiet,
-        gt_meters=args.gt_meters, gt_positions=args.gt_positions)
+    results = evaluate(config=config_from_args(EvaluateConfig, args))
     print(format_table(results))
     for r in results:
         if r.get("skipped_images"):
@@ -132,6 +88,6 @@ def run(args) -> int:
         except OSError as exc:
             raise HbvprError(f"cannot write --json file {str(args.json)!r}: {exc.strerror}") from None
         print(f"wrote {args.json}")
-    if args.plot is not None:
-        print(f"wrote PR curves to {args.plot}")
+    if args.plot_dir is not None:
+        print(f"wrote PR curves to {args.plot_dir}")
     return 0

@@ -21,14 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
+from ..settings import updated
 from . import datasets as dsmod
 from . import groundtruth as gtmod
 from .cache import DescriptorCache
+from .config import EvaluateConfig
 from .describers import base, registry
 from .extract import extract, measure_describe_ms
-from .matching import MATCHERS, match, matches_from_similarity, pack_signs
-from .metrics import RECALL_DENOMINATORS, RECALL_NS, compute_metrics
+from .matching import match, matches_from_similarity, pack_signs
+from .metrics import RECALL_NS, compute_metrics
 
 
 def _split(values) -> list:
@@ -72,23 +74,24 @@ def load_similarity(path) -> np.ndarray:
     return s
 
 
-def _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench, gt_meters=None,
-                      gt_positions=None) -> list[dsmod.Dataset]:
-    names = _split(dataset)
-    sources = sum([bool(names), ref is not None or query is not None, vprbench is not None])
+def _resolve_datasets(config: EvaluateConfig) -> list[dsmod.Dataset]:
+    c = config
+    names = _split(c.dataset)
+    sources = sum([bool(names), c.ref is not None or c.query is not None, c.vprbench is not None])
     if sources != 1:
-        raise HbvprError("give exactly one image source: --dataset NAME, --ref DIR --query DIR, or --vprbench DIR")
+        raise ConfigError("give exactly one image source: dataset NAME, ref DIR + query DIR, or vprbench DIR",
+                          "dataset", "ref", "query", "vprbench")
     if names:
-        if gt is not None or tolerance is not None or gt_meters is not None or gt_positions is not None:
-            raise HbvprError("--gt/--tolerance/--gt-meters apply to --ref/--query (built-in datasets carry their "
-                             "ground truth)")
+        if any(v is not None for v in (c.gt, c.tolerance, c.gt_meters, c.gt_positions)):
+            raise ConfigError("gt/tolerance/gt_meters/gt_positions apply to ref/query (built-in datasets carry "
+                              "their ground truth)", "gt", "tolerance", "gt_meters", "gt_positions", "ref", "query")
         return [dsmod.load_dataset(n) for n in names]
-    if vprbench is not None:
-        return [dsmod.vprbench_dataset(vprbench)]
-    if ref is None or query is None:
-        raise HbvprError("--ref and --query must be given together")
-    return [dsmod.custom_dataset(ref, query, tolerance=tolerance, gt=gt, gt_meters=gt_meters,
-                                 gt_positions=gt_positions)]
+    if c.vprbench is not None:
+        return [dsmod.vprbench_dataset(c.vprbench)]
+    if c.ref is None or c.query is None:
+        raise ConfigError("ref and query must be given together", "ref", "query")
+    return [dsmod.custom_dataset(c.ref, c.query, tolerance=c.tolerance, gt=c.gt, gt_meters=c.gt_meters,
+                                 gt_positions=c.gt_positions)]
 
 
 def pr_curve_points(curve) -> dict:
@@ -135,7 +138,8 @@ def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
     t0 = time.perf_counter()
     s = load_similarity(similarity)
     if gt is None:
-        raise HbvprError("--similarity needs --gt FILE (ground truth for its [n_query, n_ref] scores)")
+        raise ConfigError("similarity needs gt FILE (ground truth for its [n_query, n_ref] scores)",
+                          "similarity", "gt")
     n_q, n_r = s.shape
     truth = gtmod.load_gt_file(gt, [str(i) for i in range(n_q)], [str(i) for i in range(n_r)])
     truth.check_shape(n_q, n_r, str(gt))
@@ -181,11 +185,11 @@ class _WarmUp:
             self._thread.join()
 
 
-def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_size, skip_bad_images, cache,
-                  matcher, recall_denominator, progress, warm_up: _WarmUp | None = None):
+def _evaluate_one(describer, kind, ds: dsmod.Dataset, config: EvaluateConfig, cache: DescriptorCache | None,
+                  warm_up: _WarmUp | None = None):
     t0 = time.perf_counter()
-    common = dict(batch_size=batch_size, threads=threads, skip_bad_images=skip_bad_images, cache=cache,
-                  progress=progress)
+    common = dict(batch_size=config.batch_size, threads=config.threads, skip_bad_images=config.skip_bad_images,
+                  cache=cache, progress=config.progress)
     keys = {}
     if cache is not None:  # before the warm-up competes for the GIL (it is mostly Python; the keys too)
         describer_key = describer.cache_key()
@@ -198,16 +202,14 @@ def _evaluate_one(describer, kind, ds: dsmod.Dataset, *, binary, threads, batch_
                       store_in_background=True, key=keys.get("ref"), **common)
         qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query",
                       store_in_background=True, key=keys.get("query"), **common)
-        return _match_and_score(describer, kind, ds, ref, qry, t0, binary=binary, matcher=matcher,
-                                recall_denominator=recall_denominator, warm_up=warm_up, cache=cache,
-                                threads=threads)
+        return _match_and_score(describer, kind, ds, (ref, qry), t0, config, warm_up=warm_up, cache=cache)
     finally:
         if cache is not None:
             cache.flush()
 
 
-def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, recall_denominator, warm_up, cache,
-                     threads):
+def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfig, *, warm_up, cache):
+    ref, qry = extractions
     skipped = ref.bad_files + qry.bad_files
     gt = ds.gt.subset(qry.keep, ref.keep) if skipped else ds.gt
     own = base.own_similarity(describer)
@@ -215,7 +217,7 @@ def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, reca
         metric, n_bits, mode = own, None, "describer"
         q_desc, r_desc = qry.descriptors, ref.descriptors
         bytes_per_image = int(r_desc[0].nbytes)
-    elif binary:
+    elif config.binary:
         n_bits = ref.descriptors.shape[1]
         q_desc, r_desc = pack_signs(qry.descriptors), pack_signs(ref.descriptors)
         metric, mode = "hamming", "hamming"
@@ -228,9 +230,10 @@ def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, reca
         q_desc, r_desc = qry.descriptors, ref.descriptors
         bytes_per_image = int(ref.descriptors.shape[1] * 4)
     # the warm-up and a new query entry's cache write run while the lists are matched
-    m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=matcher, k=max(RECALL_NS), threads=threads)
+    m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=config.matcher, k=max(RECALL_NS),
+              threads=config.threads)
     metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=m.similarity, topk_index=m.topk_index,
-                              recall_denominator=recall_denominator)
+                              recall_denominator=config.recall_denominator)
     # T_i on a quiet process: after the warm-up and the cache writes (their checksum and copy would take a
     # core); dense matching leaves no BLAS threads spinning (matching.dense_similarity)
     if warm_up is not None:
@@ -245,58 +248,71 @@ def _match_and_score(describer, kind, ds, ref, qry, t0, *, binary, matcher, reca
     return res, metrics
 
 
-def evaluate(methods=None, dataset=None, *, ref=None, query=None, tolerance: int | None = None, gt=None,
-             vprbench=None, similarity=None, binary: bool = False, threads: int | None = None, batch_size: int = 32,
-             skip_bad_images: bool = False, weights=None, allow_random_weights: bool = False, use_cache: bool = True,
-             plot_dir=None, matcher: str = "auto", recall_denominator: str = "correct",
-             progress: bool = True, gt_meters: float | None = None, gt_positions=None) -> list[dict]:
+def evaluate(methods=None, dataset=None, config: EvaluateConfig | None = None, **settings) -> list[dict]:
     """Evaluate methods on datasets (or precomputed scores); return one result dict per (dataset, method).
 
     ``methods``: names (``"HB12-FN"``, comma-separated allowed), model paths, or Describer objects.
     Image source: ``dataset`` (built-in names), ``ref``/``query`` with ``tolerance``, ``gt`` or ``gt_meters``
-    (positions from ``gt_positions`` CSV or UTM file names), or ``vprbench``; or ``similarity`` (a [n_query, n_ref] score file) with ``gt``.
+    (positions from ``gt_positions`` CSV or UTM file names), or ``vprbench``; or ``similarity`` (a
+    [n_query, n_ref] score file) with ``gt``. Every setting is a field of :class:`EvaluateConfig`: pass
+    ``config``, or the fields as keywords (``evaluate(["HB12-FN"], "nordland_sample", binary=True)``),
+    which update ``config`` (default: ``EvaluateConfig()``).
     """
-    if matcher not in MATCHERS:
-        raise HbvprError(f"unknown --matcher {matcher!r} (choose from {', '.join(MATCHERS)})")
-    if recall_denominator not in RECALL_DENOMINATORS:
-        raise HbvprError(f"unknown recall denominator {recall_denominator!r} ({', '.join(RECALL_DENOMINATORS)})")
-    method_list = _split(methods)
-    curves: dict[str, list] = {}
-    results: list[dict] = []
-    if similarity is not None:
-        if ref is not None or query is not None or vprbench is not None:
-            raise HbvprError("--similarity replaces the images: do not combine it with --ref/--query/--vprbench")
-        if len(method_list) > 1 or (method_list and not isinstance(method_list[0], str)):
-            raise HbvprError("--similarity takes at most one --method (the name to report)")
-        names = _split(dataset)
-        if len(names) > 1:
-            raise HbvprError("--similarity takes at most one --dataset (the name to report)")
-        res, met = _evaluate_precomputed(similarity, gt, method_list[0] if method_list else None,
-                                         names[0] if names else None, recall_denominator)
-        results.append(res)
-        curves.setdefault(res["dataset"], []).append((res["method"], met.curve, met.auc))
+    given = {k: v for k, v in (("methods", methods), ("dataset", dataset)) if v is not None}
+    config = updated(config or EvaluateConfig(), {**given, **settings}, "evaluate")
+    config.check()
+    if config.similarity is not None:
+        res, met = _evaluate_scores(config)
+        curves = {res["dataset"]: [(res["method"], met.curve, met.auc)]}
+        results = [res]
     else:
-        if not method_list:
-            raise HbvprError("give at least one --method (e.g. --method HB12-FN)")
-        data = _resolve_datasets(dataset, ref, query, tolerance, gt, vprbench, gt_meters, gt_positions)
-        cache = DescriptorCache() if use_cache else None
-        describers = []  # (describer, kind, warm-up)
-        for m in method_list:
-            if isinstance(m, (str, Path)):
-                d = registry.get_describer(str(m), weights=weights, allow_random_weights=allow_random_weights,
-                                  threads=threads)
-                describers.append((d, registry.method_kind(str(m)), _WarmUp(d)))
-            else:
-                describers.append((base.check_describer(m), m.kind, _WarmUp(m)))
-        for ds in data:
-            for d, kind, warm in describers:
-                res, met = _evaluate_one(d, kind, ds, binary=binary, threads=threads, batch_size=batch_size,
-                                         skip_bad_images=skip_bad_images, cache=cache, matcher=matcher,
-                                         recall_denominator=recall_denominator, progress=progress, warm_up=warm)
-                results.append(res)
-                curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
-    if plot_dir is not None:
+        results, curves = _evaluate_methods(config)
+    if config.plot_dir is not None:
         from .plots import plot_pr_curves
 
-        plot_pr_curves(curves, plot_dir)
+        plot_pr_curves(curves, config.plot_dir)
     return results
+
+
+def _evaluate_scores(config: EvaluateConfig):
+    """Return (result, metrics) of a precomputed similarity file (``config.similarity``)."""
+    c = config
+    method_list = _split(c.methods)
+    if c.ref is not None or c.query is not None or c.vprbench is not None:
+        raise ConfigError("similarity replaces the images: do not combine it with ref/query/vprbench",
+                          "similarity", "ref", "query", "vprbench")
+    if len(method_list) > 1 or (method_list and not isinstance(method_list[0], str)):
+        raise ConfigError("similarity takes at most one methods entry (the name to report)", "similarity",
+                          "methods")
+    names = _split(c.dataset)
+    if len(names) > 1:
+        raise ConfigError("similarity takes at most one dataset entry (the name to report)", "similarity",
+                          "dataset")
+    return _evaluate_precomputed(c.similarity, c.gt, method_list[0] if method_list else None,
+                                 names[0] if names else None, c.recall_denominator)
+
+
+def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, list]]:
+    """Return (results, PR curves per dataset) of every method on every dataset of ``config``."""
+    c = config
+    method_list = _split(c.methods)
+    if not method_list:
+        raise ConfigError("methods is empty: give at least one (e.g. HB12-FN)", "methods")
+    data = _resolve_datasets(c)
+    cache = DescriptorCache() if c.use_cache else None
+    describers = []  # (describer, kind, warm-up)
+    for m in method_list:
+        if isinstance(m, (str, Path)):
+            d = registry.get_describer(str(m), weights=c.weights, allow_random_weights=c.allow_random_weights,
+                                       threads=c.threads)
+            describers.append((d, registry.method_kind(str(m)), _WarmUp(d)))
+        else:
+            describers.append((base.check_describer(m), m.kind, _WarmUp(m)))
+    results: list[dict] = []
+    curves: dict[str, list] = {}
+    for ds in data:
+        for d, kind, warm in describers:
+            res, met = _evaluate_one(d, kind, ds, c, cache, warm_up=warm)
+            results.append(res)
+            curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
+    return results, curves

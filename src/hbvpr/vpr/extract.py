@@ -39,6 +39,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from .cache import CacheEntry, DescriptorCache
+from .config import check_run_settings
 from .describers import base
 from .images import BadImageError, opencv_single_threaded, read_rgb
 
@@ -257,11 +258,8 @@ def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int 
     (``keep[i] = False``) with ``skip_bad_images``.
     """
     base.check_describer(describer)
-    if batch_size < 1:
-        raise HbvprError(f"--batch-size must be >= 1, got {batch_size}")
+    check_run_settings(batch_size, threads)
     threads = default_threads() if threads is None else int(threads)
-    if threads < 1:
-        raise HbvprError(f"--threads must be >= 1, got {threads}")
     files = [Path(f) for f in files]
     t0 = time.perf_counter()
     if cache is not None:

@@ -1,0 +1,84 @@
+"""Generate argparse options from a settings dataclass (``hbvpr.settings.option`` fields), and back.
+
+One place for each setting: its default and help text are the dataclass field's; the help shows the
+default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
+given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
+is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import re
+
+__all__ = ["add_config_options", "config_from_args", "flag_of"]
+
+
+def flag_of(field: dataclasses.Field) -> str:
+    """Return the long command-line flag of a settings field (``--batch-size`` for ``batch_size``)."""
+    return field.metadata.get("flag") or "--" + field.name.replace("_", "-")
+
+
+def _help(field: dataclasses.Field, flags: dict[str, str]) -> str:
+    """Return the help text: ``{other_field}`` references become flags, then ``(default: X)``."""
+    meta = field.metadata
+    text = re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), meta["help"]).replace("%", "%%")
+    shown = meta.get("default_text")
+    if shown is None and not meta.get("negate") and field.default not in (None, False, (), ""):
+        shown = str(field.default)
+    return f"{text} (default: {shown})" if shown is not None else text
+
+
+def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
+    meta = field.metadata
+    kwargs = {"dest": field.name, "default": None, "help": _help(field, flags)}
+    action = meta.get("action")
+    if meta.get("negate"):
+        kwargs.update(action="store_const", const=not field.default)
+    elif action == "store_true" or (action is None and isinstance(field.default, bool)):
+        kwargs.update(action="store_const", const=True)
+    else:
+        if action is not None:
+            kwargs["action"] = action
+        kind = meta.get("type") or (type(field.default) if field.default not in (None, ()) else str)
+        if kind is not str or "type" in meta:
+            kwargs["type"] = kind
+        for key in ("metavar", "choices"):
+            if key in meta:
+                kwargs[key] = meta[key]
+    return kwargs
+
+
+def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = ()) -> dict:
+    """Add one option per CLI field of ``config_cls`` to ``parser``; return the argument groups by title.
+
+    Fields with a ``group`` go into an argument group of that title (created in first-use order).
+    """
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    fields = [f for f in dataclasses.fields(config_cls)
+              if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude]
+    flags = {f.name: flag_of(f) for f in fields}
+    for field in fields:
+        meta = field.metadata
+        title = meta.get("group")
+        if title is not None and title not in groups:
+            groups[title] = parser.add_argument_group(title)
+        target = parser if title is None else groups[title]
+        names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
+        target.add_argument(*names, **_argparse_kwargs(field, flags))
+    known = parser.get_default("config_flags") or {}
+    parser.set_defaults(config_flags={**known, **flags})
+    return groups
+
+
+def config_from_args(config_cls, args: argparse.Namespace, base=None, **fixed):
+    """Return ``base`` (default ``config_cls()``) with every option given on the command line, and ``fixed``."""
+    values = {}
+    for field in dataclasses.fields(config_cls):
+        value = getattr(args, field.name, None)
+        if value is not None and field.name in (args.config_flags or {}):
+            values[field.name] = tuple(value) if isinstance(value, list) else value
+    base = base if base is not None else config_cls()
+    return dataclasses.replace(base, **values, **fixed)
+
