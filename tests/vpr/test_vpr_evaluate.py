@@ -159,3 +159,25 @@ def test_binary_warns_when_signs_carry_nothing(small_folders, cache_env):
 
     with pytest.warns(UserWarning, match="sign bits of positive are the same"):
         evaluate([Positive()], ref=ref, query=query, tolerance=1, binary=True, progress=False)
+
+
+def test_per_query_rows_and_pr_thresholds(small_folders, tiny, cache_env):
+    from hbvpr.vpr.evaluate import evaluate
+
+    ref, query = small_folders
+    res = evaluate([tiny], ref=ref, query=query, tolerance=1, progress=False, per_query=True)[0]
+    rows = res["per_query"]
+    assert len(rows) == res["n_query"] == 6
+    assert [r["query"] for r in rows] == sorted(p.name for p in query.iterdir())
+    tp = sum(r["correct"] for r in rows)
+    assert 100 * tp / len(rows) == pytest.approx(res["tp_pct"])
+    for r in rows:
+        assert (r["first_correct_rank"] == 1) == r["correct"]
+        assert r["n_correct_refs"] >= 1
+    curve = res["pr_curve"]
+    assert curve["threshold"][0] is None and len(curve["threshold"]) == len(curve["recall"])
+    # point i accepts the queries whose best score is >= threshold i: its precision is theirs
+    for t, p in zip(curve["threshold"][1:], curve["precision"][1:]):
+        accepted = [r for r in rows if r["score"] >= t]
+        assert p == pytest.approx(sum(r["correct"] for r in accepted) / len(accepted))
+    assert res["precision_at"]["1"] == pytest.approx(res["tp_pct"] / 100)

@@ -147,3 +147,43 @@ def test_metrics_10k_by_10k_under_2s():
     assert r.recall_at["1"] == pytest.approx(r.tp_pct / 100)
     assert r.recall_at["20"] > r.recall_at["1"]
     assert min(times) <= 2.0, times
+
+
+def test_precision_at_n_hand_worked_example():
+    # q0 ranks refs 0 (0.9), 1 (0.8), 3 (0.5), 2 (0.1); correct {0, 3}
+    # q1 ranks refs 2 (0.4), 1 (0.3), 0 (0.2), 3 (0.1); correct {1, 2}
+    # P@1 = (1/1 + 1/1) / 2 = 1; P@2 = (1/2 + 2/2) / 2 = 0.75; P@3 = (2/3 + 2/3) / 2 = 0.667
+    s = np.array([[0.9, 0.8, 0.1, 0.5], [0.2, 0.3, 0.4, 0.1]])
+    gt = GroundTruth.from_lists([[0, 3], [1, 2]], 4)
+    m = matches_from_similarity(s)
+    r = compute_metrics(m.best_index, m.best_score, gt, similarity=s, recall_ns=(1, 2, 3, 5))
+    assert r.precision_at == pytest.approx({"1": 1.0, "2": 0.75, "3": 2 / 3})  # N=5 > n_ref: not reported
+    assert r.as_dict()["precision_at"] == r.precision_at
+    topk = np.array([[0, 1, 3], [2, 1, 0]])
+    sparse = compute_metrics(m.best_index, m.best_score, gt, topk_index=topk, recall_ns=(1, 2, 3, 5))
+    assert sparse.precision_at == r.precision_at
+    assert r.correct.tolist() == [True, True] and r.first_correct_rank.tolist() == [0, 0]
+
+
+def test_precision_at_n_ties_go_to_the_lowest_index_and_first_correct_rank():
+    # q0: all tied -> order 0, 1, 2; correct {2}: P@1 = 0, P@2 = 0, rank 2. q1: no correct reference.
+    s = np.array([[0.5, 0.5, 0.5], [0.1, 0.3, 0.2]])
+    gt = GroundTruth.from_lists([[2], []], 3)
+    m = matches_from_similarity(s)
+    r = compute_metrics(m.best_index, m.best_score, gt, similarity=s, recall_ns=(1, 2, 3))
+    assert r.precision_at == pytest.approx({"1": 0.0, "2": 0.0, "3": (1 / 3 + 0) / 2})
+    assert r.first_correct_rank.tolist() == [2, -1]
+    assert r.precision_at["1"] == pytest.approx(r.tp_pct / 100)
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_precision_at_n_matches_slow_reference(seed):
+    rng = np.random.default_rng(seed)
+    s = rng.integers(0, 6, size=(40, 30)).astype(float)
+    gt_dense = rng.random((40, 30)) < 0.3
+    m = matches_from_similarity(s)
+    r = compute_metrics(m.best_index, m.best_score, GroundTruth.from_dense(gt_dense), similarity=s)
+    for n in (1, 5, 10, 20):
+        slow = np.mean([sum(gt_dense[q, j] for j in sorted(range(30), key=lambda j: (-s[q, j], j))[:n]) / n
+                        for q in range(40)])
+        assert r.precision_at[str(n)] == pytest.approx(slow)

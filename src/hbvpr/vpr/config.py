@@ -71,6 +71,9 @@ class EvaluateConfig:
     use_cache: bool = option(True, "neither read nor write the descriptor cache", flag="--no-cache", negate=True,
                              group=_RUN)
     progress: bool = option(True, "no progress bar", flag="--quiet", short="-q", negate=True, group=_RUN)
+    per_query: bool = option(False, "add each query's best reference, score, correctness and first correct rank "
+                             "to every result (key per_query; the CLI writes them with --per-query FILE)", cli=False,
+                             group=_OUT)
     plot_dir: Path | None = option(None, "write PR curves (one PNG per dataset)", flag="--plot", type=Path,
                                    metavar="DIR", group=_OUT)
 

@@ -5,10 +5,13 @@ Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``typ
 "20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
 scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
 ("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
-``gt_rule``, ``skipped_images``, ``cache_hit``, and ``pr_curve`` {"recall": [...], "precision": [...]}: the
-points the AUC integrates, in decreasing-threshold order, the first being VPR-Bench's appended end point
-(R=0, P=1), one more per distinct best-match score (so at most n_query + 1);
-``auc == trapezoid(precision, recall)``. :func:`json_text` writes results with these lists on one line.
+``gt_rule``, ``skipped_images``, ``cache_hit``, ``precision_at`` {"1", "5", ...} (Precision@N), and
+``pr_curve`` {"recall": [...], "precision": [...], "threshold": [...]}: the points the AUC integrates, in
+decreasing-threshold order, the first being VPR-Bench's appended end point (R=0, P=1, threshold null),
+one more per distinct best-match score (so at most n_query + 1); point i accepts the queries whose best
+score is >= ``threshold[i]`` (pick an operating point from it); ``auc == trapezoid(precision, recall)``.
+With ``per_query=True`` each result also has ``per_query``: one row per query (:func:`per_query_rows`).
+:func:`json_text` writes results with these lists on one line.
 """
 
 from __future__ import annotations
@@ -100,7 +103,25 @@ def pr_curve_points(curve) -> dict:
     The (R=0, P=1) end point first, then one point per distinct best score, decreasing threshold.
     """
     return {"recall": [0.0] + [float(v) for v in curve.recall],
-            "precision": [1.0] + [float(v) for v in curve.precision]}
+            "precision": [1.0] + [float(v) for v in curve.precision],
+            "threshold": [None] + [float(v) for v in curve.thresholds]}
+
+
+def per_query_rows(query_names, ref_names, best_index, best_score, metrics, gt) -> list[dict]:
+    """Return one dict per query: its best reference, score, correctness and first correct rank.
+
+    Keys: ``query``, ``query_index``, ``best_ref``, ``best_ref_index``, ``score`` (the best-match
+    similarity), ``correct``, ``first_correct_rank`` (1 = the best match is correct; None when the query
+    has no correct reference, or none among the kept top-k), ``n_correct_refs`` (its ground-truth size).
+    """
+    n_correct = np.diff(gt.indptr)
+    rows = []
+    for q, (b, score) in enumerate(zip(np.asarray(best_index), np.asarray(best_score, np.float64))):
+        rank = int(metrics.first_correct_rank[q])
+        rows.append({"query": query_names[q], "query_index": q, "best_ref": ref_names[int(b)],
+                     "best_ref_index": int(b), "score": float(score), "correct": bool(metrics.correct[q]),
+                     "first_correct_rank": rank + 1 if rank >= 0 else None, "n_correct_refs": int(n_correct[q])})
+    return rows
 
 
 def json_text(obj, indent: int = 2) -> str:
@@ -134,7 +155,7 @@ def _result(method: str, kind: str, dataset: str, n_ref: int, n_query: int, metr
     return out
 
 
-def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
+def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator, per_query=False):
     t0 = time.perf_counter()
     s = load_similarity(similarity)
     if gt is None:
@@ -149,6 +170,9 @@ def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator):
     res = _result(name, "precomputed", dataset or Path(similarity).parent.name or "custom", n_r, n_q, metrics,
                   describe_ms=None, total_s=time.perf_counter() - t0, match_s=0.0, similarity="precomputed",
                   gt_rule=f"ground truth {gt}")
+    if per_query:
+        res["per_query"] = per_query_rows([str(i) for i in range(n_q)], [str(i) for i in range(n_r)],
+                                          m.best_index, m.best_score, metrics, truth)
     return res, metrics
 
 
@@ -245,6 +269,10 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
                   describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
                   bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
                   gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit))
+    if config.per_query:
+        res["per_query"] = per_query_rows([p.name for p, k in zip(ds.query_paths, qry.keep) if k],
+                                          [p.name for p, k in zip(ds.ref_paths, ref.keep) if k],
+                                          m.best_index, m.best_score, metrics, gt)
     return res, metrics
 
 
@@ -289,7 +317,7 @@ def _evaluate_scores(config: EvaluateConfig):
         raise ConfigError("similarity takes at most one dataset entry (the name to report)", "similarity",
                           "dataset")
     return _evaluate_precomputed(c.similarity, c.gt, method_list[0] if method_list else None,
-                                 names[0] if names else None, c.recall_denominator)
+                                 names[0] if names else None, c.recall_denominator, c.per_query)
 
 
 def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, list]]:

@@ -15,6 +15,11 @@ Inputs per query q: the best match ``b_q = argmax_r S[q, r]`` (ties -> lowest re
 - **AUC** = trapezoid rule over the (R, P) points with the end point (R=0, P=1) included (``sklearn.metrics.auc``).
 - **Recall@N** (N in ``RECALL_NS``) = fraction of *all* queries with a correct reference among their N
   highest-scoring references (order: score descending, then reference index ascending).
+- **Precision@N** = mean over *all* queries of (correct references among the N highest-scoring) / N (the
+  same order; reported for N <= n_ref, and for N <= k when only a top-k list is kept). Precision@1 =
+  TP% / 100.
+- **Per query**: ``correct`` (best match correct) and ``first_correct_rank`` (0-based rank of the
+  best-ranked correct reference; -1 when the query has none, or none in the kept top-k).
 """
 
 from __future__ import annotations
@@ -52,11 +57,14 @@ class VprMetrics:
     auc: float
     recall_at: dict[str, float]
     curve: PrCurve = field(repr=False)
+    precision_at: dict[str, float] = field(default_factory=dict)
+    correct: np.ndarray = field(default=None, repr=False)             # bool [n_query]
+    first_correct_rank: np.ndarray = field(default=None, repr=False)  # int64 [n_query], -1 = none/unknown
 
     def as_dict(self) -> dict:
-        """Return the JSON-able metric values (without the curve)."""
+        """Return the JSON-able metric values (without the curve and the per-query arrays)."""
         return {"tp_pct": self.tp_pct, "ep": self.ep, "p_r0": self.p_r0, "r_p100": self.r_p100,
-                "auc": self.auc, "recall_at": dict(self.recall_at)}
+                "auc": self.auc, "recall_at": dict(self.recall_at), "precision_at": dict(self.precision_at)}
 
 
 def pr_curve(best_score: np.ndarray, correct: np.ndarray, *, recall_denominator: str = "correct",
@@ -133,6 +141,25 @@ def first_correct_rank_dense(similarity: np.ndarray, gt, block_rows: int = 1024)
     return rank
 
 
+def correct_in_top_dense(similarity: np.ndarray, gt, ns) -> dict[int, np.ndarray]:
+    """Return {N: int64 [n_query]}: number of correct references among each query's N highest-ranked.
+
+    Order: score descending, then reference index ascending: the rank of a correct pair (q, r) is
+    ``#(S[q] > S[q, r]) + #(S[q] == S[q, r] and index < r)`` (numba, each row scan capped at max(N)).
+    """
+    n_q = similarity.shape[0]
+    if not ns or len(gt.indices) == 0:
+        return {n: np.zeros(n_q, np.int64) for n in ns}
+    from .rank_kernels import pair_ranks_capped
+
+    rows = np.repeat(np.arange(n_q, dtype=np.int64), np.diff(gt.indptr))
+    sim = np.ascontiguousarray(similarity)
+    if sim.dtype not in (np.float32, np.float64):
+        sim = sim.astype(np.float64)
+    ranks = pair_ranks_capped(sim, rows, gt.indices, max(ns))
+    return {n: np.bincount(rows[ranks < n], minlength=n_q).astype(np.int64) for n in ns}
+
+
 def first_correct_rank_topk(topk_index: np.ndarray, gt, best_correct: np.ndarray) -> np.ndarray:
     """Return int64 [n_query]: position of the first correct ref in ``topk_index`` [n_query, k], k if none.
 
@@ -177,4 +204,25 @@ def compute_metrics(best_index: np.ndarray, best_score: np.ndarray, gt, *, simil
             recall_at[str(n)] = float(np.mean(has_match))
         elif n <= max_n:
             recall_at[str(n)] = float(np.mean(rank < n))
-    return VprMetrics(100.0 * float(correct.mean()), ep, p_r0, r_p100, auc, recall_at, curve)
+    precision_at = _precision_at(gt, best_index, correct, similarity, topk_index, recall_ns)
+    first = np.where(rank < min(max_n if similarity is None else gt.n_ref, gt.n_ref), rank, -1)
+    first[correct] = 0
+    return VprMetrics(100.0 * float(correct.mean()), ep, p_r0, r_p100, auc, recall_at, curve, precision_at,
+                      correct, first.astype(np.int64))
+
+
+def _precision_at(gt, best_index, correct, similarity, topk_index, ns) -> dict[str, float]:
+    """Return {"N": Precision@N} (module docstring) for the N that the available ranking covers."""
+    ns = [n for n in ns if n <= gt.n_ref]
+    if similarity is not None:
+        counts = correct_in_top_dense(similarity, gt, ns)
+    elif topk_index is not None:
+        k = topk_index.shape[1]
+        ns = [n for n in ns if n <= k]
+        topk = np.asarray(topk_index)
+        hits = gt.contains(np.arange(gt.n_query)[:, None], topk) & (topk != best_index[:, None])
+        hits[:, 0] = correct  # rank 0 is the best match (its tie rule), as for TP%
+        counts = {n: np.count_nonzero(hits[:, :n], axis=1) for n in ns}
+    else:
+        counts = {1: correct.astype(np.int64)} if 1 in ns else {}
+    return {str(n): float(np.mean(c / n)) for n, c in counts.items()}
