@@ -98,7 +98,7 @@ def test_truncated_file_is_rejected(written, keep):
     data = written.read_bytes()
     cut = int(len(data) * keep) if isinstance(keep, float) else keep % len(data)
     written.write_bytes(data[:cut])
-    with pytest.raises(HbvprError, match="not a valid .hbvpr file"):
+    with pytest.raises(HbvprError, match=r"not a valid \.hbvpr file|cannot read model file"):
         read_hbvpr(written)
 
 
@@ -162,7 +162,7 @@ def test_dtype_mismatch_and_pickled_objects_are_rejected(written):
     objects = np.empty(2, dtype=object)
     objects[:] = [{"a": 1}, None]
     _write_members(written, dict(members, **{member: objects}))
-    with pytest.raises(HbvprError, match="not a valid .hbvpr file"):
+    with pytest.raises(HbvprError, match=r"not a valid \.hbvpr file|cannot read model file"):
         read_hbvpr(written)
 
 

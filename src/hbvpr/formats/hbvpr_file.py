@@ -20,12 +20,11 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import zipfile
-import zlib
 from pathlib import Path
 
 import numpy as np
 
+from .. import arrayio, limits
 from ..engine.graph import EngineGraph
 from ..errors import HbvprError
 from ..fileio import atomic_write
@@ -85,40 +84,46 @@ def _fail(path: Path, why: str) -> HbvprError:
 
 
 def read_hbvpr(path: str | os.PathLike) -> EngineGraph:
-    """Read a ``.hbvpr`` file into an ``EngineGraph``, verifying version, shapes and sha256."""
+    """Read a ``.hbvpr`` file into an ``EngineGraph``, verifying version, shapes and sha256.
+
+    Sizes are checked before reading: the members' declared uncompressed total against
+    ``limits.max_array_bytes``, each member's ``.npy`` header against its zip entry; the graph JSON
+    must not nest deeper than ``limits.MAX_JSON_DEPTH`` and holds no NaN/Infinity.
+    """
     path = Path(path)
     if not path.is_file():
         raise HbvprError(f"model file {str(path)!r} does not exist")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            if _GRAPH_MEMBER not in npz.files:
-                raise _fail(path, f"no {_GRAPH_MEMBER!r} entry")
-            raw = npz[_GRAPH_MEMBER]
-            if raw.dtype != np.uint8 or raw.ndim != 1:
-                raise _fail(path, f"{_GRAPH_MEMBER!r} is not a byte string")
-            document = json.loads(raw.tobytes().decode("utf-8"))
-            if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
-                raise _fail(path, "missing format tag 'hbvpr'")
-            version = document.get("format_version")
-            if version != FORMAT_VERSION:
-                raise HbvprError(f"model file {str(path)!r} has format version {version!r}; this "
-                                 f"hbvpr reads version {FORMAT_VERSION}")
-            entries, arrays = [], {}
-            for item in document["arrays"]:
-                key, member = str(item["key"]), str(item["member"])
-                if member not in npz.files or member == _GRAPH_MEMBER:
-                    raise _fail(path, f"array {key!r} (member {member!r}) is missing")
-                arr = npz[member]
-                if arr.dtype.str != item["dtype"] or list(arr.shape) != list(item["shape"]):
-                    raise _fail(path, f"array {key!r} has dtype {arr.dtype.str} shape "
-                                      f"{list(arr.shape)}, the graph says {item['dtype']} {item['shape']}")
-                entries.append((key, arr))
-                arrays[key] = arr
-    except HbvprError:
-        raise
-    except (OSError, EOFError, ValueError, KeyError, TypeError, UnicodeDecodeError,
-            zipfile.BadZipFile, zlib.error) as exc:
-        raise _fail(path, f"{type(exc).__name__}: {exc}") from None
+    with arrayio.NpzArchive(path, "model file") as npz:
+        if _GRAPH_MEMBER not in npz.files:
+            raise _fail(path, f"no {_GRAPH_MEMBER!r} entry")
+        arrayio.check_array_bytes(npz.uncompressed_bytes(), "model file", path, "all arrays together")
+        raw = npz.read(_GRAPH_MEMBER)
+        if raw.dtype != np.uint8 or raw.ndim != 1:
+            raise _fail(path, f"{_GRAPH_MEMBER!r} is not a byte string")
+        document = _parse_json(path, raw.tobytes())
+        if not isinstance(document, dict) or document.get("format") != FORMAT_NAME:
+            raise _fail(path, "missing format tag 'hbvpr'")
+        version = document.get("format_version")
+        if version != FORMAT_VERSION:
+            raise HbvprError(f"model file {str(path)!r} has format version {version!r}; this "
+                             f"hbvpr reads version {FORMAT_VERSION}")
+        listed = document.get("arrays")
+        if not isinstance(listed, list):
+            raise _fail(path, "'arrays' must be a list")
+        entries, arrays = [], {}
+        for item in listed:
+            if (not isinstance(item, dict) or not all(isinstance(item.get(k), str) for k in ("key", "member", "dtype"))
+                    or not isinstance(item.get("shape"), list)):
+                raise _fail(path, f"malformed 'arrays' entry {str(item)[:100]}")
+            key, member = item["key"], item["member"]
+            if member not in npz.files or member == _GRAPH_MEMBER:
+                raise _fail(path, f"array {key!r} (member {member!r}) is missing")
+            arr = npz.read(member)
+            if arr.dtype.str != item["dtype"] or list(arr.shape) != item["shape"]:
+                raise _fail(path, f"array {key!r} has dtype {arr.dtype.str} shape "
+                                  f"{list(arr.shape)}, the graph says {item['dtype']} {item['shape']}")
+            entries.append((key, arr))
+            arrays[key] = arr
     expected = document.get("payload_sha256")
     actual = payload_sha256(entries)
     if actual != expected:
@@ -129,3 +134,25 @@ def read_hbvpr(path: str | os.PathLike) -> EngineGraph:
         raise _fail(path, str(exc)) from None
     except (KeyError, TypeError) as exc:
         raise _fail(path, f"malformed graph ({exc!r})") from None
+
+
+def _parse_json(path: Path, data: bytes):
+    """Parse the graph JSON strictly: UTF-8, no NaN/Infinity, nesting at most ``limits.MAX_JSON_DEPTH``."""
+
+    def refuse_constant(name):
+        raise ValueError(f"non-finite number {name} is not allowed")
+
+    try:
+        document = json.loads(data.decode("utf-8"), parse_constant=refuse_constant)
+    except RecursionError:
+        raise _fail(path, f"graph JSON nests deeper than {limits.MAX_JSON_DEPTH} levels") from None
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise _fail(path, f"graph JSON is invalid: {exc}") from None
+    stack = [(document, 1)]
+    while stack:
+        value, depth = stack.pop()
+        if depth > limits.MAX_JSON_DEPTH:
+            raise _fail(path, f"graph JSON nests deeper than {limits.MAX_JSON_DEPTH} levels")
+        children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+        stack.extend((child, depth + 1) for child in children if isinstance(child, (dict, list)))
+    return document

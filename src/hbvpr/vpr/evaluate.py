@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import arrayio
 from ..errors import ConfigError, HbvprError
 from ..settings import updated
 from . import datasets as dsmod
@@ -59,11 +60,11 @@ def load_similarity(path) -> np.ndarray:
         if path.suffix.lower() == ".npy":
             s = np.load(path, allow_pickle=False, mmap_mode="r")  # large score files are read in blocks
         elif path.suffix.lower() == ".npz":
-            with np.load(path, allow_pickle=False) as z:
+            with arrayio.NpzArchive(path, "similarity") as z:
                 if "similarity" in z.files:
-                    s = z["similarity"]
+                    s = z.read("similarity")
                 elif len(z.files) == 1:
-                    s = z[z.files[0]]
+                    s = z.read(z.files[0])
                 else:
                     raise HbvprError(f"similarity {path}: no 'similarity' array (found {', '.join(z.files)})")
         elif path.suffix.lower() in (".csv", ".txt"):

@@ -11,31 +11,49 @@ Loaders (all return a ``GroundTruth`` of shape [n_query, n_ref] checked against 
 - :func:`gt_from_positions`: ``||xy_q - xy_r||_2 <= meters`` (VPR-methods-evaluation's rule, 25 m by default
   there; positions e.g. UTM east/north in metres, see :mod:`hbvpr.vpr.positions`).
 - :func:`load_vprbench_npy`: VPR-Bench ``ground_truth_new.npy``, an object array of rows
-  ``[query_index, [ref indices]]`` (``-1`` = no match), read with a restricted unpickler that only builds
-  numpy arrays, dtypes and integer scalars: any other global (``os.system``, ...) is refused *before* it is
-  called.
+  ``[query_index, [ref indices]]`` (``-1`` = no match), read with ``arrayio.RestrictedUnpickler`` that only
+  builds numpy arrays, simple dtypes and numeric scalars: any other global (``os.system``, ...) is refused
+  *before* it is called, and declared shapes are bounded.
 - :func:`load_tutorial_npz`: VPR_Tutorial ``GT.npz``; ``GThard`` [n_ref, n_query] is used, ``GTsoft`` is
   ignored (soft-only pairs are neither rewarded nor penalised in single-match VPR).
 - :func:`load_csv`: query/reference pairs, one per line (``query,ref``, or either order under a header),
   as file names, stems or 0-based positions.
 - a plain ``.npy`` bool matrix [n_query, n_ref].
+
+Dense matrices (plain ``.npy``, ``GThard``) must be boolean, or integers that are all 0 or 1; anything
+else (a float similarity matrix passed as ground truth by mistake, NaN, strings) is refused, never
+coerced with ``astype(bool)``. Every reader bounds its memory by what the file declares
+(``hbvpr.limits``) and turns every failure into ``HbvprError`` naming the file.
 """
 
 from __future__ import annotations
 
 import csv
-import io
-import pickle
 from pathlib import Path
 
 import numpy as np
 
+from .. import arrayio, limits
 from ..errors import HbvprError
 
 # VPR-Bench's GT files list windows that are not clipped at the top of the reference range
 # (GardensPoint q=199 lists refs 200, 201). Indices up to this far past the end are dropped silently;
 # anything further means the file belongs to another dataset.
 TOP_OVERFLOW_SLACK = 10
+
+
+def dense_bool(matrix, source: str) -> np.ndarray:
+    """Return ``matrix`` as bool when it is boolean or holds only 0/1 integers; HbvprError otherwise."""
+    m = np.asarray(matrix)
+    if m.dtype == np.bool_:
+        return m
+    if m.dtype.kind in "iu":
+        if m.size and (m.min() < 0 or m.max() > 1):
+            raise HbvprError(f"{source} must be boolean or 0/1 integers, found {m.dtype} values in "
+                             f"[{m.min()}, {m.max()}]")
+        return m.astype(bool)
+    what = f"{m.dtype}" + (" (a similarity matrix? pass scores with --similarity)" if m.dtype.kind == "f" else "")
+    raise HbvprError(f"{source} must be boolean or 0/1 integers, found dtype {what}")
 
 
 class GroundTruth:
@@ -69,9 +87,12 @@ class GroundTruth:
         return cls(np.asarray(indptr, np.int64), indices, n_ref)
 
     @classmethod
-    def from_dense(cls, matrix: np.ndarray) -> "GroundTruth":
-        """Build from a bool matrix [n_query, n_ref] (True = correct pair)."""
-        m = np.asarray(matrix, dtype=bool)
+    def from_dense(cls, matrix: np.ndarray, source: str = "dense ground truth") -> "GroundTruth":
+        """Build from a bool (or 0/1 integer) matrix [n_query, n_ref] (True = correct pair).
+
+        Any other dtype or value raises HbvprError naming ``source`` and what was found.
+        """
+        m = dense_bool(matrix, source)
         if m.ndim != 2:
             raise HbvprError(f"dense ground truth must be 2-D [n_query, n_ref], got shape {m.shape}")
         rows, cols = np.nonzero(m)
@@ -165,53 +186,6 @@ def gt_from_positions(query_xy, ref_xy, meters: float, block_rows: int = 1024) -
     return out
 
 
-class _RestrictedUnpickler(pickle.Unpickler):
-    """Unpickler that builds only numpy arrays, dtypes and scalars; every other global is refused."""
-
-    _ALLOWED = {
-        ("numpy.core.multiarray", "_reconstruct"),
-        ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy.core.multiarray", "scalar"),
-        ("numpy._core.multiarray", "scalar"),
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("builtins", "list"),
-    }
-
-    def find_class(self, module, name):
-        if (module, name) in self._ALLOWED:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-
-
-def _read_object_npy(path: Path) -> np.ndarray:
-    """Read a .npy file; object arrays go through the restricted unpickler."""
-    try:
-        with open(path, "rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            if version == (1, 0):
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-            else:
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
-            if not dtype.hasobject:
-                fh.seek(0)
-                return np.load(fh, allow_pickle=False)
-            payload = fh.read()
-    except OSError as exc:
-        raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
-    except ValueError as exc:
-        raise HbvprError(f"ground truth {path} is not a .npy file: {exc}") from None
-    try:
-        arr = _RestrictedUnpickler(io.BytesIO(payload), encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, TypeError, ValueError, IndexError) as exc:
-        raise HbvprError(
-            f"ground truth {path} was refused: it may contain only numpy arrays, lists and integers ({exc})"
-        ) from None
-    if not isinstance(arr, np.ndarray):
-        raise HbvprError(f"ground truth {path} does not hold an array")
-    return arr
-
-
 def _as_int_list(value, path: Path) -> list[int]:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         return [int(value)]
@@ -233,9 +207,10 @@ def load_vprbench_npy(path: Path, n_query: int, n_ref: int) -> GroundTruth:
     A non-object .npy is taken as a dense bool matrix [n_query, n_ref].
     """
     path = Path(path)
-    arr = _read_object_npy(path)
+    arr = arrayio.read_npy(path, "ground truth", allow_object=True)
     if not arr.dtype.hasobject:
-        return GroundTruth.from_dense(arr.astype(bool)).check_shape(n_query, n_ref, str(path))
+        gt = GroundTruth.from_dense(arr, f"dense ground truth {str(path)!r}")
+        return gt.check_shape(n_query, n_ref, str(path))
     if arr.ndim != 2 or arr.shape[1] < 2:
         raise HbvprError(f"ground truth {path}: expected rows [query_index, refs], got shape {arr.shape}")
     if arr.shape[0] != n_query:
@@ -247,27 +222,23 @@ def load_vprbench_npy(path: Path, n_query: int, n_ref: int) -> GroundTruth:
         q = _as_int_list(row[0], path)
         if len(q) != 1 or not 0 <= q[0] < n_query:
             raise HbvprError(f"ground truth {path}: query index {row[0]!r} outside 0..{n_query - 1}")
-        refs = [r for r in _as_int_list(row[1], path) if r >= 0]
-        too_far = [r for r in refs if r >= n_ref + TOP_OVERFLOW_SLACK]
-        if too_far:
+        refs = np.unique(np.asarray(_as_int_list(row[1], path), np.int64))
+        if len(refs) and refs[-1] >= n_ref + TOP_OVERFLOW_SLACK:
             raise HbvprError(
-                f"ground truth {path} refers to reference {max(too_far)} but the reference folder holds "
+                f"ground truth {path} refers to reference {int(refs[-1])} but the reference folder holds "
                 f"{n_ref} images"
             )
-        lists[q[0]].extend(r for r in refs if r < n_ref)
+        lists[q[0]].extend(int(r) for r in refs if 0 <= r < n_ref)
     return GroundTruth.from_lists(lists, n_ref)
 
 
 def load_tutorial_npz(path: Path, n_query: int, n_ref: int) -> GroundTruth:
     """Load VPR_Tutorial ``GT.npz`` (``GThard`` bool [n_ref, n_query]) as GT [n_query, n_ref]."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if "GThard" not in z.files:
-                raise HbvprError(f"ground truth {path} has no 'GThard' array (found: {', '.join(z.files)})")
-            hard = np.asarray(z["GThard"]).astype(bool)
-    except (OSError, ValueError) as exc:
-        raise HbvprError(f"cannot read ground truth {path}: {exc}") from None
+    with arrayio.NpzArchive(path, "ground truth") as z:
+        if "GThard" not in z.files:
+            raise HbvprError(f"ground truth {path} has no 'GThard' array (found: {', '.join(z.files)})")
+        hard = dense_bool(z.read("GThard"), f"ground truth {str(path)!r}: GThard")
     if hard.ndim != 2:
         raise HbvprError(f"ground truth {path}: GThard must be 2-D [n_ref, n_query], got {hard.shape}")
     if hard.shape != (n_ref, n_query):
@@ -338,12 +309,13 @@ def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> Ground
     path = Path(path)
     n_query, n_ref = len(query_names), len(ref_names)
     lookups = (NameLookup(query_names, "query"), NameLookup(ref_names, "reference"))
-    lists: list[list[int]] = [[] for _ in range(n_query)]
+    keys = np.zeros(0, np.int64)  # sorted unique q * n_ref + r: memory stays O(n_query * n_ref)
+    pending: list[int] = []
     columns, by_index = (0, 1), (False, False)
     try:
         with open(path, newline="") as fh:
             seen_row = False
-            for lineno, row in enumerate(csv.reader(fh), start=1):
+            for lineno, row in enumerate(csv.reader(_bounded_lines(fh, path)), start=1):
                 if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
                     continue
                 if not seen_row:
@@ -363,14 +335,34 @@ def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> Ground
                                          f"{lookup.what} file name, stem or index 0..{n - 1}")
                     pair.append(pos)
                 if pair[0] >= 0 and pair[1] >= 0:
-                    lists[pair[0]].append(pair[1])
+                    pending.append(pair[0] * n_ref + pair[1])
+                if len(pending) >= 1 << 20:
+                    keys, pending = np.union1d(keys, np.asarray(pending, np.int64)), []
     except OSError as exc:
         raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
         raise HbvprError(f"ground truth {path} is not a text CSV file") from None
     except csv.Error as exc:
         raise HbvprError(f"ground truth {path} is not a readable CSV file: {exc}") from None
-    return GroundTruth.from_lists(lists, n_ref)
+    keys = np.union1d(keys, np.asarray(pending, np.int64))
+    rows = keys // max(n_ref, 1)
+    indptr = np.zeros(n_query + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=n_query), out=indptr[1:])
+    return GroundTruth(indptr, keys - rows * n_ref, n_ref)
+
+
+def _bounded_lines(fh, path: Path):
+    """Yield the lines of text file ``fh``; HbvprError for a line over ``limits.MAX_TEXT_LINE_CHARS``."""
+    lineno = 0
+    while True:
+        line = fh.readline(limits.MAX_TEXT_LINE_CHARS + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > limits.MAX_TEXT_LINE_CHARS:
+            raise HbvprError(f"ground truth {path} line {lineno} is longer than {limits.MAX_TEXT_LINE_CHARS} "
+                             "characters (not a query,ref CSV file?)")
+        yield line
 
 
 def load_gt_file(path, query_names: list[str], ref_names: list[str]) -> GroundTruth:
