@@ -127,3 +127,34 @@ def test_load_gt_file_errors(tmp_path):
     np.save(dense, np.ones((2, 3), bool))
     with pytest.raises(HbvprError, match="2 queries x 3 references"):
         g.load_gt_file(dense, ["a"] * 3, ["a"] * 3)
+
+
+@pytest.mark.parametrize("bad, found", [
+    (np.array([[0.9, 0.1], [0.2, 0.8]], np.float32), "float32 .a similarity matrix"),
+    (np.array([[1, 2], [0, 1]]), r"values in \[0, 2\]"),
+    (np.array([[np.nan, 1.0], [0.0, 1.0]]), "float64"),
+    (np.array([["a", "b"], ["c", "d"]]), "<U1"),
+    (np.array([[1j, 0], [0, 1]]), "complex128"),
+])
+def test_dense_gt_must_be_bool_or_01_ints(tmp_path, bad, found):
+    path = tmp_path / "dense.npy"
+    np.save(path, bad)
+    with pytest.raises(HbvprError, match=f"dense.npy.*must be boolean or 0/1 integers, found.*{found}"):
+        g.load_gt_file(path, ["a", "b"], ["a", "b"])
+    np.savez(tmp_path / "GT.npz", GThard=bad.T)
+    with pytest.raises(HbvprError, match="GThard must be boolean or 0/1 integers"):
+        g.load_tutorial_npz(tmp_path / "GT.npz", 2, 2)
+
+
+def test_dense_gt_01_integers_are_accepted(tmp_path):
+    path = tmp_path / "dense.npy"
+    np.save(path, np.array([[0, 1], [1, 0]], np.uint8))
+    gt = g.load_gt_file(path, ["a", "b"], ["a", "b"])
+    assert [gt.refs(q).tolist() for q in range(2)] == [[1], [0]]
+
+
+def test_csv_line_length_is_bounded(tmp_path):
+    path = tmp_path / "gt.csv"
+    path.write_text("0,0\n" + "1," + "9" * 200_000 + "\n")
+    with pytest.raises(HbvprError, match="gt.csv line 2 is longer than 65536 characters"):
+        g.load_csv(path, ["a", "b"], ["a"])

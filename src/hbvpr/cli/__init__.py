@@ -3,8 +3,10 @@
 Every subcommand module in ``COMMANDS`` defines
 ``add_parser(subparsers) -> argparse.ArgumentParser`` (which sets ``func=run`` via set_defaults)
 and ``run(args) -> int``. ``run`` parses nothing itself: it calls one library function and prints.
-``HbvprError`` is reported as ``hbvpr: error: ...`` with exit status 2, never a traceback; a
-``ConfigError`` (a bad setting, named by its config field) is shown with the command-line flags.
+``HbvprError`` is reported as ``hbvpr: error: ...`` (one line) with exit status 2, never a traceback; a
+``ConfigError`` (a bad setting, named by its config field) is shown with the command-line flags. Any
+other exception is a bug: one line ``hbvpr: internal error: ...`` with exit status 1 (``--debug`` or
+``HBVPR_DEBUG=1`` shows the traceback). Every subcommand takes the options of :mod:`hbvpr.cli.common`.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import sys
 from importlib import import_module
 
 from ..errors import ConfigError, HbvprError
+from . import common
 
 COMMANDS = ["complexity", "benchmark", "evaluate", "study", "train", "export", "demo"]
 
@@ -24,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
-        import_module(f"hbvpr.cli.{name}").add_parser(sub)
+        common.add_arguments(import_module(f"hbvpr.cli.{name}").add_parser(sub))
     return parser
 
 
@@ -32,16 +35,28 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        common.apply(args)
         return int(args.func(args) or 0)
     except ConfigError as exc:  # settings named by their command-line flags
-        print(f"hbvpr: error: {exc.render(getattr(args, 'config_flags', None) or {})}", file=sys.stderr)
+        message = exc.render(getattr(args, "config_flags", None) or {})
+        print(f"hbvpr: error: {_one_line(message)}", file=sys.stderr)
         return 2
     except HbvprError as exc:
-        print(f"hbvpr: error: {exc}", file=sys.stderr)
+        print(f"hbvpr: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("hbvpr: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the last resort: one line instead of a traceback
+        if common.debug_requested(args):
+            raise
+        print(f"hbvpr: internal error: {type(exc).__name__}: {_one_line(exc)} (a bug; run with --debug "
+              "for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def entry() -> None:  # pragma: no cover - the console script; exercised by the subprocess tests
