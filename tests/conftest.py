@@ -46,6 +46,12 @@ def golden_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def hostile_dir() -> Path:
+    """``$HBVPR_HOSTILE`` (default ../shared/hostile: small files that once broke a promise; see its README)."""
+    return _require(_dir("HBVPR_HOSTILE", "hostile"))
+
+
+@pytest.fixture(scope="session")
 def lce_model_path(models_dir):
     """Return a function name -> path of the authors' .tflite file."""
 

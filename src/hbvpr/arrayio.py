@@ -23,6 +23,7 @@ import math
 import pickle
 import re
 import struct
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -64,7 +65,7 @@ def _read_header(fh, what: str, path, label: str = ""):
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
         else:
             raise ValueError(f"unsupported .npy version {version}")
-    except (ValueError, EOFError, OSError, SyntaxError, TypeError, struct.error) as exc:
+    except (ValueError, EOFError, OSError, SyntaxError, TypeError, struct.error, tokenize.TokenError) as exc:
         raise _fail(what, path, f"{label}not a valid .npy array ({_one_line(exc)})") from None
     if dtype.kind == "V" or dtype.fields is not None or dtype.subdtype is not None:
         raise _fail(what, path, f"{label}structured dtype {dtype} is not supported")
