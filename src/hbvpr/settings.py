@@ -11,11 +11,13 @@ sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
+from pathlib import Path
 
 from .errors import ConfigError
 
-__all__ = ["option", "updated"]
+__all__ = ["int_list", "name_list", "option", "split_list", "updated"]
 
 
 def option(default, help: str, **meta):  # noqa: A002 - the argparse name
@@ -30,3 +32,39 @@ def updated(config, values: dict, what: str):
     if unknown:
         raise ConfigError(f"unknown {what} setting {unknown[0]!r} (known: {', '.join(known)})")
     return dataclasses.replace(config, **values) if values else config
+
+
+def split_list(values) -> list:
+    """Return a flat list from None, one value, or a list/tuple; strings split at commas ("a,b" -> a, b).
+
+    Non-string items (paths, describer objects) are kept as they are; empty names are dropped.
+    """
+    if values is None:
+        return []
+    if isinstance(values, (str, Path)) or not isinstance(values, (list, tuple)):
+        values = [values]
+    out = []
+    for v in values:
+        if isinstance(v, str):
+            out.extend(s.strip() for s in v.split(",") if s.strip())
+        elif isinstance(v, (list, tuple)):
+            out.extend(split_list(v))
+        else:
+            out.append(v)
+    return out
+
+
+def name_list(text: str) -> tuple[str, ...]:
+    """Parse "a,b" into ("a", "b") (an argparse type)."""
+    return tuple(split_list(text))
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """Parse "1,2,4" into (1, 2, 4) (an argparse type): positive integers only."""
+    try:
+        values = tuple(int(v) for v in split_list(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive integers, got {text!r}")
+    return values

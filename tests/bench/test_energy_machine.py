@@ -74,7 +74,7 @@ def test_power_watts_wins_and_is_never_invented(tmp_path):
 
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
 def test_bad_power_watts_is_a_clear_error(bad):
-    with pytest.raises(HbvprError, match="--power-watts"):
+    with pytest.raises(HbvprError, match="power_watts must be a positive"):
         en.choose_energy_source(power_watts=bad)
 
 

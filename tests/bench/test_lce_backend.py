@@ -6,7 +6,7 @@ import textwrap
 
 import pytest
 
-from hbvpr.bench import runners, timing
+from hbvpr.bench import benchmark, runners
 
 FAKE_INTERPRETER = '''
 import numpy as np
@@ -67,7 +67,8 @@ def test_failing_lce_is_skipped_with_a_note(fake_lce, tmp_path, monkeypatch):
     runner = runners.LceRunner(str(model), model)
     sys.modules["larq_compute_engine.tflite.python.interpreter"].FAIL = True
     monkeypatch.setattr(runners, "make_runners", lambda *a, **k: ([runner], []))
-    res = timing.run_benchmark([str(model)], backends=["lce"], repeats=1, warmup=0, cold_start=False)
+    res = benchmark.run_benchmark([str(model)], backends=["lce"], repeats=1, warmup=0, min_seconds=0.0,
+                                  cold_start=False)
     assert res.results == []
     assert any("618348" in n and "skipped" in n for n in res.notes)
 

@@ -7,7 +7,7 @@ import pytest
 from hbvpr.bench.published import PUBLISHED
 from hbvpr.bench.study import build_rows, run_study, summarize_study
 from hbvpr.bench.study_report import fmt, fmt_pct, millions
-from hbvpr.bench.timing import BenchmarkResult
+from hbvpr.bench.result import BenchmarkResult
 from hbvpr.cli import main
 from hbvpr.cli.complexity import complexity_report
 from hbvpr.vpr.evaluate import evaluate

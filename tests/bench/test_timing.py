@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from hbvpr.bench import timing
+from hbvpr.bench import benchmark, report, result, timing
 from hbvpr.bench.runners import Runner
 from hbvpr.cli import main
 from hbvpr.errors import HbvprError
@@ -40,7 +40,7 @@ def test_time_calls_stops_at_budget_but_keeps_min_repeats():
 
     t = timing.time_calls(slow, warmup=0, repeats=100, max_seconds=0.001)
     assert len(t.samples_ms) == timing.MIN_REPEATS
-    with pytest.raises(HbvprError, match="--repeats"):
+    with pytest.raises(HbvprError, match="repeats must be >= 1"):
         timing.time_calls(slow, warmup=0, repeats=0, max_seconds=1)
 
 
@@ -90,21 +90,21 @@ def test_median_layers_by_hand():
         [{"name": "dw", "kind": "k", "stage": "first", "ms": 3.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 1.0}],
         [{"name": "dw", "kind": "k", "stage": "first", "ms": 2.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 9.0}],
     ]
-    per_layer, stages = timing.median_layers(samples)
+    per_layer, stages = result.median_layers(samples)
     assert [(p["name"], p["stage"], p["ms"]) for p in per_layer] == [("dw", "first", 2.0), ("b", "rest", 5.0)]
     # per call: first 1, 3, 2; rest 5, 1, 9; all 6, 4, 11; share 1/6, 3/4, 2/11
     assert stages == {"first_stage_ms": 2.0, "rest_ms": 5.0, "layers_ms": 6.0,
                       "first_stage_share": pytest.approx(2 / 11)}
     samples[1] = samples[1][::-1]
     with pytest.raises(HbvprError, match="op list"):
-        timing.median_layers(samples)
+        result.median_layers(samples)
 
 
 def test_summarize_statistics_by_hand():
     layer = lambda ms: [{"name": "c1", "kind": "conv2d", "stage": "first", "ms": ms},
                         {"name": "r", "kind": "x", "stage": "rest", "ms": 0.5}]
     t = timing.Timing([5.0, 1.0, 4.0, 2.0, 3.0], [layer(v) for v in (1.0, 0.5, 1.5, 1.0, 2.0)], power_w=10.0)
-    row = timing.summarize(FakeRunner(), threads=1, batch=2, timing=t)
+    row = result.summarize(FakeRunner(), threads=1, batch=2, timing=t)
     assert row["median_ms"] == 3.0
     assert row["p90_ms"] == pytest.approx(4.6)  # linear interpolation between 4 and 5
     assert row["per_image_ms"] == 1.5
@@ -122,11 +122,11 @@ def _row(model, backend, threads, batch, median_ms, type_="BNN"):
 
 
 def test_ratios_come_from_rows_of_the_run():
-    res = timing.BenchmarkResult(machine={}, settings={}, energy={})
+    res = result.BenchmarkResult(machine={}, settings={}, energy={})
     res.results = [_row("HB12-FN", "engine", 1, 1, 2.0), _row("FloppyNet", "engine", 1, 1, 4.0),
                    _row("HB12-FN", "torch_fp32", 1, 1, 12.0), _row("HB12-FN", "engine", 2, 1, 1.25),
                    _row("HOG", "describe", 1, 1, 1.0, "trainless")]
-    got = {(r["description"], r["numerator"]["threads"]): r["ratio"] for r in timing.compute_ratios(res)}
+    got = {(r["description"], r["numerator"]["threads"]): r["ratio"] for r in result.compute_ratios(res)}
     assert got == {
         ("HB12-FN / FloppyNet time (engine)", 1): 0.5,
         ("torch_fp32 / engine time (HB12-FN)", 1): 6.0,
@@ -135,23 +135,23 @@ def test_ratios_come_from_rows_of_the_run():
 
 
 def test_bad_options_are_clear_errors():
-    with pytest.raises(HbvprError, match="--model"):
-        timing.run_benchmark([])
-    with pytest.raises(HbvprError, match="--backend"):
-        timing.run_benchmark(["HB1-FN"], backends=["tensorrt"])
-    with pytest.raises(HbvprError, match="--threads"):
-        timing.run_benchmark(["HB1-FN"], threads=[0])
-    with pytest.raises(HbvprError, match="--repeats"):
-        timing.run_benchmark(["HB1-FN"], repeats=0)
+    with pytest.raises(HbvprError, match="^models is empty"):
+        benchmark.run_benchmark([])
+    with pytest.raises(HbvprError, match="^unknown backends tensorrt"):
+        benchmark.run_benchmark(["HB1-FN"], backends=["tensorrt"])
+    with pytest.raises(HbvprError, match="^threads needs positive integers"):
+        benchmark.run_benchmark(["HB1-FN"], threads=[0])
+    with pytest.raises(HbvprError, match="^repeats must be >= 1"):
+        benchmark.run_benchmark(["HB1-FN"], repeats=0)
     with pytest.raises(HbvprError, match="distinct"):
-        timing.run_benchmark(["HB1-FN", "/models/HB1-FN.tflite"])
+        benchmark.run_benchmark(["HB1-FN", "/models/HB1-FN.tflite"])
 
 
 @pytest.fixture(scope="module")
 def tiny_run(shared_env):
-    return timing.run_benchmark(["HB1-FN", "FloppyNet"], threads=[1], batches=[1, 2],
-                                backends=["engine", "torch_fp32", "lce"], repeats=3, warmup=1,
-                                max_seconds=0.5, cold_start=False)
+    return benchmark.run_benchmark(["HB1-FN", "FloppyNet"], threads=[1], batches=[1, 2],
+                                   backends=["engine", "torch_fp32", "lce"], repeats=3, warmup=1,
+                                   max_seconds=0.5, min_seconds=0.0, cold_start=False)
 
 
 def test_tiny_run_rows_are_consistent(tiny_run):
@@ -184,7 +184,7 @@ def test_tiny_run_ratios_match_its_rows(tiny_run):
         assert r["ratio"] == a["median_ms"] / b["median_ms"]
     speedups = [r for r in tiny_run.ratios if r["description"].startswith("torch_fp32 / engine")]
     assert len(speedups) == 4
-    text = timing.format_report(tiny_run)
+    text = report.format_report(tiny_run)
     assert "HB1-FN / FloppyNet time (engine), threads 1, batch 1" in text
 
 
@@ -228,8 +228,8 @@ def test_cli_benchmark_bad_model_is_a_clear_error(capsys, shared_env):
 
 
 def test_baselines_tiny_run(shared_env):
-    res = timing.run_benchmark(["HOG", "CoHOG"], threads=[1], batches=[1, 2], repeats=2, warmup=1,
-                               max_seconds=0.5, cold_start=False, map_size=3)
+    res = benchmark.run_benchmark(["HOG", "CoHOG"], threads=[1], batches=[1, 2], repeats=2, warmup=1,
+                                  max_seconds=0.5, min_seconds=0.0, cold_start=False, map_size=3)
     rows = {(r["model"], r["batch"]): r for r in res.results}
     assert set(rows) == {("HOG", 1), ("HOG", 2), ("CoHOG", 1), ("CoHOG", 2)}
     assert all(r["backend"] == "describe" and r["type"] == "trainless" for r in rows.values())
@@ -258,9 +258,10 @@ def test_runtimes_are_timed_one_after_another(monkeypatch):
     log = []
     made = [RecordingRunner("HB1-FN", "numba", log), RecordingRunner("FloppyNet", "numba", log),
             RecordingRunner("X", "torch", log)]
-    monkeypatch.setattr(timing, "make_runners", lambda *a, **k: (made, []))
-    monkeypatch.setattr(timing, "RUNTIME_SWITCH_PAUSE_S", 0.0)
-    res = timing.run_benchmark(["HB1-FN", "FloppyNet", "X"], repeats=3, warmup=0, cold_start=False)
+    monkeypatch.setattr(benchmark, "make_runners", lambda *a, **k: (made, []))
+    monkeypatch.setattr(benchmark, "RUNTIME_SWITCH_PAUSE_S", 0.0)
+    res = benchmark.run_benchmark(["HB1-FN", "FloppyNet", "X"], repeats=3, warmup=0, min_seconds=0.0,
+                                  cold_start=False)
     # numba runtime: both models in blocks (1 refill + 3 timed each); then the torch runtime alone
     assert log == ["HB1-FN"] * 4 + ["FloppyNet"] * 4 + ["X"] * 3
     assert [r["model"] for r in res.results] == ["HB1-FN", "FloppyNet", "X"]
@@ -280,10 +281,10 @@ class SettingRunner(RecordingRunner):
 def test_engine_settings_share_rounds_except_openmp_ones(monkeypatch):
     log = []
     made = [SettingRunner("HB1-FN", "numba", log), RecordingRunner("X", "torch", log)]
-    monkeypatch.setattr(timing, "make_runners", lambda *a, **k: (made, []))
-    monkeypatch.setattr(timing, "RUNTIME_SWITCH_PAUSE_S", 0.0)
-    res = timing.run_benchmark(["HB1-FN", "X"], threads=[1, 2], batches=[1, 4], repeats=2, warmup=0,
-                               cold_start=False)
+    monkeypatch.setattr(benchmark, "make_runners", lambda *a, **k: (made, []))
+    monkeypatch.setattr(benchmark, "RUNTIME_SWITCH_PAUSE_S", 0.0)
+    res = benchmark.run_benchmark(["HB1-FN", "X"], threads=[1, 2], batches=[1, 4], repeats=2, warmup=0,
+                                  min_seconds=0.0, cold_start=False)
     numba = [e for e in log if isinstance(e, tuple)]
     # round 1: (1,1), (1,4), (2,4) round-robin (1 refill + 2 timed each); round 2: (2,1) alone (2 timed)
     first = [("HB1-FN", 1, 1)] * 3 + [("HB1-FN", 1, 4)] * 3 + [("HB1-FN", 2, 4)] * 3

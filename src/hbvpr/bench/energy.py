@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import HbvprError
+from .config import check_power_watts
 
 POWERCAP_ROOT = Path("/sys/class/powercap")
 
@@ -128,8 +129,7 @@ class FixedPowerMeter:
     source = "power_watts"
 
     def __init__(self, power_watts: float):
-        if not (power_watts > 0) or power_watts != power_watts or power_watts == float("inf"):
-            raise HbvprError(f"--power-watts must be a positive finite number of watts, got {power_watts!r}")
+        check_power_watts(power_watts)
         self.power_w = float(power_watts)
         self._start_ns = 0
 

@@ -4,7 +4,7 @@ For each model (default: HB1/4/8/12/24/48-FN and FloppyNet, the authors' weights
 the very functions behind the other commands -- no second implementation:
 
 - ``hbvpr.models.complexity.complexity_of`` (``hbvpr complexity``): first-stage params/MACs;
-- ``hbvpr.bench.timing.run_benchmark`` (``hbvpr benchmark``), engine backend, batch 1, 1 thread and
+- ``hbvpr.bench.benchmark.run_benchmark`` (``hbvpr benchmark``), engine backend, batch 1, 1 thread and
   all usable threads: T_i first stage and total, energy per image E_i = P_w x T_i (Eq. 9);
 - ``hbvpr.vpr.evaluate.evaluate`` (``hbvpr evaluate``, descriptor cache on): EP, AUC, TP%, PR curves
   (each ``evaluation`` entry of study.json carries its ``pr_curve`` {"recall", "precision"} points).
@@ -23,11 +23,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
+from ..settings import split_list, updated
+from .benchmark import run_benchmark
+from .config import StudyConfig, check_positive_ints
 from .machine import describe_machine, usable_cores
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 from .runners import model_label
-from .timing import BenchmarkResult, json_safe, run_benchmark
+from .result import BenchmarkResult, json_safe
 
 PAPER_DEPTHS = (1, 4, 8, 12, 24, 48)
 DEFAULT_MODELS = [f"HB{d}-FN" for d in PAPER_DEPTHS] + ["FloppyNet"]
@@ -160,43 +163,36 @@ def summarize_study(rows: list[dict], threads: list[int]) -> dict:
     return summary
 
 
-def run_study(
-    dataset: str = "nordland_sample",
-    out_dir: Path | str = "report",
-    models: list[str] | None = None,
-    threads: list[int] | None = None,
-    power_watts: float | None = None,
-    repeats: int = 30,
-    warmup: int = 5,
-    max_seconds: float = 1.5,
-    min_seconds: float = 1.0,
-    log: Callable[[str], None] | None = None,
-) -> StudyResult:
+def run_study(dataset: str | None = None, out_dir: Path | str | None = None, config: StudyConfig | None = None, *,
+              log: Callable[[str], None] | None = None, **settings) -> StudyResult:
     """Run complexity, benchmark and evaluate for every model and write the report files to ``out_dir``.
 
-    ``models``: names or .tflite/.hbvpr paths (default: the paper's seven). ``threads``: thread counts
-    for the benchmark (default 1 and all usable cores).
+    Every setting is a field of :class:`StudyConfig` (``config``, or fields as keywords, which update it):
+    ``models``: names or .tflite/.hbvpr paths (default: the paper's seven); ``threads``: thread counts for
+    the benchmark (default 1 and all usable cores). The benchmark runs with
+    ``config.benchmark_config(models, threads)``.
     """
     from ..vpr.datasets import load_dataset
     from ..vpr.evaluate import evaluate, json_text
     from .study_report import write_plots, write_report
 
     start = time.perf_counter()
-    sources = list(models) if models else list(DEFAULT_MODELS)
+    given = {k: v for k, v in (("dataset", dataset), ("out_dir", out_dir)) if v is not None}
+    config = updated(config or StudyConfig(), {**given, **settings}, "study")
+    dataset = config.dataset
+    sources = [str(m) for m in split_list(config.models)] or list(DEFAULT_MODELS)
     labels = [model_label(s) for s in sources]
     if len(set(labels)) != len(labels):
-        raise HbvprError(f"study: two --model entries have the same name: {labels}")
-    threads = sorted(set(threads)) if threads else sorted({1, usable_cores()})
-    if any(t < 1 for t in threads):
-        raise HbvprError(f"--threads needs positive integers, got {threads}")
+        raise ConfigError(f"study: two models entries have the same name: {labels}", "models")
+    threads = check_positive_ints(config.threads, "threads") if config.threads else sorted({1, usable_cores()})
     if 1 not in threads:
         threads = [1] + threads
     load_dataset(dataset)  # fail on a missing/unknown dataset before minutes of benchmarking
-    out = Path(out_dir)
+    out = Path(config.out_dir)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise HbvprError(f"cannot create --out folder {out}: {exc.strerror or exc}") from None
+        raise ConfigError(f"cannot create out_dir folder {out}: {exc.strerror or exc}", "out_dir") from None
 
     def say(text: str) -> None:
         if log is not None:
@@ -205,9 +201,7 @@ def run_study(
     say("complexity ...")
     complexity = {label: study_complexity(label) for label in labels}
     say("benchmark ...")
-    bench = run_benchmark(sources, threads=threads, batches=[1], backends=["engine"], repeats=repeats,
-                          warmup=warmup, max_seconds=max_seconds, min_seconds=min_seconds, cold_start=False,
-                          power_watts=power_watts, log=log)
+    bench = run_benchmark(config=config.benchmark_config(sources, threads), log=log)
     say("evaluate ...")
     with tempfile.TemporaryDirectory(prefix="hbvpr-study-") as tmp:
         evaluation = evaluate(methods=sources, dataset=dataset, plot_dir=tmp, progress=False)

@@ -26,7 +26,8 @@ def _help(field: dataclasses.Field, flags: dict[str, str]) -> str:
     text = re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), meta["help"]).replace("%", "%%")
     shown = meta.get("default_text")
     if shown is None and not meta.get("negate") and field.default not in (None, False, (), ""):
-        shown = str(field.default)
+        default = field.default
+        shown = ",".join(map(str, default)) if isinstance(default, (tuple, list)) else str(default)
     return f"{text} (default: {shown})" if shown is not None else text
 
 

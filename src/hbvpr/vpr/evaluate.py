@@ -26,6 +26,7 @@ import numpy as np
 
 from .. import arrayio
 from ..errors import ConfigError, HbvprError
+from ..settings import split_list as _split
 from ..settings import updated
 from . import datasets as dsmod
 from . import groundtruth as gtmod
@@ -35,20 +36,6 @@ from .describers import base, registry
 from .extract import extract, measure_describe_ms
 from .matching import match, matches_from_similarity, pack_signs
 from .metrics import RECALL_NS, compute_metrics
-
-
-def _split(values) -> list:
-    if values is None:
-        return []
-    if isinstance(values, (str, Path)) or not isinstance(values, (list, tuple)):
-        values = [values]
-    out = []
-    for v in values:
-        if isinstance(v, str):
-            out.extend(s.strip() for s in v.split(",") if s.strip())
-        else:
-            out.append(v)
-    return out
 
 
 def load_similarity(path) -> np.ndarray:

@@ -1,0 +1,61 @@
+"""The benchmark's text output: one table line per row (``format_row``) and the full report."""
+
+from __future__ import annotations
+
+from .result import BenchmarkResult
+
+__all__ = ["TABLE_HEADER", "format_report", "format_row"]
+
+
+def _fmt(value, spec: str) -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def format_row(row: dict) -> str:
+    """Return one table line for a result row."""
+    share = row.get("first_stage_share")
+    return (
+        f"{row['model']:<15} {row['backend']:<10} {row['type']:<9} {row['threads']:>3} {row['batch']:>5} "
+        f"{row['median_ms']:>10.3f} {row['p90_ms']:>10.3f} {row['per_image_ms']:>9.3f} "
+        f"{row['images_per_s']:>9.1f} {_fmt(row.get('first_stage_ms'), '>9.3f'):>9} "
+        f"{_fmt(None if share is None else 100 * share, '>6.1f'):>6} {_fmt(row.get('energy_mj_per_image'), '>8.2f'):>8}"
+    )
+
+
+TABLE_HEADER = (
+    f"{'model':<15} {'backend':<10} {'type':<9} {'thr':>3} {'batch':>5} {'median ms':>10} {'p90 ms':>10} "
+    f"{'ms/img':>9} {'img/s':>9} {'first ms':>9} {'first%':>6} {'mJ/img':>8}"
+)
+
+
+def format_report(result: BenchmarkResult) -> str:
+    """Return the readable multi-section text report of a BenchmarkResult."""
+    lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)]
+    lines += [format_row(row) for row in result.results]
+    matches = [r for r in result.results if r.get("match_ms_per_query") is not None]
+    if matches:
+        lines += ["", "Matching time (separate from descriptor time):"]
+        for r in matches:
+            lines.append(
+                f"  {r['model']} threads {r['threads']}: {r['match_ms_per_query']:.3f} ms per query against "
+                f"a map of {r['map_size']} ({r['match_ms_per_pair'] * 1000:.3f} us per query-reference pair)"
+            )
+    if result.cold_start:
+        lines += ["", "Cold start (fresh process: import + load + first call, numba cache warm):"]
+        for model, cs in result.cold_start.items():
+            if cs.get("cold_start_s") is None:
+                lines.append(f"  {model}: n/a ({cs.get('error')})")
+            else:
+                lines.append(
+                    f"  {model}: {cs['cold_start_s']:.2f} s (import {cs['import_s']:.2f}, load {cs['load_s']:.2f}, "
+                    f"first call {cs['first_call_s']:.2f}); whole process {cs['process_s']:.2f} s"
+                )
+    if result.ratios:
+        lines += ["", "Ratios (from this run; numerator median / denominator median):"]
+        for r in result.ratios:
+            n = r["numerator"]
+            lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}")
+    lines += ["", f"Energy: {result.energy['note']}"]
+    if result.notes:
+        lines += ["", "Notes:"] + [f"  - {n}" for n in result.notes]
+    return "\n".join(lines)
