@@ -159,8 +159,11 @@ def test_velocities_string_and_centered_alias():
 def test_route_order_check():
     ordered = gtmod.from_tolerance(np.arange(200), np.arange(200), 1)
     check_route_order(ordered)
-    skipped = gtmod.from_tolerance(np.arange(0, 400, 3), np.arange(400), 2)  # every 3rd frame: still a route
-    check_route_order(skipped)
+    skipped = gtmod.from_tolerance(np.arange(0, 400, 5), np.arange(400), 2)  # every 5th frame: speed 5
+    with pytest.raises(HbvprError, match="velocities up to 1"):
+        check_route_order(skipped)
+    check_route_order(skipped, max_velocity=5.0)
+    check_route_order(gtmod.from_tolerance(np.arange(0, 400, 3), np.arange(400), 2))  # every 3rd: within 3
     perm = np.random.default_rng(0).permutation(200)
     shuffled = gtmod.from_tolerance(perm, np.arange(200), 1)
     with pytest.raises(HbvprError, match="traversal order"):

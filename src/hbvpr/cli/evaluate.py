@@ -30,6 +30,20 @@ def _fmt(value, spec: str) -> str:
     return format(value, spec)
 
 
+def _sequence_label(result: dict) -> str:
+    """Return " [seq L causal, R 10, v 0.8-1.2]" for a result with a sequence step, else ""."""
+    seq = result.get("sequence")
+    if not seq or (seq["length"] == 1 and seq["contrast"] is None):
+        return ""
+    parts = [f"seq {seq['length']} {seq['mode']}"]
+    if seq["contrast"] is not None:
+        parts.append(f"R {seq['contrast']}")
+    v = seq["velocities"]
+    if list(v) != [1.0]:
+        parts.append(f"v {min(v):g}-{max(v):g}" if len(v) > 1 else f"v {v[0]:g}")
+    return " [" + ", ".join(parts) + "]"
+
+
 def format_table(results: list[dict]) -> str:
     """Return the paper's Table I layout: one block per dataset, one row per method."""
     blocks = []
@@ -41,7 +55,7 @@ def format_table(results: list[dict]) -> str:
         body = []
         for r in rows:
             rec = r["recall_at"]
-            method = r["method"] + (" (binary)" if r.get("similarity") == "hamming" else "")
+            method = r["method"] + (" (binary)" if r.get("similarity") == "hamming" else "") + _sequence_label(r)
             body.append([method, r["type"], _fmt(r.get("describe_ms"), ".2f"), _fmt(r["ep"], ".3f"),
                          _fmt(r["auc"], ".3f"), _fmt(r["tp_pct"], ".1f"), _fmt(rec.get("1"), ".3f"),
                          _fmt(rec.get("5"), ".3f"), _fmt(rec.get("10"), ".3f")])

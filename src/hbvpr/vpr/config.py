@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, HbvprError
 from ..settings import option
 from .matching import MATCHERS
 from .metrics import RECALL_DENOMINATORS
@@ -23,6 +23,7 @@ _SOURCE = "images and ground truth"
 _MATCH = "matching"
 _RUN = "run"
 _OUT = "output"
+_SEQ = "sequence matching"
 
 
 @dataclass(frozen=True)
@@ -74,8 +75,21 @@ class EvaluateConfig:
     per_query: bool = option(False, "add each query's best reference, score, correctness and first correct rank "
                              "to every result (key per_query; the CLI writes them with --per-query FILE)", cli=False,
                              group=_OUT)
+    sequence: Any = option(
+        None, "score each query by the mean similarity along a trajectory of L frames (SeqSLAM-style; "
+        "hbvpr.vpr.sequence), for every method; 1 = single-image scores. Query and reference lists must be "
+        "in traversal order", metavar="L", group=_SEQ)
+    sequence_mode: str = option("causal", "causal (frames q-L+1..q only, usable online) or centred (a window "
+                                "around q, offline)", metavar="MODE", group=_SEQ)
+    contrast: Any = option(None, "SeqSLAM's local contrast normalisation of each query row over R references "
+                           "before the sequence sum", metavar="R", group=_SEQ)
+    velocities: Any = option((1.0,), "relative speeds searched, comma-separated, e.g. 0.8,0.9,1.0,1.1,1.2",
+                             type=str, metavar="V,...", default_text="1.0", group=_SEQ)
     plot_dir: Path | None = option(None, "write PR curves (one PNG per dataset)", flag="--plot", type=Path,
                                    metavar="DIR", group=_OUT)
+    save_similarity: Path | None = option(
+        None, "write the final [n_query, n_ref] float32/float matrix the metrics were computed from (several "
+        "results: FILE.<dataset>.<method>.npy)", type=Path, metavar="FILE.npy", group=_OUT)
 
     def check(self) -> None:
         """Raise ConfigError for a setting out of range (naming its field)."""
@@ -86,6 +100,54 @@ class EvaluateConfig:
             raise ConfigError(f"unknown recall_denominator {self.recall_denominator!r} "
                               f"({', '.join(RECALL_DENOMINATORS)})", "recall_denominator")
         check_run_settings(self.batch_size, self.threads)
+        self.sequence_config()
+        if self.save_similarity is not None and Path(self.save_similarity).suffix.lower() != ".npy":
+            raise ConfigError(f"save_similarity must name a .npy file, got {str(self.save_similarity)!r}",
+                              "save_similarity")
+
+    def sequence_config(self):
+        """Return the validated ``hbvpr.vpr.sequence.SequenceConfig`` of the sequence fields, or None.
+
+        ``sequence``/``contrast`` may be integer literals as text (the CLI's); raises ConfigError naming
+        the field for a bad value, or for ``contrast``/``sequence_mode``/``velocities`` without ``sequence``.
+        """
+        from .sequence import sequence_config  # numba: loaded only when a sequence step is asked for
+
+        if self.sequence is None:
+            given = [name for name, value, default in (("contrast", self.contrast, None),
+                                                       ("sequence_mode", self.sequence_mode, "causal"),
+                                                       ("velocities", self.velocities, (1.0,)))
+                     if value is not None and value != default and not (name == "velocities" and
+                                                                      _velocities_are_one(value))]
+            if given:
+                raise ConfigError(f"{', '.join(given)} without sequence: give sequence L too", *given, "sequence")
+            return None
+        fields = {"sequence": self.sequence, "contrast": self.contrast}
+        values = {k: _int_literal(v) for k, v in fields.items()}
+        try:
+            return sequence_config(values["sequence"], mode=self.sequence_mode, contrast=values["contrast"],
+                                   velocities=self.velocities)
+        except HbvprError as exc:  # its message names the setting in words ("sequence length", ...)
+            raise ConfigError(str(exc)) from None
+
+
+def _int_literal(value):
+    """Return int(value) for an integer literal given as text, else value unchanged."""
+    if isinstance(value, str):
+        try:
+            return int(value)
+        except ValueError:
+            return value
+    return value
+
+
+def _velocities_are_one(value) -> bool:
+    if isinstance(value, str):
+        return value.strip() in ("1", "1.0")
+    try:
+        return tuple(float(v) for v in value) == (1.0,)
+    except (TypeError, ValueError):
+        return False
 
 
 def check_run_settings(batch_size: int, threads: int | None) -> None:

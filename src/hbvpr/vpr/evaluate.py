@@ -5,8 +5,10 @@ Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``typ
 "20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
 scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
 ("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
-``gt_rule``, ``skipped_images``, ``cache_hit``, ``precision_at`` {"1", "5", ...} (Precision@N), and
-``pr_curve`` {"recall": [...], "precision": [...], "threshold": [...]}: the points the AUC integrates, in
+``gt_rule``, ``skipped_images``, ``cache_hit``, ``precision_at`` {"1", "5", ...} (Precision@N),
+``sequence`` ({"length", "mode", "contrast", "velocities"} or None: single-image scores), ``sequence_s``
+(seconds of the sequence step, None without one), ``similarity_file`` (``save_similarity``'s file or
+None), and ``pr_curve`` {"recall": [...], "precision": [...], "threshold": [...]}: the points the AUC integrates, in
 decreasing-threshold order, the first being VPR-Bench's appended end point (R=0, P=1, threshold null),
 one more per distinct best-match score (so at most n_query + 1); point i accepts the queries whose best
 score is >= ``threshold[i]`` (pick an operating point from it); ``auc == trapezoid(precision, recall)``.
@@ -20,6 +22,7 @@ import json
 import threading
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +30,7 @@ import numpy as np
 from .. import arrayio
 from ..errors import ConfigError, HbvprError
 from ..settings import split_list as _split
+from ..fileio import atomic_write
 from ..settings import updated
 from . import datasets as dsmod
 from . import groundtruth as gtmod
@@ -34,7 +38,7 @@ from .cache import DescriptorCache
 from .config import EvaluateConfig
 from .describers import base, registry
 from .extract import extract, measure_describe_ms
-from .matching import match, matches_from_similarity, pack_signs
+from .matching import _Similarity, match, matches_from_similarity, pack_signs
 from .metrics import RECALL_NS, compute_metrics
 
 
@@ -83,6 +87,77 @@ def _resolve_datasets(config: EvaluateConfig) -> list[dsmod.Dataset]:
         raise ConfigError("ref and query must be given together", "ref", "query")
     return [dsmod.custom_dataset(c.ref, c.query, tolerance=c.tolerance, gt=c.gt, gt_meters=c.gt_meters,
                                  gt_positions=c.gt_positions)]
+
+
+@dataclass
+class Scoring:
+    """What happens after single-image matching: the sequence step and where the final matrix is saved.
+
+    ``sequence``: a ``SequenceConfig`` for every method, or None (then a describer's own
+    ``default_sequence``, e.g. SeqSLAM's, applies); ``save_similarity``: a ``.npy`` path (one result) or
+    the name template ``STEM.<dataset>.<method>.npy`` (several); ``n_outputs``: results in this run.
+    """
+
+    sequence: object = None
+    save_similarity: Path | None = None
+    n_outputs: int = 1
+
+    def config_for(self, describer=None):
+        """Return the sequence step for a describer (None: single-image scores)."""
+        if self.sequence is not None:
+            return self.sequence
+        return getattr(describer, "default_sequence", None)
+
+    def save_path(self, dataset: str, method: str) -> Path | None:
+        """Return the file for one result's final similarity (None: not saved)."""
+        if self.save_similarity is None:
+            return None
+        p = Path(self.save_similarity)
+        if self.n_outputs == 1:
+            return p
+        safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in f"{dataset}.{method}")
+        return p.with_name(f"{p.stem}.{safe}{p.suffix}")
+
+
+def _is_identity(cfg) -> bool:
+    return cfg is None or (cfg.length == 1 and cfg.contrast is None)
+
+
+def _sequence_step(m, cfg, gt, *, block_source=None, what: str = "ground truth"):
+    """Return (matches, final similarity or None, sequence_s) after the sequence step ``cfg``.
+
+    ``m``: single-image ``Matches``; the dense matrix is ``m.similarity`` (or, for the blocked matcher,
+    ``block_source``, a ``_Similarity`` whose tiles are computed again). The identity step (length 1, no
+    contrast) returns ``m`` unchanged, so its numbers equal the single-image ones exactly.
+    """
+    if _is_identity(cfg):
+        return m, m.similarity, (None if cfg is None else 0.0)
+    from .sequence import apply_sequence, check_route_order, sequence_matches_blocked
+
+    check_route_order(gt, max_velocity=max(cfg.velocities), what=what)
+    t0 = time.perf_counter()
+    if m.similarity is not None:
+        out = matches_from_similarity(apply_sequence(m.similarity, cfg))
+    elif block_source is not None:
+        out = sequence_matches_blocked(block_source.block, block_source.n_query, block_source.n_ref, cfg,
+                                       k=max(RECALL_NS))
+    else:
+        raise ConfigError("sequence needs the dense or blocked matcher (faiss returns no similarity rows)",
+                          "sequence", "matcher")
+    out.match_s = m.match_s
+    return out, out.similarity, time.perf_counter() - t0
+
+
+def _save_final(scoring: Scoring, similarity, dataset: str, method: str) -> str | None:
+    path = scoring.save_path(dataset, method)
+    if path is None:
+        return None
+    if similarity is None:
+        raise ConfigError("save_similarity needs the dense matrix, but this map is matched in blocks (use "
+                          "matcher dense if it fits in memory)", "save_similarity", "matcher")
+    with atomic_write(path, "similarity file") as f:
+        np.save(f, np.ascontiguousarray(similarity), allow_pickle=False)
+    return str(path)
 
 
 def pr_curve_points(curve) -> dict:
@@ -143,7 +218,8 @@ def _result(method: str, kind: str, dataset: str, n_ref: int, n_query: int, metr
     return out
 
 
-def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator, per_query=False):
+def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator, scoring: Scoring,
+                          per_query=False):
     t0 = time.perf_counter()
     s = load_similarity(similarity)
     if gt is None:
@@ -152,12 +228,17 @@ def _evaluate_precomputed(similarity, gt, method, dataset, recall_denominator, p
     n_q, n_r = s.shape
     truth = gtmod.load_gt_file(gt, [str(i) for i in range(n_q)], [str(i) for i in range(n_r)])
     truth.check_shape(n_q, n_r, str(gt))
-    m = matches_from_similarity(s)
-    metrics = compute_metrics(m.best_index, m.best_score, truth, similarity=s, recall_denominator=recall_denominator)
+    cfg = scoring.config_for()
+    m, final, seq_s = _sequence_step(matches_from_similarity(s), cfg, truth, what=f"ground truth {gt}")
+    metrics = compute_metrics(m.best_index, m.best_score, truth, similarity=final,
+                              recall_denominator=recall_denominator)
     name = method or Path(similarity).stem
-    res = _result(name, "precomputed", dataset or Path(similarity).parent.name or "custom", n_r, n_q, metrics,
+    ds_name = dataset or Path(similarity).parent.name or "custom"
+    saved = _save_final(scoring, final, ds_name, name)
+    res = _result(name, "precomputed", ds_name, n_r, n_q, metrics,
                   describe_ms=None, total_s=time.perf_counter() - t0, match_s=0.0, similarity="precomputed",
-                  gt_rule=f"ground truth {gt}")
+                  gt_rule=f"ground truth {gt}", sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s,
+                  similarity_file=saved)
     if per_query:
         res["per_query"] = per_query_rows([str(i) for i in range(n_q)], [str(i) for i in range(n_r)],
                                           m.best_index, m.best_score, metrics, truth)
@@ -198,7 +279,8 @@ class _WarmUp:
 
 
 def _evaluate_one(describer, kind, ds: dsmod.Dataset, config: EvaluateConfig, cache: DescriptorCache | None,
-                  warm_up: _WarmUp | None = None):
+                  warm_up: _WarmUp | None = None, scoring: Scoring | None = None):
+    scoring = scoring or Scoring()
     t0 = time.perf_counter()
     common = dict(batch_size=config.batch_size, threads=config.threads, skip_bad_images=config.skip_bad_images,
                   cache=cache, progress=config.progress)
@@ -214,13 +296,15 @@ def _evaluate_one(describer, kind, ds: dsmod.Dataset, config: EvaluateConfig, ca
                       store_in_background=True, key=keys.get("ref"), **common)
         qry = extract(describer, ds.query_paths, label=f"{describer.name} {ds.name} query",
                       store_in_background=True, key=keys.get("query"), **common)
-        return _match_and_score(describer, kind, ds, (ref, qry), t0, config, warm_up=warm_up, cache=cache)
+        return _match_and_score(describer, kind, ds, (ref, qry), t0, config, warm_up=warm_up, cache=cache,
+                                scoring=scoring)
     finally:
         if cache is not None:
             cache.flush()
 
 
-def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfig, *, warm_up, cache):
+def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfig, *, warm_up, cache,
+                     scoring: Scoring):
     ref, qry = extractions
     skipped = ref.bad_files + qry.bad_files
     gt = ds.gt.subset(qry.keep, ref.keep) if skipped else ds.gt
@@ -244,8 +328,14 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
     # the warm-up and a new query entry's cache write run while the lists are matched
     m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=config.matcher, k=max(RECALL_NS),
               threads=config.threads)
-    metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=m.similarity, topk_index=m.topk_index,
+    cfg = scoring.config_for(describer)
+    blocks = None if _is_identity(cfg) or m.similarity is not None or config.matcher.startswith("faiss") else \
+        _Similarity(q_desc, r_desc, metric, n_bits)
+    m, final, seq_s = _sequence_step(m, cfg, gt, block_source=blocks, what=f"{ds.name} ground truth")
+    metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=final, topk_index=m.topk_index,
                               recall_denominator=config.recall_denominator)
+    saved = _save_final(scoring, final, ds.name, describer.name)
+    del final
     # T_i on a quiet process: after the warm-up and the cache writes (their checksum and copy would take a
     # core); dense matching leaves no BLAS threads spinning (matching.dense_similarity)
     if warm_up is not None:
@@ -256,7 +346,8 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
     res = _result(describer.name, kind, ds.name, int(ref.keep.sum()), int(qry.keep.sum()), metrics,
                   describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
                   bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
-                  gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit))
+                  gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit),
+                  sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s, similarity_file=saved)
     if config.per_query:
         res["per_query"] = per_query_rows([p.name for p, k in zip(ds.query_paths, qry.keep) if k],
                                           [p.name for p, k in zip(ds.ref_paths, ref.keep) if k],
@@ -305,7 +396,8 @@ def _evaluate_scores(config: EvaluateConfig):
         raise ConfigError("similarity takes at most one dataset entry (the name to report)", "similarity",
                           "dataset")
     return _evaluate_precomputed(c.similarity, c.gt, method_list[0] if method_list else None,
-                                 names[0] if names else None, c.recall_denominator, c.per_query)
+                                 names[0] if names else None, c.recall_denominator,
+                                 Scoring(c.sequence_config(), c.save_similarity, 1), c.per_query)
 
 
 def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, list]]:
@@ -326,9 +418,10 @@ def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, lis
             describers.append((base.check_describer(m), m.kind, _WarmUp(m)))
     results: list[dict] = []
     curves: dict[str, list] = {}
+    scoring = Scoring(c.sequence_config(), c.save_similarity, len(data) * len(describers))
     for ds in data:
         for d, kind, warm in describers:
-            res, met = _evaluate_one(d, kind, ds, c, cache, warm_up=warm)
+            res, met = _evaluate_one(d, kind, ds, c, cache, warm_up=warm, scoring=scoring)
             results.append(res)
             curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
     return results, curves

@@ -367,12 +367,13 @@ def sequence_matches_blocked(block, n_query: int, n_ref: int, cfg: SequenceConfi
     return Matches(best_index, best_score, topk_index, topk_score)
 
 
-def check_route_order(gt, *, what: str = "ground truth") -> None:
+def check_route_order(gt, *, max_velocity: float = 1.0, what: str = "ground truth") -> None:
     """Raise HbvprError unless the GT looks ordered along a route (queries and references in traversal order).
 
     Test: over consecutive queries that both have a correct reference, the median jump of the median
-    correct reference index must be <= max(5, n_ref // 20). Shuffled lists jump about n_ref / 3;
-    a route, even with skipped frames, moves a few references per query. Fewer than 2 such pairs pass.
+    correct reference index must be <= ceil(2 * max_velocity) + 1 (3 for v = 1): along a route the
+    correct reference moves about v references per query frame; shuffled lists jump by about a third
+    of the list. Fewer than 2 such pairs pass (nothing to judge).
     """
     counts = np.diff(gt.indptr)
     centre = np.full(gt.n_query, np.nan)
@@ -382,12 +383,12 @@ def check_route_order(gt, *, what: str = "ground truth") -> None:
     steps = steps[np.isfinite(steps)]
     if len(steps) < 2:
         return
-    limit = max(5, gt.n_ref // 20)
+    limit = math.ceil(2 * max_velocity) + 1
     median = float(np.median(steps))
     if median > limit:
         raise HbvprError(f"--sequence needs query and reference lists in traversal order along a route, but the "
                          f"{what}'s correct references jump by a median of {median:g} references between "
-                         f"consecutive queries (allowed <= {limit})")
+                         f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})")
 
 
 def timed_sequence(S, cfg: SequenceConfig) -> tuple[np.ndarray, float]:
