@@ -67,6 +67,9 @@ class EvaluateConfig:
     skip_bad_images: bool = option(False, "skip unreadable images (ground truth re-indexed) instead of failing",
                                    group=_RUN)
     weights: str | None = option(None, "weights/model file for the method", metavar="FILE", group=_RUN)
+    seqslam_size: str | None = option(None, "method SeqSLAM: thumbnail WxH in pixels, multiples of 8 "
+                                      "(OpenSeqSLAM's default: 64x32)", metavar="WxH", default_text="32x16",
+                                      group=_RUN)
     allow_random_weights: bool = option(False, "CNN references: run with random weights when no pretrained "
                                         "file exists", group=_RUN)
     use_cache: bool = option(True, "neither read nor write the descriptor cache", flag="--no-cache", negate=True,

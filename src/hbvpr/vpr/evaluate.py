@@ -94,7 +94,7 @@ class Scoring:
     """What happens after single-image matching: the sequence step and where the final matrix is saved.
 
     ``sequence``: a ``SequenceConfig`` for every method, or None (then a describer's own
-    ``default_sequence``, e.g. SeqSLAM's, applies); ``save_similarity``: a ``.npy`` path (one result) or
+    ``default_sequence`` hook, e.g. SeqSLAM's, applies); ``save_similarity``: a ``.npy`` path (one result) or
     the name template ``STEM.<dataset>.<method>.npy`` (several); ``n_outputs``: results in this run.
     """
 
@@ -104,9 +104,9 @@ class Scoring:
 
     def config_for(self, describer=None):
         """Return the sequence step for a describer (None: single-image scores)."""
-        if self.sequence is not None:
+        if self.sequence is not None or describer is None:
             return self.sequence
-        return getattr(describer, "default_sequence", None)
+        return base.default_sequence(describer)
 
     def save_path(self, dataset: str, method: str) -> Path | None:
         """Return the file for one result's final similarity (None: not saved)."""
@@ -412,10 +412,14 @@ def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, lis
     for m in method_list:
         if isinstance(m, (str, Path)):
             d = registry.get_describer(str(m), weights=c.weights, allow_random_weights=c.allow_random_weights,
-                                       threads=c.threads)
+                                       threads=c.threads, seqslam_size=c.seqslam_size)
             describers.append((d, registry.method_kind(str(m)), _WarmUp(d)))
         else:
             describers.append((base.check_describer(m), m.kind, _WarmUp(m)))
+    if c.seqslam_size is not None and not any(base.has_hook(d, "default_sequence") and d.name == "SeqSLAM"
+                                              for d, _, _ in describers):
+        raise ConfigError("seqslam_size applies to method SeqSLAM only, which is not in methods",
+                          "seqslam_size", "methods")
     results: list[dict] = []
     curves: dict[str, list] = {}
     scoring = Scoring(c.sequence_config(), c.save_similarity, len(data) * len(describers))

@@ -4,7 +4,8 @@
 - :mod:`.registry`: method name -> describer factory (``METHODS``, ``get_describer``, ``list_methods``,
   ``method_kind``);
 - one module per describer: :mod:`.engine` (the BNNs on the bit-packed engine), :mod:`.hog` (OpenCV HOG,
-  ``HOG``/``HOG-vprbench``), :mod:`.cohog` (CoHOG with its region matcher, ``CoHOG``/``CoHOG-vprbench``).
+  ``HOG``/``HOG-vprbench``), :mod:`.cohog` (CoHOG with its region matcher, ``CoHOG``/``CoHOG-vprbench``), :mod:`.seqslam` (SeqSLAM's patch-normalised thumbnails, SAD matcher and
+  its own sequence step, ``SeqSLAM``).
   The CNN references (VGG16, AlexNet, CALC) need torch: :mod:`hbvpr.models.reference_describers`, reached
   by the registry by module name only.
 

@@ -15,7 +15,9 @@ Optional hooks, used only when named in ``hooks`` (never looked up with ``getatt
 - ``replicas(n)``: n describers with the same weights that may run concurrently, one per extraction worker;
 - ``warm_up()``: load/compile ahead of time (run in a background thread; errors there are ignored);
 - ``similarity(query, ref)``: its own matcher, [n_q, D], [n_r, D] -> [n_q, n_r], higher = more similar
-  (CoHOG); a describer without it is matched by cosine (or Hamming on sign bits).
+  (CoHOG); a describer without it is matched by cosine (or Hamming on sign bits);
+- ``default_sequence()``: the ``hbvpr.vpr.sequence.SequenceConfig`` applied to its scores when the run
+  sets none (SeqSLAM's own sequence step); a run's ``sequence`` setting replaces it.
 
 :class:`BaseDescriber` is the base class of hbvpr's own describers (and the easiest way to write one);
 any object with these members is accepted (the CNN references in :mod:`hbvpr.models` cannot import
@@ -32,7 +34,7 @@ import numpy as np
 
 from ...errors import HbvprError
 
-HOOKS = ("prepare_into", "replicas", "warm_up", "similarity")
+HOOKS = ("prepare_into", "replicas", "warm_up", "similarity", "default_sequence")
 KINDS = ("BNN", "CNN", "trainless", "custom")
 _REQUIRED = ("cache_key", "prepare", "describe")
 
@@ -132,3 +134,8 @@ def warm_up(describer) -> None:
 def own_similarity(describer):
     """Return the describer's own matcher ``similarity(query, ref) -> [n_q, n_r]``, or None (cosine/Hamming)."""
     return describer.similarity if has_hook(describer, "similarity") else None
+
+
+def default_sequence(describer):
+    """Return the describer's own sequence step (its ``default_sequence`` hook), or None."""
+    return describer.default_sequence() if has_hook(describer, "default_sequence") else None

@@ -36,6 +36,7 @@ class MethodSpec:
 _ENGINE = "hbvpr.vpr.describers.engine:create"
 _HOG = "hbvpr.vpr.describers.hog:create"
 _COHOG = "hbvpr.vpr.describers.cohog:create"
+_SEQSLAM = "hbvpr.vpr.describers.seqslam:create"
 _REFS = "hbvpr.models.reference_describers:create_describer"  # torch: by name only (module docstring)
 _BNN = ("HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet")
 _ENGINE_OPTIONS = ("weights", "threads")
@@ -47,6 +48,7 @@ METHODS: dict[str, MethodSpec] = {
     "HOG-vprbench": MethodSpec("trainless", _HOG, "vprbench"),
     "CoHOG": MethodSpec("trainless", _COHOG, "authors"),
     "CoHOG-vprbench": MethodSpec("trainless", _COHOG, "vprbench"),
+    "SeqSLAM": MethodSpec("trainless", _SEQSLAM, "original", ("seqslam_size",)),
     "VGG16": MethodSpec("CNN", _REFS, "VGG16", _CNN_OPTIONS),
     "AlexNet": MethodSpec("CNN", _REFS, "AlexNet", _CNN_OPTIONS),
     "CALC": MethodSpec("CNN", _REFS, "CALC", _CNN_OPTIONS),
@@ -80,11 +82,13 @@ def _factory(key: str, spec: MethodSpec):
         raise HbvprError(f"method {key} is not available ({exc})") from None
 
 
-def get_describer(name: str, *, weights=None, allow_random_weights: bool = False, threads: int | None = None):
+def get_describer(name: str, *, weights=None, allow_random_weights: bool = False, threads: int | None = None,
+                  seqslam_size=None):
     """Return the describer for a method name or a ``.tflite``/``.hbvpr`` path.
 
     ``weights``: a model file for a BNN name, or the weights of a CNN reference; ``threads`` the engine's
-    thread count (BNNs only).
+    thread count (BNNs only); ``seqslam_size``: SeqSLAM's thumbnail "WxH" (ignored by other methods, so one
+    run can list SeqSLAM next to them).
     """
     if _is_model_path(name):
         if not Path(name).is_file():
@@ -93,7 +97,8 @@ def get_describer(name: str, *, weights=None, allow_random_weights: bool = False
     key, spec = _lookup(str(name))
     if weights is not None and "weights" not in spec.options:
         raise HbvprError(f"method {key} has no weights (weights apply to BNN and CNN methods)")
-    given = {"weights": weights, "allow_random_weights": allow_random_weights, "threads": threads}
+    given = {"weights": weights, "allow_random_weights": allow_random_weights, "threads": threads,
+             "seqslam_size": seqslam_size}
     return _factory(key, spec)(spec.arg, **{option: given[option] for option in spec.options})
 
 
