@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..contracts import prepared_batch, rgb_uint8
 from ..errors import HbvprError
 from ..fileio import sha256_file
 from .references import (CALC_HEIGHT_PX, CALC_WIDTH_PX, IMAGENET_SIZE_PX, RANDOM_SEED, build_network,
@@ -75,20 +76,12 @@ class CnnDescriber:
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Resize/convert an RGB image: uint8 [H, W, 3] -> float32 ``input_shape`` (untimed)."""
-        image = np.asarray(image_rgb)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise HbvprError(f"{self.name}: expected an RGB uint8 image [H, W, 3], got {image.dtype} {image.shape}")
+        image = rgb_uint8(image_rgb, self.name)
         return _calc_input(image) if self.name == "CALC" else _imagenet_input(image)
 
     def describe(self, batch: np.ndarray) -> np.ndarray:
         """Run the network: float32 [N, *input_shape] -> float32 [N, D], each row divided by its L2 norm."""
-        batch = np.asarray(batch)
-        if batch.ndim != 4 or tuple(batch.shape[1:]) != self.input_shape:
-            raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as "
-                f"[N, {', '.join(map(str, self.input_shape))}], "
-                f"got {batch.shape}"
-            )
+        batch = prepared_batch(batch, self.name, self.input_shape)
         with torch.inference_mode():
             features = self.network(torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)))
             flat = features.reshape(features.shape[0], -1)

@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 from numba import njit
 
+from ...contracts import prepared_batch, rgb_uint8
 from ...errors import HbvprError
 from .base import BaseDescriber
 
@@ -231,21 +232,14 @@ class CohogDescriber(BaseDescriber):
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Convert to gray and resize: uint8 RGB [H, W, 3] -> uint8 [S, S] (cv2 bilinear)."""
-        image = np.asarray(image_rgb)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise HbvprError(f"{self.name}: expected an RGB uint8 image [H, W, 3], got {image.dtype} {image.shape}")
+        image = rgb_uint8(image_rgb, self.name)
         size = (self.config.size_px, self.config.size_px)
         return cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), size)
 
     def describe(self, batch: np.ndarray) -> np.ndarray:
         """Compute descriptors: prepared uint8 [N, S, S] -> float32 [N, 33 R] = [regions (R*32) | mask (R)]."""
-        batch = np.asarray(batch)
         s = self.config.size_px
-        if batch.dtype != np.uint8 or batch.ndim != 3 or batch.shape[1:] != (s, s):
-            raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as uint8 [N, {s}, {s}], "
-                f"got {batch.dtype} {batch.shape}"
-            )
+        batch = prepared_batch(batch, self.name, (s, s), np.uint8)
         n_values = self.config.n_regions * self.config.region_dim
         out = np.empty((batch.shape[0], self.descriptor_dim), dtype=np.float32)
         for i in range(batch.shape[0]):

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ...contracts import prepared_batch, rgb_uint8
 from ...errors import HbvprError
 from .base import BaseDescriber
 
@@ -93,9 +94,7 @@ class HogDescriber(BaseDescriber):
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Convert and resize an RGB image: uint8 [H, W, 3] -> uint8 [S, S] (gray) or [S, S, 3] (BGR)."""
-        image = np.asarray(image_rgb)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise HbvprError(f"{self.name}: expected an RGB uint8 image [H, W, 3], got {image.dtype} {image.shape}")
+        image = rgb_uint8(image_rgb, self.name)
         size = (self.config.window_px, self.config.window_px)
         if self.config.colour:
             return cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2BGR), size)
@@ -103,15 +102,8 @@ class HogDescriber(BaseDescriber):
 
     def describe(self, batch: np.ndarray) -> np.ndarray:
         """Compute HOG vectors: prepared uint8 [N, S, S(, 3)] -> float32 [N, D] (D = descriptor_dim)."""
-        batch = np.asarray(batch)
         s = self.config.window_px
-        expected = (s, s, 3) if self.config.colour else (s, s)
-        if batch.dtype != np.uint8 or batch.shape[1:] != expected:
-            raise HbvprError(
-                f"{self.name}: describe() expects prepare() outputs stacked as "
-                f"uint8 [N, {', '.join(map(str, expected))}], "
-                f"got {batch.dtype} {batch.shape}"
-            )
+        batch = prepared_batch(batch, self.name, (s, s, 3) if self.config.colour else (s, s), np.uint8)
         out = np.empty((batch.shape[0], self.descriptor_dim), dtype=np.float32)
         for i in range(batch.shape[0]):
             out[i] = self._hog.compute(np.ascontiguousarray(batch[i])).reshape(-1)

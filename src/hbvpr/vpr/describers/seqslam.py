@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
+from ...contracts import prepared_batch, rgb_uint8
 from ...errors import HbvprError
 from ..sequence import SequenceConfig, sequence_config
 from .base import BaseDescriber
@@ -128,18 +129,13 @@ class SeqSlamDescriber(BaseDescriber):
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Return the grayscale thumbnail uint8 [H, W] of an RGB image uint8 [h, w, 3]."""
-        image = np.asarray(image_rgb)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise HbvprError(f"{self.name}: expected an RGB uint8 image [H, W, 3], got {image.dtype} {image.shape}")
+        image = rgb_uint8(image_rgb, self.name)
         return cv2.resize(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY), self.size, interpolation=cv2.INTER_AREA)
 
     def describe(self, batch: np.ndarray) -> np.ndarray:
         """Return float32 [N, W*H]: patch-normalised thumbnails (module docstring), row-major."""
-        batch = np.asarray(batch)
         w, h = self.size
-        if batch.ndim != 3 or batch.shape[1:] != (h, w):
-            raise HbvprError(f"{self.name}: describe() expects prepare() outputs stacked as [N, {h}, {w}], "
-                             f"got {batch.dtype} {batch.shape}")
+        batch = prepared_batch(batch, self.name, (h, w))
         out = np.empty((len(batch), h, w), np.float32)
         for i in range(len(batch)):
             _patch_normalise(np.ascontiguousarray(batch[i], dtype=np.float64), PATCH_PX, out[i])
