@@ -21,7 +21,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "create_model": "hbvpr.models.registry",
     "list_models": "hbvpr.models.registry",
-    "load_model": "hbvpr.engine.model",
+    "load_model": "hbvpr.formats.loader",
     "evaluate": "hbvpr.vpr.evaluate",
 }
 

@@ -12,7 +12,7 @@ import numpy as np
 from hbvpr.fileio import sha256_file
 from hbvpr.formats.hbvpr_file import write_hbvpr
 from hbvpr.formats.tflite_read import read_tflite
-from hbvpr.vpr.methods import get_describer
+from hbvpr.vpr.describers import get_describer
 
 
 def _export(graph, path, scale: float):

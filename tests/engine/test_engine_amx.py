@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 import naive
-from hbvpr.engine import EngineGraph, EngineModel, Op
+from hbvpr.engine import EngineModel
+from hbvpr.ir import EngineGraph, Op
 from hbvpr.engine import amx
 
 RNG = np.random.default_rng(11)

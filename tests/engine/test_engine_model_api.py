@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import hbvpr
-from hbvpr.engine import load_model
+from hbvpr.formats import load_model
 from hbvpr.engine.preprocess import load_image_rgb, prepare_image
 from hbvpr.errors import HbvprError
 
@@ -110,8 +110,8 @@ def test_engine_runs_without_importing_torch(lce_model_path):
     code = f"""
         import sys
         import numpy as np
-        import hbvpr.engine
-        m = hbvpr.engine.load_model({str(lce_model_path("HB1-FN"))!r})
+        import hbvpr
+        m = hbvpr.load_model({str(lce_model_path("HB1-FN"))!r})
         y = m.forward(np.zeros((1, 227, 227, 3), np.float32))
         assert y.shape == (1, 6, 6, 256)
         assert "torch" not in sys.modules, "torch was imported"

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 import naive
-from hbvpr.engine import EngineGraph, EngineModel, Op
+from hbvpr.engine import EngineModel
+from hbvpr.ir import EngineGraph, Op
 from hbvpr.engine.runner import Plan
 from hbvpr.errors import HbvprError
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from hbvpr.engine.graph import EngineGraph, Op
+from hbvpr.ir import EngineGraph, Op
 from hbvpr.engine.packing import pack_signs
 from hbvpr.errors import HbvprError
 from hbvpr.formats.hbvpr_file import FORMAT_VERSION, payload_sha256, read_hbvpr, write_hbvpr

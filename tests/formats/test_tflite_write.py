@@ -7,8 +7,8 @@ import pytest
 import tflite
 from flatbuffers import flexbuffers
 
-from hbvpr.engine.graph import EngineGraph, Op
-from hbvpr.engine.model import load_model
+from hbvpr.ir import EngineGraph, Op
+from hbvpr.formats import load_model
 from hbvpr.errors import HbvprError
 from hbvpr.formats.tflite_read import parse_tflite, read_tflite
 from hbvpr.formats.tflite_write import serialize_tflite, write_tflite

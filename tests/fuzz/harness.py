@@ -32,7 +32,7 @@ FUZZ_LIMITS = {"max_array_bytes": 64 << 20, "max_tensor_bytes": 32 << 20, "max_i
 def small_graph():
     """Return a 6-op HB-DS-like EngineGraph on a 9x9x3 input (every op kind but conv2d)."""
     from hbvpr.engine.packing import pack_signs
-    from hbvpr.engine.graph import EngineGraph, Op
+    from hbvpr.ir import EngineGraph, Op
 
     rng = np.random.default_rng(0)
     ops = [

@@ -6,7 +6,7 @@ import torch
 import hbvpr
 from hbvpr.errors import HbvprError
 from hbvpr.models import register_model
-from hbvpr.models.registry import is_bnn_family
+from hbvpr.catalog import is_bnn_family
 
 PAPER = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from hbvpr.cli import main
-from hbvpr.engine.model import load_model
+from hbvpr.formats import load_model
 from hbvpr.errors import HbvprError
 from hbvpr.formats.tflite_read import read_tflite
 from hbvpr.train.export import checkpoint_to_torch, export_model

@@ -213,7 +213,7 @@ def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_pat
     import numpy as np
 
     from hbvpr.formats.tflite_read import read_tflite
-    from hbvpr.formats.torch_bridge import torch_to_graph
+    from hbvpr.models.torch_bridge import torch_to_graph
     from hbvpr.train.loop import build_model
 
     path = lce_model_path("HB1-FN")

@@ -22,7 +22,7 @@ t0 = time.perf_counter()
 import numpy as np
 import hbvpr
 import hbvpr.engine
-from hbvpr.engine import load_model
+from hbvpr.formats import load_model
 t1 = time.perf_counter()
 model = load_model(sys.argv[1], threads=1)
 t2 = time.perf_counter()

@@ -15,7 +15,6 @@ Outputs in ``out_dir``: ``report.md``, ``study.json`` (every number), ``ep_vs_ti
 
 from __future__ import annotations
 
-import re
 import shutil
 import tempfile
 import time
@@ -23,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from ..catalog import REFERENCE_MODEL, bnn_structure, is_bnn_family, paper_model_names
 from ..errors import ConfigError, HbvprError
 from ..settings import split_list, updated
 from .benchmark import run_benchmark
@@ -32,10 +32,7 @@ from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOUR
 from .runners import model_label
 from .result import BenchmarkResult, json_safe
 
-PAPER_DEPTHS = (1, 4, 8, 12, 24, 48)
-DEFAULT_MODELS = [f"HB{d}-FN" for d in PAPER_DEPTHS] + ["FloppyNet"]
-REFERENCE_MODEL = "FloppyNet"
-_HB = re.compile(r"^HB(\d+)-FN$")
+DEFAULT_MODELS = paper_model_names()
 
 
 @dataclass
@@ -79,18 +76,12 @@ class StudyResult:
 
 def structure_of(model: str) -> tuple[str, int | None]:
     """Return (first-stage structure, depth multiplier d or None) from a model name."""
-    m = _HB.match(model)
-    if m:
-        return "HB-DS", int(m.group(1))
-    if model == "FloppyNet":
-        return "Conv 11x11/4", None
-    return "?", None
+    return bnn_structure(model) or ("?", None)
 
 
 def study_complexity(model: str) -> dict | None:
     """Return ``complexity_of(model).to_dict()`` for a known architecture name, else None."""
     from ..models.complexity import complexity_of
-    from ..models.registry import is_bnn_family
 
     if not is_bnn_family(model):
         return None

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..catalog import paper_model_names
 from ..errors import HbvprError
 
-PAPER_MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
 
 
 def add_parser(sub):
@@ -39,7 +39,7 @@ def complexity_report(models: list[str], include_head: bool = False) -> tuple[st
 
 
 def run(args) -> int:
-    models = args.models or PAPER_MODELS
+    models = args.models or paper_model_names()
     text, data = complexity_report(models, include_head=args.head)
     print(text)
     if args.json is not None:

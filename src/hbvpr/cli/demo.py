@@ -9,7 +9,7 @@ and are listed as skipped rather than run with random weights.
 
 from __future__ import annotations
 
-from .complexity import PAPER_MODELS
+from ..catalog import paper_model_names
 
 DEMO_METHODS = ["HB12-FN", "FloppyNet", "HOG", "HOG-vprbench", "CoHOG", "CoHOG-vprbench"]
 NEEDS_WEIGHTS = ["VGG16", "AlexNet", "CALC"]
@@ -39,5 +39,5 @@ def run(args) -> int:
         print(f"(not run: {', '.join(NEEDS_WEIGHTS)} need pretrained weights: "
               "hbvpr evaluate --method VGG16 --weights FILE)\n")
     print("First-stage complexity (paper Table II; counted from the module structure):")
-    print(format_summary_table([complexity_of(name) for name in PAPER_MODELS]))
+    print(format_summary_table([complexity_of(name) for name in paper_model_names()]))
     return 0

@@ -1,10 +1,10 @@
-"""Bit-packed binary inference engine (numpy + numba only, never torch).
+"""Bit-packed binary inference engine (numpy + numba only, never torch; reads no files).
 
-``load_model(source, threads=1)`` returns an ``EngineModel`` (see ``engine/model.py``); the graph
-records are in ``engine/graph.py``, the bit contract in ``engine/packing.py``.
+``EngineModel(graph, threads=1)`` compiles an ``hbvpr.ir.EngineGraph`` (see ``engine/model.py``); the bit
+contract is in ``engine/packing.py``. Files and model names are loaded by ``hbvpr.load_model``
+(``hbvpr/formats/loader.py``).
 """
 
-from .graph import EngineGraph, Op
-from .model import EngineModel, load_model
+from .model import EngineModel
 
-__all__ = ["EngineGraph", "EngineModel", "Op", "load_model"]
+__all__ = ["EngineModel"]

@@ -1,6 +1,6 @@
-"""``EngineModel`` and ``load_model``: run a bit-packed BNN (LCE .tflite, .hbvpr file or registered name).
+"""``EngineModel``: run a bit-packed BNN given as an ``EngineGraph`` (files are read by ``hbvpr.formats``).
 
->>> model = load_model("HB12-FN", threads=1)          # $HBVPR_MODELS/lce/HB12-FN.tflite
+>>> model = EngineModel(graph, threads=1)              # or hbvpr.load_model("HB12-FN") (formats/loader.py)
 >>> y = model.forward(x)                               # float32 [N, 227, 227, 3] -> [N, 6, 6, 256]
 >>> d = model.describe(["a.jpg", rgb_uint8])           # float32 [N, 9216], L2-normalized
 >>> model.layer_times()                                # per-step times of the last call
@@ -12,13 +12,11 @@ import itertools
 import os
 import threading
 from collections import OrderedDict
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import HbvprError
-from ..paths import models_dir
-from .graph import EngineGraph
+from ..ir.graph import EngineGraph
 
 _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 # How a batch runs (results never depend on it):
@@ -292,45 +290,3 @@ class EngineModel:
 
     def __repr__(self) -> str:
         return f"EngineModel({self.name!r}, ops={len(self.graph.ops)}, threads={self._threads})"
-
-
-def resolve_model_path(source) -> Path:
-    """Return the model file for a path or a registered name (``$HBVPR_MODELS/lce/<name>.tflite``, ...)."""
-    path = Path(source).expanduser()
-    if path.suffix.lower() in (".tflite", ".hbvpr") or os.sep in str(source) or path.exists():
-        if not path.is_file():
-            raise HbvprError(f"model file not found: {path}")
-        return path
-    root = models_dir()
-    candidates = [root / "lce" / f"{source}.tflite", root / f"{source}.tflite",
-                  root / f"{source}.hbvpr", root / "hbvpr" / f"{source}.hbvpr"]
-    for cand in candidates:
-        if cand.is_file():
-            return cand
-    raise HbvprError(f"unknown model {source!r}: looked for " + ", ".join(str(c) for c in candidates)
-                     + " (set HBVPR_MODELS to the directory holding the models)")
-
-
-def load_model(source, threads: int = 1, fuse_stages: bool = False, use_amx: bool | None = None) -> EngineModel:
-    """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path or a registered name like ``"HB12-FN"``.
-
-    ``fuse_stages``, ``use_amx``: see ``EngineModel`` (with fused stages per-stage times are no longer
-    separable; AMX tiles are used by default where available).
-    """
-    if isinstance(source, EngineGraph):
-        return EngineModel(source, threads=threads, fuse_stages=fuse_stages, use_amx=use_amx)
-    if not isinstance(source, (str, os.PathLike)):
-        raise HbvprError(f"load_model expects a path or a model name, got {type(source).__name__}")
-    path = resolve_model_path(source)
-    if path.suffix.lower() == ".hbvpr":
-        from ..formats.hbvpr_file import read_hbvpr
-
-        graph = read_hbvpr(path)
-    elif path.suffix.lower() == ".tflite":
-        from ..formats.tflite_read import read_tflite
-
-        graph = read_tflite(path)
-    else:
-        raise HbvprError(f"unsupported model file type {path.suffix!r} ({path}); expected .tflite or .hbvpr")
-    name = path.stem if path.suffix.lower() == ".tflite" else (graph.name or path.stem)
-    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages, use_amx=use_amx)

@@ -1,7 +1,7 @@
 """Checked public wrappers around the numba kernels, one per engine op kind (batch NHWC arrays).
 
 Each wrapper validates dtypes and shapes (``HbvprError`` on bad input), allocates the output and calls
-the private kernel in ``engine/kernels.py``. The semantics are those of ``engine/graph.py``; the slow
+the private kernel in ``engine/kernels.py``. The semantics are those of ``ir/graph.py``; the slow
 reference versions with the same names live in ``tests/naive.py``.
 """
 
@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from . import kernels as K
-from .graph import conv_output_size
+from ..ir.graph import conv_output_size
 from .packing import packed_words
 
 _ACT_RANGES = {"NONE": (None, None), "RELU": (0, None), "RELU6": (0, 6), "RELU_N1_TO_1": (-1, 1)}

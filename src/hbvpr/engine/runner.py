@@ -26,7 +26,7 @@ import numpy as np
 
 from . import amx
 from . import kernels as K
-from .graph import EngineGraph
+from ..ir.graph import EngineGraph
 from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry
 from .packing import packed_words
 

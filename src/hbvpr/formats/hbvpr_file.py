@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import arrayio, limits
-from ..engine.graph import EngineGraph
+from ..ir.graph import EngineGraph
 from ..errors import HbvprError
 from ..fileio import atomic_write
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..engine.graph import EngineGraph, Op
+from ..ir.graph import EngineGraph, Op
 from ..engine.packing import packed_words
 from ..errors import HbvprError
 

@@ -36,7 +36,7 @@ import numpy as np
 import tflite
 from flatbuffers import flexbuffers
 
-from ..engine.graph import EngineGraph
+from ..ir.graph import EngineGraph
 from ..errors import HbvprError
 from ..fileio import atomic_write
 

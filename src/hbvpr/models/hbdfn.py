@@ -1,7 +1,8 @@
 """HB{d}-FN: FloppyNet with its first layer replaced by the HB-DS module (Ferrarini et al., IROS 2022).
 
 ``HB-DS(kernel 11, stride 4, 96 outputs, depth multiplier d)`` on the 227x227x3 input, then the
-FloppyNet body (see :mod:`hbvpr.models.floppynet`). The authors trained d = 1, 4, 8, 12, 24, 48.
+FloppyNet body (see :mod:`hbvpr.models.floppynet`). The authors trained d = 1, 4, 8, 12, 24, 48
+(``hbvpr.catalog.PAPER_DEPTH_MULTIPLIERS``).
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ from ..errors import HbvprError
 from ..nn import HBDS
 from .floppynet import PLACES365_CLASSES, FNNetwork
 
-PAPER_DEPTH_MULTIPLIERS = (1, 4, 8, 12, 24, 48)
 MAX_DEPTH_MULTIPLIER = 1024
 
 

@@ -15,19 +15,17 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import re
 from typing import Callable
 
 from torch import nn
 
+from ..catalog import bnn_structure, is_bnn_family, paper_model_names
 from ..errors import HbvprError
 from .floppynet import PLACES365_CLASSES, FloppyNet
-from .hbdfn import PAPER_DEPTH_MULTIPLIERS, HBdFN
+from .hbdfn import HBdFN
 
 Factory = Callable[[], nn.Module]
 
-_HB_PATTERN = re.compile(r"^HB(\d+)-FN$")
-_PAPER_MODELS = [f"HB{d}-FN" for d in PAPER_DEPTH_MULTIPLIERS] + ["FloppyNet"]
 _REGISTERED: dict[str, Factory] = {}
 _PLUGINS = ("hbvpr.models.references",)
 _plugins_loaded = False
@@ -37,7 +35,7 @@ def register_model(name: str, factory: Factory) -> None:
     """Register ``factory() -> nn.Module`` under ``name`` (see the module docstring's contract)."""
     if not isinstance(name, str) or not name:
         raise HbvprError(f"model name must be a non-empty string, got {name!r}")
-    if name in _PAPER_MODELS or _HB_PATTERN.match(name):
+    if is_bnn_family(name):
         raise HbvprError(f"model name {name!r} is reserved for the HB-DS/FloppyNet family")
     if not callable(factory):
         raise HbvprError(f"factory for model {name!r} is not callable")
@@ -60,12 +58,7 @@ def _load_plugins() -> None:
 def list_models() -> list[str]:
     """Return the registered model names: the paper's seven BNNs first, then registered others."""
     _load_plugins()
-    return _PAPER_MODELS + sorted(_REGISTERED)
-
-
-def is_bnn_family(name: str) -> bool:
-    """Return True for ``"FloppyNet"`` and any ``"HB{d}-FN"``."""
-    return name == "FloppyNet" or _HB_PATTERN.match(name) is not None
+    return paper_model_names() + sorted(_REGISTERED)
 
 
 def create_model(name: str, num_classes: int | None = PLACES365_CLASSES) -> nn.Module:
@@ -77,11 +70,11 @@ def create_model(name: str, num_classes: int | None = PLACES365_CLASSES) -> nn.M
     """
     if not isinstance(name, str):
         raise HbvprError(f"model name must be a string, got {name!r}")
-    if name == "FloppyNet":
+    structure = bnn_structure(name)
+    if structure is not None and structure[1] is None:
         return FloppyNet(num_classes=num_classes)
-    match = _HB_PATTERN.match(name)
-    if match:
-        return HBdFN(int(match.group(1)), num_classes=num_classes)
+    if structure is not None:
+        return HBdFN(structure[1], num_classes=num_classes)
     _load_plugins()
     factory = _REGISTERED.get(name)
     if factory is None:

@@ -47,7 +47,7 @@ def load_graph(source: str | Path):
         from ..formats.hbvpr_file import read_hbvpr
 
         return read_hbvpr(source)
-    from ..formats.torch_bridge import torch_to_graph
+    from ..models.torch_bridge import torch_to_graph
 
     return torch_to_graph(checkpoint_to_torch(source))
 

@@ -98,16 +98,10 @@ def _init_state(path: Path) -> tuple[str | None, dict]:
     if not path.is_file():
         raise HbvprError(f"--init file not found: {path}")
     if suffix in (".tflite", ".hbvpr"):
-        from ..formats.torch_bridge import graph_to_torch
+        from ..formats.loader import read_model_graph
+        from ..models.torch_bridge import graph_to_torch
 
-        if suffix == ".tflite":
-            from ..formats.tflite_read import read_tflite
-
-            graph = read_tflite(path)
-        else:
-            from ..formats.hbvpr_file import read_hbvpr
-
-            graph = read_hbvpr(path)
+        graph = read_model_graph(path)
         name = _graph_model_name(graph)
         return name, graph_to_torch(graph, name).state_dict()
     state = load_checkpoint(path)

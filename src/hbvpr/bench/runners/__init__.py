@@ -1,6 +1,6 @@
 """What ``benchmark`` times: one runner per model x backend (one module per backend), each giving a call to time.
 
-- ``engine``: ``hbvpr.engine.load_model(source, threads)``; ``forward`` of a float32
+- ``engine``: ``hbvpr.load_model(source, threads)``; ``forward`` of a float32
   ``[batch, 227, 227, 3]`` input in [0, 1] (seeded uniform noise: the engine's cost does not depend
   on pixel values); per-op times from ``layer_times()``.
 - ``torch_fp32``: the same architecture (``hbvpr.create_model(name, num_classes=None)``) with every
@@ -23,6 +23,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 
+from ...catalog import is_bnn_family
 from ..config import BACKENDS
 from .base import INPUT_HW, RANDOM_WEIGHTS, SEED, Runner, SkipBackend, engine_input, model_label
 from .describe import BASELINES, DescriberRunner, benchmark_images, set_library_threads
@@ -37,8 +38,6 @@ __all__ = ["BACKENDS", "BASELINES", "INPUT_HW", "LCE_FAST_FLAGS", "RANDOM_WEIGHT
 
 
 def _architecture_of(source: str) -> str | None:
-    from ...models.registry import is_bnn_family
-
     label = model_label(source)
     return label if is_bnn_family(label) else None
 

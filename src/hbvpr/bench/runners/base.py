@@ -7,6 +7,8 @@ from typing import Callable
 
 import numpy as np
 
+from ...catalog import MODEL_SUFFIXES
+
 __all__ = ["INPUT_HW", "RANDOM_WEIGHTS", "SEED", "Runner", "SkipBackend", "engine_input", "model_label"]
 
 INPUT_HW = (227, 227)
@@ -17,7 +19,7 @@ RANDOM_WEIGHTS = "random (latency does not depend on weight values)"
 def model_label(source: str) -> str:
     """Return the display name of a model source: registered names as-is, file paths by stem."""
     path = Path(source)
-    if path.suffix.lower() in (".tflite", ".hbvpr"):
+    if path.suffix.lower() in MODEL_SUFFIXES:
         return path.stem
     return source
 

@@ -1,4 +1,4 @@
-"""The ``engine`` backend: ``hbvpr.engine.load_model(source, threads)``, ``forward`` of a seeded input."""
+"""The ``engine`` backend: ``hbvpr.load_model(source, threads)``, ``forward`` of a seeded input."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ class EngineRunner(Runner):
 
     def __init__(self, source: str):
         super().__init__(source)
-        from ...engine import load_model
+        from ...formats import load_model
 
         self._load = load_model
         self._models: dict[int, object] = {}

@@ -8,21 +8,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ...paths import models_dir
+from ...catalog import find_model_file
 from .base import Runner, SkipBackend, engine_input
 
 __all__ = ["LCE_FAST_FLAGS", "LceRunner", "import_lce_interpreter", "resolve_tflite"]
 
 
 def resolve_tflite(source: str) -> Path | None:
-    """Return the .tflite file for a path or a registered name under $HBVPR_MODELS, or None."""
-    path = Path(source)
-    if path.suffix.lower() == ".tflite":
-        return path if path.is_file() else None
-    for candidate in (models_dir() / "lce" / f"{source}.tflite", models_dir() / f"{source}.tflite"):
-        if candidate.is_file():
-            return candidate
-    return None
+    """Return the file ``catalog.find_model_file`` finds for a path or name if it is a .tflite, else None."""
+    path = find_model_file(source)
+    return path if path is not None and path.suffix.lower() == ".tflite" else None
 
 
 def import_lce_interpreter():

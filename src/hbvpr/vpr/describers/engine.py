@@ -1,7 +1,8 @@
 """The engine describer (kind "BNN"): a bit-packed engine model's L2-normalised flattened pool5.
 
-BNNs (``HB1-FN`` ... ``HB48-FN``, ``FloppyNet``, or a path to a ``.tflite``/``.hbvpr`` file) run on the
-bit-packed engine (``hbvpr.engine.load_model``); descriptor = L2-normalized flattened ``pool5``
+BNNs (``HB1-FN`` ... ``HB48-FN``, ``FloppyNet`` from ``hbvpr.catalog``, or a path to a ``.tflite``/``.hbvpr``
+file) run on the bit-packed engine (``hbvpr.formats.load_model``); the file is found by
+``catalog.resolve_model_file`` and its sha256 goes into the cache key; descriptor = L2-normalized flattened ``pool5``
 [6, 6, 256] = 9216-D; input ``hbvpr.engine.preprocess.prepare_image`` (RGB, cv2 INTER_LINEAR to
 227x227, / 255). The engine is imported on first use, so ``import hbvpr.vpr`` does not load numba.
 """
@@ -15,25 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ... import paths
+from ...catalog import PREPROCESS, resolve_model_file
 from ...errors import HbvprError
 from ...fileio import sha256_file
 from .base import BaseDescriber
 
-MODEL_SUFFIXES = (".tflite", ".hbvpr")
 # uint8 pixel value v -> f32(v) / f32(255), the engine's input scaling (prepare_image), as a cv2.LUT table
 _DIVIDE_BY_255 = (np.arange(256, dtype=np.float32) / np.float32(255.0)).reshape(1, 256)
-
-
-def _model_file(source: str) -> Path | None:
-    p = Path(source)
-    if p.suffix.lower() in MODEL_SUFFIXES:
-        return p if p.is_file() else None
-    root = paths.models_dir()
-    for cand in (root / "lce" / f"{source}.tflite", root / f"{source}.tflite", root / f"{source}.hbvpr"):
-        if cand.is_file():
-            return cand
-    return None
 
 
 class EngineDescriber(BaseDescriber):
@@ -74,7 +63,7 @@ class EngineDescriber(BaseDescriber):
         if self._model is None:
             with self._lock:
                 if self._model is None:
-                    self._model = import_module("hbvpr.engine.model").load_model(self._source, threads=self._threads)
+                    self._model = import_module("hbvpr.formats.loader").load_model(self._source, threads=self._threads)
         return self._model
 
     def cache_key(self) -> dict:
@@ -82,7 +71,7 @@ class EngineDescriber(BaseDescriber):
         model_name = self._model_name or getattr(self.model, "name", self.name)
         return {"method": self.name, "kind": "BNN", "weights_sha256": self._weights_sha256,
                 "model": model_name,
-                "preprocess": "rgb cv2.INTER_LINEAR 227x227 /255 float32", "descriptor": "pool5 flatten l2"}
+                "preprocess": PREPROCESS, "descriptor": "pool5 flatten l2"}
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """Return float32 [227, 227, 3] in [0, 1] from RGB uint8 [H, W, 3]."""
@@ -148,11 +137,5 @@ def create(name: str, *, weights=None, threads: int | None = None) -> EngineDesc
     """
     source = str(weights) if weights is not None else name
     threads = _engine_threads() if threads is None else int(threads)
-    model_file = _model_file(source)
-    if model_file is None:  # load now, so a missing or bad model is reported before any work
-        try:
-            engine_model = import_module("hbvpr.engine.model")
-        except ImportError as exc:
-            raise HbvprError(f"method {name}: the inference engine is not available ({exc})") from None
-        return EngineDescriber(name, engine_model.load_model(source, threads=threads), None)
-    return EngineDescriber(name, None, model_file, source=source, threads=threads)
+    model_file = resolve_model_file(source)  # the file is hashed now (cache key) and loaded on first use
+    return EngineDescriber(name, None, model_file, source=str(model_file), threads=threads)

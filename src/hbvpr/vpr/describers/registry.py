@@ -18,7 +18,7 @@ from importlib import import_module
 from pathlib import Path
 
 from ...errors import HbvprError
-from .engine import MODEL_SUFFIXES
+from ...catalog import MODEL_SUFFIXES, paper_model_names
 
 __all__ = ["METHODS", "MethodSpec", "get_describer", "list_methods", "method_kind"]
 
@@ -38,7 +38,7 @@ _HOG = "hbvpr.vpr.describers.hog:create"
 _COHOG = "hbvpr.vpr.describers.cohog:create"
 _SEQSLAM = "hbvpr.vpr.describers.seqslam:create"
 _REFS = "hbvpr.models.reference_describers:create_describer"  # torch: by name only (module docstring)
-_BNN = ("HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet")
+_BNN = tuple(paper_model_names())
 _ENGINE_OPTIONS = ("weights", "threads")
 _CNN_OPTIONS = ("weights", "allow_random_weights")
 
@@ -90,9 +90,7 @@ def get_describer(name: str, *, weights=None, allow_random_weights: bool = False
     thread count (BNNs only); ``seqslam_size``: SeqSLAM's thumbnail "WxH" (ignored by other methods, so one
     run can list SeqSLAM next to them).
     """
-    if _is_model_path(name):
-        if not Path(name).is_file():
-            raise HbvprError(f"model file not found: {name}")
+    if _is_model_path(name):  # a missing file: HbvprError from catalog.resolve_model_file
         return _factory(str(name), METHODS[_BNN[0]])(Path(name).stem, weights=str(name), threads=threads)
     key, spec = _lookup(str(name))
     if weights is not None and "weights" not in spec.options:

@@ -25,11 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..engine.graph import EngineGraph, Op
+from ..ir.graph import EngineGraph, Op
 from ..engine.packing import pack_bool, unpack_bits
 from ..errors import HbvprError
-from ..models.floppynet import PLACES365_CLASSES, FloppyNet, FNNetwork
-from ..models.hbdfn import HBdFN
+from .floppynet import PLACES365_CLASSES, FloppyNet, FNNetwork
+from .hbdfn import HBdFN
 from ..nn import HBDS, BinaryConv2d, ste_sign
 
 INPUT_SHAPE_HWC = (227, 227, 3)
@@ -244,7 +244,7 @@ def graph_to_torch(graph: EngineGraph, name: str | None = None,
 # ---- file-level helpers -------------------------------------------------------------------------
 def export_hbvpr(model: nn.Module, path: str | Path) -> Path:
     """Export a torch HB{d}-FN/FloppyNet model to the engine's ``.hbvpr`` file; return its path."""
-    from .hbvpr_file import write_hbvpr
+    from ..formats.hbvpr_file import write_hbvpr
 
     return write_hbvpr(torch_to_graph(model), path)
 
@@ -255,15 +255,6 @@ def load_torch_model(path: str | Path, name: str | None = None,
 
     Returns the eval-mode torch network (see :func:`graph_to_torch`), ready to fine-tune.
     """
-    from .hbvpr_file import read_hbvpr
-    from .tflite_read import read_tflite
+    from ..formats.loader import read_model_graph
 
-    path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".tflite":
-        graph = read_tflite(path)
-    elif suffix == ".hbvpr":
-        graph = read_hbvpr(path)
-    else:
-        raise HbvprError(f"model file {str(path)!r}: expected a .tflite or .hbvpr file")
-    return graph_to_torch(graph, name=name, num_classes=num_classes)
+    return graph_to_torch(read_model_graph(path), name=name, num_classes=num_classes)

@@ -12,7 +12,7 @@ from hbvpr.engine.packing import unpack_bits
 from hbvpr.errors import HbvprError
 from hbvpr.formats.hbvpr_file import read_hbvpr, write_hbvpr
 from hbvpr.formats.tflite_read import read_tflite
-from hbvpr.formats.torch_bridge import graph_to_torch, torch_to_graph
+from hbvpr.models.torch_bridge import graph_to_torch, torch_to_graph
 from hbvpr.nn import BinaryConv2d
 
 PAPER = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
@@ -21,7 +21,7 @@ PAPER = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyN
 def _engine_pool5(path: Path, x_nhwc: np.ndarray) -> np.ndarray:
     """Run a model file on the engine; before the engine exists, on tests/naive.py's reference."""
     try:
-        from hbvpr.engine.model import load_model
+        from hbvpr.formats import load_model
     except ImportError:
         spec = importlib.util.spec_from_file_location("naive", Path(__file__).parents[1] / "naive.py")
         naive = importlib.util.module_from_spec(spec)
@@ -153,7 +153,7 @@ def test_bridge_errors_name_the_problem(lce_model_path):
 
 
 def test_file_helpers(tmp_path, lce_model_path, golden):
-    from hbvpr.formats.torch_bridge import export_hbvpr, load_torch_model
+    from hbvpr.models.torch_bridge import export_hbvpr, load_torch_model
 
     model = load_torch_model(lce_model_path("HB8-FN"), num_classes=None)
     assert model.name == "HB8-FN" and model.head is None
