@@ -16,7 +16,7 @@ endif
 export HBVPR_CACHE ?= $(abspath .cache/hbvpr)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 
-.PHONY: demo test install clean
+.PHONY: demo test install clean fuzz
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+
+# Coverage-guided fuzzing of the readers (atheris) for FUZZ_SECONDS; prints cases/s. FUZZ_TARGET: hbvpr,
+# tflite, gt, image or all. Crashing inputs are written as crash-* in the current folder.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGET ?= all
+fuzz: $(STAMP)
+	$(BIN)/pip install -q -c constraints.txt -e '.[fuzz]'
+	OPENCV_LOG_LEVEL=OFF $(BIN)/python tests/fuzz/atheris_readers.py $(FUZZ_TARGET) $(FUZZ_SECONDS)
 
 clean:
 	rm -rf $(VENV) .cache build *.egg-info src/*.egg-info
