@@ -2,9 +2,10 @@
 
 :func:`declared_size` parses the headers of the formats OpenCV decodes and ``hbvpr`` meets: PNG, JPEG
 (SOFn), BMP/DIB, PNM (P1-P7), TIFF (first IFD), WebP (VP8/VP8L/VP8X), GIF and Radiance HDR. It returns
-``(width, height)`` or ``None`` for content it does not recognise (OpenCV's own limit, set to the same
-value through ``OPENCV_IO_MAX_IMAGE_PIXELS``, then guards the decode). :func:`check_pixels` raises
-``HbvprError`` when the declared size is above ``limits.max_image_pixels``.
+``(width, height)`` or ``None`` for content it does not recognise (OpenCV's own limit then guards the
+decode). :func:`check_header` raises ``HbvprError`` when the declared size is above
+``limits.max_image_pixels``, or when a PNG chunk declares more bytes than the file holds (libpng, via
+OpenCV, allocates a chunk's declared length up front: a 733-byte PNG can ask for 2 GB).
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ def declared_size(data) -> tuple[int, int] | None:
     return None
 
 
-def check_pixels(data, source: str) -> None:
-    """Raise HbvprError when ``data``'s header declares more than ``limits.max_image_pixels`` pixels."""
+def check_header(data, source: str) -> None:
+    """Raise HbvprError when ``data`` declares more than ``limits.max_image_pixels`` pixels or bad PNG chunks."""
+    _check_png_chunks(data, source)
     size = declared_size(data)
     if size is None:
         return
@@ -42,6 +44,22 @@ def check_pixels(data, source: str) -> None:
     if w * h > lim:
         raise HbvprError(f"image {source} declares {w}x{h} = {w * h:,} pixels, above the limit of {lim:,} "
                          "(max_image_pixels; --max-image-pixels or HBVPR_MAX_IMAGE_PIXELS)")
+
+
+def _check_png_chunks(data, source: str) -> None:
+    view = memoryview(data)
+    if bytes(view[:8]) != b"\x89PNG\r\n\x1a\n":
+        return
+    pos, total = 8, len(view)
+    while pos + 8 <= total:
+        length = struct.unpack(">I", view[pos:pos + 4])[0]
+        kind = bytes(view[pos + 4:pos + 8])
+        if length > total - pos - 12:
+            raise HbvprError(f"image {source} is a corrupt or truncated PNG: chunk {kind!r} declares {length:,} "
+                             f"bytes, {max(total - pos - 12, 0):,} are left in the file")
+        pos += 12 + length
+        if kind == b"IEND":
+            return
 
 
 def _png(b: bytes):

@@ -1,0 +1,49 @@
+"""Bounded in-suite fuzzing of the readers (.hbvpr, .tflite, ground truth, images): seeded mutations.
+
+Each target runs its cases in one child process (``tests/fuzz/harness.py``) under an address-space
+``setrlimit``, so a mutated file that makes a reader allocate what its header declares fails the test
+(MemoryError) instead of swapping the machine. Every case must give a valid result or an ``HbvprError``
+with a one-line message naming the file -- what the CLI prints as ``hbvpr: error: ...`` with exit status 2.
+The same seeds and runners drive ``make fuzz`` (atheris, coverage-guided, for longer runs).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+HARNESS = Path(__file__).resolve().parent / "fuzz" / "harness.py"
+CASES = {"hbvpr": 120, "tflite": 100, "gt": 150, "image": 100}  # 470 cases, well under a minute on 2 cores
+ADDRESS_SPACE_MB = 3072
+
+
+@pytest.mark.slow
+def test_fuzzed_readers_give_a_result_or_a_clear_error():
+    env = {**os.environ, "OPENCV_LOG_LEVEL": "OFF"}
+    procs = {t: subprocess.Popen([sys.executable, str(HARNESS), t, str(n), "20261214", str(ADDRESS_SPACE_MB)],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+             for t, n in CASES.items()}
+    summaries, problems = {}, []
+    for target, proc in procs.items():
+        try:
+            out, err = proc.communicate(timeout=240)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, err = proc.communicate()
+            problems.append(f"{target}: timed out (a hang?)")
+            continue
+        if proc.returncode != 0 or not out.strip():
+            problems.append(f"{target}: harness exited {proc.returncode}: {err[-1500:]}")
+            continue
+        summary = json.loads(out.strip().splitlines()[-1])
+        summaries[target] = summary
+        problems += [f"{target} case {f['case']} ({f['file']}): {f['error']}" for f in summary["failures"]]
+    assert not problems, "\n".join(problems[:20])
+    for target, s in summaries.items():
+        assert s["ok"] + s["refused"] == CASES[target]
+        assert s["refused"] > 0, f"{target}: no mutation was refused, the mutator does nothing"
