@@ -35,31 +35,42 @@ def declared_size(data) -> tuple[int, int] | None:
 
 def check_header(data, source: str) -> None:
     """Raise HbvprError when ``data`` declares more than ``limits.max_image_pixels`` pixels or bad PNG chunks."""
-    _check_png_chunks(data, source)
+    problem = header_problem(data)
+    if problem:
+        raise HbvprError(f"image {source} {problem}")
+
+
+def header_problem(data) -> str | None:
+    """Return why ``data`` must not be decoded (pixel limit, PNG chunk beyond the file), or None."""
+    problem = _png_chunk_problem(data)
+    if problem:
+        return problem
     size = declared_size(data)
     if size is None:
-        return
+        return None
     lim = limits.current().max_image_pixels
     w, h = size
     if w * h > lim:
-        raise HbvprError(f"image {source} declares {w}x{h} = {w * h:,} pixels, above the limit of {lim:,} "
-                         "(max_image_pixels; --max-image-pixels or HBVPR_MAX_IMAGE_PIXELS)")
+        return (f"declares {w}x{h} = {w * h:,} pixels, above the limit of {lim:,} "
+                "(max_image_pixels; --max-image-pixels or HBVPR_MAX_IMAGE_PIXELS)")
+    return None
 
 
-def _check_png_chunks(data, source: str) -> None:
-    view = memoryview(data)
+def _png_chunk_problem(data) -> str | None:
+    view = memoryview(data).cast("B")
     if bytes(view[:8]) != b"\x89PNG\r\n\x1a\n":
-        return
+        return None
     pos, total = 8, len(view)
     while pos + 8 <= total:
         length = struct.unpack(">I", view[pos:pos + 4])[0]
         kind = bytes(view[pos + 4:pos + 8])
         if length > total - pos - 12:
-            raise HbvprError(f"image {source} is a corrupt or truncated PNG: chunk {kind!r} declares {length:,} "
-                             f"bytes, {max(total - pos - 12, 0):,} are left in the file")
+            return (f"is a corrupt or truncated PNG: chunk {kind!r} declares {length:,} bytes, "
+                    f"{max(total - pos - 12, 0):,} are left in the file")
         pos += 12 + length
         if kind == b"IEND":
-            return
+            return None
+    return None
 
 
 def _png(b: bytes):

@@ -84,6 +84,9 @@ def test_describe_inputs_and_errors(hb1, data_dir, tmp_path):
     assert np.array_equal(hb1.describe(small), d[:1])
     prepared = np.stack([prepare_image(small), prepare_image(big)])
     assert np.array_equal(hb1.describe(prepared), d)
+    assert np.array_equal(hb1.describe(prepared[1]), d[1:])  # one prepared image, as forward accepts it
+    with pytest.raises(HbvprError, match="forward expects float32"):
+        hb1.describe(prepared[:, :100])
     gray = rng.integers(0, 256, (30, 30), dtype=np.uint8)
     assert hb1.describe([gray]).shape == (1, 9216)
     bad = tmp_path / "bad.jpg"

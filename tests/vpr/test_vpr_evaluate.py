@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import pickle
 
 import numpy as np
@@ -181,3 +182,25 @@ def test_per_query_rows_and_pr_thresholds(small_folders, tiny, cache_env):
         accepted = [r for r in rows if r["score"] >= t]
         assert p == pytest.approx(sum(r["correct"] for r in accepted) / len(accepted))
     assert res["precision_at"]["1"] == pytest.approx(res["tp_pct"] / 100)
+
+
+@pytest.mark.parametrize("bad", ["loop", "dangling", "huge_header"])
+def test_symlink_loops_and_hostile_headers_are_named_or_skipped(tiny, small_folders, cache_env, bad):
+    ref, query = small_folders
+    if bad == "loop":  # a.png -> b.png -> a.png: the folder stays listable
+        os.symlink(ref / "zz_b.png", ref / "zz_a.png")
+        os.symlink(ref / "zz_a.png", ref / "zz_b.png")
+        name, reason = "zz_a.png", "Too many levels of symbolic links"
+    elif bad == "dangling":
+        os.symlink(ref / "missing.png", ref / "zz_a.png")
+        name, reason = "zz_a.png", "No such file"
+    else:
+        (ref / "zz_a.png").write_bytes(b"P6\n100000 100000\n255\n")  # a 21-byte PPM header
+        name, reason = "zz_a.png", "declares 100000x100000 = 10,000,000,000 pixels, above the limit of 100,000,000"
+    from hbvpr.errors import HbvprError
+
+    with pytest.raises(HbvprError, match=f"{name}: {reason}"):
+        evaluate([tiny], ref=ref, query=query, tolerance=0, progress=False)
+    with pytest.warns(UserWarning, match="skipping unreadable image"):
+        (res,) = evaluate([tiny], ref=ref, query=query, tolerance=0, skip_bad_images=True, progress=False)
+    assert res["n_ref"] == 12 and any(s.endswith(name) for s in res["skipped_images"])

@@ -248,11 +248,12 @@ class EngineModel:
         """Compute L2-normalized descriptors float32 [N, 9216] for images.
 
         ``images``: a list of paths / uint8 RGB arrays of any size, one uint8 image [H, W, 3], a uint8
-        batch [N, H, W, 3], or an already prepared float32 batch [N, 227, 227, 3] (``prepare`` outputs).
+        batch [N, H, W, 3], or an already prepared float32 batch [N, 227, 227, 3] or image [227, 227, 3]
+        (``prepare`` outputs).
         d = flatten(forward(x)) / ||flatten(forward(x))||_2 (a zero vector stays zero).
         """
         if isinstance(images, np.ndarray) and images.dtype == np.float32:
-            batch = images
+            batch = self._check_input(images)  # one prepared image [227, 227, 3] is a batch of one, as in forward
         else:
             if isinstance(images, np.ndarray) and images.dtype == np.uint8 and images.ndim == 3:
                 images = [images]

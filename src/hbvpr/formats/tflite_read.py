@@ -67,7 +67,10 @@ def parse_tflite(data: bytes, name: str = "model", source: str = "<bytes>") -> E
     graph = EngineGraph(name=name, input_shape=input_shape, ops=ops,
                         metadata={"source": source, "format": "tflite",
                                   "sha256": hashlib.sha256(data).hexdigest()})
-    inferred = graph.validate()
+    try:
+        inferred = graph.validate()
+    except HbvprError as exc:
+        raise HbvprError(f"{source}: {exc}") from None
     for op, shape, declared in zip(ops, inferred, reader.out_shapes):
         if [1, *shape] != declared:
             raise HbvprError(f"{source}: op {op.name!r} ({op.kind}) computes shape {[1, *shape]} but the file "

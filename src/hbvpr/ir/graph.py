@@ -24,6 +24,13 @@ Op kinds, their ``params`` and ``arrays`` (shapes per image, NHWC, batch axis om
 
 Every op has a ``name`` (e.g. ``conv1``) and a ``stage``: ``"first"`` for the first-stage ops (HB-DS
 depthwise + quantize + 1x1 bconv, or FloppyNet's float conv), ``"rest"`` otherwise.
+
+``validate()`` is strict, so a graph that passes it runs with bounded memory: every integer parameter is
+a true int (no bool, float or scalar-for-pair) in a range sane for a 227x227 network (``MAX_*`` below:
+the authors' models use strides <= 4, kernels <= 11, depth multipliers <= 48, <= 256 channels); every
+tensor of one image and every kernel intermediate (a padded copy of a conv input) must fit
+``limits.max_tensor_bytes``; every float array must be finite (a NaN/inf weight, bias, batch-norm
+constant or multiplier is refused naming the op and the array: the kernel paths would disagree on it).
 """
 
 from __future__ import annotations
@@ -32,12 +39,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .. import limits
 from ..errors import HbvprError
 
 OP_KINDS = ("depthwise_conv2d", "conv2d", "quantize", "bconv2d", "max_pool2d", "mul", "add")
 PADDINGS = ("SAME", "VALID")
 ACTIVATIONS = ("NONE", "RELU", "RELU6", "RELU_N1_TO_1")
 STAGES = ("first", "rest")
+MAX_INPUT_SIDE = 4096
+MAX_CHANNELS = 65536
+MAX_KERNEL = 64
+MAX_STRIDE = 16
+MAX_DEPTH_MULTIPLIER = 256
+MAX_OPS = 1024
+MAX_NAME_CHARS = 200
 
 # kind -> (required params, {array name: dtype})
 _SCHEMA: dict[str, tuple[tuple[str, ...], dict[str, type]]] = {
@@ -93,17 +108,29 @@ class EngineGraph:
 
     @classmethod
     def from_spec(cls, spec: dict, arrays: dict) -> "EngineGraph":
-        """Rebuild a graph from ``to_spec()`` output; raise HbvprError when inconsistent."""
-        try:
-            ops = []
-            for i, o in enumerate(spec["ops"]):
-                ops.append(Op(kind=o["kind"], name=o["name"], stage=o.get("stage", "rest"),
-                              params=dict(o.get("params", {})),
-                              arrays={k: np.asarray(arrays[f"{i}/{k}"]) for k in o.get("arrays", [])}))
-            graph = cls(name=str(spec["name"]), input_shape=tuple(int(v) for v in spec["input_shape"]),
-                        ops=ops, metadata=dict(spec.get("metadata", {})))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise HbvprError(f"malformed engine graph: {exc!r}") from None
+        """Rebuild a graph from ``to_spec()`` output (strictly typed); raise HbvprError when inconsistent."""
+        if not isinstance(spec, dict) or not isinstance(spec.get("ops"), list):
+            raise HbvprError("malformed engine graph: expected an object with an 'ops' list")
+        if len(spec["ops"]) > MAX_OPS:
+            raise HbvprError(f"malformed engine graph: {len(spec['ops'])} ops (at most {MAX_OPS})")
+        ops = []
+        for i, o in enumerate(spec["ops"]):
+            if (not isinstance(o, dict) or not isinstance(o.get("params", {}), dict)
+                    or not isinstance(o.get("arrays", []), list)
+                    or not all(isinstance(k, str) for k in o.get("arrays", []))):
+                raise HbvprError(f"malformed engine graph: op {i} is not {{kind, name, stage, params, arrays}}")
+            missing = [k for k in o.get("arrays", []) if f"{i}/{k}" not in arrays]
+            if "kind" not in o or "name" not in o or missing:
+                raise HbvprError(f"malformed engine graph: op {i} lacks {'kind/name' if not missing else missing}")
+            ops.append(Op(kind=o["kind"], name=o["name"], stage=o.get("stage", "rest"), params=dict(o.get("params", {})),
+                          arrays={k: np.asarray(arrays[f"{i}/{k}"]) for k in o["arrays"]}))
+        shape = spec.get("input_shape")
+        if not isinstance(shape, list) or not all(type(v) is int for v in shape):
+            raise HbvprError(f"malformed engine graph: input_shape must be a list of integers, got {shape!r}")
+        metadata = spec.get("metadata", {})
+        if not isinstance(metadata, dict):
+            raise HbvprError("malformed engine graph: metadata must be an object")
+        graph = cls(name=spec.get("name"), input_shape=tuple(shape), ops=ops, metadata=dict(metadata))
         graph.validate()
         return graph
 
@@ -113,16 +140,25 @@ class EngineGraph:
 
         Raises HbvprError naming the op at fault.
         """
-        if len(self.input_shape) != 3 or min(self.input_shape) < 1:
-            raise HbvprError(f"model {self.name}: input shape {self.input_shape} is not [H, W, C]")
-        shape = tuple(int(v) for v in self.input_shape)
+        if not isinstance(self.name, str) or not 0 < len(self.name) <= MAX_NAME_CHARS:
+            raise HbvprError(f"model name must be a string of 1..{MAX_NAME_CHARS} characters, got {self.name!r:.80}")
+        if not isinstance(self.input_shape, (list, tuple)) or len(self.input_shape) != 3:
+            raise HbvprError(f"model {self.name}: input shape {self.input_shape!r:.80} is not [H, W, C]")
+        desc = f"model {self.name}: input shape"
+        shape = (_int(desc, self.input_shape[0], "height", 1, MAX_INPUT_SIDE),
+                 _int(desc, self.input_shape[1], "width", 1, MAX_INPUT_SIDE),
+                 _int(desc, self.input_shape[2], "channels", 1, MAX_CHANNELS))
+        _check_bytes(f"model {self.name}: input", shape[0] * shape[1] * shape[2] * 4)
         packed = False  # whether the current tensor is bit-packed int32
         channels = shape[2]  # logical channels (for packed tensors: number of ±1 channels)
         shapes = []
-        if not self.ops:
+        if not isinstance(self.ops, list) or not self.ops:
             raise HbvprError(f"model {self.name}: graph has no ops")
+        if len(self.ops) > MAX_OPS:
+            raise HbvprError(f"model {self.name}: {len(self.ops)} ops, at most {MAX_OPS} are supported")
         for op in self.ops:
             shape, packed, channels = _check_op(self.name, op, shape, packed, channels)
+            _check_bytes(f"model {self.name}: output of op {op.name!r}", shape[0] * shape[1] * shape[2] * 4)
             shapes.append(shape)
         if packed:
             raise HbvprError(f"model {self.name}: graph output is bit-packed; only float32 output is supported")
@@ -142,13 +178,39 @@ def conv_output_size(size: int, kernel: int, stride: int, padding: str) -> tuple
     return out, pad_total // 2
 
 
-def _pair(op_desc: str, value, what: str) -> tuple[int, int]:
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        value = [int(value), int(value)]
+def _is_int(value) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _int(desc: str, value, what: str, lo: int, hi: int) -> int:
+    """Return ``value`` as int when it is a true integer in [lo, hi]; HbvprError naming ``what`` otherwise."""
+    if not _is_int(value) or not lo <= value <= hi:
+        raise HbvprError(f"{desc}: {what} must be an integer in {lo}..{hi}, got {value!r:.80}")
+    return int(value)
+
+
+def _pair(op_desc: str, value, what: str, hi: int) -> tuple[int, int]:
     if (not isinstance(value, (list, tuple)) or len(value) != 2
-            or not all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1 for v in value)):
-        raise HbvprError(f"{op_desc}: {what} must be a pair of positive ints, got {value!r}")
+            or not all(_is_int(v) and 1 <= v <= hi for v in value)):
+        raise HbvprError(f"{op_desc}: {what} must be a pair [h, w] of integers in 1..{hi}, got {value!r:.80}")
     return int(value[0]), int(value[1])
+
+
+def _check_bytes(what: str, nbytes: int) -> None:
+    lim = limits.current().max_tensor_bytes
+    if nbytes > lim:
+        raise HbvprError(f"{what} needs {limits.format_bytes(nbytes)} per image, above the limit of "
+                         f"{limits.format_bytes(lim)} (max_tensor_bytes; --max-tensor-bytes or HBVPR_MAX_TENSOR_BYTES)")
+
+
+def _check_finite(desc: str, op: "Op") -> None:
+    for key, arr in op.arrays.items():
+        if isinstance(arr, np.ndarray) and arr.dtype.kind == "f":
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                where = np.unravel_index(int(np.argmax(bad)), arr.shape)
+                raise HbvprError(f"{desc}: array {key!r} holds {int(bad.sum())} non-finite value(s) (NaN or "
+                                 f"infinity), the first at {list(map(int, where))}: {arr[where]}")
 
 
 def _check_array(op_desc: str, op: Op, key: str, dtype, shape: tuple) -> None:
@@ -163,7 +225,11 @@ def _check_array(op_desc: str, op: Op, key: str, dtype, shape: tuple) -> None:
 
 def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
     """Check one op against the incoming tensor; return (out shape, out packed, out channels)."""
-    desc = f"model {model}: op {op.name!r} ({op.kind})"
+    if not isinstance(op, Op) or not isinstance(op.name, str) or not isinstance(op.kind, str):
+        raise HbvprError(f"model {model}: malformed op {op!r:.120} (kind and name must be strings)")
+    if not isinstance(op.params, dict) or not isinstance(op.arrays, dict):
+        raise HbvprError(f"model {model}: op {op.name!r:.80}: params and arrays must be dicts")
+    desc = f"model {model}: op {op.name[:MAX_NAME_CHARS]!r} ({op.kind[:40]})"
     if op.kind not in _SCHEMA:
         raise HbvprError(f"{desc}: unsupported op kind; supported: {', '.join(OP_KINDS)}")
     if op.stage not in STAGES:
@@ -175,7 +241,8 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
     for key, dtype in dtypes.items():
         if not isinstance(op.arrays.get(key), np.ndarray):
             raise HbvprError(f"{desc}: missing array {key!r}")
-    if "padding" in op.params and op.params["padding"] not in PADDINGS:
+    _check_finite(desc, op)
+    if "padding" in op.params and (not isinstance(op.params["padding"], str) or op.params["padding"] not in PADDINGS):
         raise HbvprError(f"{desc}: padding must be SAME or VALID, got {op.params['padding']!r}")
     h, w, c = shape
     if op.kind in ("depthwise_conv2d", "conv2d", "max_pool2d", "mul", "add") and packed:
@@ -189,15 +256,13 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
     if op.kind in ("mul", "add"):
         _check_array(desc, op, "constant", np.float32, (c,))
         return shape, False, c
-    stride = _pair(desc, op.params["stride"], "stride")
+    stride = _pair(desc, op.params["stride"], "stride", MAX_STRIDE)
     if op.kind == "max_pool2d":
-        fh, fw = _pair(desc, op.params["filter"], "filter")
+        fh, fw = _pair(desc, op.params["filter"], "filter", MAX_KERNEL)
         kh, kw = fh, fw
         out_c = c
     elif op.kind == "depthwise_conv2d":
-        mult = op.params["depth_multiplier"]
-        if not isinstance(mult, (int, np.integer)) or mult < 1:
-            raise HbvprError(f"{desc}: depth_multiplier must be a positive int, got {mult!r}")
+        mult = _int(desc, op.params["depth_multiplier"], "depth_multiplier", 1, MAX_DEPTH_MULTIPLIER)
         wts = op.arrays["weights"]
         if wts.ndim != 3:
             raise HbvprError(f"{desc}: weights must be [KH, KW, C*M], got shape {list(wts.shape)}")
@@ -214,12 +279,11 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
         _check_array(desc, op, "bias", np.float32, (out_c,))
     else:  # bconv2d
         cin = op.params["channels_in"]
-        if not isinstance(cin, (int, np.integer)) or cin != channels:
-            raise HbvprError(f"{desc}: channels_in {cin!r} does not match the input's {channels} channels")
-        if op.params["activation"] not in ACTIVATIONS:
-            raise HbvprError(f"{desc}: unsupported activation {op.params['activation']!r}")
-        if op.params["pad_values"] not in (0, 1):
-            raise HbvprError(f"{desc}: pad_values must be 0 or 1, got {op.params['pad_values']!r}")
+        if not _is_int(cin) or cin != channels:
+            raise HbvprError(f"{desc}: channels_in {cin!r:.80} does not match the input's {channels} channels")
+        if not isinstance(op.params["activation"], str) or op.params["activation"] not in ACTIVATIONS:
+            raise HbvprError(f"{desc}: unsupported activation {op.params['activation']!r:.80}")
+        _int(desc, op.params["pad_values"], "pad_values", 0, 1)
         fb = op.arrays["filter_bits"]
         if fb.ndim != 4:
             raise HbvprError(f"{desc}: filter_bits must be [O, KH, KW, words], got shape {list(fb.shape)}")
@@ -229,6 +293,11 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
         _check_array(desc, op, "post_bias", np.float32, (out_c,))
     if kh < 1 or kw < 1 or out_c < 1:
         raise HbvprError(f"{desc}: empty kernel or no output channels")
+    if kh > MAX_KERNEL or kw > MAX_KERNEL or out_c > MAX_CHANNELS:
+        raise HbvprError(f"{desc}: kernel {kh}x{kw} with {out_c} output channels is beyond the supported "
+                         f"{MAX_KERNEL}x{MAX_KERNEL} kernels and {MAX_CHANNELS} channels")
+    # c: float channels, or int32 words of a bit-packed input (4 bytes each either way)
+    _check_bytes(f"{desc}: padded input copy", c * (h + kh + stride[0]) * (w + kw + stride[1]) * 4)
     oh, pt = conv_output_size(h, kh, stride[0], op.params["padding"])
     ow, pl = conv_output_size(w, kw, stride[1], op.params["padding"])
     if oh < 1 or ow < 1:
