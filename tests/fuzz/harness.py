@@ -132,15 +132,15 @@ def mutate_json(value, rng: random.Random):
 
     value = json.loads(json.dumps(value))
     walk(value, None, None)
-    for _ in range(rng.randint(1, 3)):
+    for _ in range(rng.choice((1, 1, 1, 2, 3))):
         parent, key = rng.choice(nodes[1:])
         old = parent[key]
         r = rng.random()
-        if r < 0.4 and isinstance(old, int) and not isinstance(old, bool):
-            new = rng.choice([old * rng.choice((1000, 40000, -1)), old + 0.5, str(old), [old], old + 1])
+        if r < 0.5 and isinstance(old, int) and not isinstance(old, bool):
+            new = rng.choice([old * rng.choice((2, 1000, 40000, -1)), old + 0.5, str(old), [old], old + 1, 0])
         elif r < 0.5:
             new = [old]
-            for _ in range(rng.choice((40, 100000))):
+            for _ in range(rng.choice((30, 40, 300))):
                 new = [new]
         else:
             new = rng.choice(_JSON_VALUES)
@@ -157,20 +157,22 @@ def mutate_hbvpr_graph(path: Path, rng: random.Random, out: Path) -> None:
     document = json.loads(members["graph_json"].tobytes())
     part = rng.choice(("graph", "arrays", "graph"))
     document[part] = mutate_json(document[part], rng)
-    if rng.random() < 0.3 and isinstance(document.get("arrays"), list):  # reshape an array consistently
-        items = [i for i in document["arrays"] if isinstance(i, dict) and i.get("member") in members]
+    if rng.random() < 0.15 and isinstance(document.get("arrays"), list):  # reshape an array consistently
+        items = [i for i in document["arrays"] if isinstance(i, dict) and isinstance(i.get("member"), str) and i["member"] in members]
         if items:
             item = rng.choice(items)
             arr = members[item["member"]]
-            new_shape = [max(1, s * rng.choice((1, 2, 3))) for s in arr.shape]
+            new_shape = [max(1, d * rng.choice((1, 2, 3))) for d in arr.shape]
             members[item["member"]] = np.resize(arr, new_shape)
             item["shape"] = new_shape
     try:
         entries = [(i["key"], members[i["member"]]) for i in document["arrays"]]
         document["payload_sha256"] = payload_sha256(entries)
-    except (KeyError, TypeError, AttributeError, ValueError):
+    except (KeyError, TypeError, AttributeError, ValueError, UnicodeEncodeError):
         pass  # the reader must refuse the malformed array list itself
     text = json.dumps(document, allow_nan=True)
+    if rng.random() < 0.05:  # nesting far beyond Python's recursion limit, as raw text
+        text = text.replace('"metadata": {', '"metadata": {"deep": ' + "[" * 100000 + "]" * 100000 + ", ", 1)
     members["graph_json"] = np.frombuffer(text.encode(), np.uint8)
     with open(out, "wb") as fh:
         np.savez(fh, **members)
