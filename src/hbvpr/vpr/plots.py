@@ -1,4 +1,11 @@
-"""PR-curve figures (PNG), one per dataset with every method; matplotlib is imported lazily (Agg)."""
+"""Figures (PNG; matplotlib imported lazily, Agg backend): PR curves, similarity matrices, loop events.
+
+- ``plot_pr_curves``: one PR figure per dataset with every method.
+- ``plot_similarity``: a ``[n_query, n_ref]`` similarity matrix with the ground-truth band and each
+  query's chosen (best) reference marked correct or wrong.
+- ``plot_loop_events``: a loop-closure run's score per frame, coloured by decision, with the threshold.
+- ``plot_trajectory``: positions in metres with one line per loop closure (green correct, red wrong).
+"""
 
 from __future__ import annotations
 
@@ -20,18 +27,8 @@ def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir)
 
     Each curve is drawn through the (recall 0, precision 1) end point, as its AUC is computed.
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=True)
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise HbvprError("--plot needs matplotlib: pip install matplotlib") from None
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HbvprError(f"cannot create plot folder {out_dir}: {exc.strerror or exc}") from None
+    plt = pyplot()
+    out_dir = plot_dir(out_dir)
     written = []
     for dataset, items in curves.items():
         fig, ax = plt.subplots(figsize=(5.5, 4.5), dpi=120)
@@ -50,6 +47,33 @@ def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir)
     return written
 
 
+def pyplot():
+    """Return ``matplotlib.pyplot`` on the Agg backend; HbvprError naming the extra if missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=True)
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise HbvprError("--plot needs matplotlib: pip install matplotlib") from None
+    return plt
+
+
+def plot_dir(out_dir) -> Path:
+    """Create the figure folder ``out_dir`` (and parents); HbvprError if it cannot be made."""
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HbvprError(f"cannot create plot folder {out_dir}: {exc.strerror or exc}") from None
+    return out_dir
+
+
+def safe_name(name: str) -> str:
+    """Return ``name`` with every run of characters other than letters, digits, ``_.-`` as one ``_``."""
+    return _safe(name)
+
+
 def save_figure(fig, path: Path, plt) -> None:
     """Write ``fig`` to ``path`` (tight bounding box) and close it; an OSError becomes an HbvprError."""
     try:
@@ -58,3 +82,137 @@ def save_figure(fig, path: Path, plt) -> None:
         raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
     finally:
         plt.close(fig)
+
+
+def _block_max(a: np.ndarray, max_side: int) -> tuple[np.ndarray, int, int]:
+    """Downsample ``a`` [H, W] by the maximum over blocks so that no side exceeds ``max_side``."""
+    fy = max(1, -(-a.shape[0] // max_side))
+    fx = max(1, -(-a.shape[1] // max_side))
+    if fy == 1 and fx == 1:
+        return a, 1, 1
+    h, w = -(-a.shape[0] // fy) * fy, -(-a.shape[1] // fx) * fx
+    pad = np.full((h, w), -np.inf if a.dtype.kind == "f" else 0, dtype=a.dtype)
+    pad[: a.shape[0], : a.shape[1]] = a
+    return pad.reshape(h // fy, fy, w // fx, fx).max(axis=(1, 3)), fy, fx
+
+
+def plot_similarity(similarity: np.ndarray, gt: np.ndarray | None, path, *, title: str,
+                    max_side: int = 800) -> Path:
+    """Draw a similarity matrix ``[n_query, n_ref]`` (higher = more similar) as an image.
+
+    The ground truth (bool ``[n_query, n_ref]``) is outlined in white; each query's best reference
+    (argmax, ties to the lowest index) is a dot: green where ``gt`` says correct, red where wrong,
+    white without ground truth. Large matrices are shown by the maximum over blocks (``max_side`` pixels
+    per axis at most), so a bright match is never averaged away.
+    """
+    plt = pyplot()
+    path = Path(path)
+    s = np.asarray(similarity, dtype=np.float32)
+    nq, nr = s.shape
+    shown, fy, fx = _block_max(s, max_side)
+    finite = shown[np.isfinite(shown)]
+    lo, hi = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99.5))) if finite.size else (0.0, 1.0)
+    fig, ax = plt.subplots(figsize=(7, 7 * min(2.0, max(0.3, nq / max(nr, 1)))), dpi=120)
+    extent = (-0.5, nr - 0.5, nq - 0.5, -0.5)
+    im = ax.imshow(shown, cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1e-6, aspect="auto",
+                   interpolation="nearest", extent=extent)
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="similarity (higher = more similar)")
+    best = np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1)
+    q = np.arange(nq)
+    size = 14 if nq <= 100 else (6 if nq <= 1000 else 2)
+    if gt is not None:
+        g = np.asarray(gt, dtype=bool)
+        gshown, _, _ = _block_max(g.astype(np.uint8), max_side)
+        ax.contour(np.linspace(0, nr - 1, gshown.shape[1]), np.linspace(0, nq - 1, gshown.shape[0]), gshown,
+                   levels=[0.5], colors="white", linewidths=0.8)
+        ok = g[q, best]
+        ax.scatter(best[ok], q[ok], s=size, c="limegreen", marker="o", linewidths=0,
+                   label=f"best match correct ({int(ok.sum())}/{nq})")
+        ax.scatter(best[~ok], q[~ok], s=size, c="red", marker="o", linewidths=0,
+                   label=f"best match wrong ({int((~ok).sum())}/{nq})")
+        ax.plot([], [], color="white", lw=0.8, label="ground truth")
+    else:
+        ax.scatter(best, q, s=size, c="white", marker="o", linewidths=0, label="best match")
+    ax.set_xlim(-0.5, nr - 0.5)
+    ax.set_ylim(nq - 0.5, -0.5)
+    ax.set_xlabel(f"reference index (0..{nr - 1})")
+    ax.set_ylabel(f"query index (0..{nq - 1})")
+    note = f" (block max {fy}x{fx})" if fy > 1 or fx > 1 else ""
+    ax.set_title(f"{title}{note}", fontsize=9)
+    ax.set_facecolor("black")
+    leg = ax.legend(loc="upper right", fontsize=7, framealpha=0.6, markerscale=max(1.0, 20.0 / size))
+    leg.get_frame().set_facecolor("gray")
+    save_figure(fig, path, plt)
+    return path
+
+
+STATUS_COLOURS = {"loop": "tab:green", "new_place": "tab:blue", "too_recent": "lightgray",
+                  "low_score": "tab:orange", "inconsistent": "tab:purple"}
+
+
+def plot_loop_events(scores: np.ndarray, statuses: list[str], threshold: float | None, path, *,
+                     title: str, correct: np.ndarray | None = None) -> Path:
+    """Draw a loop-closure run: the best-candidate score of every frame over the frame index.
+
+    ``scores`` float ``[n_frames]`` (NaN where a frame had no candidate), ``statuses`` one decision per frame
+    (``loop``, ``new_place``, ``too_recent``, ``low_score``, ``inconsistent``), the decision ``threshold`` as a
+    line; ``correct`` bool ``[n_frames]`` (for loop events, from the ground truth) marks wrong loops with a
+    red cross.
+    """
+    plt = pyplot()
+    path = Path(path)
+    sc = np.asarray(scores, dtype=np.float64)
+    st = np.asarray(statuses)
+    idx = np.arange(sc.size)
+    fig, ax = plt.subplots(figsize=(10, 3.6), dpi=120)
+    for status, colour in STATUS_COLOURS.items():
+        m = (st == status) & np.isfinite(sc)
+        if m.any():
+            ax.scatter(idx[m], sc[m], s=4 if status != "loop" else 7, c=colour, linewidths=0,
+                       label=f"{status.replace('_', ' ')} ({int((st == status).sum())})")
+    if correct is not None:
+        wrong = (st == "loop") & ~np.asarray(correct, dtype=bool)
+        if wrong.any():
+            ax.scatter(idx[wrong], sc[wrong], s=30, c="red", marker="x", linewidths=1.0,
+                       label=f"wrong loop ({int(wrong.sum())})")
+    if threshold is not None and np.isfinite(threshold):
+        ax.axhline(threshold, color="black", lw=0.8, ls="--", label=f"threshold {threshold:.4g}")
+    ax.set_xlabel("frame index")
+    ax.set_ylabel("score of the best candidate")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)
+    save_figure(fig, path, plt)
+    return path
+
+
+def plot_trajectory(xy: np.ndarray, loops: list[tuple[int, int, bool | None]], path, *, title: str) -> Path:
+    """Draw the route ``xy`` float ``[n_frames, 2]`` (metres) with a line per loop closure.
+
+    ``loops``: ``(frame, matched_frame, correct)``; green where correct, red where wrong, blue where no
+    ground truth says. Frames without a position (NaN) are left out.
+    """
+    plt = pyplot()
+    path = Path(path)
+    p = np.asarray(xy, dtype=np.float64)
+    fig, ax = plt.subplots(figsize=(6.5, 6.5), dpi=120)
+    ax.plot(p[:, 0], p[:, 1], color="0.4", lw=1.0, label="trajectory")
+    ok = wrong = unknown = 0
+    for i, j, correct in loops:
+        if not (np.isfinite(p[i]).all() and np.isfinite(p[j]).all()):
+            continue
+        colour = "tab:blue" if correct is None else ("limegreen" if correct else "red")
+        ok, wrong, unknown = ok + (correct is True), wrong + (correct is False), unknown + (correct is None)
+        ax.plot([p[i, 0], p[j, 0]], [p[i, 1], p[j, 1]], color=colour, lw=0.8, alpha=0.8)
+    for colour, label, n in (("limegreen", "loop closure, correct", ok), ("red", "loop closure, wrong", wrong),
+                             ("tab:blue", "loop closure", unknown)):
+        if n:
+            ax.plot([], [], color=colour, lw=0.8, label=f"{label} ({n})")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=7)
+    save_figure(fig, path, plt)
+    return path
