@@ -335,6 +335,10 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
     metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=final, topk_index=m.topk_index,
                               recall_denominator=config.recall_denominator)
     saved = _save_final(scoring, final, ds.name, describer.name)
+    if config.plot_dir is not None and final is not None:
+        from .plots import similarity_figure
+
+        similarity_figure(final, gt, config.plot_dir, ds.name, describer.name, cfg)
     del final
     # T_i on a quiet process: after the warm-up and the cache writes (their checksum and copy would take a
     # core); dense matching leaves no BLAS threads spinning (matching.dense_similarity)

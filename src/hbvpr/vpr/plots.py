@@ -96,6 +96,17 @@ def _block_max(a: np.ndarray, max_side: int) -> tuple[np.ndarray, int, int]:
     return pad.reshape(h // fy, fy, w // fx, fx).max(axis=(1, 3)), fy, fx
 
 
+def similarity_figure(similarity: np.ndarray, gt, out_dir, dataset: str, method: str, sequence=None) -> Path:
+    """Write ``similarity_<dataset>_<method>.png`` (``plot_similarity``) for one evaluation result.
+
+    ``gt`` a ``GroundTruth``; ``sequence`` the sequence step applied (its ``as_dict()`` goes in the title).
+    """
+    seq = "" if sequence is None else " after sequence " + ", ".join(f"{k} {v}" for k, v in sequence.as_dict().items()
+                                                                       if v is not None)
+    path = plot_dir(out_dir) / f"similarity_{_safe(dataset)}_{_safe(method)}.png"
+    return plot_similarity(similarity, gt.to_dense(), path, title=f"{method} on {dataset}: similarity{seq}")
+
+
 def plot_similarity(similarity: np.ndarray, gt: np.ndarray | None, path, *, title: str,
                     max_side: int = 800) -> Path:
     """Draw a similarity matrix ``[n_query, n_ref]`` (higher = more similar) as an image.
