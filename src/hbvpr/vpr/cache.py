@@ -100,7 +100,7 @@ class DescriptorCache:
             bad = [str(b) for b in record["bad_files"]]
             if record["crc32"] != _checksum(desc) or int(keep.sum()) != len(desc) or desc.ndim != 2:
                 raise ValueError("checksum mismatch")
-        except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
+        except (OSError, ValueError, KeyError, TypeError, EOFError, RecursionError) as exc:
             warnings.warn(f"hbvpr: corrupt descriptor cache entry {path} ({exc}); recomputing", stacklevel=2)
             self._drop(key)
             return None
