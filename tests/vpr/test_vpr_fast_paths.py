@@ -175,7 +175,8 @@ def test_pr_curve_points_hand_worked():
     from hbvpr.vpr.evaluate import pr_curve_points
 
     pts = pr_curve_points(c)
-    assert pts == {"recall": [0.0, 0.5, 1.0, 1.0], "precision": [1.0, 1.0, 2 / 3, 0.5]}
+    assert pts == {"recall": [0.0, 0.5, 1.0, 1.0], "precision": [1.0, 1.0, 2 / 3, 0.5],
+                   "threshold": [None, 0.9, 0.8, 0.5]}  # each point's score threshold; none for the end point
     assert pr_summary(c)[3] == pytest.approx(0.5 * 1.0 + 0.5 * (1.0 + 2 / 3) / 2)
 
 
