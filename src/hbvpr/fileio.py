@@ -1,4 +1,4 @@
-"""File helpers shared by every writer: atomic writes and file hashing.
+"""File helpers: atomic writes and file hashing (every writer), bounded text lines (CSV readers).
 
 An atomic write goes to a temporary file in the destination folder, is flushed and fsync'ed, and is
 then moved over the destination with ``os.replace``; on any failure (including KeyboardInterrupt)
@@ -59,3 +59,22 @@ def sha256_file(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
+
+
+MAX_TEXT_LINE_CHARS = 1 << 16  # one line of a CSV input (ground truth, positions)
+
+
+def bounded_lines(fh, what: str, max_chars: int = MAX_TEXT_LINE_CHARS) -> Iterator[str]:
+    """Yield the lines of text file ``fh``; HbvprError naming ``what`` for a line over ``max_chars``.
+
+    A text file without newlines would otherwise be read into memory whole by ``csv.reader``.
+    """
+    lineno = 0
+    while True:
+        line = fh.readline(max_chars + 1)
+        if not line:
+            return
+        lineno += 1
+        if len(line) > max_chars:
+            raise HbvprError(f"{what} line {lineno} is longer than {max_chars} characters (not a CSV file?)")
+        yield line

@@ -26,7 +26,6 @@ from dataclasses import dataclass, fields, replace
 from .errors import HbvprError
 
 MAX_JSON_DEPTH = 32  # nesting depth of graph JSON documents (a real one is 5 deep)
-MAX_TEXT_LINE_CHARS = 1 << 16  # one line of a CSV ground-truth file
 
 
 @dataclass(frozen=True)

@@ -139,3 +139,13 @@ def _pairs_csv(tmp_path, ref, query, tolerance):
     path = tmp_path / "pairs.csv"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def test_positions_csv_line_length_is_bounded(tmp_path):
+    from hbvpr.errors import HbvprError
+    from hbvpr.vpr.positions import read_positions_csv
+
+    path = tmp_path / "pos.csv"
+    path.write_text("a.jpg,1,2\n" + "b.jpg,1," + "9" * 100_000)  # no newline: csv would read it whole
+    with pytest.raises(HbvprError, match="pos.csv line 2 is longer than 65536 characters"):
+        read_positions_csv(path)

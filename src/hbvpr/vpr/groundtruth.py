@@ -33,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import arrayio, limits
+from .. import arrayio
 from ..errors import HbvprError
+from ..fileio import bounded_lines
 
 # VPR-Bench's GT files list windows that are not clipped at the top of the reference range
 # (GardensPoint q=199 lists refs 200, 201). Indices up to this far past the end are dropped silently;
@@ -315,7 +316,7 @@ def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> Ground
     try:
         with open(path, newline="") as fh:
             seen_row = False
-            for lineno, row in enumerate(csv.reader(_bounded_lines(fh, path)), start=1):
+            for lineno, row in enumerate(csv.reader(bounded_lines(fh, f"ground truth {path}")), start=1):
                 if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
                     continue
                 if not seen_row:
@@ -349,20 +350,6 @@ def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> Ground
     indptr = np.zeros(n_query + 1, np.int64)
     np.cumsum(np.bincount(rows, minlength=n_query), out=indptr[1:])
     return GroundTruth(indptr, keys - rows * n_ref, n_ref)
-
-
-def _bounded_lines(fh, path: Path):
-    """Yield the lines of text file ``fh``; HbvprError for a line over ``limits.MAX_TEXT_LINE_CHARS``."""
-    lineno = 0
-    while True:
-        line = fh.readline(limits.MAX_TEXT_LINE_CHARS + 1)
-        if not line:
-            return
-        lineno += 1
-        if len(line) > limits.MAX_TEXT_LINE_CHARS:
-            raise HbvprError(f"ground truth {path} line {lineno} is longer than {limits.MAX_TEXT_LINE_CHARS} "
-                             "characters (not a query,ref CSV file?)")
-        yield line
 
 
 def load_gt_file(path, query_names: list[str], ref_names: list[str]) -> GroundTruth:

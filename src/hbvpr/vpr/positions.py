@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
+from ..fileio import bounded_lines
 
 _NAME_COLUMNS = ("name", "image", "file", "filename", "path")
 _X_COLUMNS = ("x", "east", "utm_east", "easting", "e")
@@ -67,7 +68,7 @@ def read_positions_csv(path) -> dict[str, tuple[float, float]]:
     try:
         with open(path, newline="") as fh:
             first = True
-            for lineno, row in enumerate(csv.reader(fh), start=1):
+            for lineno, row in enumerate(csv.reader(bounded_lines(fh, f"positions {path}")), start=1):
                 if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
                     continue
                 if first:
