@@ -132,9 +132,10 @@ def _sequence_step(m, cfg, gt, *, block_source=None, what: str = "ground truth")
     """
     if _is_identity(cfg):
         return m, m.similarity, (None if cfg is None else 0.0)
-    from .sequence import apply_sequence, check_route_order, sequence_matches_blocked
+    from .sequence import apply_sequence, check_route_order, sequence_matches_blocked, warm_up
 
     check_route_order(gt, max_velocity=max(cfg.velocities), what=what)
+    warm_up()  # kernels loaded before the clock starts (sequence_s times the step, as T_i times warm calls)
     t0 = time.perf_counter()
     if m.similarity is not None:
         out = matches_from_similarity(apply_sequence(m.similarity, cfg))

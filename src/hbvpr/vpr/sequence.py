@@ -42,7 +42,6 @@ arithmetic is float64 (sums in order j = 0 .. L-1), the result float32.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -241,9 +240,19 @@ def _sequence_kernel(C, row0, col0, n_query, n_ref, q_lo, q_hi, r_lo, r_hi, anch
                 dst32[k] = best[k]
 
 
+def _kernel_input(s: np.ndarray) -> np.ndarray:
+    """Return s as a C-contiguous float64 ndarray (the one type the kernels are compiled for)."""
+    return np.ascontiguousarray(np.asarray(s), dtype=np.float64)
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernels, so that a timed call times only the step."""
+    apply_sequence(np.arange(6, dtype=np.float64).reshape(2, 3), sequence_config(2, contrast=2))
+
+
 def contrast_normalise(S, contrast: int) -> np.ndarray:
     """Return float64 [n_query, n_ref]: SeqSLAM's local contrast normalisation C of S (module docstring)."""
-    s = np.ascontiguousarray(_check_similarity(S), dtype=np.float64)
+    s = _kernel_input(_check_similarity(S))
     cfg = sequence_config(1, contrast=contrast, n_ref=s.shape[1])
     out = np.empty_like(s)
     _contrast_kernel(s, 0, s.shape[1], cfg.contrast // 2, 0, s.shape[1], out)
@@ -252,7 +261,7 @@ def contrast_normalise(S, contrast: int) -> np.ndarray:
 
 def _normalised(s: np.ndarray, cfg: SequenceConfig) -> np.ndarray:
     if cfg.contrast is None:
-        return np.ascontiguousarray(s, dtype=np.float64)
+        return _kernel_input(s)
     return contrast_normalise(s, cfg.contrast)
 
 
@@ -347,11 +356,11 @@ def sequence_matches_blocked(block, n_query: int, n_ref: int, cfg: SequenceConfi
         for qa in range(0, n_query, block_rows):
             qb = min(qa + block_rows, n_query)
             ga, gb = max(0, qa - a), min(n_query, qb - a + L - 1)
-            raw = np.ascontiguousarray(_check_similarity(block(ga, gb, sa, sb)), dtype=np.float64)
+            raw = _kernel_input(_check_similarity(block(ga, gb, sa, sb)))
             if raw.shape != (gb - ga, sb - sa):
                 raise HbvprError(f"similarity block has shape {raw.shape}, expected {(gb - ga, sb - sa)}")
             if cfg.contrast is None:
-                c = np.ascontiguousarray(raw[:, ca - sa:cb - sa])
+                c = _kernel_input(raw[:, ca - sa:cb - sa])
             else:
                 c = np.empty((gb - ga, cb - ca), np.float64)
                 _contrast_kernel(raw, sa, n_ref, half, ca, cb, c)
@@ -389,10 +398,3 @@ def check_route_order(gt, *, max_velocity: float = 1.0, what: str = "ground trut
         raise HbvprError(f"--sequence needs query and reference lists in traversal order along a route, but the "
                          f"{what}'s correct references jump by a median of {median:g} references between "
                          f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})")
-
-
-def timed_sequence(S, cfg: SequenceConfig) -> tuple[np.ndarray, float]:
-    """Return (``apply_sequence(S, cfg)``, seconds it took)."""
-    t0 = time.perf_counter()
-    out = apply_sequence(S, cfg)
-    return out, time.perf_counter() - t0
