@@ -330,6 +330,11 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
     m = match(q_desc, r_desc, metric=metric, n_bits=n_bits, matcher=config.matcher, k=max(RECALL_NS),
               threads=config.threads)
     cfg = scoring.config_for(describer)
+    if not _is_identity(cfg):  # sequence_s on a quiet process, like T_i: warm-up and cache writes done first
+        if warm_up is not None:
+            warm_up.wait()
+        if cache is not None:
+            cache.flush()
     blocks = None if _is_identity(cfg) or m.similarity is not None or config.matcher.startswith("faiss") else \
         _Similarity(q_desc, r_desc, metric, n_bits)
     m, final, seq_s = _sequence_step(m, cfg, gt, block_source=blocks, what=f"{ds.name} ground truth")
