@@ -32,6 +32,11 @@ def format_report(result: BenchmarkResult) -> str:
     """Return the readable multi-section text report of a BenchmarkResult."""
     lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)]
     lines += [format_row(row) for row in result.results]
+    randoms = list(dict.fromkeys(f"{r['model']} ({r['backend']})" for r in result.results
+                                 if str(r.get("weights", "")).startswith("random")))
+    if randoms:
+        lines += ["", f"Random weights (timing only; latency does not depend on the weight values): "
+                      f"{', '.join(randoms)}."]
     matches = [r for r in result.results if r.get("match_ms_per_query") is not None]
     if matches:
         lines += ["", "Matching time (separate from descriptor time):"]

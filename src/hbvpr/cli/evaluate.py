@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import csv
+import dataclasses
+import io
+import json
 import math
 from pathlib import Path
 
-from ..errors import HbvprError
+from ..fileio import atomic_write
 from ..vpr.config import EvaluateConfig
 from ._options import add_config_options, config_from_args
+from .outputs import prepare_output_dir, prepare_output_file
 
 TABLE_COLUMNS = ["method", "type", "T_i [ms]", "EP", "AUC", "TP%", "R@1", "R@5", "R@10"]
 
@@ -19,6 +24,9 @@ def add_parser(sub):
     groups = add_config_options(p, EvaluateConfig)
     out = groups["output"]
     out.add_argument("--json", type=Path, metavar="FILE", help='write {"results": [...]} as JSON')
+    out.add_argument("--per-query", type=Path, metavar="FILE.csv|.json",
+                     help="write each query's best reference, score, correctness and the rank of its first "
+                          "correct reference (1 = best match), per method")
     out.add_argument("--list", action="store_true", help="list the built-in methods and datasets, then exit")
     p.set_defaults(func=run)
     return p
@@ -45,7 +53,9 @@ def _sequence_label(result: dict) -> str:
 
 
 def format_table(results: list[dict]) -> str:
-    """Return the paper's Table I layout: one block per dataset, one row per method."""
+    """Return the paper's Table I layout: one block per dataset, one row per method (by its label)."""
+    from ..vpr.evaluate import result_label
+
     blocks = []
     for dataset in dict.fromkeys(r["dataset"] for r in results):
         rows = [r for r in results if r["dataset"] == dataset]
@@ -55,7 +65,7 @@ def format_table(results: list[dict]) -> str:
         body = []
         for r in rows:
             rec = r["recall_at"]
-            method = r["method"] + (" (binary)" if r.get("similarity") == "hamming" else "") + _sequence_label(r)
+            method = result_label(r) + _sequence_label(r)
             body.append([method, r["type"], _fmt(r.get("describe_ms"), ".2f"), _fmt(r["ep"], ".3f"),
                          _fmt(r["auc"], ".3f"), _fmt(r["tp_pct"], ".1f"), _fmt(rec.get("1"), ".3f"),
                          _fmt(rec.get("5"), ".3f"), _fmt(rec.get("10"), ".3f")])
@@ -67,6 +77,32 @@ def format_table(results: list[dict]) -> str:
         lines.extend(fmt_row(b) for b in body)
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
+
+
+PER_QUERY_COLUMNS = ["method", "dataset", "query", "query_index", "best_ref", "best_ref_index", "score", "correct",
+                     "first_correct_rank", "n_correct_refs"]
+
+
+def write_per_query(path: Path, per_query: list[tuple[str, str, list[dict]]]) -> None:
+    """Write per-query rows of each (method, dataset) as CSV (``PER_QUERY_COLUMNS``) or JSON, atomically.
+
+    JSON: ``{"per_query": [{"method", "dataset", "queries": [row, ...]}, ...]}``.
+    """
+    if path.suffix.lower() == ".json":
+        data = {"per_query": [{"method": m, "dataset": d, "queries": rows} for m, d, rows in per_query]}
+        text = json.dumps(data, indent=1) + "\n"
+    else:
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, PER_QUERY_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for method, dataset, rows in per_query:
+            for row in rows:
+                writer.writerow({"method": method, "dataset": dataset, **row,
+                                 "first_correct_rank": "" if row["first_correct_rank"] is None
+                                 else row["first_correct_rank"], "score": repr(row["score"])})
+        text = buf.getvalue()
+    with atomic_write(path, "--per-query file") as fh:
+        fh.write(text.encode())
 
 
 def _list() -> str:
@@ -90,18 +126,27 @@ def run(args) -> int:
         print(_list())
         return 0
 
-    results = evaluate(config=config_from_args(EvaluateConfig, args))
+    json_path = prepare_output_file(args.json, "--json")
+    per_query_path = prepare_output_file(args.per_query, "--per-query", (".csv", ".json"))
+    config = config_from_args(EvaluateConfig, args)
+    prepare_output_dir(config.plot_dir, "--plot")
+    prepare_output_file(config.save_similarity, "--save-similarity", (".npy",))
+    if per_query_path is not None:
+        config = dataclasses.replace(config, per_query=True)
+    results = evaluate(config=config)
+    per_query = [(r["method"], r["dataset"], r.pop("per_query")) for r in results if "per_query" in r]
     print(format_table(results))
     for r in results:
         if r.get("skipped_images"):
             print(f"skipped {len(r['skipped_images'])} unreadable image(s) for {r['method']}: "
                   + ", ".join(r["skipped_images"][:5]))
-    if args.json is not None:
-        try:
-            args.json.write_text(json_text({"results": results}) + "\n")
-        except OSError as exc:
-            raise HbvprError(f"cannot write --json file {str(args.json)!r}: {exc.strerror}") from None
-        print(f"wrote {args.json}")
+    if json_path is not None:
+        with atomic_write(json_path, "--json file") as fh:
+            fh.write((json_text({"results": results}) + "\n").encode())
+        print(f"wrote {json_path}")
+    if per_query_path is not None:
+        write_per_query(per_query_path, per_query)
+        print(f"wrote {per_query_path}")
     if args.plot_dir is not None:
         print(f"wrote PR curves to {args.plot_dir}")
     return 0

@@ -5,10 +5,11 @@ Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``typ
 "20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
 scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
 ("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
-``gt_rule``, ``skipped_images``, ``cache_hit``, ``precision_at`` {"1", "5", ...} (Precision@N),
-``sequence`` ({"length", "mode", "contrast", "velocities"} or None: single-image scores), ``sequence_s``
-(seconds of the sequence step, None without one), ``similarity_file`` (``save_similarity``'s file or
-None), and ``pr_curve`` {"recall": [...], "precision": [...], "threshold": [...]}: the points the AUC integrates, in
+``gt_rule``, ``skipped_images``, ``cache_hit``, ``weights`` ("pretrained", "random" or null for methods
+without learned weights; :func:`result_label` marks random ones), ``precision_at`` {"1", "5", ...}
+(Precision@N), ``sequence`` ({"length", "mode", "contrast", "velocities"} or None: single-image scores),
+``sequence_s`` (seconds of the sequence step, None without one), ``similarity_file`` (``save_similarity``'s
+file or None), and ``pr_curve`` {"recall": [...], "precision": [...], "threshold": [...]}: the points the AUC integrates, in
 decreasing-threshold order, the first being VPR-Bench's appended end point (R=0, P=1, threshold null),
 one more per distinct best-match score (so at most n_query + 1); point i accepts the queries whose best
 score is >= ``threshold[i]`` (pick an operating point from it); ``auc == trapezoid(precision, recall)``.
@@ -188,6 +189,30 @@ def per_query_rows(query_names, ref_names, best_index, best_score, metrics, gt) 
     return rows
 
 
+def weights_of(describer, kind: str) -> str | None:
+    """Return ``"random"`` (the describer's cache key says ``random_weights``), ``"pretrained"``, or None.
+
+    None for methods without learned weights (trainless baselines, precomputed scores).
+    """
+    if describer.cache_key().get("random_weights"):
+        return "random"
+    return "pretrained" if kind in ("BNN", "CNN") else None
+
+
+def result_label(result: dict) -> str:
+    """Return a result's display name: the method, ``(binary)`` for Hamming, ``(random weights)``.
+
+    Every table, plot and report shows results by this label, so accuracy computed with random weights
+    is never shown without the mark.
+    """
+    label = result["method"]
+    if result.get("similarity") == "hamming":
+        label += " (binary)"
+    if result.get("weights") == "random":
+        label += " (random weights)"
+    return label
+
+
 def json_text(obj, indent: int = 2) -> str:
     """Return ``obj`` as indented JSON text, lists of plain values (numbers, strings) kept on one line.
 
@@ -357,7 +382,8 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
                   describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
                   bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
                   gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit),
-                  sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s, similarity_file=saved)
+                  sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s, similarity_file=saved,
+                  weights=weights_of(describer, kind))
     if config.per_query:
         res["per_query"] = per_query_rows([p.name for p, k in zip(ds.query_paths, qry.keep) if k],
                                           [p.name for p, k in zip(ds.ref_paths, ref.keep) if k],
@@ -380,7 +406,7 @@ def evaluate(methods=None, dataset=None, config: EvaluateConfig | None = None, *
     config.check()
     if config.similarity is not None:
         res, met = _evaluate_scores(config)
-        curves = {res["dataset"]: [(res["method"], met.curve, met.auc)]}
+        curves = {res["dataset"]: [(result_label(res), met.curve, met.auc)]}
         results = [res]
     else:
         results, curves = _evaluate_methods(config)
@@ -437,5 +463,5 @@ def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, lis
         for d, kind, warm in describers:
             res, met = _evaluate_one(d, kind, ds, c, cache, warm_up=warm, scoring=scoring)
             results.append(res)
-            curves.setdefault(ds.name, []).append((res["method"], met.curve, met.auc))
+            curves.setdefault(ds.name, []).append((result_label(res), met.curve, met.auc))
     return results, curves

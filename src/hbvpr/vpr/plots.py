@@ -19,7 +19,9 @@ from .metrics import PrCurve
 
 
 def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9_.-]+", "_", name).strip("_") or "dataset"
+    """Return a readable file-name part: ``live->map`` -> ``live_to_map``, other odd characters -> ``_``."""
+    name = name.replace("->", "_to_")
+    return re.sub(r"_+", "_", re.sub(r"[^A-Za-z0-9_.-]+", "_", name)).strip("_.") or "dataset"
 
 
 def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir) -> list[Path]:

@@ -91,7 +91,8 @@ def get_describer(name: str, *, weights=None, allow_random_weights: bool = False
     run can list SeqSLAM next to them).
     """
     if _is_model_path(name):  # a missing file: HbvprError from catalog.resolve_model_file
-        return _factory(str(name), METHODS[_BNN[0]])(Path(name).stem, weights=str(name), threads=threads)
+        # labelled by file name with extension: hb12.hbvpr and hb12.tflite are two results, never merged
+        return _factory(str(name), METHODS[_BNN[0]])(Path(name).name, weights=str(name), threads=threads)
     key, spec = _lookup(str(name))
     if weights is not None and "weights" not in spec.options:
         raise HbvprError(f"method {key} has no weights (weights apply to BNN and CNN methods)")
