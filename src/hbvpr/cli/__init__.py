@@ -19,7 +19,7 @@ from importlib import import_module
 from ..errors import ConfigError, HbvprError
 from . import common
 
-COMMANDS = ["complexity", "benchmark", "evaluate", "study", "train", "export", "demo"]
+COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data"]
 
 
 def build_parser() -> argparse.ArgumentParser:

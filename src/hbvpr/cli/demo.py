@@ -5,6 +5,10 @@ BNNs (HB12-FN, FloppyNet) and every trainless baseline, prints the paper's Table
 the complexity accounting of the seven pretrained networks (paper Table II). The CNN references
 (VGG16, AlexNet, CALC) need user-supplied weights (``hbvpr evaluate --method VGG16 --weights FILE``)
 and are listed as skipped rather than run with random weights.
+
+Before evaluating, the demo installs what it needs and does not find: the paper's model files into
+``$HBVPR_MODELS`` and ``nordland_sample`` into ``$HBVPR_DATA``, from the authors' repositories (or the
+mirror ``$HBVPR_MIRROR``), sha256-checked (``hbvpr.downloads``); ``--no-fetch`` turns this off.
 """
 
 from __future__ import annotations
@@ -21,8 +25,30 @@ def add_parser(sub):
     p.add_argument("--methods", default=",".join(DEMO_METHODS),
                    help=f"comma-separated methods (default: {','.join(DEMO_METHODS)})")
     p.add_argument("--complexity-only", action="store_true", help="print only the complexity table")
+    p.add_argument("--no-fetch", action="store_true",
+                   help="do not download missing model files or nordland_sample (default: fetch them, "
+                        "sha256-checked, from the authors' repositories or $HBVPR_MIRROR)")
     p.set_defaults(func=run)
     return p
+
+
+def fetch_missing(methods: list[str], dataset: str) -> None:
+    """Install the paper models among ``methods`` and a fetchable ``dataset`` that are not found yet."""
+    from .. import catalog, downloads, paths
+    from ..vpr.datasets import DATASETS
+
+    models = [m for m in methods if catalog.catalog_model(m) is not None and catalog.find_model_file(m) is None]
+    if models:
+        mirror = downloads.mirror_from_env("models")
+        source = mirror or "the authors' GitHub repositories"
+        print(f"fetching {', '.join(models)} into {paths.models_dir() / 'lce'} from {source} (sha256-checked)")
+        downloads.fetch_models(models, mirror=mirror)
+    spec = DATASETS.get(dataset)
+    if spec is not None and dataset in downloads.FETCHABLE_DATASETS and not (
+            (paths.data_dir() / spec.ref).is_dir() and (paths.data_dir() / spec.query).is_dir()):
+        mirror = downloads.mirror_from_env("data")
+        print(f"fetching {dataset} into {paths.data_dir()} from {mirror or 'the HB-DS repository'} (sha256-checked)")
+        downloads.fetch_dataset(dataset, mirror=mirror)
 
 
 def run(args) -> int:
@@ -33,7 +59,10 @@ def run(args) -> int:
         from ..vpr.evaluate import evaluate
         from .evaluate import format_table
 
-        results = evaluate(args.methods, args.dataset, progress=False)
+        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        if not args.no_fetch:
+            fetch_missing(methods, args.dataset)
+        results = evaluate(methods, args.dataset, progress=False)
         print("Place recognition (paper Table I layout; T_i = median descriptor time per image, batch 1):")
         print(format_table(results))
         print(f"(not run: {', '.join(NEEDS_WEIGHTS)} need pretrained weights: "

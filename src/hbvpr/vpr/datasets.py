@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import paths
+from ..downloads import FETCHABLE_DATASETS
 from ..errors import HbvprError
 from . import groundtruth as gtmod
 from .images import list_images
@@ -120,6 +121,22 @@ def _rule_text(rule: str, tolerance: int) -> str:
     return "ground_truth_new.npy"
 
 
+def dataset_status() -> list[dict]:
+    """Return one row per built-in dataset: name, installed (bool), folders, ground-truth rule, source."""
+    root = paths.data_dir()
+    rows = []
+    for spec in DATASETS.values():
+        installed = (root / spec.ref).is_dir() and (root / spec.query).is_dir()
+        how = (f"hbvpr data fetch {spec.name}" if spec.name in FETCHABLE_DATASETS else spec.source)
+        rows.append({"name": spec.name, "installed": installed, "ref": str(root / spec.ref),
+                     "query": str(root / spec.query), "gt_rule": _rule_text(spec.rule, spec.tolerance),
+                     "get": how})
+    parts_ok = all(r["installed"] for r in rows if r["name"] in COMBINED_PARTS)
+    rows.append({"name": "combined", "installed": parts_ok, "ref": "", "query": "",
+                 "gt_rule": f"union of {', '.join(COMBINED_PARTS)}", "get": "install its five parts"})
+    return rows
+
+
 def _frame_numbers(files: list[Path], folder: Path) -> np.ndarray:
     try:
         return np.array([int(p.stem) for p in files], dtype=np.int64)
@@ -133,7 +150,8 @@ def _build(spec: DatasetSpec, root: Path) -> Dataset:
     if not ref_dir.is_dir() or not query_dir.is_dir():
         raise HbvprError(
             f"dataset '{spec.name}' not found under {root} (set HBVPR_DATA). Expected layout: "
-            f"{_layout(spec, root)}. Obtain it from {spec.source}."
+            f"{_layout(spec, root)}. Obtain it from {spec.source}"
+            + (f" or run `hbvpr data fetch {spec.name}`." if spec.name in FETCHABLE_DATASETS else ".")
         )
     refs = list_images(ref_dir, f"dataset '{spec.name}' reference folder")
     queries = list_images(query_dir, f"dataset '{spec.name}' query folder")

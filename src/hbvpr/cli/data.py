@@ -1,0 +1,53 @@
+"""`hbvpr data [list|fetch NAME]`: which datasets are installed, their ground-truth rule, where to get them."""
+
+from __future__ import annotations
+
+from .. import downloads, paths
+
+
+def add_parser(sub):
+    p = sub.add_parser("data", help="list the built-in datasets (installed?, ground truth, source), or fetch one",
+                       description="Show which built-in datasets are installed under $HBVPR_DATA, the ground-truth "
+                                   "rule of each, and where to get the others; `hbvpr data fetch nordland_sample` "
+                                   "downloads the paper's sample (sha256-checked).")
+    dsub = p.add_subparsers(dest="data_command", metavar="{list,fetch}")
+    dsub.add_parser("list", help="show the datasets (the default)",
+                    description="Show the built-in datasets under $HBVPR_DATA.").set_defaults(func=run_list)
+    fetch = dsub.add_parser("fetch", help="download a dataset hbvpr can fetch (nordland_sample)",
+                            description="Download nordland_sample (86 summer + 33 winter frames) from "
+                                        "bferrarini/Half-Binary-Depthwise-Separable-Module into $HBVPR_DATA, "
+                                        "verifying each file's sha256.")
+    fetch.add_argument("names", nargs="*", metavar="NAME", help="default: nordland_sample")
+    fetch.add_argument("--from", dest="mirror", metavar="DIR|URL",
+                       help="a mirror laid out like $HBVPR_DATA (nordland_sample/summer/...): a folder or an "
+                            "http(s):// URL")
+    fetch.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    fetch.set_defaults(func=run_fetch)
+    p.set_defaults(func=run_list)
+    return p
+
+
+def run_list(args) -> int:
+    from ..vpr.datasets import dataset_status
+
+    print(f"datasets under {paths.data_dir()} ($HBVPR_DATA):")
+    rows = dataset_status()
+    width = max(len(r["name"]) for r in rows)
+    for r in rows:
+        mark = "installed" if r["installed"] else "missing  "
+        print(f"  {r['name']:<{width}}  {mark}  correct: {r['gt_rule']}")
+        if r["ref"]:
+            print(f"  {'':<{width}}  {'':9}  folders: {r['ref']} -> {r['query']}")
+        if not r["installed"]:
+            print(f"  {'':<{width}}  {'':9}  get it: {r['get']}")
+    print("any folder pair: hbvpr evaluate --ref DIR --query DIR (--tolerance N | --gt FILE | --gt-meters M)")
+    return 0
+
+
+def run_fetch(args) -> int:
+    mirror = args.mirror or downloads.mirror_from_env("data")
+    for name in args.names or list(downloads.FETCHABLE_DATASETS):
+        counts = downloads.fetch_dataset(name, mirror=mirror, progress=not args.quiet)
+        print(f"{name}: {counts['fetched']} files fetched from {mirror or 'the HB-DS repository'} and verified, "
+              f"{counts['present']} already present (sha256 ok) in {paths.data_dir() / name}")
+    return 0
