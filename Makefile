@@ -16,7 +16,7 @@ endif
 export HBVPR_CACHE ?= $(abspath .cache/hbvpr)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 
-.PHONY: demo test install clean fuzz
+.PHONY: demo test test-boundscheck install clean fuzz
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -33,6 +33,14 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest
+	$(MAKE) test-boundscheck
+
+# Golden bit-exactness with numba's bounds checks on (both kernel paths, 1 and 2 threads), its own numba
+# cache (bounds-checked code must not mix with the normal cache). A subset of the models keeps it short:
+# HB1-FN (one packed word), HB12-FN (two words) and FloppyNet (the float conv), all 11 golden inputs.
+test-boundscheck: $(STAMP)
+	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=$(abspath .cache/numba-boundscheck) $(BIN)/python -m pytest -q \
+		tests/engine/test_engine_lce_golden.py -k "forward_is_bit_exact and (HB1-FN or HB12-FN or FloppyNet)"
 
 # Coverage-guided fuzzing of the readers (atheris) for FUZZ_SECONDS; prints cases/s. FUZZ_TARGET: hbvpr,
 # tflite, gt, image or all. Crashing inputs are written as crash-* in the current folder.

@@ -1,4 +1,4 @@
-"""The AMX int8-tile binary conv (engine/amx.py) gives exactly the popcount kernels' and the naive results."""
+"""The AMX int8-tile binary conv (engine/kernels/amx) gives exactly the popcount kernels' and the naive results."""
 
 import os
 import subprocess
@@ -9,8 +9,8 @@ import pytest
 
 import naive
 from hbvpr.engine import EngineModel
+from hbvpr.engine.kernels import amx
 from hbvpr.ir import EngineGraph, Op
-from hbvpr.engine import amx
 
 RNG = np.random.default_rng(11)
 
@@ -96,12 +96,12 @@ def test_amx_filter_layout_is_the_vnni_order_of_the_signs():
 
 @pytest.mark.parametrize("c,planes", [(96, 2), (64, 1), (8, 1)])
 def test_unpack_writes_signs_and_the_shifted_plane(c, planes):
-    from hbvpr.engine import kernels as K
+    from hbvpr.engine.kernels import SERIAL
 
     x_bits = naive.quantize(_f(2, 4, 5, c))
     length = 4 * 5 * c + 128
     out = np.zeros((2, planes, length), np.int8)
-    K.SERIAL["_unpack_pm1"](x_bits, c, amx.BYTE_TABLE, out)
+    SERIAL["unpack_pm1"](x_bits, c, amx.BYTE_TABLE, out)
     signs = naive.unpack(x_bits, c).astype(np.int8).reshape(2, -1)
     assert np.array_equal(out[:, 0, :signs.shape[1]], signs)
     assert not out[:, 0, signs.shape[1]:].any()
@@ -110,7 +110,7 @@ def test_unpack_writes_signs_and_the_shifted_plane(c, planes):
 
 
 def test_hbvpr_amx_0_turns_the_path_off():
-    code = "from hbvpr.engine import amx; print(amx.amx_available())"
+    code = "from hbvpr.engine.kernels import amx; print(amx.amx_available())"
     env = {**os.environ, "HBVPR_AMX": "0"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

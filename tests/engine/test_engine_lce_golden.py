@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
+from hbvpr.engine.kernels.amx import amx_available
 from hbvpr.formats import load_model
-from hbvpr.engine.amx import amx_available
 
 MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
 

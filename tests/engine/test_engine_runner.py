@@ -131,8 +131,9 @@ def test_first_stage_stores_small_ints_when_a_pool_and_sign_follow():
         for parallel in (True, False):
             plan = Plan(make(), 2, parallel=parallel)
             step = plan.steps[0]
-            ints = [c.cell_contents for c in step.run.__closure__
-                    if isinstance(c.cell_contents, np.ndarray) and c.cell_contents.ndim == 4]
+            cells = [c.cell_contents for c in step.run.__closure__]
+            cells += [a for c in cells if isinstance(c, tuple) for a in c]  # the bound kernel's arguments
+            ints = [c for c in cells if isinstance(c, np.ndarray) and c.ndim == 4]
             assert [a.dtype for a in ints] == [dtype], make.__name__
             assert step.stage == "first" and plan.steps[1].stage == "rest"
 

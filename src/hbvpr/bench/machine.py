@@ -94,7 +94,7 @@ def describe_machine() -> dict:
 def engine_uses_amx() -> bool | None:
     """True if the engine runs its binary convs on AMX tiles here (CPU, OS, HBVPR_AMX); None if unknown."""
     try:
-        from ..engine.amx import amx_available
+        from ..engine.kernels.amx import amx_available
     except ImportError:
         return None
     return amx_available()

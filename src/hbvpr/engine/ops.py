@@ -1,7 +1,7 @@
 """Checked public wrappers around the numba kernels, one per engine op kind (batch NHWC arrays).
 
 Each wrapper validates dtypes and shapes (``HbvprError`` on bad input), allocates the output and calls
-the private kernel in ``engine/kernels.py``. The semantics are those of ``ir/graph.py``; the slow
+the kernel in ``engine/kernels/``. The semantics are those of ``ir/graph.py``; the slow
 reference versions with the same names live in ``tests/naive.py``.
 """
 
@@ -13,6 +13,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from . import kernels as K
+from .kernels.params import BConvGeom, Depthwise, Pool, epilogue, out_transform
 from ..ir.graph import conv_output_size
 from .packing import packed_words
 
@@ -71,14 +72,14 @@ def phase_planes(x: np.ndarray, kh: int, kw: int, stride, padding: str):
 
     Returns (planes float32 [N, C, sh, sw, P], OH, OW, row_len) with
     planes[n, c, ry, rx, i*row_len + j] = xpad[n, i*sh + ry, j*sw + rx, c]; row_len = ceil(Wp / sw);
-    P covers every tile of flat output positions (see ``kernels._dw_tile``).
+    P covers every tile of flat output positions (see ``kernels/depthwise.py``).
     """
     n, h, w, c = x.shape
     sh, sw = _pair(stride)
     oh, ow, pt, pb, pl, pr = pad_amounts(h, w, kh, kw, stride, padding)
     row_len, plane = plane_geometry(oh, w + pl + pr, kh, kw, sh, sw)
     planes = np.zeros((n, c, sh, sw, plane), np.float32)
-    K._phase_planes(x, pt, pl, sh, sw, row_len, planes)
+    K.layout.phase_planes(x, pt, pl, sh, sw, row_len, planes)
     return planes, oh, ow, row_len
 
 
@@ -105,8 +106,9 @@ def depthwise_conv2d(x, weights, bias, stride, padding, depth_multiplier) -> np.
     sh, sw = _pair(stride)
     planes, oh, ow, row_len = phase_planes(x, kh, kw, stride, padding)
     out = np.empty((x.shape[0], oh, ow, cm), np.float32)
-    K._depthwise(planes, np.ascontiguousarray(weights, np.float32), np.ascontiguousarray(bias, np.float32),
-                 sh, sw, int(depth_multiplier), row_len, out)
+    dw = Depthwise(np.ascontiguousarray(weights, np.float32), np.ascontiguousarray(bias, np.float32), sh, sw,
+                   int(depth_multiplier), row_len)
+    K.depthwise.depthwise(planes, dw, out)
     return out
 
 
@@ -125,7 +127,7 @@ def conv2d(x, weights, bias, stride, padding) -> np.ndarray:
     xpad = pad_input(x, pt, pb, pl, pr)
     out = np.empty((n, oh, ow, o), np.float32)
     sh, sw = _pair(stride)
-    K._conv2d(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw, out)
+    K.conv2d.conv2d(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw, out)
     return out
 
 
@@ -147,7 +149,7 @@ def pad_input(x: np.ndarray, pt: int, pb: int, pl: int, pr: int) -> np.ndarray:
         return x
     n, h, w, c = x.shape
     out = np.zeros((n, h + pt + pb, w + pl + pr, c), x.dtype)
-    K._pad_nhwc(x, pt, pl, out)
+    K.layout.pad_nhwc(x, pt, pl, out)
     return out
 
 
@@ -156,7 +158,7 @@ def quantize(x) -> np.ndarray:
     x = _nhwc(x, np.float32, "quantize input")
     n, h, w, c = x.shape
     out = np.empty((n, h, w, packed_words(c)), np.int32)
-    K._quantize(x, out, 0, 0)
+    K.epilogue.quantize(x, out, 0, 0)
     return out
 
 
@@ -178,20 +180,26 @@ def bconv2d(x_bits, filter_bits, post_multiplier, post_bias, channels_in, stride
     mult, bias, lo, hi = bconv_output_transform(post_multiplier, post_bias, kh * kw * channels_in, activation)
     out = np.empty((n, oh, ow, o), np.float32)
     sh, sw = _pair(stride)
-    K._bconv(xpad, kh, kw, bconv_filter_t(filter_bits), sh, sw, mult, bias, lo, hi, out)
+    K.bconv.bconv(xpad, BConvGeom(kh, kw, sh, sw), bconv_filter_t(filter_bits), out_transform(mult, bias, lo, hi), out)
     return out
 
 
 def max_pool2d(x, filter, stride, padding) -> np.ndarray:
     """Max-pool f32 [N,H,W,C] -> [N,OH,OW,C]; SAME-padded cells excluded (std::max from lowest float)."""
     x = _nhwc(x, np.float32, "max_pool2d input")
+    n, h, w, c = x.shape
+    pool = pool_params(h, w, filter, stride, padding)
+    out = np.empty((n, pool.oh, pool.ow, c), np.float32)
+    K.epilogue.max_pool(x, pool, epilogue(out=out))
+    return out
+
+
+def pool_params(h: int, w: int, filter, stride, padding: str) -> Pool:
+    """Return the kernels' ``Pool`` record of a max-pool over an h x w input (TFLite's SAME/VALID rule)."""
     fh, fw = _pair(filter)
     sh, sw = _pair(stride)
-    n, h, w, c = x.shape
     oh, ow, pt, _, pl, _ = pad_amounts(h, w, fh, fw, stride, padding)
-    out = np.empty((n, oh, ow, c), np.float32)
-    K._max_pool(x, fh, fw, sh, sw, pt, pl, out)
-    return out
+    return Pool(fh, fw, sh, sw, pt, pl, int(h), int(w), oh, ow)
 
 
 def ftz_array(a: np.ndarray) -> np.ndarray:
@@ -206,7 +214,7 @@ def _elementwise(x, constant, do_mul: bool, what: str) -> np.ndarray:
     if constant.shape != (x.shape[3],):
         raise HbvprError(f"{what}: constant of shape {list(constant.shape)} does not match {x.shape[3]} channels")
     out = np.empty_like(x)
-    K._scale_shift(x, constant, constant, do_mul, not do_mul, out)
+    K.epilogue.scale_shift(x, constant, constant, do_mul, not do_mul, out)
     return out
 
 

@@ -5,7 +5,7 @@ padding border for the next binary conv, the phase-split input of the depthwise 
 op list into a few fused steps. By default fusion never crosses a stage boundary (``"first"``/``"rest"``),
 so per-step times add up to the per-stage times; with ``fuse_stages=True`` it may (HB-DS's 1x1
 binary conv then runs inside the pool1 step, whose stage is reported as ``"first"``). Fused patterns
-(all exact, see kernels.py):
+(all exact, see ``engine/kernels/``):
 
 - ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage); when a
   ``max_pool2d [-> mul] [-> add] -> quantize`` follows, the first stage stores the bconv's small
@@ -24,22 +24,35 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import amx
 from . import kernels as K
 from ..ir.graph import EngineGraph
-from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry
+from .kernels import amx
+from .kernels.jit import entry_point
+from .kernels.params import AmxConv, BConvGeom, Depthwise, epilogue, out_transform
+from .ops import (bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry,
+                  pool_params)
 from .packing import packed_words
 
 _DUMMY_F = np.zeros(1, np.float32)
-_DUMMY_BITS = np.zeros((1, 1, 1, 1), np.int32)
-_DUMMY_F4 = np.zeros((1, 1, 1, 1), np.float32)
+
+
+def _bind(kernel, *args):
+    """Return a zero-argument call of ``kernel(*args)`` through its compiled entry point (no type dispatch)."""
+    fn = entry_point(kernel, *args)
+    return lambda: fn(*args)
+
+
+def _bind_src(kernel, src, *args):
+    """Like ``_bind`` for a kernel whose first argument is ``src()`` (the graph input is bound at run time)."""
+    fn = entry_point(kernel, src(), *args)
+    return lambda: fn(src(), *args)
 
 
 @dataclass
 class Step:
     """One executed kernel call: ``name`` (op names joined by '+'), ``kind``, ``stage``, ``run()``.
 
-    ``amx``: the step runs on AMX tiles (see ``engine/amx.py``).
+    ``amx``: the step runs on AMX tiles (see ``engine/kernels/amx/``).
     """
 
     name: str
@@ -63,7 +76,7 @@ class Plan:
 
     ``parallel=False`` runs the serial twins of the kernels (one thread, the caller's; nogil, so several
     plans can run at once on different Python threads). ``use_amx`` (default: when available) runs
-    the stride-1 binary convs that feed a max-pool on AMX int8 tiles (``engine/amx.py``; same results).
+    the stride-1 binary convs that feed a max-pool on AMX int8 tiles (``engine/kernels/amx/``; same results).
     """
 
     def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False, parallel: bool = True,
@@ -141,7 +154,7 @@ class Plan:
         if op.kind == "quantize":
             out = self._bits_buffer(i, cur.h, cur.w, cur.c)
             src, d = self._source(cur), out.array
-            self._add([op], lambda: k._quantize(src(), d, out.top, out.left))
+            self._add([op], lambda: k.quantize(src(), d, out.top, out.left))
             return i + 1, out
         # mul / add (+ add)
         ops = [op] + (self._chain(i, ("add",)) if op.kind == "mul" else [])
@@ -151,7 +164,7 @@ class Plan:
         scale, shift = ftz_array(scale), ftz_array(shift)
         out = self._float_buffer(cur.h, cur.w, cur.c)
         src, d, do_add = self._source(cur), out.array, ops[-1].kind == "add"
-        self._add(ops, lambda: k._scale_shift(src(), scale, shift, do_mul, do_add, d))
+        self._add(ops, lambda: k.scale_shift(src(), scale, shift, do_mul, do_add, d))
         return i + len(ops), out
 
     def _depthwise(self, i: int, cur: _Tensor):
@@ -166,6 +179,7 @@ class Plan:
         oh, ow, pt, pb, pl, pr = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
         row_len, plane = plane_geometry(oh, cur.w + pl + pr, kh, kw, sh, sw)
         src = self._source(cur)
+        dw = Depthwise(wts, bias, sh, sw, mult, row_len)
         tail = self._chain(i, ("quantize", "bconv2d"))
         if len(tail) == 2:
             b = tail[1]
@@ -174,42 +188,50 @@ class Plan:
             if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1] or pooled:
                 tail = tail[:1]  # (with fuse_stages, a pooled 1x1 bconv fuses with its pool instead)
         if len(tail) == 2 and self._pools_to_bits(i + 3):
-            return self._depthwise_bconv_ints(i, cur, tail[1], pt, pl, oh, ow, row_len)
+            return self._depthwise_bconv_ints(i, cur, tail[1], dw, pt, pl, oh, ow)
         planes = np.zeros((self.batch, cur.c, sh, sw, plane), np.float32)  # border cells stay 0
 
         def split():
-            k._phase_planes(src(), pt, pl, sh, sw, row_len, planes)
+            k.phase_planes(src(), pt, pl, sh, sw, row_len, planes)
         if len(tail) == 2:  # depthwise -> quantize (packed buffer) -> 1x1 bconv, one step
             b = tail[1]
             fb = b.arrays["filter_bits"]
             filt = bconv_filter_t(fb)
-            m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
-                                                    b.params["channels_in"], b.params["activation"])
+            tr = out_transform(*bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
+                                                       b.params["channels_in"], b.params["activation"]))
             bits = np.zeros((self.batch, oh, ow, packed_words(cm)), np.int32)
             out = self._float_buffer(oh, ow, fb.shape[0])
             d = out.array
+            geom = BConvGeom(1, 1, 1, 1)
+
+            quant = _bind(k.depthwise_quantize, planes, dw, oh, ow, bits, 0, 0)
+            conv = _bind(k.bconv, bits, geom, filt, tr, d)
 
             def run():
                 split()
-                k._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, bits, 0, 0)
-                k._bconv(bits, 1, 1, filt, 1, 1, m2, b2, lo, hi, d)
+                quant()
+                conv()
             self._add([op, *tail], run)
             return i + 3, out
         if len(tail) == 1:
             out = self._bits_buffer(i + 1, oh, ow, cm)
             d = out.array
 
+            quant = _bind(k.depthwise_quantize, planes, dw, oh, ow, d, out.top, out.left)
+
             def run():
                 split()
-                k._depthwise_quantize(planes, wts, bias, sh, sw, mult, row_len, oh, ow, d, out.top, out.left)
+                quant()
             self._add([op, tail[0]], run)
             return i + 2, out
         out = self._float_buffer(oh, ow, cm)
         d = out.array
 
+        conv = _bind(k.depthwise, planes, dw, d)
+
         def run():
             split()
-            k._depthwise(planes, wts, bias, sh, sw, mult, row_len, d)
+            conv()
         self._add([op], run)
         return i + 1, out
 
@@ -217,31 +239,24 @@ class Plan:
         """True if op j is a max-pool whose [mul] [add] tail ends in a quantize (the pooled-ints pattern)."""
         if j >= len(self.ops) or self.ops[j].kind != "max_pool2d":
             return False
-        return self._bn_tail(j)[5]
+        return self._bn_tail(j)[3]
 
-    def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, pt: int, pl: int, oh: int, ow: int, row_len: int):
+    def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, dw: Depthwise, pt: int, pl: int, oh: int, ow: int):
         """Step for depthwise -> quantize -> 1x1 bconv storing clamp(2*popc) (pooled and transformed next)."""
         k = self.kernels
         op = self.ops[i]
-        p = op.params
-        wts = np.ascontiguousarray(op.arrays["weights"], np.float32)
-        bias = np.ascontiguousarray(op.arrays["bias"], np.float32)
-        sh, sw = p["stride"]
-        mult = int(p["depth_multiplier"])
         fb = b.arrays["filter_bits"]
         filt = bconv_filter_t(fb)
         m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
                                                 b.params["channels_in"], b.params["activation"])
         dtype = np.uint8 if hi <= 255 else np.int16 if hi <= 32767 else np.int32
         ints = np.zeros((self.batch, oh, ow, fb.shape[0]), dtype)
-
+        tr = out_transform(m2, b2, lo, hi, q_scale=1)  # q = the stored clamp(2*popc)
         src = self._source(cur)
 
-        def run():
-            k._depthwise_bconv1x1(src(), pt, pl, wts, bias, sh, sw, mult, row_len, oh, ow, filt, lo, hi, ints)
-        self._add([op, *self.ops[i + 1:i + 3]], run)
+        self._add([op, *self.ops[i + 1:i + 3]], _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, ow, filt, tr, ints))
         out = _Tensor(ints, oh, ow, fb.shape[0])
-        out.transform = (m2, b2, m2 < 0)  # y = T(x) of the ints, monotone per channel (see kernels.py)
+        out.transform = tr  # y = T(x) of the ints, monotone per channel (see kernels/first_stage.py)
         return i + 3, out
 
     def _conv2d(self, i: int, cur: _Tensor):
@@ -261,19 +276,19 @@ class Plan:
 
         def run():
             if padded:
-                k._pad_nhwc(src(), pt, pl, xpad)
-                k._conv2d(xpad, wt, bias, sh, sw, d)
+                k.pad_nhwc(src(), pt, pl, xpad)
+                k.conv2d(xpad, wt, bias, sh, sw, d)
             else:
-                k._conv2d(src(), wt, bias, sh, sw, d)
+                k.conv2d(src(), wt, bias, sh, sw, d)
         self._add([op], run)
         return i + 1, out
 
     def _bn_tail(self, i: int):
-        """Return (ops, scale, shift, do_mul, do_add, quantize?) for [mul] [add] [quantize] after op i."""
+        """Return (ops, scale, shift, quantize?) for [mul] [add] [quantize] after op i (scale/shift None if absent)."""
         ops = []
         j = i
-        scale, shift = _DUMMY_F, _DUMMY_F
-        do_mul = do_add = do_quant = False
+        scale = shift = None
+        do_quant = False
         for kind in ("mul", "add", "quantize"):
             nxt = self.ops[j + 1] if j + 1 < len(self.ops) else None
             if nxt is None or nxt.kind != kind or not self._same_stage(nxt.stage, self.ops[i].stage):
@@ -281,12 +296,20 @@ class Plan:
             ops.append(nxt)
             j += 1
             if kind == "mul":
-                do_mul, scale = True, ftz_array(nxt.arrays["constant"])
+                scale = ftz_array(nxt.arrays["constant"])
             elif kind == "add":
-                do_add, shift = True, ftz_array(nxt.arrays["constant"])
+                shift = ftz_array(nxt.arrays["constant"])
             else:
                 do_quant = True
-        return ops, scale, shift, do_mul, do_add, do_quant
+        return ops, scale, shift, do_quant
+
+    def _pool_output(self, last: int, h: int, w: int, c: int, scale, shift, do_quant: bool):
+        """Return (tensor, ``Epilogue``) for a pooled h x w x c result whose fused tail ends at op ``last``."""
+        if do_quant:
+            out = self._bits_buffer(last, h, w, c)
+            return out, epilogue(scale, shift, dst=out.array, dst_top=out.top, dst_left=out.left)
+        out = self._float_buffer(h, w, c)
+        return out, epilogue(scale, shift, out=out.array)
 
     def _bconv(self, i: int, cur: _Tensor):
         k = self.kernels
@@ -298,81 +321,61 @@ class Plan:
         if not (cur.packed and cur.top == pt and cur.left == pl):  # pragma: no cover - plan invariant
             raise AssertionError("bconv input buffer is not padded for it")
         filt = bconv_filter_t(fb)
-        m2, b2, lo, hi = bconv_output_transform(op.arrays["post_multiplier"], op.arrays["post_bias"],
-                                                kh * kw * p["channels_in"], p["activation"])
-        sh, sw = p["stride"]
+        k_total = kh * kw * p["channels_in"]
+        m2, b2, lo, hi = bconv_output_transform(op.arrays["post_multiplier"], op.arrays["post_bias"], k_total,
+                                                p["activation"])
+        geom = BConvGeom(kh, kw, *p["stride"])
         x = cur.array  # packed tensors are always plan buffers, never the graph input
         pool = self._chain(i, ("max_pool2d",))
         if not pool:
             out = self._float_buffer(oh, ow, o)
-            d = out.array
-            self._add([op], lambda: k._bconv(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, d))
+            d, tr = out.array, out_transform(m2, b2, lo, hi)
+            self._add([op], _bind(k.bconv, x, geom, filt, tr, d))
             return i + 1, out
         pop = pool[0]
-        fh, fw = pop.params["filter"]
-        ph, pw = pop.params["stride"]
-        qh, qw, qt, _, ql, _ = pad_amounts(oh, ow, fh, fw, pop.params["stride"], pop.params["padding"])
-        tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i + 1)
-        if do_quant:
-            out = self._bits_buffer(i + 1 + len(tail), qh, qw, o)
-            dst, fout = out.array, _DUMMY_F4
-        else:
-            out = self._float_buffer(qh, qw, o)
-            dst, fout = _DUMMY_BITS, out.array
-        top, left = out.top, out.left
+        pp = pool_params(oh, ow, pop.params["filter"], pop.params["stride"], pop.params["padding"])
+        tail, scale, shift, do_quant = self._bn_tail(i + 1)
+        out, ep = self._pool_output(i + 1 + len(tail), pp.oh, pp.ow, o, scale, shift, do_quant)
         if self.use_amx and amx.amx_supports(fb, p["channels_in"], p["stride"]):
             c_in = p["channels_in"]
             tiles = amx.amx_filter(fb, c_in)
             b_tiles = amx.aligned_zeros(tiles.shape, np.int8)  # tile loads want 64-byte-aligned rows
             b_tiles[...] = tiles
             _, hp, wp, _ = x.shape
-            length = -(-amx.unpacked_length(hp, wp, c_in, kh, kw, oh, fh, ph, qt, qh) // 64) * 64
+            length = -(-amx.unpacked_length(hp, wp, c_in, kh, kw, oh, pp.fh, pp.sh, pp.pad_top, pp.oh) // 64) * 64
             x_i8 = amx.aligned_zeros((self.batch, 2 if amx.parity_split(c_in) else 1, length), np.int8)
-            cfg = amx.TILE_CONFIG
+            conv = AmxConv(b_tiles, amx.TILE_CONFIG, wp, c_in, kh)
+            tr = out_transform(m2, b2, lo, hi, q_scale=-1, q_offset=k_total)  # q = dot = K - 2*popc
+
+            unpack = _bind(k.unpack_pm1, x, c_in, amx.BYTE_TABLE, x_i8)
+            fused = _bind(k.amx_bconv_pool, x_i8, conv, tr, pp, ep)
 
             def run_amx():
-                k._unpack_pm1(x, c_in, amx.BYTE_TABLE, x_i8)
-                k._amx_bconv_pool(x_i8, wp, c_in, kh, kw, b_tiles, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql,
-                                  qh, qw, scale, shift, do_mul, do_add, do_quant, cfg, fout, dst, top, left)
+                unpack()
+                fused()
             self._add([op, pop, *tail], run_amx, on_amx=True)
             return i + 2 + len(tail), out
-
-        def run():
-            k._bconv_pool(x, kh, kw, filt, sh, sw, m2, b2, lo, hi, oh, ow, fh, fw, ph, pw, qt, ql, qh, qw,
-                          scale, shift, do_mul, do_add, do_quant, fout, dst, top, left)
-        self._add([op, pop, *tail], run)
+        tr = out_transform(m2, b2, lo, hi)
+        self._add([op, pop, *tail], _bind(k.bconv_pool, x, geom, filt, tr, pp, ep))
         return i + 2 + len(tail), out
 
     def _pool(self, i: int, cur: _Tensor):
         k = self.kernels
         op = self.ops[i]
-        fh, fw = op.params["filter"]
-        sh, sw = op.params["stride"]
-        oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, fh, fw, op.params["stride"], op.params["padding"])
-        tail, scale, shift, do_mul, do_add, do_quant = self._bn_tail(i)
+        pp = pool_params(cur.h, cur.w, op.params["filter"], op.params["stride"], op.params["padding"])
+        tail, scale, shift, do_quant = self._bn_tail(i)
         src = self._source(cur)
         if cur.transform is not None:  # pooled ints of a fused 1x1 bconv (do_quant: see _pools_to_bits)
-            m2, b2, use_min = cur.transform
-            out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
-            x, d = cur.array, out.array
-
-            def run_ints():
-                k._xpool_bn_quantize(x, fh, fw, sh, sw, pt, pl, oh, ow, m2, b2, use_min, scale, shift,
-                                     do_mul, do_add, d, out.top, out.left)
-            self._add([op, *tail], run_ints)
+            out, ep = self._pool_output(i + len(tail), pp.oh, pp.ow, cur.c, scale, shift, True)
+            x, tr = cur.array, cur.transform
+            self._add([op, *tail], _bind(k.pool_ints, x, pp, tr, ep))
             return i + 1 + len(tail), out
         if do_quant:
-            out = self._bits_buffer(i + len(tail), oh, ow, cur.c)
-            d = out.array
-
-            def run():
-                k._pool_bn_quantize(src(), fh, fw, sh, sw, pt, pl, oh, ow, scale, shift, do_mul, do_add,
-                                    d, out.top, out.left)
-            self._add([op, *tail], run)
+            out, ep = self._pool_output(i + len(tail), pp.oh, pp.ow, cur.c, scale, shift, True)
+            self._add([op, *tail], _bind_src(k.max_pool, src, pp, ep))
             return i + 1 + len(tail), out
-        out = self._float_buffer(oh, ow, cur.c)
-        d = out.array
-        self._add([op], lambda: k._max_pool(src(), fh, fw, sh, sw, pt, pl, d))
+        out, ep = self._pool_output(i, pp.oh, pp.ow, cur.c, None, None, False)
+        self._add([op], _bind_src(k.max_pool, src, pp, ep))
         return i + 1, out
 
     # ---- execution --------------------------------------------------------------------------

@@ -1,0 +1,228 @@
+"""The one epilogue of every fused kernel: pool -> [mul] -> [add] -> sign-pack or store.
+
+Pooled values arrive in two ways: as floats (``pool_pixel`` over a float tensor, or the popcount bconv's
+running max of its transformed cells) or as integers held per conv pixel (the first stage's stored
+clamp(2*popc), the AMX kernel's dot products), pooled by ``pool_ints_row`` through the monotone
+``OutTransform`` (params.py). Either way ``finish_row`` applies the ``Epilogue`` to each pooled row. The kernels here are
+the unfused pool / batch-norm / sign-pack ops and the pooled-ints step of the HB-DS first stage.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from .jit import FLT_LOWEST, FLT_MIN, JIT, ftz, pkernel
+from .params import EpMode, QMap
+
+
+@njit(inline="always", **JIT)
+def scale_shift_pixel(res, c, scale, shift, do_mul, do_add):
+    """In place on res f32 [>= c]: v = ftz(v); v = ftz(v*scale) if do_mul; v = ftz(v+shift) if do_add.
+
+    MUL and ADD round separately (LCE runs them as two ops), never as one FMA.
+    """
+    for ch in range(c):
+        v = ftz(res[ch])
+        if do_mul:
+            v = ftz(v * scale[ch])
+        if do_add:
+            v = ftz(v + shift[ch])
+        res[ch] = v
+
+
+@njit(inline="always", **JIT)
+def pack_pixel(res, c, dst, n, y, x):
+    """Sign-pack res[:c] into dst int32 [n, y, x, :]: bit b of word w is 1 iff res[32w+b] <= -FLT_MIN."""
+    for wd in range(dst.shape[3]):
+        u = np.uint32(0)
+        for b in range(min(32, c - wd * 32)):  # branch-free: LLVM turns it into a vector compare + reduce
+            u |= np.uint32(res[wd * 32 + b] <= -FLT_MIN) << np.uint32(b)
+        dst[n, y, x, wd] = np.int32(u)
+
+
+@njit(inline="always", **JIT)
+def finish_row(res_row, ow, scale, shift, out, dst, mode, n, y):
+    """Apply an ``Epilogue`` (its arrays and ``EpMode`` mode) to pooled row y of image n: res_row f32 [>= ow, C].
+
+    res_row is clobbered. The mode's branches sit outside the pixel loops (a loop-invariant branch inside
+    them keeps LLVM from vectorizing the channel loops).
+    """
+    c = res_row.shape[1]
+    if mode.do_mul or mode.do_add:
+        for x in range(ow):
+            scale_shift_pixel(res_row[x], c, scale, shift, mode.do_mul, mode.do_add)
+    if mode.do_quant:
+        for x in range(ow):
+            pack_pixel(res_row[x], c, dst, n, y + mode.dst_top, x + mode.dst_left)
+    else:
+        for x in range(ow):
+            row = out[n, y, x]
+            src = res_row[x]
+            for o in range(c):
+                row[o] = src[o]
+
+
+@njit(inline="always", **JIT)
+def transform_q(mult, bias, qm, o, q):
+    """LCE's float output transform of integer q for channel o (an ``OutTransform``'s arrays and ``QMap`` qm)."""
+    v = np.float32(q) * qm.scale + qm.offset  # exact: small integers in float32 (see params.py)
+    v = qm.x_lo if v < qm.x_lo else v
+    v = qm.x_hi if v > qm.x_hi else v
+    return v * mult[o] + bias[o]
+
+
+@njit(inline="always", **JIT)
+def window_min_max(cells, pitch, row0, y0, x0, fh, fw, h, w, lo, hi):
+    """Per channel min and max (int32) over a pool window of integer rows into lo/hi [C].
+
+    Window cells (y, x) for y in [y0, y0+FH), x in [x0, x0+FW) inside [0, h) x [0, w) (padded cells
+    skipped); cell (y, x) is the row cells[(y - row0) * pitch + x] of the 2-D array cells [*, C].
+    """
+    c = lo.shape[0]
+    for ch in range(c):
+        lo[ch] = 2147483647
+        hi[ch] = -2147483647
+    for y in range(max(y0, 0), min(y0 + fh, h)):
+        for x in range(max(x0, 0), min(x0 + fw, w)):
+            row = cells[(y - row0) * pitch + x]
+            for ch in range(c):
+                v = np.int32(row[ch])
+                lo[ch] = min(lo[ch], v)
+                hi[ch] = max(hi[ch], v)
+
+
+@njit(inline="always", **JIT)
+def _ints_2x2(cells, pitch, row0, y0, x0, mult, bias, take_min, qm, res):
+    """The paper's 2x2 window at (y0, x0), inside the input: one pass over the channels."""
+    r00 = cells[(y0 - row0) * pitch + x0]
+    r01 = cells[(y0 - row0) * pitch + x0 + 1]
+    r10 = cells[(y0 + 1 - row0) * pitch + x0]
+    r11 = cells[(y0 + 1 - row0) * pitch + x0 + 1]
+    for o in range(res.shape[0]):
+        a, b, d, e = np.int32(r00[o]), np.int32(r01[o]), np.int32(r10[o]), np.int32(r11[o])
+        top = max(max(a, b), max(d, e))
+        bot = min(min(a, b), min(d, e))
+        res[o] = transform_q(mult, bias, qm, o, bot if take_min[o] else top)
+
+
+@njit(inline="always", **JIT)
+def _ints_window(cells, pitch, row0, y0, x0, pool, mult, bias, take_min, qm, lohi, res):
+    """Any window at (y0, x0) (cells outside the input skipped), through the window's min/max."""
+    lo = lohi[0]
+    hi = lohi[1]
+    window_min_max(cells, pitch, row0, y0, x0, pool.fh, pool.fw, pool.in_h, pool.in_w, lo, hi)
+    for o in range(res.shape[0]):
+        res[o] = transform_q(mult, bias, qm, o, lo[o] if take_min[o] else hi[o])
+
+
+@njit(inline="always", **JIT)
+def pool_ints_row(cells, pitch, row0, pool, py, mult, bias, take_min, qm, lohi, res_row):
+    """res_row[px, o] = max over window (py, px) of T(q) = T(min q) or T(max q), for px < pool.ow.
+
+    cells [*, C] integer rows, conv pixel (y, x) at row (y - row0)*pitch + x (see ``window_min_max``);
+    ``OutTransform`` arrays mult/bias/take_min and ``QMap`` qm; lohi int32 [2, C] scratch. Windows of
+    the paper's 2x2 pool inside the input take the one-pass ``_ints_2x2`` (its pixel range is found per
+    row, so the pixel loops carry no branch).
+    """
+    y0 = py * pool.sh - pool.pad_top
+    px_lo = px_hi = pool.ow  # [px_lo, px_hi): 2x2 windows inside the input
+    if pool.fh == 2 and pool.fw == 2 and y0 >= 0 and y0 + 1 < pool.in_h:
+        px_lo = min(pool.ow, (pool.pad_left + pool.sw - 1) // pool.sw)
+        px_hi = max(px_lo, min(pool.ow, (pool.in_w - 2 + pool.pad_left) // pool.sw + 1))
+    for px in range(px_lo):
+        _ints_window(cells, pitch, row0, y0, px * pool.sw - pool.pad_left, pool, mult, bias, take_min, qm, lohi,
+                     res_row[px])
+    for px in range(px_lo, px_hi):
+        _ints_2x2(cells, pitch, row0, y0, px * pool.sw - pool.pad_left, mult, bias, take_min, qm, res_row[px])
+    for px in range(px_hi, pool.ow):
+        _ints_window(cells, pitch, row0, y0, px * pool.sw - pool.pad_left, pool, mult, bias, take_min, qm, lohi,
+                     res_row[px])
+
+
+@njit(inline="always", **JIT)
+def pool_pixel(x, n, oy, ox, pool, res):
+    """Max over one pool window of x float32 [N,H,W,C] into res [C] (std::max from the lowest float)."""
+    h, w, c = x.shape[1], x.shape[2], x.shape[3]
+    for ch in range(c):
+        res[ch] = FLT_LOWEST
+    for fy in range(pool.fh):
+        iy = oy * pool.sh + fy - pool.pad_top
+        if iy < 0 or iy >= h:
+            continue
+        for fx in range(pool.fw):
+            ix = ox * pool.sw + fx - pool.pad_left
+            if ix < 0 or ix >= w:
+                continue
+            for ch in range(c):
+                v = x[n, iy, ix, ch]
+                res[ch] = v if res[ch] < v else res[ch]
+
+
+@pkernel
+def quantize(x, dst, dst_top, dst_left):
+    """Sign-pack x float32 [N,H,W,C] into dst int32 [N,*,*,ceil(C/32)] at (dst_top, dst_left)."""
+    n_img, h, w, c = x.shape
+    words = dst.shape[3]
+    for t in prange(n_img * h):
+        n = t // h
+        y = t % h
+        for xx in range(w):
+            for wd in range(words):
+                v = np.uint32(0)
+                for b in range(min(32, c - wd * 32)):
+                    if x[n, y, xx, wd * 32 + b] <= -FLT_MIN:
+                        v |= np.uint32(1) << np.uint32(b)
+                dst[n, y + dst_top, xx + dst_left, wd] = np.int32(v)
+
+
+@pkernel
+def scale_shift(x, scale, shift, do_mul, do_add, out):
+    """Per-channel batch norm as two float32 ops: y = ftz(ftz(x)*s) then y = ftz(y + b) (each optional)."""
+    n_img, h, w, c = x.shape
+    for t in prange(n_img * h):
+        n = t // h
+        y = t % h
+        for xx in range(w):
+            for ch in range(c):
+                v = ftz(x[n, y, xx, ch])
+                if do_mul:
+                    v = ftz(v * scale[ch])
+                if do_add:
+                    v = ftz(v + shift[ch])
+                out[n, y, xx, ch] = v
+
+
+@pkernel
+def max_pool(x, pool, ep):
+    """Max-pool x float32 [N,H,W,C] (``Pool``) then the ``Epilogue`` (plain pool: no mul/add, store)."""
+    n_img, c = x.shape[0], x.shape[3]
+    scale, shift, out, dst, (do_mul, do_add, do_quant, dst_top, dst_left) = ep
+    for t in prange(n_img * pool.oh):
+        n = t // pool.oh
+        oy = t % pool.oh
+        mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)  # (numba's parfors: no nested tuple args)
+        res_row = np.empty((pool.ow, c), np.float32)
+        for ox in range(pool.ow):
+            pool_pixel(x, n, oy, ox, pool, res_row[ox])
+        finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, oy)
+
+
+@pkernel
+def pool_ints(xs, pool, tr, ep):
+    """Max-pool of T(q) over stored integers xs [N,H,W,O] (the first stage's clamp(2*popc)) -> ``Epilogue``.
+
+    Per channel the pooled value is T(max q) or T(min q) (``OutTransform`` tr, q_scale 1, offset 0).
+    """
+    n_img, h, w, c = xs.shape
+    mult, bias, take_min, (x_lo, x_hi, q_scale, q_offset) = tr
+    scale, shift, out, dst, (do_mul, do_add, do_quant, dst_top, dst_left) = ep
+    for t in prange(n_img * pool.oh):
+        n = t // pool.oh
+        oy = t % pool.oh
+        qm = QMap(x_lo, x_hi, q_scale, q_offset)  # (numba's parfors: no nested tuple args)
+        mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)
+        lohi = np.empty((2, c), np.int32)
+        res_row = np.empty((pool.ow, c), np.float32)
+        pool_ints_row(xs[n].reshape(h * w, c), w, 0, pool, oy, mult, bias, take_min, qm, lohi, res_row)
+        finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, oy)

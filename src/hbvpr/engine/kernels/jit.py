@@ -1,0 +1,123 @@
+"""JIT settings, the parallel/serial kernel registry and the scalar helpers every kernel module uses.
+
+``pkernel`` compiles a kernel twice: as a ``prange`` kernel (``PARALLEL``) and as a serial twin
+(``SERIAL``, its own qualname and numba cache entry, no OpenMP region) for the 1-thread path and for
+whole images run concurrently on Python threads (all kernels are nogil). ``kernel_set(parallel)``
+returns one of the two sets as attributes by name.
+"""
+
+from __future__ import annotations
+
+import os
+import types as pytypes
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.core import config as numba_config
+from numba.extending import intrinsic
+
+
+def _prefer_512bit_vectors() -> None:
+    """Let LLVM use 512-bit vectors on AVX-512 CPUs (it prefers 256-bit by default on Intel).
+
+    Only takes effect if no numba function was compiled yet in this process; set
+    ``HBVPR_VECTOR_WIDTH=256`` (or ``NUMBA_CPU_FEATURES``) to keep LLVM's default.
+    """
+    if os.environ.get("HBVPR_VECTOR_WIDTH") == "256" or numba_config.CPU_FEATURES is not None:
+        return
+    if numba_config.CPU_NAME not in (None, "host"):  # an explicit target CPU (e.g. haswell): its own features
+        return
+    try:
+        import llvmlite.binding as llvm
+
+        features = llvm.get_host_cpu_features()
+    except (RuntimeError, ImportError):  # pragma: no cover - exotic LLVM builds
+        return
+    if features.get("avx512f") and numba_config.ENABLE_AVX:
+        numba_config.CPU_FEATURES = features.flatten() + ",-prefer-256-bit"
+
+
+_prefer_512bit_vectors()
+
+FLT_MIN = np.float32(np.finfo(np.float32).tiny)
+FLT_LOWEST = np.float32(np.finfo(np.float32).min)
+
+JIT = {"cache": True, "nogil": True}
+PJIT = {"cache": True, "nogil": True, "parallel": True}
+
+SERIAL: dict = {}  # name -> single-threaded twin of each parallel kernel (prange runs as range)
+PARALLEL: dict = {}  # name -> the parallel kernel
+
+
+def pkernel(func):
+    """Compile ``func`` as a parallel kernel (returned) and as a serial twin in ``SERIAL[func.__name__]``.
+
+    The twin (its own qualname, so its own numba cache entry) has no OpenMP region: it is what the
+    1-thread path and the per-thread batch parts run, with no fork/join or spin-wait cost.
+    """
+    twin = pytypes.FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__,
+                                func.__closure__)
+    twin.__qualname__ = func.__qualname__ + "__serial"
+    twin.__doc__ = func.__doc__
+    twin.__module__ = func.__module__
+    SERIAL[func.__name__] = njit(**JIT)(twin)
+    PARALLEL[func.__name__] = njit(**PJIT)(func)
+    return PARALLEL[func.__name__]
+
+
+def kernel_set(parallel: bool) -> pytypes.SimpleNamespace:
+    """Return the parallel kernels (``parallel=True``) or their serial twins as attributes by name."""
+    return pytypes.SimpleNamespace(**(PARALLEL if parallel else SERIAL))
+
+
+@intrinsic
+def popcount(typingctx, x):
+    """Return popcount of the low 32 bits of integer x as int32 (LLVM ctpop; vpopcntd with AVX512-VPOPCNTDQ).
+
+    numba widens int32 ^ int32 to int64 (sign-extended), so the value is truncated to 32 bits first.
+    """
+    if not isinstance(x, types.Integer):
+        return None
+    sig = types.int32(x)
+
+    def codegen(context, builder, signature, args):
+        i32 = ir.IntType(32)
+        v = args[0]
+        if x.bitwidth > 32:
+            v = builder.trunc(v, i32)
+        elif x.bitwidth < 32:
+            v = builder.zext(v, i32)
+        return builder.ctpop(v)
+
+    return sig, codegen
+
+
+if numba_config.DISABLE_JIT:  # pure-Python fallback (coverage runs with NUMBA_DISABLE_JIT=1)
+
+    def popcount(x):  # noqa: F811
+        """Return popcount of the low 32 bits of x as int32."""
+        return np.int32(bin(int(x) & 0xFFFFFFFF).count("1"))
+
+
+@njit(inline="always", **JIT)
+def ftz(v):
+    """Flush a float32 subnormal to a signed zero (LCE-x86 runs with FTZ/DAZ)."""
+    if abs(v) < FLT_MIN:
+        return v * np.float32(0.0)
+    return v
+
+
+def entry_point(kernel, *args):
+    """Return ``kernel``'s compiled entry point for the types of ``args`` (compiled or loaded from cache now).
+
+    Calling it skips numba's per-call type dispatch, which costs ~15 us for a named-tuple argument (the
+    grouped parameters, ``params.py``): plans bind every step once. The caller must pass arguments of the
+    same types later (the plan's buffers and parameters never change type). With NUMBA_DISABLE_JIT the
+    plain Python function is returned.
+    """
+    if numba_config.DISABLE_JIT:
+        return kernel
+    from numba import typeof
+
+    return kernel.compile(tuple(typeof(a) for a in args))
