@@ -137,8 +137,10 @@ def _contrast_kernel(S, col0, n_ref, half, c_lo, c_hi, out):  # pragma: no cover
     """Write out[i, c - c_lo] = C of global column c (module docstring) for rows i of the tile S.
 
     ``S`` float64 [rows, cols]: global columns col0 .. col0 + cols - 1, which must hold every window
-    column of c_lo .. c_hi - 1; ``out`` float64 [rows, c_hi - c_lo]. Window sums run over the window in
-    ascending column order (one shifted add per offset), so a value does not depend on the tile.
+    column of c_lo .. c_hi - 1; ``out`` float64 [rows, c_hi - c_lo]. One pass of shifted sums about the
+    window's own centre value K = S[i, c] (the shifted-data variance: with d = S - K, mu = K + sum d / n,
+    sum (S - mu)^2 = sum d^2 - (sum d)^2 / n), offsets in ascending order, so a value depends only on its
+    window, never on the tile, and a constant window gives exactly 0.
     """
     rows = S.shape[0]
     width = c_hi - c_lo
@@ -153,32 +155,28 @@ def _contrast_kernel(S, col0, n_ref, half, c_lo, c_hi, out):  # pragma: no cover
         for i in range(rows * ch // n_chunks, rows * (ch + 1) // n_chunks):
             s1[:] = 0.0
             s2[:] = 0.0
+            centre = S[i, c_lo - col0:c_hi - col0]
             for o in range(-half, half + 1):
                 lo = max(c_lo, -o)
                 hi = min(c_hi, n_ref - o)
-                acc = s1[lo - c_lo:hi - c_lo]
+                a1 = s1[lo - c_lo:hi - c_lo]
+                a2 = s2[lo - c_lo:hi - c_lo]
+                kc = centre[lo - c_lo:hi - c_lo]
                 src = S[i, lo + o - col0:hi + o - col0]
                 for k in range(hi - lo):
-                    acc[k] += src[k]
-            for k in range(width):
-                s1[k] /= cnt[k]
-            for o in range(-half, half + 1):
-                lo = max(c_lo, -o)
-                hi = min(c_hi, n_ref - o)
-                acc = s2[lo - c_lo:hi - c_lo]
-                mu = s1[lo - c_lo:hi - c_lo]
-                src = S[i, lo + o - col0:hi + o - col0]
-                for k in range(hi - lo):
-                    d = src[k] - mu[k]
-                    acc[k] += d * d
-            row = S[i, c_lo - col0:c_hi - col0]
+                    d = src[k] - kc[k]
+                    a1[k] += d
+                    a2[k] += d * d
             dst = out[i]
             for k in range(width):
                 n = cnt[k]
-                if n < 2.0 or s2[k] <= 1e-20 * n * s1[k] * s1[k]:
+                m = s1[k] / n  # mean - K
+                ss = s2[k] - s1[k] * m
+                mu = centre[k] + m
+                if n < 2.0 or ss <= 1e-20 * n * mu * mu:
                     dst[k] = 0.0
                 else:
-                    dst[k] = (row[k] - s1[k]) / math.sqrt(s2[k] / (n - 1.0))
+                    dst[k] = -m / math.sqrt(ss / (n - 1.0))
 
 
 @njit(parallel=True, cache=True)
