@@ -35,6 +35,13 @@ def test_library_errors_name_fields_and_the_cli_names_flags(small_folders, capsy
     assert "hbvpr: error: --ref and --query must be given together" in capsys.readouterr().err
     assert main(["evaluate", "--ref", str(ref), "--query", str(query)]) == 2
     assert "hbvpr: error: --method is empty" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="^ref/query need tolerance N"):
+        evaluate([tiny], ref=ref, query=query)
+    assert main(["evaluate", "-m", "HOG", "--ref", str(ref), "--query", str(query)]) == 2
+    assert "hbvpr: error: --ref/--query need --tolerance N" in capsys.readouterr().err
+    assert main(["evaluate", "-m", "HOG", "--ref", str(ref), "--query", str(query), "--tolerance", "1",
+                 "--gt-meters", "25"]) == 2
+    assert "hbvpr: error: give one ground-truth rule, not --tolerance and --gt-meters" in capsys.readouterr().err
 
 
 def test_cli_options_and_defaults_come_from_the_fields():

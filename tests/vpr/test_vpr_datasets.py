@@ -80,7 +80,7 @@ def test_unknown_dataset():
 
 def test_custom_needs_tolerance_or_gt(small_folders):
     ref, query = small_folders
-    with pytest.raises(HbvprError, match="--tolerance N"):
+    with pytest.raises(HbvprError, match="tolerance N"):
         d.custom_dataset(ref, query)
     ds = d.custom_dataset(ref, query, tolerance=0)
     assert ds.gt.refs(2).tolist() == [2]

@@ -30,7 +30,7 @@ def test_gt_from_positions_hand_worked_25_m():
 
 @pytest.mark.parametrize("bad", [-1, float("nan"), float("inf")])
 def test_gt_from_positions_refuses_bad_radius(bad):
-    with pytest.raises(HbvprError, match="--gt-meters"):
+    with pytest.raises(HbvprError, match="^gt_meters must be a finite distance"):
         g.gt_from_positions([(0, 0)], [(0, 0)], bad)
 
 
@@ -81,7 +81,7 @@ def test_custom_dataset_from_positions_csv(tmp_path):
     pos.write_text("name,x,y\nsummer/1.jpg,0,0\n")
     with pytest.raises(HbvprError, match="no row for image winter/1.jpg"):
         custom_dataset(ref, query, gt_meters=25, gt_positions=pos)
-    with pytest.raises(HbvprError, match="--gt-positions needs --gt-meters"):
+    with pytest.raises(HbvprError, match="gt_positions needs gt_meters"):
         custom_dataset(ref, query, gt_positions=pos)
     with pytest.raises(HbvprError, match="one ground-truth rule"):
         custom_dataset(ref, query, gt_meters=25, tolerance=2)

@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import paths
 from ..downloads import FETCHABLE_DATASETS
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from . import groundtruth as gtmod
 from .images import list_images
 from .positions import image_positions
@@ -192,8 +192,9 @@ def load_dataset(name: str) -> Dataset:
     if name == "combined":
         return _combined(root)
     if name not in DATASETS:
-        raise HbvprError(f"unknown dataset '{name}' (built-in: {', '.join(list_datasets())}; "
-                         "or use --ref/--query with --tolerance or --gt, or --vprbench DIR)")
+        raise ConfigError(f"unknown dataset '{name}' (built-in: {', '.join(list_datasets())}; "
+                          "or use ref/query with tolerance or gt, or vprbench DIR)",
+                          "ref", "query", "tolerance", "gt", "vprbench")
     return _build(DATASETS[name], root)
 
 
@@ -208,10 +209,11 @@ def custom_dataset(ref, query, *, tolerance: int | None = None, gt=None, name: s
     refs = list_images(ref, "reference folder (--ref)")
     queries = list_images(query, "query folder (--query)")
     if gt_positions is not None and gt_meters is None:
-        raise HbvprError("--gt-positions needs --gt-meters M (correct when within M metres, e.g. 25)")
-    given = [o for o, v in (("--tolerance", tolerance), ("--gt", gt), ("--gt-meters", gt_meters)) if v is not None]
+        raise ConfigError("gt_positions needs gt_meters M (correct when within M metres, e.g. 25)",
+                          "gt_positions", "gt_meters")
+    given = [o for o, v in (("tolerance", tolerance), ("gt", gt), ("gt_meters", gt_meters)) if v is not None]
     if len(given) > 1:
-        raise HbvprError(f"give one ground-truth rule, not {' and '.join(given)}")
+        raise ConfigError(f"give one ground-truth rule, not {' and '.join(given)}", *given)
     if gt is not None:
         truth = gtmod.load_gt_file(gt, [p.name for p in queries], [p.name for p in refs])
         rule = f"ground truth {gt}"
@@ -224,8 +226,9 @@ def custom_dataset(ref, query, *, tolerance: int | None = None, gt=None, name: s
         truth = gtmod.from_tolerance(np.arange(len(queries)), np.arange(len(refs)), int(tolerance))
         rule = _rule_text("index", int(tolerance))
     else:
-        raise HbvprError("--ref/--query need --tolerance N (aligned by sorted file position), --gt FILE, or "
-                         "--gt-meters M (positions from --gt-positions FILE.csv or UTM file names)")
+        raise ConfigError("ref/query need tolerance N (aligned by sorted file position), gt FILE, or "
+                          "gt_meters M (positions from gt_positions FILE.csv or UTM file names)",
+                          "ref", "query", "tolerance", "gt", "gt_meters", "gt_positions")
     return Dataset(name or f"{query.name}->{ref.name}", refs, queries, truth, rule,
                    {"ref_dir": str(ref), "query_dir": str(query)})
 
@@ -235,7 +238,7 @@ def vprbench_dataset(folder) -> Dataset:
     folder = Path(folder)
     gt_path = folder / "ground_truth_new.npy"
     if not (folder / "ref").is_dir() or not (folder / "query").is_dir() or not gt_path.is_file():
-        raise HbvprError(f"--vprbench {folder}: expected {folder}/ref/, {folder}/query/ and {gt_path}")
+        raise ConfigError(f"vprbench {folder}: expected {folder}/ref/, {folder}/query/ and {gt_path}", "vprbench")
     refs = list_images(folder / "ref", "VPR-Bench reference folder")
     queries = list_images(folder / "query", "VPR-Bench query folder")
     truth = gtmod.load_vprbench_npy(gt_path, len(queries), len(refs))

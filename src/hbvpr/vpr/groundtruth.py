@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import arrayio
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..fileio import bounded_lines
 
 # VPR-Bench's GT files list windows that are not clipped at the top of the reference range
@@ -153,7 +153,7 @@ def from_tolerance(query_keys, ref_keys, tolerance: int) -> GroundTruth:
     ``query_keys`` int [n_query], ``ref_keys`` int [n_ref] (frame numbers or sorted positions).
     """
     if tolerance < 0:
-        raise HbvprError(f"--tolerance must be >= 0, got {tolerance}")
+        raise ConfigError(f"tolerance must be >= 0, got {tolerance}", "tolerance")
     rk = np.asarray(ref_keys, np.int64)
     qk = np.asarray(query_keys, np.int64)
     order = np.argsort(rk, kind="stable")
@@ -172,7 +172,7 @@ def gt_from_positions(query_xy, ref_xy, meters: float, block_rows: int = 1024) -
     """
     meters = float(meters)
     if not np.isfinite(meters) or meters < 0:
-        raise HbvprError(f"--gt-meters must be a finite distance >= 0, got {meters}")
+        raise ConfigError(f"gt_meters must be a finite distance >= 0, got {meters}", "gt_meters")
     q = np.asarray(query_xy, dtype=np.float64)
     r = np.asarray(ref_xy, dtype=np.float64)
     for what, a in (("query", q), ("reference", r)):
