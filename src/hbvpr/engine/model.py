@@ -11,12 +11,14 @@ from __future__ import annotations
 import itertools
 import os
 import threading
+import time
 from collections import OrderedDict
 
 import numpy as np
 
 from ..errors import HbvprError
 from ..ir.graph import EngineGraph
+from .threadpolicy import SPLIT, SplitPolicy
 
 _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 # How a batch runs (results never depend on it):
@@ -27,7 +29,9 @@ _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 #   through their own serial plan (nogil kernels, per-thread buffers): every core runs whole networks
 #   with no fork/join barrier (per-op prange regions made each core wait ~6 times per image, and an
 #   OpenMP team whose second core is busy spin-waits), and a core slowed by another process does fewer;
-# - T > 1 threads and N < T (batch 1): the kernels' prange loops split each op over the threads.
+# - T > 1 threads and N < T (batch 1): the kernels' prange loops split each op over the threads, or,
+#   when that is slower (another process holds a core and each prange barrier waits for our descheduled
+#   thread), the 1-thread plan: ``threadpolicy.SplitPolicy`` times both and runs the faster.
 
 
 def l2_normalize_rows(out: np.ndarray) -> np.ndarray:
@@ -77,6 +81,7 @@ class EngineModel:
         self.output_shape = tuple(int(v) for v in self.shapes[-1])
         self._plans: OrderedDict = OrderedDict()
         self._executor = None  # worker threads for batch parts 1..T-1 (part 0 runs on the caller's thread)
+        self.split_policy = SplitPolicy()  # N < T: split each op over the threads, or run on one
         self._last = None
         self._lock = threading.Lock()  # plans own their buffers: one forward at a time per model
 
@@ -95,6 +100,8 @@ class EngineModel:
         if executor is not None and int(value) != getattr(self, "_threads", None):
             executor.shutdown(wait=False)
             self._executor = None
+        if int(value) != getattr(self, "_threads", None):
+            self.split_policy = SplitPolicy()
         self._threads = int(value)
 
     @property
@@ -146,8 +153,8 @@ class EngineModel:
         """Run the network: float32 NHWC [N, 227, 227, 3] in [0, 1] -> float32 [N, 6, 6, 256] (pool5).
 
         Any N. With T threads and N >= T, T threads run whole images concurrently, one single-threaded
-        network each; with N < T each kernel's loops are split over the threads. Results do not depend
-        on the split.
+        network each; with N < T each kernel's loops are split over the threads, unless one thread is
+        currently faster (``split_policy``). Results do not depend on the split.
         """
         x = self._check_input(x)
         n = x.shape[0]
@@ -158,13 +165,23 @@ class EngineModel:
                 plan.run(x, out)
                 self._last = (plan.steps, list(plan.times_ms))
             elif self._threads == 1:
-                self._plan(1, parallel=False, worker=0)
-                self._last = self._run_part(x, out, itertools.count(), 0)
+                self._run_serial(x, out)
             elif n >= self._threads:
                 self._last = self._run_split(x, out)
             else:
-                self._last = self._run_parallel(x, out)
+                mode = self.split_policy.choose()
+                t0 = time.perf_counter()
+                if mode == SPLIT:
+                    self._last = self._run_parallel(x, out)
+                else:
+                    self._run_serial(x, out)
+                self.split_policy.record(mode, (time.perf_counter() - t0) * 1e3)
         return out
+
+    def _run_serial(self, x: np.ndarray, out: np.ndarray) -> None:
+        """Run the batch on the caller's thread, one image at a time through the serial plan."""
+        self._plan(1, parallel=False, worker=0)
+        self._last = self._run_part(x, out, itertools.count(), 0)
 
     def _run_split(self, x: np.ndarray, out: np.ndarray):
         """Run the batch on T threads, whole images each (serial kernels); per-step times summed.
