@@ -114,8 +114,6 @@ class EvaluateConfig:
         ``sequence``/``contrast`` may be integer literals as text (the CLI's); raises ConfigError naming
         the field for a bad value, or for ``contrast``/``sequence_mode``/``velocities`` without ``sequence``.
         """
-        from .sequence import sequence_config  # numba: loaded only when a sequence step is asked for
-
         if self.sequence is None:
             given = [name for name, value, default in (("contrast", self.contrast, None),
                                                        ("sequence_mode", self.sequence_mode, "causal"),
@@ -125,6 +123,8 @@ class EvaluateConfig:
             if given:
                 raise ConfigError(f"{', '.join(given)} without sequence: give sequence L too", *given, "sequence")
             return None
+        from .sequence import sequence_config  # numba: loaded only when a sequence step is asked for
+
         fields = {"sequence": self.sequence, "contrast": self.contrast}
         values = {k: _int_literal(v) for k, v in fields.items()}
         try:

@@ -11,7 +11,7 @@ enhancement, done per query row over references): with h = R // 2 and the window
     mu = mean_{r' in W(r)} S[q, r'],   sd = sqrt(sum_{r' in W(r)} (S[q, r'] - mu)^2 / (|W(r)| - 1))
     C[q, r] = (S[q, r] - mu) / sd
 
-(sample std, as MATLAB's ``std``; sums in ascending reference order, float64). A window that is constant
+(sample std, as MATLAB's ``std``; float64, one pass of sums shifted by S[q, r]). A window that is constant
 up to rounding -- sum_{W(r)} (S[q, r'] - mu)^2 <= 1e-20 * |W(r)| * mu^2 -- gives C = 0. Without ``contrast``, C = S.
 OpenSeqSLAM works on distances and subtracts the global minimum afterwards; on similarities the z-score
 is the same up to sign, and the constant shift (not causal) is left out: it moves every score of the
