@@ -118,3 +118,23 @@ def test_cli_sequence_errors(tmp_path, capsys):
     err = _err(capsys, base + ["--sequence", "5"])
     assert "traversal order" in err and "hbvpr: error:" in err
     assert main(base) == 0  # single-image scores need no order
+
+
+def test_save_similarity_names_and_blocked_error(tiny, pairwise, small_folders, cache_env, tmp_path):
+    from hbvpr.errors import HbvprError
+
+    ref, query = small_folders
+    out = tmp_path / "S.npy"
+    results = evaluate([tiny, pairwise], ref=ref, query=query, tolerance=1, progress=False, sequence=2,
+                       save_similarity=out)
+    names = sorted(p.name for p in tmp_path.glob("S.*.npy"))
+    assert len(names) == 2 and all(n.endswith((".tiny.npy", ".pairwise.npy")) for n in names)
+    for r in results:
+        S = np.load(r["similarity_file"])
+        m = matches_from_similarity(S)
+        met = compute_metrics(m.best_index, m.best_score, gtmod.from_tolerance(np.arange(6), np.arange(12), 1),
+                              similarity=S)
+        assert (met.tp_pct, met.auc) == (r["tp_pct"], r["auc"])
+    with pytest.raises(HbvprError, match="needs the dense matrix"):
+        evaluate([tiny], ref=ref, query=query, tolerance=1, progress=False, matcher="blocked", sequence=2,
+                 save_similarity=out)

@@ -116,8 +116,8 @@ class Scoring:
         p = Path(self.save_similarity)
         if self.n_outputs == 1:
             return p
-        safe = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in f"{dataset}.{method}")
-        return p.with_name(f"{p.stem}.{safe}{p.suffix}")
+        safe = [("".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in part)) for part in (dataset, method)]
+        return p.with_name(f"{p.stem}.{safe[0]}.{safe[1]}{p.suffix}")
 
 
 def _is_identity(cfg) -> bool:
