@@ -131,7 +131,7 @@ def test_demo_without_shared_fetches_models_and_sample_from_the_mirror(empty_env
     (site / "models").symlink_to(models_dir)
     (site / "data").symlink_to(data_dir)
     monkeypatch.setenv(downloads.MIRROR_ENV, serve(site))
-    assert main(["demo", "--methods", "HB12-FN"]) == 0
+    assert main(["demo", "--method", "HB12-FN"]) == 0
     out = capsys.readouterr().out
     assert "fetching HB12-FN" in out and "fetching nordland_sample" in out
     row = next(line for line in out.splitlines() if line.startswith("HB12-FN ") and "BNN" in line)

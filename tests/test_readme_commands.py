@@ -32,7 +32,7 @@ def test_make_targets_dry_run(target):
 
 
 def test_demo_evaluates_hb12_on_nordland_sample_and_prints_table_ii(capsys, data_dir, models_dir):
-    assert main(["demo", "--methods", "HB12-FN"]) == 0
+    assert main(["demo", "--method", "HB12-FN"]) == 0
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if line.startswith("HB12-FN ") and "BNN" in line)
     cells = row.split()

@@ -30,7 +30,7 @@ from importlib import resources
 from pathlib import Path
 
 from . import catalog, paths
-from .errors import HbvprError
+from .errors import HbvprError, did_you_mean
 from .fileio import atomic_write, sha256_file
 
 UPSTREAM_COMMITS = {  # the commits whose files the checksums describe
@@ -68,7 +68,7 @@ def model_downloads(names=None) -> list[Download]:
         model = catalog.catalog_model(name)
         if model is None:
             raise HbvprError(f"unknown model {name!r}: the authors publish {', '.join(known)}"
-                             + _did_you_mean(name, known))
+                             + did_you_mean(name, known))
         out.append(Download(f"lce/{model.file_name}", raw_url(model.upstream_repo, model.upstream_path),
                             model.sha256))
     return out
@@ -78,7 +78,7 @@ def dataset_downloads(name: str) -> list[Download]:
     """Return the downloads of a fetchable dataset (``nordland_sample``) below ``$HBVPR_DATA``."""
     if name not in FETCHABLE_DATASETS:
         raise HbvprError(f"dataset {name!r} cannot be fetched by hbvpr (fetchable: {', '.join(FETCHABLE_DATASETS)}; "
-                         "`hbvpr data` says where to get the others)" + _did_you_mean(name, FETCHABLE_DATASETS))
+                         "`hbvpr data` says where to get the others)" + did_you_mean(name, FETCHABLE_DATASETS))
     text = resources.files("hbvpr").joinpath("checksums", f"{name}.sha256").read_text()
     out = []
     for line in text.splitlines():
@@ -86,13 +86,6 @@ def dataset_downloads(name: str) -> list[Download]:
             digest, rel = line.split()
             out.append(Download(f"{name}/{rel}", raw_url(_SAMPLE_REPO, f"{_SAMPLE_DIR}/{rel}"), digest))
     return out
-
-
-def _did_you_mean(name: str, choices) -> str:
-    import difflib
-
-    close = difflib.get_close_matches(name, list(choices), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
 
 
 def mirror_from_env(kind: str) -> str | None:

@@ -29,3 +29,15 @@ class ConfigError(HbvprError):
             if name in flags:
                 text = re.sub(rf"(?<![\w-]){re.escape(name)}(?![\w-])", flags[name], text)
         return text
+
+
+def did_you_mean(name: str, choices) -> str:
+    """Return ``" (did you mean 'X'?)"`` for the closest of ``choices`` to ``name`` (difflib), else ``""``.
+
+    Compared case-insensitively (``hb12fn`` finds ``HB12-FN``); cutoff 0.6 (``difflib.get_close_matches``).
+    """
+    import difflib
+
+    by_lower = {str(c).lower(): str(c) for c in choices}
+    close = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1, cutoff=0.6)
+    return f" (did you mean '{by_lower[close[0]]}'?)" if close else ""

@@ -6,7 +6,8 @@ in one place. Metadata keys (all optional besides ``help``): ``flag`` (default `
 ``short``, ``metavar``, ``type`` (argparse type; default: the default value's type), ``choices``,
 ``action`` (``"append"`` or ``"store_true"``; booleans default to ``store_true``), ``negate`` (the flag
 sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``cli``
-(False: library only) and ``default_text`` (the "(default: ...)" wording when the value is not telling).
+(False: library only), ``aliases`` (old flag spellings: accepted, hidden from ``--help``) and
+``default_text`` (the "(default: ...)" wording when the value is not telling).
 """
 
 from __future__ import annotations

@@ -50,4 +50,4 @@ def test_cli_names_flags(capsys):
     assert main(["benchmark", "--map-size", "0", "--model", "HB1-FN"]) == 2
     assert "hbvpr: error: --map-size must be >= 1, got 0" in capsys.readouterr().err
     assert main(["benchmark"]) == 2
-    assert "hbvpr: error: --model is empty" in capsys.readouterr().err
+    assert "hbvpr: error: --method is empty" in capsys.readouterr().err

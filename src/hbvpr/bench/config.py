@@ -26,8 +26,8 @@ _MODEL_HELP = "model name (HB12-FN, FloppyNet, HOG, CoHOG, VGG16, AlexNet, CALC)
 class BenchmarkConfig:
     """What to time (models x backends x threads x batches) and how (repeats, time budgets, energy)."""
 
-    models: Any = option((), f"{_MODEL_HELP}; repeat or comma-separate", flag="--model", action="append",
-                         metavar="NAME")
+    models: Any = option((), f"{_MODEL_HELP}; repeat or comma-separate", flag="--method", aliases=("--model",),
+                         short="-m", action="append", metavar="NAME")
     threads: tuple[int, ...] = option((1,), "thread counts", type=int_list, metavar="N[,N]")
     batches: tuple[int, ...] = option((1,), "batch sizes", flag="--batch", type=int_list, metavar="N[,N]")
     backends: tuple[str, ...] = option(BACKENDS, "BNN backends: engine,torch_fp32,lce (lce skipped when not "
@@ -105,7 +105,8 @@ class StudyConfig:
 
     dataset: str = option("nordland_sample", "dataset to evaluate on")
     out_dir: Path = option(Path("report"), "output folder", flag="--out", type=Path, metavar="DIR")
-    models: Any = option((), f"{_MODEL_HELP}; repeatable", flag="--model", action="append", metavar="NAME",
+    models: Any = option((), f"{_MODEL_HELP}; repeatable", flag="--method", aliases=("--model",), short="-m",
+                         action="append", metavar="NAME",
                          default_text="the paper's seven")
     threads: tuple[int, ...] = option((), "benchmark thread counts", type=int_list, metavar="N[,N]",
                                       default_text="1 and all usable cores")

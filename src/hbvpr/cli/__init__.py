@@ -1,5 +1,7 @@
 """``hbvpr`` command line: one module per subcommand, each with ``add_parser`` and ``run``.
 
+The parser class (:class:`HbvprParser`) adds "did you mean" suggestions (difflib) to argparse's errors for
+unknown flags and subcommands, and unknown flags are reported with the subcommand's usage.
 Every subcommand module in ``COMMANDS`` defines
 ``add_parser(subparsers) -> argparse.ArgumentParser`` (which sets ``func=run`` via set_defaults)
 and ``run(args) -> int``. ``run`` parses nothing itself: it calls one library function and prints.
@@ -13,17 +15,48 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 from importlib import import_module
 
-from ..errors import ConfigError, HbvprError
+from .. import __version__
+from ..errors import ConfigError, HbvprError, did_you_mean
 from . import common
 
 COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data"]
 
 
+DESCRIPTION = (
+    "Visual place recognition with the highly-efficient binary neural networks of Ferrarini et al. "
+    "(IROS 2022): evaluate methods on datasets with VPR-Bench metrics, time the bit-exact BNN engine, "
+    "run the paper's efficiency study, train and export HB-DS networks.")
+EPILOG = ("Start with `hbvpr demo`; `hbvpr models fetch` and `hbvpr data fetch` install the authors' models "
+          "and the Nordland sample. `hbvpr COMMAND --help` describes each command.")
+
+
+class HbvprParser(argparse.ArgumentParser):
+    """ArgumentParser whose errors suggest the closest flag or subcommand ("did you mean ...?")."""
+
+    def error(self, message: str):
+        """Print usage and ``message`` with a suggestion, then exit with status 2 (argparse's contract)."""
+        unknown = re.match(r"unrecognized arguments: (.*)", message)
+        if unknown:
+            flags = [s for action in self._actions for s in action.option_strings
+                     if action.help is not argparse.SUPPRESS]
+            hints = [f"{tok}{did_you_mean(tok.split('=')[0], flags)}" for tok in unknown.group(1).split()
+                     if tok.startswith("-")]
+            if hints:
+                message = "unrecognized arguments: " + ", ".join(hints)
+        choice = re.match(r"argument (\S+): invalid choice: '([^']*)' \(choose from (.*)\)", message)
+        if choice:
+            options = re.findall(r"'([^']*)'", choice.group(3))
+            message = f"{message}{did_you_mean(choice.group(2), options)}"
+        super().error(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hbvpr", description=__doc__.splitlines()[0])
+    parser = HbvprParser(prog="hbvpr", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action="version", version=f"hbvpr {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     for name in COMMANDS:
@@ -31,9 +64,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
+    """Parse ``argv``; unknown flags are reported by the subcommand's parser (its usage, its flags)."""
+    args, extras = parser.parse_known_args(argv)
+    if extras:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        target = sub.choices.get(args.command, parser)
+        for action in target._actions:  # nested subcommands (models fetch, data fetch)
+            if isinstance(action, argparse._SubParsersAction):
+                nested = next((v for k, v in vars(args).items() if k.endswith("_command") and v), None)
+                target = action.choices.get(nested, target)
+        target.error(f"unrecognized arguments: {' '.join(extras)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     try:
         common.apply(args)
         return int(args.func(args) or 0)

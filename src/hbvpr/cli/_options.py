@@ -67,7 +67,10 @@ def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: 
             groups[title] = parser.add_argument_group(title)
         target = parser if title is None else groups[title]
         names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
-        target.add_argument(*names, **_argparse_kwargs(field, flags))
+        kwargs = _argparse_kwargs(field, flags)
+        target.add_argument(*names, **kwargs)
+        if meta.get("aliases"):  # old spellings, accepted but not shown (one release)
+            target.add_argument(*meta["aliases"], **{**kwargs, "help": argparse.SUPPRESS})
     known = parser.get_default("config_flags") or {}
     parser.set_defaults(config_flags={**known, **flags})
     return groups

@@ -2,7 +2,7 @@
 
 Example::
 
-    hbvpr benchmark --model HB12-FN --model FloppyNet --threads 1,2 --batch 1,64 --json out.json
+    hbvpr benchmark --method HB12-FN --method FloppyNet --threads 1,2 --batch 1,64 --json out.json
 
 The options are generated from :class:`hbvpr.bench.config.BenchmarkConfig` (one place for the defaults).
 """

@@ -12,7 +12,10 @@ from ..errors import HbvprError
 
 def add_parser(sub):
     p = sub.add_parser("complexity", help="parameters and MACs per layer, 32-bit vs 1-bit "
-                       "(first stage = the paper's Table II)")
+                       "(first stage = the paper's Table II)",
+                       description="Count parameters and multiply-accumulates of each layer from the module "
+                                   "structure, split into 32-bit and 1-bit (a layer is 1-bit only when its input "
+                                   "and weights are binary); the first-stage summary is the paper's Table II.")
     p.add_argument("models", nargs="*", metavar="MODEL",
                    help="registered model names, e.g. HB12-FN, HB6-FN, FloppyNet "
                         "(default: the paper's seven)")

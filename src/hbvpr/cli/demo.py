@@ -13,6 +13,8 @@ mirror ``$HBVPR_MIRROR``), sha256-checked (``hbvpr.downloads``); ``--no-fetch`` 
 
 from __future__ import annotations
 
+import argparse
+
 from ..catalog import paper_model_names
 
 DEMO_METHODS = ["HB12-FN", "FloppyNet", "HOG", "HOG-vprbench", "CoHOG", "CoHOG-vprbench"]
@@ -20,10 +22,15 @@ NEEDS_WEIGHTS = ["VGG16", "AlexNet", "CALC"]
 
 
 def add_parser(sub):
-    p = sub.add_parser("demo", help="evaluate the paper's methods on nordland_sample and print Table II")
+    p = sub.add_parser("demo", help="evaluate the paper's methods on nordland_sample and print Table II",
+                       description="The main job of `make demo`: fetch what is missing (the authors' models, "
+                                   "nordland_sample; sha256-checked), evaluate the paper's BNNs and trainless "
+                                   "baselines on nordland_sample (paper Table I layout), then print the "
+                                   "first-stage complexity of the seven networks (paper Table II).")
     p.add_argument("--dataset", default="nordland_sample", help="built-in dataset (default: nordland_sample)")
-    p.add_argument("--methods", default=",".join(DEMO_METHODS),
-                   help=f"comma-separated methods (default: {','.join(DEMO_METHODS)})")
+    p.add_argument("--method", "-m", action="append", metavar="NAME",
+                   help=f"methods, repeatable or comma-separated (default: {','.join(DEMO_METHODS)})")
+    p.add_argument("--methods", dest="method", action="append", help=argparse.SUPPRESS)  # old spelling
     p.add_argument("--complexity-only", action="store_true", help="print only the complexity table")
     p.add_argument("--no-fetch", action="store_true",
                    help="do not download missing model files or nordland_sample (default: fetch them, "
@@ -59,7 +66,7 @@ def run(args) -> int:
         from ..vpr.evaluate import evaluate
         from .evaluate import format_table
 
-        methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+        methods = [m.strip() for group in (args.method or DEMO_METHODS) for m in group.split(",") if m.strip()]
         if not args.no_fetch:
             fetch_missing(methods, args.dataset)
         results = evaluate(methods, args.dataset, progress=False)
@@ -67,6 +74,5 @@ def run(args) -> int:
         print(format_table(results))
         print(f"(not run: {', '.join(NEEDS_WEIGHTS)} need pretrained weights: "
               "hbvpr evaluate --method VGG16 --weights FILE)\n")
-    print("First-stage complexity (paper Table II; counted from the module structure):")
     print(format_summary_table([complexity_of(name) for name in paper_model_names()]))
     return 0

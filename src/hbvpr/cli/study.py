@@ -20,7 +20,7 @@ def add_parser(sub):
         "study",
         help="efficiency study: Table II, EP vs time (Fig. 6), first layer vs rest (Fig. 7), PR curves",
         description="Run complexity, benchmark and evaluate for HB1/4/8/12/24/48-FN and FloppyNet "
-        "(or --model) and write report.md, study.json, ep_vs_time.png, layer_time.png, pr_curves.png.",
+        "(or --method) and write report.md, study.json, ep_vs_time.png, layer_time.png, pr_curves.png.",
     )
     add_config_options(p, StudyConfig)
     p.set_defaults(func=run)

@@ -193,7 +193,7 @@ def format_summary_table(results: list[ModelComplexity]) -> str:
     """Render the paper's Table II layout: first-stage params and MACs per model."""
     header = (f"{'model':<12} {'params 32-bit':>13} {'params 1-bit':>12} "
               f"{'MAC 32-bit (M)':>14} {'MAC 1-bit (M)':>13}")
-    lines = ["First stage (the layout of the paper's Table II)", header, "-" * len(header)]
+    lines = ["First-stage complexity (the paper's Table II; counted from the module structure)", header, "-" * len(header)]
     for r in results:
         f = r.first_stage
         lines.append(f"{r.model:<12} {f['params_32']:>13} {f['params_1']:>12} "

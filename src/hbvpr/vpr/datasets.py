@@ -22,7 +22,7 @@ import numpy as np
 
 from .. import paths
 from ..downloads import FETCHABLE_DATASETS
-from ..errors import ConfigError, HbvprError
+from ..errors import ConfigError, HbvprError, did_you_mean
 from . import groundtruth as gtmod
 from .images import list_images
 from .positions import image_positions
@@ -192,9 +192,9 @@ def load_dataset(name: str) -> Dataset:
     if name == "combined":
         return _combined(root)
     if name not in DATASETS:
-        raise ConfigError(f"unknown dataset '{name}' (built-in: {', '.join(list_datasets())}; "
-                          "or use ref/query with tolerance or gt, or vprbench DIR)",
-                          "ref", "query", "tolerance", "gt", "vprbench")
+        raise ConfigError(f"unknown dataset '{name}'{did_you_mean(name, list_datasets())} (built-in: "
+                          f"{', '.join(list_datasets())}; or use ref/query with tolerance, gt or gt_meters, "
+                          "or vprbench DIR)", "ref", "query", "tolerance", "gt", "gt_meters", "vprbench")
     return _build(DATASETS[name], root)
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from importlib import import_module
 from pathlib import Path
 
-from ...errors import HbvprError
+from ...errors import HbvprError, did_you_mean
 from ...catalog import MODEL_SUFFIXES, paper_model_names
 
 __all__ = ["METHODS", "MethodSpec", "get_describer", "list_methods", "method_kind"]
@@ -64,13 +64,21 @@ def _is_model_path(name) -> bool:
     return Path(str(name)).suffix.lower() in MODEL_SUFFIXES
 
 
+CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
+
+
 def _lookup(name: str) -> tuple[str, MethodSpec]:
     """Return (canonical name, spec) of a method name (case-insensitive), or raise HbvprError."""
+    if Path(str(name)).suffix.lower() in CHECKPOINT_SUFFIXES:
+        raise HbvprError(f"{name} is a training checkpoint, not a model file: export it first with "
+                         f"`hbvpr export {name} -o {Path(str(name)).with_suffix('.hbvpr').name}`, then evaluate "
+                         "that file (--method FILE.hbvpr)")
     if name in METHODS:
         return name, METHODS[name]
     key = {k.lower(): k for k in METHODS}.get(name.lower())
     if key is None:
-        raise HbvprError(f"unknown method '{name}' (built-in: {', '.join(METHODS)}; or a .tflite/.hbvpr path)")
+        raise HbvprError(f"unknown method '{name}'{did_you_mean(name, METHODS)} (built-in: {', '.join(METHODS)}; "
+                         "or a .tflite/.hbvpr path)")
     return key, METHODS[key]
 
 
