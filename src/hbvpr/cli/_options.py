@@ -11,8 +11,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import re
+import sys
 
-__all__ = ["add_config_options", "config_from_args", "flag_of"]
+__all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_of", "log_to_stderr"]
 
 
 def flag_of(field: dataclasses.Field) -> str:
@@ -86,3 +87,15 @@ def config_from_args(config_cls, args: argparse.Namespace, base=None, **fixed):
     base = base if base is not None else config_cls()
     return dataclasses.replace(base, **values, **fixed)
 
+
+
+def add_config_parser(sub, name: str, config_cls, *, help: str, description: str):  # noqa: A002 - argparse's
+    """Return the subcommand parser ``name`` with one option per field of ``config_cls`` (func set by the caller)."""
+    parser = sub.add_parser(name, help=help, description=description)
+    add_config_options(parser, config_cls)
+    return parser
+
+
+def log_to_stderr(line: str) -> None:
+    """Print one progress line to stderr at once (the ``log`` callback of the long-running commands)."""
+    print(line, file=sys.stderr, flush=True)

@@ -10,22 +10,20 @@ The options are generated from :class:`hbvpr.bench.config.BenchmarkConfig` (one 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from ..bench.config import BenchmarkConfig
 from ..errors import HbvprError
-from ._options import add_config_options, config_from_args
+from ._options import add_config_parser, config_from_args, log_to_stderr
 
 
 def add_parser(sub):
-    p = sub.add_parser(
-        "benchmark",
+    p = add_config_parser(
+        sub, "benchmark", BenchmarkConfig,
         help="time models: median/p90 latency, per-layer times, first-stage share, cold start",
         description="Benchmark BNN models on the hbvpr engine (plus the same architecture in PyTorch "
         "float32, and LCE when installed) and baseline describers, all in one run.",
     )
-    add_config_options(p, BenchmarkConfig)
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the full result as JSON")
     p.set_defaults(func=run)
     return p
@@ -36,8 +34,7 @@ def run(args) -> int:
     from ..bench.report import format_report
     from ..bench.result import json_safe
 
-    result = run_benchmark(config=config_from_args(BenchmarkConfig, args),
-                           log=lambda line: print(line, file=sys.stderr, flush=True))
+    result = run_benchmark(config=config_from_args(BenchmarkConfig, args), log=log_to_stderr)
     print(format_report(result))
     if args.json is not None:
         write_json(args.json, json_safe(result.to_json()))
