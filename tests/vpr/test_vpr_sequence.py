@@ -177,7 +177,7 @@ def test_nordland_size_is_fast():
     S = np.random.default_rng(1).uniform(-1, 1, (3576, 3576)).astype(np.float32)
     cfg = sequence_config(20, contrast=10)
     apply_sequence(S[:50, :60], cfg)  # compile / load
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU seconds of all threads: hardly depends on other processes' load
     apply_sequence(S, cfg)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 5.0  # the 1 s criterion is measured in a quiet window (README); this catches regressions
+    cpu_s = time.process_time() - t0
+    assert cpu_s < 5.0  # ~0.3-0.8 s measured; the 1 s wall criterion is measured in a quiet window (README)
