@@ -41,3 +41,13 @@ def did_you_mean(name: str, choices) -> str:
     by_lower = {str(c).lower(): str(c) for c in choices}
     close = difflib.get_close_matches(str(name).lower(), list(by_lower), n=1, cutoff=0.6)
     return f" (did you mean '{by_lower[close[0]]}'?)" if close else ""
+
+
+def printable(value, limit: int = 80) -> str:
+    """Return ``value`` as a short one-line string for an error message (escapes, cut at ``limit`` chars).
+
+    For names read from untrusted files (tensor names, op names), so a message stays one readable line.
+    """
+    text = str(value)
+    short = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text[:limit])
+    return short + ("..." if len(text) > limit else "")

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..ir.graph import EngineGraph, Op
 from ..engine.packing import packed_words
-from ..errors import HbvprError
+from ..errors import HbvprError, printable
 
 # TFLite enums used here (schema.fbs)
 _OPS = {0: "ADD", 3: "CONV_2D", 4: "DEPTHWISE_CONV_2D", 17: "MAX_POOL_2D", 18: "MUL", 32: "CUSTOM"}
@@ -124,7 +124,7 @@ class _Reader:
             raise HbvprError(f"{self.source}: {op_desc} refers to tensor {index}, "
                              f"but the model has {self.n_tensors} tensors")
         t = self.sub.Tensors(index)
-        tname = (t.Name() or b"").decode("utf-8", "replace")
+        tname = printable((t.Name() or b"").decode("utf-8", "replace"))
         ttype = t.Type()
         if ttype not in _TENSOR_TYPES:
             raise HbvprError(f"{self.source}: {op_desc}: tensor {index} ({tname}) has unsupported dtype "
@@ -205,7 +205,7 @@ class _Reader:
         code = self.model.OperatorCodes(idx)
         builtin = max(int(code.BuiltinCode()), int(code.DeprecatedBuiltinCode()))
         custom = code.CustomCode()
-        custom = custom.decode("utf-8", "replace") if custom else None
+        custom = printable(custom.decode("utf-8", "replace"), 200) if custom else None
         return builtin, custom
 
     def _read_op(self, i: int, current: int, counters: dict):
