@@ -9,6 +9,8 @@ Used for CALC's weights (:mod:`hbvpr.models.references`).
 
 from __future__ import annotations
 
+import math
+
 from pathlib import Path
 
 import numpy as np
@@ -82,7 +84,7 @@ def _blob(buf: memoryview) -> np.ndarray:
     values = np.frombuffer(raw, dtype="<f4").astype(np.float32)
     if not dims and legacy:
         dims = [legacy.get(f, 1) or 1 for f in (1, 2, 3, 4)]
-    if dims and int(np.prod(dims)) != values.size:
+    if dims and math.prod(dims) != values.size:  # exact (np.prod overflows on hostile dims)
         raise ValueError(f"blob shape {dims} does not hold its {values.size} values")
     return values.reshape(dims) if dims else values
 
