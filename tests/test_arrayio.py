@@ -131,3 +131,10 @@ def test_unpickler_refuses_crafted_dtype_state(tmp_path):
     path = _object_npy(tmp_path / "gt.npy", _Reduce(np.dtype, ("V8", False, True)))
     with pytest.raises(HbvprError, match="refusing dtype 'V8'"):
         arrayio.read_npy(path, "test", allow_object=True)
+
+
+def test_npy_header_length_is_checked_before_reading(tmp_path):
+    path = tmp_path / "hdr.npy"
+    path.write_bytes(b"\x93NUMPY\x02\x00" + (0xFFFFFFF0).to_bytes(4, "little") + b"{'descr'")  # 4 GiB header
+    with pytest.raises(HbvprError, match=r"hdr.npy.*header length 4294967280"):
+        arrayio.read_npy(path, "test")

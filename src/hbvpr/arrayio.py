@@ -35,6 +35,7 @@ from .errors import HbvprError
 
 _NPY_MAGIC = b"\x93NUMPY"
 _CHUNK_BYTES = 16 << 20
+_MAX_HEADER_BYTES = 1 << 16  # numpy writes headers of ~128 bytes; it refuses > 10,000 itself
 _ZIP_ERRORS = (zipfile.BadZipFile, zlib.error, lzma.LZMAError, EOFError, OSError, NotImplementedError,
                RuntimeError, ValueError, struct.error)
 
@@ -56,15 +57,24 @@ def check_array_bytes(nbytes: int, what: str, path, detail: str = "") -> None:
 
 
 def _read_header(fh, what: str, path, label: str = ""):
-    """Parse a .npy header from ``fh``; return (shape, fortran_order, dtype)."""
+    """Parse a .npy header from ``fh``; return (shape, fortran_order, dtype).
+
+    The header length is checked (at most ``_MAX_HEADER_BYTES``) before it is read: numpy would read
+    up to 4 GiB for a version-2 header length.
+    """
     try:
         version = np.lib.format.read_magic(fh)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-        elif version in ((2, 0), (3, 0)):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
-        else:
+        if version not in ((1, 0), (2, 0), (3, 0)):
             raise ValueError(f"unsupported .npy version {version}")
+        size_field = fh.read(2 if version == (1, 0) else 4)
+        length = int.from_bytes(size_field, "little")
+        if len(size_field) < (2 if version == (1, 0) else 4) or length > _MAX_HEADER_BYTES:
+            raise ValueError(f"header length {length} (at most {_MAX_HEADER_BYTES})")
+        header = io.BytesIO(size_field + fh.read(length))
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(header)
+        else:
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(header)
     except (ValueError, EOFError, OSError, SyntaxError, TypeError, struct.error, tokenize.TokenError) as exc:
         raise _fail(what, path, f"{label}not a valid .npy array ({_one_line(exc)})") from None
     if dtype.kind == "V" or dtype.fields is not None or dtype.subdtype is not None:
