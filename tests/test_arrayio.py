@@ -138,3 +138,18 @@ def test_npy_header_length_is_checked_before_reading(tmp_path):
     path.write_bytes(b"\x93NUMPY\x02\x00" + (0xFFFFFFF0).to_bytes(4, "little") + b"{'descr'")  # 4 GiB header
     with pytest.raises(HbvprError, match=r"hdr.npy.*header length 4294967280"):
         arrayio.read_npy(path, "test")
+
+
+def test_memmap_checks_header_and_size_first(tmp_path):
+    good = tmp_path / "s.npy"
+    np.save(good, np.arange(6, dtype=np.float32).reshape(2, 3))
+    assert arrayio.memmap_npy(good, "similarity").tolist() == [[0, 1, 2], [3, 4, 5]]
+    big = tmp_path / "big.npy"
+    with open(big, "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, {"descr": "<f4", "fortran_order": False, "shape": (1 << 20, 1 << 20)})
+    with pytest.raises(HbvprError, match="big.npy.*truncated"):
+        arrayio.memmap_npy(big, "similarity")
+    hdr = tmp_path / "hdr.npy"
+    hdr.write_bytes(b"\x93NUMPY\x02\x00" + (0xFFFFFFF0).to_bytes(4, "little"))
+    with pytest.raises(HbvprError, match="hdr.npy.*header length"):
+        arrayio.memmap_npy(hdr, "similarity")

@@ -137,6 +137,33 @@ def read_npy(path, what: str, allow_object: bool = False) -> np.ndarray:
     return arr
 
 
+def memmap_npy(path, what: str) -> np.ndarray:
+    """Map a ``.npy`` file read-only (``numpy.load(mmap_mode="r")``) after checking its header and size.
+
+    For large score/descriptor files read in blocks; object arrays are refused. HbvprError naming ``path``.
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            if fh.read(6) != _NPY_MAGIC:
+                raise _fail(what, path, "not a .npy file (no NUMPY magic)")
+            fh.seek(0)
+            shape, _fortran, dtype = _read_header(fh, what, path)
+            offset = fh.tell()
+        if dtype.hasobject:
+            raise _fail(what, path, "holds Python objects (pickled data), which this reader refuses")
+        nbytes = _declared_bytes(shape, dtype)
+        if nbytes > size - offset:
+            raise _fail(what, path, f"truncated: the header declares {nbytes} bytes of data, "
+                                    f"{size - offset} are present")
+        return np.load(path, allow_pickle=False, mmap_mode="r")
+    except OSError as exc:
+        raise _fail(what, path, exc.strerror or _one_line(exc)) from None
+    except ValueError as exc:
+        raise _fail(what, path, _one_line(exc)) from None
+
+
 class NpzArchive:
     """A ``.npz`` (zip of ``.npy``) opened for bounded reading: ``files``, ``nbytes(name)``, ``read(name)``.
 

@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import paths
+from .. import arrayio, paths
+from ..errors import HbvprError
 from ..fileio import atomic_write
 
 CACHE_VERSION = 2  # 2: crc32 record checksum (was sha256)
@@ -95,12 +96,12 @@ class DescriptorCache:
             return None
         try:
             record = json.loads(record_path.read_text())
-            desc = np.load(path, allow_pickle=False, mmap_mode="r")  # page cache mapped, not copied
+            desc = arrayio.memmap_npy(path, "descriptor cache entry")  # page cache mapped, not copied
             keep = np.asarray(record["keep"], dtype=bool)
             bad = [str(b) for b in record["bad_files"]]
             if record["crc32"] != _checksum(desc) or int(keep.sum()) != len(desc) or desc.ndim != 2:
                 raise ValueError("checksum mismatch")
-        except (OSError, ValueError, KeyError, TypeError, EOFError, RecursionError) as exc:
+        except (HbvprError, OSError, ValueError, KeyError, TypeError, EOFError, RecursionError) as exc:
             warnings.warn(f"hbvpr: corrupt descriptor cache entry {path} ({exc}); recomputing", stacklevel=2)
             self._drop(key)
             return None

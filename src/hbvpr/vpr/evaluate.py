@@ -50,7 +50,7 @@ def load_similarity(path) -> np.ndarray:
         raise HbvprError(f"similarity file not found: {path}")
     try:
         if path.suffix.lower() == ".npy":
-            s = np.load(path, allow_pickle=False, mmap_mode="r")  # large score files are read in blocks
+            s = arrayio.memmap_npy(path, "similarity")  # large score files are read in blocks
         elif path.suffix.lower() == ".npz":
             with arrayio.NpzArchive(path, "similarity") as z:
                 if "similarity" in z.files:
