@@ -153,3 +153,13 @@ def test_memmap_checks_header_and_size_first(tmp_path):
     hdr.write_bytes(b"\x93NUMPY\x02\x00" + (0xFFFFFFF0).to_bytes(4, "little"))
     with pytest.raises(HbvprError, match="hdr.npy.*header length"):
         arrayio.memmap_npy(hdr, "similarity")
+
+
+def test_unpickler_refuses_bytearray8_length_bomb(tmp_path):
+    path = tmp_path / "gt.npy"
+    header = np.lib.format.header_data_from_array_1_0(np.empty((1, 2), dtype=object))
+    with open(path, "wb") as fh:
+        np.lib.format.write_array_header_1_0(fh, header)
+        fh.write(b"\x80\x05\x96" + (1 << 40).to_bytes(8, "little") + b".")  # BYTEARRAY8 of 1 TiB
+    with pytest.raises(HbvprError, match="refused.*bytearray"):
+        arrayio.read_npy(path, "test", allow_object=True)

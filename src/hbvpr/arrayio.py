@@ -291,8 +291,14 @@ class RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its 
         else:
             raise pickle.UnpicklingError(f"refusing to set the state of a {type(inst).__name__}")
 
+    def load_refused(self):
+        raise pickle.UnpicklingError("refusing protocol-5 bytearray/buffer opcodes (numpy never writes them)")
+
     dispatch = dict(pickle._Unpickler.dispatch)
     dispatch[pickle.BUILD[0]] = load_build
+    for _op in (pickle.BYTEARRAY8, pickle.NEXT_BUFFER, pickle.READONLY_BUFFER):  # BYTEARRAY8 allocates its
+        dispatch[_op[0]] = load_refused  # declared length (up to 2**64) before reading a byte
+    del _op
 
 
 def _check_dtype_state(dtype: np.dtype, state) -> None:
