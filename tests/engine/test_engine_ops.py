@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import naive
+from hbvpr.engine.kernels.conv2d import products_exact
 from hbvpr.engine import ops
 from hbvpr.errors import HbvprError
 
@@ -61,6 +62,12 @@ def test_conv2d_is_bit_exact(h, w, ci, o, k, stride, padding):
     bias = RNG.standard_normal(o).astype(np.float32)
     got = ops.conv2d(x, wts, bias, (stride, stride), padding)
     assert np.array_equal(got, naive.conv2d(x, wts, bias, (stride, stride), padding))
+    # +-1 (and 0) weights run the FMA-contracted twin: exact products, so the same bits as mul then add
+    signs = np.sign(wts).astype(np.float32)
+    signs[0, 0, 0, 0] = 0.0
+    assert products_exact(signs) and not products_exact(wts) and not products_exact(signs * 0.5 + 0.25)
+    got = ops.conv2d(x, signs, bias, (stride, stride), padding)
+    assert np.array_equal(got, naive.conv2d(x, signs, bias, (stride, stride), padding))
 
 
 @pytest.mark.parametrize("h,w,cin,o,k,stride,padding,act", [

@@ -127,7 +127,8 @@ def conv2d(x, weights, bias, stride, padding) -> np.ndarray:
     xpad = pad_input(x, pt, pb, pl, pr)
     out = np.empty((n, oh, ow, o), np.float32)
     sh, sw = _pair(stride)
-    K.conv2d.conv2d(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw, out)
+    kernel = K.conv2d.conv2d_exact_products if K.conv2d.products_exact(weights) else K.conv2d.conv2d
+    kernel(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw, out)
     return out
 
 

@@ -27,6 +27,7 @@ import numpy as np
 from . import kernels as K
 from ..ir.graph import EngineGraph
 from .kernels import amx
+from .kernels.conv2d import products_exact
 from .kernels.jit import entry_point
 from .kernels.params import AmxConv, BConvGeom, Depthwise, epilogue, out_transform
 from .ops import (bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry,
@@ -274,12 +275,14 @@ class Plan:
         out = self._float_buffer(oh, ow, o)
         d = out.array
 
+        conv = k.conv2d_exact_products if products_exact(wts) else k.conv2d  # same results (kernels/conv2d.py)
+
         def run():
             if padded:
                 k.pad_nhwc(src(), pt, pl, xpad)
-                k.conv2d(xpad, wt, bias, sh, sw, d)
+                conv(xpad, wt, bias, sh, sw, d)
             else:
-                k.conv2d(src(), wt, bias, sh, sw, d)
+                conv(src(), wt, bias, sh, sw, d)
         self._add([op], run)
         return i + 1, out
 

@@ -38,7 +38,20 @@ def _prefer_512bit_vectors() -> None:
         numba_config.CPU_FEATURES = features.flatten() + ",-prefer-256-bit"
 
 
+def _cache_dir_per_cpu() -> None:
+    """Give code built for an explicit ``NUMBA_CPU_NAME`` (e.g. haswell) its own subfolder of NUMBA_CACHE_DIR.
+
+    Portability runs (``NUMBA_CPU_NAME=haswell``) then never load, or overwrite, the native build's cache
+    files. Only takes effect before the kernels are decorated (this module is imported first).
+    """
+    if numba_config.CPU_NAME not in (None, "host") and numba_config.CACHE_DIR:
+        sub = f"cpu-{numba_config.CPU_NAME}"
+        if os.path.basename(os.path.normpath(numba_config.CACHE_DIR)) != sub:
+            numba_config.CACHE_DIR = os.path.join(numba_config.CACHE_DIR, sub)
+
+
 _prefer_512bit_vectors()
+_cache_dir_per_cpu()
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 FLT_LOWEST = np.float32(np.finfo(np.float32).min)
@@ -50,20 +63,30 @@ SERIAL: dict = {}  # name -> single-threaded twin of each parallel kernel (prang
 PARALLEL: dict = {}  # name -> the parallel kernel
 
 
-def pkernel(func):
-    """Compile ``func`` as a parallel kernel (returned) and as a serial twin in ``SERIAL[func.__name__]``.
+def pkernel(func=None, *, name: str | None = None, **flags):
+    """Compile ``func`` as a parallel kernel (returned) and as a serial twin in ``SERIAL[name]``.
 
     The twin (its own qualname, so its own numba cache entry) has no OpenMP region: it is what the
-    1-thread path and the per-thread batch parts run, with no fork/join or spin-wait cost.
+    1-thread path and the per-thread batch parts run, with no fork/join or spin-wait cost. ``name``
+    (default: the function's) and extra numba ``flags`` (e.g. fastmath) register a variant of the same
+    code under another name. Usable as ``@pkernel`` or ``pkernel(func, name=..., **flags)``.
     """
-    twin = pytypes.FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__,
-                                func.__closure__)
-    twin.__qualname__ = func.__qualname__ + "__serial"
-    twin.__doc__ = func.__doc__
-    twin.__module__ = func.__module__
-    SERIAL[func.__name__] = njit(**JIT)(twin)
-    PARALLEL[func.__name__] = njit(**PJIT)(func)
-    return PARALLEL[func.__name__]
+    if func is None:
+        return lambda f: pkernel(f, name=name, **flags)
+    name = name or func.__name__
+
+    def clone(suffix):
+        f = pytypes.FunctionType(func.__code__, func.__globals__, func.__name__, func.__defaults__,
+                                 func.__closure__)
+        f.__qualname__ = func.__qualname__ + suffix
+        f.__doc__ = func.__doc__
+        f.__module__ = func.__module__
+        return f
+
+    variant = "" if name == func.__name__ else f"__{name}"
+    SERIAL[name] = njit(**JIT, **flags)(clone(variant + "__serial"))
+    PARALLEL[name] = njit(**PJIT, **flags)(clone(variant) if variant else func)
+    return PARALLEL[name]
 
 
 def kernel_set(parallel: bool) -> pytypes.SimpleNamespace:
