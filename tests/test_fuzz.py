@@ -1,4 +1,4 @@
-"""Bounded in-suite fuzzing of the readers (.hbvpr, .tflite, ground truth, images): seeded mutations.
+"""Bounded in-suite fuzzing of the readers (.hbvpr, .tflite, ground truth, images, checkpoints): seeded mutations.
 
 Each target runs its cases in one child process (``tests/fuzz/harness.py``) under an address-space
 ``setrlimit``, so a mutated file that makes a reader allocate what its header declares fails the test
@@ -9,6 +9,7 @@ The same seeds and runners drive ``make fuzz`` (atheris, coverage-guided, for lo
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -18,7 +19,9 @@ from pathlib import Path
 import pytest
 
 HARNESS = Path(__file__).resolve().parent / "fuzz" / "harness.py"
-CASES = {"hbvpr": 120, "tflite": 100, "gt": 150, "image": 100}  # 470 cases, well under a minute on 2 cores
+CASES = {"hbvpr": 120, "tflite": 100, "gt": 150, "image": 100}  # + 80 checkpoints: well under a minute
+if importlib.util.find_spec("torch") is not None:
+    CASES["checkpoint"] = 80
 ADDRESS_SPACE_MB = 3072
 
 

@@ -2,7 +2,8 @@
 
 Targets: ``hbvpr`` (``.hbvpr`` model files; half the cases edit the graph JSON and recompute the
 checksum, so mutations reach graph validation), ``tflite`` (LCE flatbuffers), ``gt`` (ground truth:
-VPR-Bench object ``.npy``, dense ``.npy``, VPR_Tutorial ``.npz``, CSV) and ``image`` (image files).
+VPR-Bench object ``.npy``, dense ``.npy``, VPR_Tutorial ``.npz``, CSV), ``image`` (image files) and
+``checkpoint`` (training checkpoints; needs torch).
 A case passes when the reader returns a valid result (models: an execution plan for one image is built,
 allocating every buffer) or raises ``HbvprError`` with a one-line message naming the file. Anything else
 (another exception, a MemoryError under the caller's ``setrlimit``, a hang) is a failure.
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-TARGETS = ("hbvpr", "tflite", "gt", "image")
+TARGETS = ("hbvpr", "tflite", "gt", "image", "checkpoint")
 N_QUERY, N_REF = 3, 4
 FUZZ_LIMITS = {"max_array_bytes": 64 << 20, "max_tensor_bytes": 32 << 20, "max_image_pixels": 4_000_000}
 
@@ -85,6 +86,16 @@ def seeds(target: str, folder: Path) -> list[Path]:
             path.write_bytes(buf.tobytes())
             out.append(path)
         return out
+    if target == "checkpoint":
+        import torch
+
+        from hbvpr.train.checkpoint import save_checkpoint
+
+        gen = torch.Generator().manual_seed(0)
+        state = {"model": {"conv.weight": torch.randn(64, generator=gen), "bn.running_var": torch.ones(4)},
+                 "optimizer": {"state": {}, "param_groups": [{"lr": 0.1, "betas": (0.9, 0.99)}]},
+                 "epoch": 2, "config": {"epochs": 3}, "model_name": "HB1-FN"}
+        return [save_checkpoint(state, folder / "last.pt")]
     raise ValueError(target)
 
 
@@ -204,6 +215,14 @@ def run_case(target: str, path: Path) -> str:
                 from hbvpr.formats.tflite_read import read_tflite as read
             graph = read(path)
             Plan(graph, 1, parallel=False, use_amx=False)  # allocates every buffer of one image
+        elif target == "checkpoint":
+            import warnings
+
+            from hbvpr.train.checkpoint import load_checkpoint
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a version-1 mutant loads with a "no checksum" warning
+                load_checkpoint(path)
         elif target == "gt":
             from hbvpr.vpr.groundtruth import load_gt_file
 

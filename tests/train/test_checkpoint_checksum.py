@@ -64,3 +64,11 @@ def test_version_1_without_checksum_loads_with_a_warning(tmp_path):
     torch.save({**_state(), "format": ckpt.FORMAT, "format_version": 1}, path)
     with pytest.warns(UserWarning, match="no checksum"):
         assert ckpt.load_checkpoint(path)["epoch"] == 3
+
+
+def test_version_flipped_to_1_is_still_verified(tmp_path):
+    path = tmp_path / "last.pt"
+    state = ckpt.load_checkpoint(ckpt.save_checkpoint(_state(), path))
+    torch.save({**state, "format_version": 1, "epoch": 4}, path)  # checksum kept, content changed
+    with pytest.raises(HbvprError, match="do not match the checksum"):
+        ckpt.load_checkpoint(path)

@@ -146,16 +146,16 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     if not isinstance(state, dict) or state.get("format") != FORMAT:
         raise HbvprError(f"{path} is not an hbvpr training checkpoint")
     version = state.get("format_version")
-    if version == FORMAT_VERSION:
+    if version not in (1, FORMAT_VERSION):
+        raise HbvprError(f"checkpoint {path} has unsupported format version {version!r}")
+    if _CHECKSUM_KEY in state or version == FORMAT_VERSION:  # a flip of the version cannot skip the check
         expected, actual = state.get(_CHECKSUM_KEY), payload_sha256(state)
         if expected != actual:
             raise HbvprError(f"checkpoint {path} is corrupt: its contents do not match the checksum it was "
                              f"saved with (sha256 {str(expected)[:16]}..., contents hash to {actual[:16]}...)")
-    elif version == 1:
+    else:
         warnings.warn(f"hbvpr: checkpoint {path} has no checksum (format version 1); it cannot be verified",
                       stacklevel=2)
-    else:
-        raise HbvprError(f"checkpoint {path} has unsupported format version {version!r}")
     for key in ("model", "epoch", "config"):
         if key not in state:
             raise HbvprError(f"checkpoint {path} lacks '{key}'")
