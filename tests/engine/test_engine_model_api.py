@@ -143,3 +143,18 @@ def test_kernels_run_as_python_with_jit_disabled():
     res = _run(code, NUMBA_DISABLE_JIT="1", PYTHONPATH=path)
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip() == "ok"
+
+
+def test_describe_color_bgr_frames_equal_rgb_arrays_and_files(lce_model_path, data_dir):
+    import cv2
+
+    model = load_model(lce_model_path("HB12-FN"))
+    path = data_dir / "nordland_sample" / "summer" / "17901.jpg"
+    bgr = cv2.imread(str(path))
+    from_file = model.describe([path])
+    assert np.array_equal(model.describe([bgr], color="bgr"), from_file)
+    assert np.array_equal(model.describe([np.ascontiguousarray(bgr[:, :, ::-1])]), from_file)  # default rgb
+    # a BGR frame passed as RGB gives another descriptor (what color= is for)
+    assert float(model.describe([bgr])[0] @ from_file[0]) < 0.999
+    with pytest.raises(HbvprError, match="color must be 'rgb' or 'bgr'"):
+        model.describe([bgr], color="BGR ")

@@ -253,22 +253,35 @@ class EngineModel:
             numba.set_num_threads(previous)
         return outs
 
-    def prepare(self, image) -> np.ndarray:
-        """Turn an image path or uint8 RGB array [H, W, 3] into the model input float32 [227, 227, 3]."""
+    def _check_color(self, color: str) -> None:
+        if color not in ("rgb", "bgr"):
+            raise HbvprError(f"{self.name}: color must be 'rgb' or 'bgr', got {color!r}")
+
+    def prepare(self, image, color: str = "rgb") -> np.ndarray:
+        """Turn an image path or uint8 array [H, W, 3] into the model input float32 [227, 227, 3].
+
+        ``color``: the channel order of an array, ``"rgb"`` (default) or ``"bgr"`` (OpenCV's
+        ``cv2.imread``/``VideoCapture`` frames); files are decoded to RGB whatever ``color`` says.
+        """
         from .preprocess import load_image_rgb, prepare_image
 
+        self._check_color(color)
         if isinstance(image, (str, os.PathLike)):
             image = load_image_rgb(image)
+        elif color == "bgr" and isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] == 3:
+            image = np.ascontiguousarray(image[:, :, ::-1])
         return prepare_image(image, self.input_shape[:2])
 
-    def describe(self, images) -> np.ndarray:
+    def describe(self, images, color: str = "rgb") -> np.ndarray:
         """Compute L2-normalized descriptors float32 [N, 9216] for images.
 
-        ``images``: a list of paths / uint8 RGB arrays of any size, one uint8 image [H, W, 3], a uint8
+        ``images``: a list of paths / uint8 arrays of any size, one uint8 image [H, W, 3], a uint8
         batch [N, H, W, 3], or an already prepared float32 batch [N, 227, 227, 3] or image [227, 227, 3]
-        (``prepare`` outputs).
+        (``prepare`` outputs). ``color``: channel order of uint8 arrays, ``"rgb"`` (default) or
+        ``"bgr"`` (frames straight from OpenCV); paths are always decoded to RGB.
         d = flatten(forward(x)) / ||flatten(forward(x))||_2 (a zero vector stays zero).
         """
+        self._check_color(color)
         if isinstance(images, np.ndarray) and images.dtype == np.float32:
             batch = self._check_input(images)  # one prepared image [227, 227, 3] is a batch of one, as in forward
         else:
@@ -283,7 +296,7 @@ class EngineModel:
                                  f"got {type(images).__name__}") from None
             if not items:
                 raise HbvprError(f"{self.name}: describe got no images")
-            batch = np.stack([self.prepare(img) for img in items])
+            batch = np.stack([self.prepare(img, color) for img in items])
         return l2_normalize_rows(self.forward(batch).reshape(batch.shape[0], -1))
 
     # ---- timing -------------------------------------------------------------------------------
