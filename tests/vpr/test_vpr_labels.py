@@ -108,3 +108,17 @@ def test_per_query_file_csv_and_json(small_folders, tiny, cache_env, tmp_path, m
             (entry,) = json.loads(path.read_text())["per_query"]
             correct = [r["correct"] for r in entry["queries"]]
         assert 100 * sum(correct) / 6 == pytest.approx(result["tp_pct"])
+
+
+def test_ti_is_timed_on_a_one_thread_engine_by_default(small_folders, cache_env, monkeypatch):
+    import hbvpr.vpr.evaluate as ev
+
+    timed = []
+    real = ev.measure_describe_ms
+    monkeypatch.setattr(ev, "measure_describe_ms", lambda d, files: timed.append(d.model.threads) or real(d, files))
+    ref, query = small_folders
+    res = ev.evaluate(["HB1-FN"], ref=ref, query=query, tolerance=1, threads=2, progress=False)[0]
+    assert timed == [1] and res["ti_threads"] == "1"
+    res = ev.evaluate(["HB1-FN"], ref=ref, query=query, tolerance=1, threads=2, ti_threads="threads",
+                      progress=False)[0]
+    assert timed == [1, 2] and res["ti_threads"] == "threads"

@@ -61,8 +61,11 @@ class EvaluateConfig:
     recall_denominator: str = option(
         "correct", "PR recall over correct best matches (VPR-Bench) or over queries with a match",
         choices=RECALL_DENOMINATORS, group=_MATCH)
-    threads: int | None = option(None, "decode and engine threads", type=int, metavar="N",
-                                 default_text="all CPUs", group=_RUN)
+    threads: int | None = option(None, "decode and engine threads of the extraction (throughput)", type=int,
+                                 metavar="N", default_text="all CPUs", group=_RUN)
+    ti_threads: str = option("1", "engine threads of the T_i timing (batch 1): 1, the paper's single-threaded "
+                             "T_i, steady on a busy machine, or 'threads' for the extraction's {threads}",
+                             choices=("1", "threads"), flag="--ti-threads", group=_RUN)
     batch_size: int = option(32, "images per describe call", metavar="N", group=_RUN)
     skip_bad_images: bool = option(False, "skip unreadable images (ground truth re-indexed) instead of failing",
                                    group=_RUN)

@@ -3,7 +3,8 @@
 Each result is a dict (the JSON of ``hbvpr evaluate --json``): ``method``, ``type``, ``dataset``,
 ``n_ref``, ``n_query``, ``tp_pct``, ``ep``, ``p_r0``, ``r_p100``, ``auc``, ``recall_at`` {"1", "5", "10",
 "20"}, ``describe_ms`` (median T_i per image, batch 1, decode/resize excluded; None for precomputed
-scores), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
+scores), ``ti_threads`` ("1": T_i timed on a 1-thread engine, the default; "threads": with the
+extraction's threads), ``total_s`` (extraction + matching + metrics + T_i timing), ``match_s``, ``similarity``
 ("cosine" | "hamming" | "describer"), ``bytes_per_image`` (stored descriptor size), ``descriptor_dim``,
 ``gt_rule``, ``skipped_images``, ``cache_hit``, ``weights`` ("pretrained", "random" or null for methods
 without learned weights; :func:`result_label` marks random ones), ``precision_at`` {"1", "5", ...}
@@ -377,10 +378,12 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
         warm_up.wait()
     if cache is not None:
         cache.flush()
-    describe_ms = measure_describe_ms(describer, [p for p, k in zip(ds.query_paths, qry.keep) if k])
+    # T_i at 1 thread by default: a 1-thread replica of an engine describer (same weights, same descriptors)
+    timer = (base.replicas(describer, 1) or [describer])[0] if config.ti_threads == "1" else describer
+    describe_ms = measure_describe_ms(timer, [p for p, k in zip(ds.query_paths, qry.keep) if k])
     res = _result(describer.name, kind, ds.name, int(ref.keep.sum()), int(qry.keep.sum()), metrics,
-                  describe_ms=describe_ms, total_s=time.perf_counter() - t0, match_s=m.match_s, similarity=mode,
-                  bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
+                  describe_ms=describe_ms, ti_threads=config.ti_threads, total_s=time.perf_counter() - t0,
+                  match_s=m.match_s, similarity=mode, bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
                   gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit),
                   sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s, similarity_file=saved,
                   weights=weights_of(describer, kind))
