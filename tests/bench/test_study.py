@@ -27,7 +27,7 @@ def study(tmp_path_factory, shared_env):
 
 def test_study_writes_every_file(study):
     _, out, _ = study
-    for name in ("report.md", "study.json", "ep_vs_time.png", "layer_time.png", "pr_curves.png"):
+    for name in ("report.md", "study.json", "ep_vs_time.png", "layer_time.png", "pr_curves.png", "roofline.png"):
         assert (out / name).stat().st_size > 0, name
     for png in out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -107,6 +107,7 @@ def test_summarize_statistics_by_hand():
     row = result.summarize(FakeRunner(), threads=1, batch=2, timing=t)
     assert row["median_ms"] == 3.0
     assert row["p90_ms"] == pytest.approx(4.6)  # linear interpolation between 4 and 5
+    assert row["p99_ms"] == pytest.approx(4.96)
     assert row["per_image_ms"] == 1.5
     assert row["images_per_s"] == pytest.approx(2000 / 3)
     # per call: first 1, .5, 1.5, 1, 2; rest .5 each; all 1.5, 1, 2, 1.5, 2.5
@@ -162,7 +163,11 @@ def test_tiny_run_rows_are_consistent(tiny_run):
     for r in data["results"]:
         assert set(r) >= {"model", "backend", "threads", "batch", "median_ms", "p90_ms", "images_per_s",
                           "first_stage_ms", "per_layer_ms"}
-        assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"]
+        assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"] <= r["p99_ms"]
+        if r["backend"] == "engine":  # the roofline: per step MACs from the graph, achieved vs ceiling
+            conv = [s for s in r["roofline"] if s["name"] == "conv1"]
+            assert [s["macs"] for s in conv] == ([105415200 * r["batch"]] if r["model"] == "FloppyNet" else [])
+            assert all(s["fraction"] is None or s["fraction"] > 0 for s in r["roofline"])
         assert r["images_per_s"] == pytest.approx(1000 * r["batch"] / r["median_ms"])
         assert 0 < r["first_stage_ms"] <= r["median_ms"]
         assert 0 < r["first_stage_share"] < 1 and 0 < r["rest_ms"] <= r["median_ms"]
@@ -172,6 +177,7 @@ def test_tiny_run_rows_are_consistent(tiny_run):
     torch_rows = [r for r in data["results"] if r["backend"] == "torch_fp32"]
     assert all("random" in r["weights"] for r in torch_rows)
     assert any("larq_compute_engine" in n for n in data["notes"])  # lce skipped with a note, not failed
+    assert set(data["machine"]["ceilings_gmacs"]) == {"float_mul_add", "float_fma", "binary_popcount", "binary_amx"}
     json.dumps(data, allow_nan=False)
 
 

@@ -64,6 +64,10 @@ def run_benchmark(models=None, config: BenchmarkConfig | None = None, *, log: Lo
         result.notes.append(f"--threads {max(threads)} exceeds the {cores} usable cores: those rows oversubscribe")
     runners, notes = make_runners(sources, config.backends, map_size=config.map_size, batches=batches)
     result.notes.extend(notes)
+    if any(r.backend == "engine" for r in runners):  # the roofline's ceilings, measured before the timing
+        from ..engine.roofline import ceilings
+
+        result.machine["ceilings_gmacs"] = ceilings()
     if log is not None:
         log(TABLE_HEADER)
     for group, together in _rounds(runners, [(t, b) for t in threads for b in batches]):
@@ -93,7 +97,7 @@ def _settings_json(config: BenchmarkConfig, sources: list[str], threads: list[in
                  "cache-refill call, so background load affects them alike and each is timed warm; "
                  f"runtimes one after another with a {RUNTIME_SWITCH_PAUSE_S} s pause (their "
                  "spin-waiting thread pools slow each other when alternated); garbage collector paused",
-        "statistics": "median and p90 (numpy.percentile, linear) over the timed repeats",
+        "statistics": "median, p90 and p99 (numpy.percentile, linear) over the timed repeats",
     }
 
 

@@ -2,8 +2,13 @@
 
 Reported per row (:func:`summarize`):
 
-- ``median_ms``, ``p90_ms``: median and 90th percentile (numpy linear interpolation) of the call times.
+- ``median_ms``, ``p90_ms``, ``p99_ms``: median, 90th and 99th percentiles (numpy linear interpolation)
+  of the call times.
 - ``per_image_ms = median_ms / batch``; ``images_per_s = 1000 * batch / median_ms``.
+- ``roofline`` (engine rows): per step {name, macs, kind, ms, gmacs, ceiling, ceiling_gmacs, fraction}:
+  the step's MACs for the batch (counted from the graph), its median time, the achieved G MAC/s and the
+  fraction of this CPU's single-thread ceiling for that arithmetic (``engine/roofline.py``; with several
+  threads running whole images, ms is summed over the threads, so G MAC/s is per thread).
 - ``per_layer_ms``: per op ``{name, kind, stage, ms}``, the median over the repeats of that op's time
   (engine ``layer_times()``; torch_fp32 forward hooks in separate, untimed-for-latency passes).
 - ``first_stage_ms`` / ``rest_ms`` / ``layers_ms``: medians over the repeats of the summed first-stage
@@ -72,6 +77,7 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
     samples = np.asarray(timing.samples_ms, dtype=np.float64)
     median_ms = float(np.median(samples))
     p90_ms = float(np.percentile(samples, 90))
+    p99_ms = float(np.percentile(samples, 99))
     per_layer, stages = median_layers(timing.layer_samples)
     per_image_ms = median_ms / batch
     row = {
@@ -84,6 +90,7 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
         "repeats": int(samples.size),
         "median_ms": median_ms,
         "p90_ms": p90_ms,
+        "p99_ms": p99_ms,
         "min_ms": float(samples.min()),
         "per_image_ms": per_image_ms,
         "images_per_s": 1000.0 * batch / median_ms if median_ms > 0 else math.inf,
@@ -93,6 +100,9 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
         "power_w": timing.power_w,
         "energy_mj_per_image": energy_per_image_mj(timing.power_w, per_image_ms),
     }
+    roofline = runner.roofline(per_layer, batch)
+    if roofline is not None:
+        row["roofline"] = roofline
     row.update(runner.extra_fields(threads, batch))
     return row
 

@@ -114,6 +114,55 @@ def ratio_lines(result) -> list[str]:
     return lines
 
 
+def _roofline_rows(result) -> list[tuple[str, list[dict]]]:
+    """Return [(model, roofline steps)] of the engine rows at 1 thread, batch 1."""
+    out = []
+    for row in result.benchmark.results:
+        if row.get("backend") == "engine" and row.get("threads") == 1 and row.get("batch") == 1 and row.get("roofline"):
+            out.append((row["model"], row["roofline"]))
+    return out
+
+
+def roofline_lines(result) -> list[str]:
+    """Return the roofline table: per step MACs, time, achieved G MAC/s, ceiling and fraction (1 thread)."""
+    ceilings = result.benchmark.machine.get("ceilings_gmacs") or {}
+    lines = ["Ceilings measured at start-up on one thread (G MAC/s): "
+             + ", ".join(f"{k} {fmt(v, '.1f')}" for k, v in ceilings.items()) + ".", "",
+             "| model | step | MACs | ms | G MAC/s | ceiling | of ceiling |", "|---|---|---|---|---|---|---|"]
+    for model, steps in _roofline_rows(result):
+        for st in steps:
+            if not st["macs"]:
+                continue
+            lines.append(f"| {model} | {st['name']} | {millions(st['macs'])} {st['kind']} | {fmt(st['ms'], '.3f')} | "
+                         f"{fmt(st['gmacs'], '.1f')} | {st['ceiling']} {fmt(st['ceiling_gmacs'], '.1f')} | "
+                         f"{fmt_pct(st['fraction'])} |")
+    if len(lines) == 4:
+        lines.append("| -- | no engine rows at 1 thread, batch 1 | | | | | |")
+    return lines
+
+
+def plot_roofline(result, path: Path) -> None:
+    """Write achieved vs ceiling G MAC/s per step (log scale), one group of bars per model (1 thread, batch 1)."""
+    plt = _pyplot()
+    bars = [(f"{model}\n{st['name'].split('+')[0]}", st["gmacs"], st["ceiling_gmacs"])
+            for model, steps in _roofline_rows(result) for st in steps if st["macs"] and st["gmacs"]]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(bars) + 2), 4.5), dpi=120)
+    x = list(range(len(bars)))
+    ax.bar([i - 0.2 for i in x], [b[2] or 0 for b in bars], width=0.4, color="tab:gray", label="ceiling (measured)")
+    ax.bar([i + 0.2 for i in x], [b[1] for b in bars], width=0.4, color="tab:green", label="achieved")
+    for i, b in enumerate(bars):
+        if b[2]:
+            ax.text(i + 0.2, b[1], fmt_pct(b[1] / b[2]), ha="center", va="bottom", fontsize=7)
+    ax.set_yscale("log")
+    ax.set_xticks(x)
+    ax.set_xticklabels([b[0] for b in bars], rotation=30, ha="right", fontsize=7)
+    ax.set_ylabel("G MAC/s (float or binary), 1 thread")
+    ax.set_title("Roofline per step: achieved vs this CPU's measured ceiling (label: fraction)", fontsize=9)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    save_figure(fig, path, plt)
+
+
 def write_report(result, out_dir: Path) -> Path:
     """Write ``report.md`` for a StudyResult into ``out_dir``; return its path."""
     bench = result.benchmark
@@ -154,12 +203,22 @@ def write_report(result, out_dir: Path) -> Path:
         "",
         *ratio_lines(result),
         "",
+        "## Roofline (engine, 1 thread, batch 1)",
+        "",
+        *roofline_lines(result),
+        "",
+        "MACs counted from the graph (float for the first layer's conv, binary for the bconvs: one XNOR-popcount "
+        "bit or one +-1 int8 product); ceilings from tiny kernels timed at start-up (`engine/roofline.py`).",
+        "",
         "## Figures",
         "",
         "- `ep_vs_time.png`: EP vs T_i (circle area proportional to E_i when energy is available; Fig. 6).",
         "- `layer_time.png`: first stage vs rest of the network per model (Fig. 7): bar = T_i total, red part = "
         "first-stage share x T_i.",
         "- `pr_curves.png`: precision-recall curves on the dataset.",
+        "- `roofline.png`: achieved vs measured-ceiling G MAC/s per step, every model (1 thread, batch 1).",
+        "",
+        "![roofline](roofline.png)",
         "",
         "![EP vs time](ep_vs_time.png)",
         "",
@@ -266,6 +325,7 @@ def plot_layer_time(result, path: Path) -> None:
 
 
 def write_plots(result, out_dir: Path) -> None:
-    """Write ``ep_vs_time.png`` and ``layer_time.png`` (``pr_curves.png`` comes from evaluate's plotting)."""
+    """Write ``ep_vs_time.png``, ``layer_time.png`` and ``roofline.png`` (``pr_curves.png``: evaluate's plots)."""
     plot_ep_vs_time(result, out_dir / "ep_vs_time.png")
     plot_layer_time(result, out_dir / "layer_time.png")
+    plot_roofline(result, out_dir / "roofline.png")

@@ -76,6 +76,10 @@ class Runner:
         """Return the layer-times reader of the call ``prepare(threads, batch)`` returned."""
         return self.layer_times
 
+    def roofline(self, per_layer_ms: list[dict], batch: int) -> list[dict] | None:
+        """Return the per-step roofline rows of a setting from its per-layer medians, or None (no MAC counts)."""
+        return None
+
     def extra_fields(self, threads: int, batch: int) -> dict:
         """Return additional result-row fields (e.g. matching time); measured here if needed."""
         return {}

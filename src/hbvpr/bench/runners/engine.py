@@ -44,6 +44,13 @@ class EngineRunner(Runner):
     def layer_times_for(self, threads, batch):
         return self._load_model(threads).layer_times
 
+    def roofline(self, per_layer_ms, batch):
+        from ...engine.roofline import ceilings, roofline_rows, step_macs
+
+        if not per_layer_ms:
+            return None
+        return roofline_rows(step_macs(self._load_model(1)), per_layer_ms, ceilings(), batch)
+
     def close(self):
         self._models.clear()
         self._current = None

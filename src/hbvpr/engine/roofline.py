@@ -1,0 +1,198 @@
+"""Roofline of the engine: MACs per plan step (from the graph) and this CPU's measured ceilings.
+
+``step_macs(model)``: per step of the batch-1 plan (the names ``layer_times()`` reports), the float and
+binary multiply-accumulates per image:
+
+- ``conv2d``: OH*OW*O*KH*KW*I float MACs; ``depthwise_conv2d``: OH*OW*C*M*KH*KW float MACs;
+- ``bconv2d``: OH*OW*O*KH*KW*Cin binary MACs (one XNOR-popcount bit, or one +-1 int8 product on AMX);
+- pooling, batch norm and sign-packing: 0 (they are memory-bound epilogues).
+
+``calibrate()`` times tiny kernels once (~0.1 s) and returns the ceilings in G MAC/s on one thread:
+``float_mul_add`` (separate multiply and add, 16-lane vectors: the order-keeping float convs),
+``float_fma`` (one FMA per MAC: the exact-products float conv, see ``kernels/conv2d.py``),
+``binary_popcount`` (XOR + VPOPCNTD + add over int32 words, 32 binary MACs per word) and
+``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). The kernels keep
+their data in L1 and their accumulators in registers, so they measure the arithmetic ceiling a step
+could reach, not a memory bound.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+
+import numpy as np
+from numba import njit
+
+from .kernels import amx
+from .kernels.amx.intrinsics import tile_config, tile_dpbssd, tile_load, tile_release, tile_store, tile_zero
+from .kernels.conv2d import products_exact
+from .kernels.jit import JIT, popcount
+
+__all__ = ["calibrate", "ceilings", "roofline_rows", "step_macs"]
+
+
+@njit(fastmath={"reassoc"}, **JIT)
+def _float_mul_add(x, reps):
+    """sum of x*x, reassociated into vector accumulators, multiply and add separate (no contraction)."""
+    s = np.float32(0.0)
+    for _ in range(reps):
+        for i in range(x.shape[0]):
+            s += x[i] * x[i]
+    return s
+
+
+@njit(fastmath={"reassoc", "contract"}, **JIT)
+def _float_fma(x, reps):
+    """sum of x*x as FMAs, over four quarters of x at once (enough vector accumulators to hide the latency)."""
+    q = x.shape[0] // 4
+    s0 = s1 = s2 = s3 = np.float32(0.0)
+    for _ in range(reps):
+        for i in range(q):
+            s0 += x[i] * x[i]
+            s1 += x[q + i] * x[q + i]
+            s2 += x[2 * q + i] * x[2 * q + i]
+            s3 += x[3 * q + i] * x[3 * q + i]
+    return (s0 + s1) + (s2 + s3)
+
+
+@njit(**JIT)
+def _popcount_sum(w, key, reps):
+    """sum of popcount(w XOR key) over int32 words (integer sums vectorize freely)."""
+    s = 0
+    for r in range(reps):
+        k = key + r
+        for i in range(w.shape[0]):
+            s += popcount(w[i] ^ k)
+    return s
+
+
+@njit(**JIT)
+def _amx_dots(a, b, c, cfg, reps):
+    """reps x 4 TDPBSSD on tiles 0..3 (A tiles 4, 5 and B tiles 6, 7 loaded once), C stored into c."""
+    tile_config(cfg)
+    tile_zero(0)
+    tile_zero(1)
+    tile_zero(2)
+    tile_zero(3)
+    tile_load(4, a, np.int64(0), np.int64(64))
+    tile_load(5, a, np.int64(1024), np.int64(64))
+    tile_load(6, b, np.int64(0), np.int64(64))
+    tile_load(7, b, np.int64(1024), np.int64(64))
+    for _ in range(reps):
+        tile_dpbssd(0, 4, 6)
+        tile_dpbssd(1, 4, 7)
+        tile_dpbssd(2, 5, 6)
+        tile_dpbssd(3, 5, 7)
+    tile_store(0, c, np.int64(0), np.int64(64))
+    tile_release()
+
+
+def _best_gmacs(run, macs: float, tries: int = 5) -> float:
+    """Best of ``tries`` timed calls of run() doing ``macs`` MACs, in G MAC/s (thread CPU time)."""
+    best = None
+    for _ in range(tries):
+        t0 = time.thread_time_ns()
+        run()
+        dt = time.thread_time_ns() - t0
+        best = dt if best is None or dt < best else best
+    return macs / max(best, 1) if best else float("nan")
+
+
+def calibrate(seconds_each: float = 0.02) -> dict:
+    """Return this CPU's single-thread ceilings in G MAC/s (see module docstring), measured now."""
+    x = np.linspace(0.5, 1.0, 4096, dtype=np.float32)
+    w = np.arange(4096, dtype=np.int32) * np.int32(2654435761 & 0x7FFFFFFF)
+    _float_mul_add(x, 1), _float_fma(x, 1), _popcount_sum(w, np.int32(7), 1)  # compile / load from cache
+    reps = max(1, int(seconds_each * 2e9 / x.size / 16))
+    out = {
+        "float_mul_add": _best_gmacs(lambda: _float_mul_add(x, reps), float(x.size) * reps),
+        "float_fma": _best_gmacs(lambda: _float_fma(x, reps), float(x.size) * reps),
+        "binary_popcount": _best_gmacs(lambda: _popcount_sum(w, np.int32(7), reps), 32.0 * w.size * reps),
+        "binary_amx": None,
+    }
+    if amx.amx_available():
+        a = amx.aligned_zeros((2048,), np.int8)
+        b = amx.aligned_zeros((2048,), np.int8)
+        c = amx.aligned_zeros((256,), np.int32)
+        a[...] = 1
+        b[...] = -1
+        _amx_dots(a, b, c, amx.TILE_CONFIG, 1)
+        n = max(1, int(seconds_each * 4e12 / (4 * 16384)))
+        out["binary_amx"] = _best_gmacs(lambda: _amx_dots(a, b, c, amx.TILE_CONFIG, n), 4.0 * 16384 * n)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _ceilings_cached() -> tuple:
+    return tuple(calibrate().items())
+
+
+def ceilings() -> dict:
+    """``calibrate()``, measured once per process (the benchmark's start-up calibration)."""
+    return dict(_ceilings_cached())
+
+
+def _op_macs(op, shape_in, shape_out) -> tuple[int, int]:
+    """(float MACs, binary MACs) of one op per image, from its input/output shapes [H, W, C]."""
+    oh, ow = int(shape_out[0]), int(shape_out[1])
+    if op.kind == "conv2d":
+        o, kh, kw, ci = op.arrays["weights"].shape
+        return oh * ow * o * kh * kw * ci, 0
+    if op.kind == "depthwise_conv2d":
+        kh, kw, cm = op.arrays["weights"].shape
+        return oh * ow * cm * kh * kw, 0
+    if op.kind == "bconv2d":
+        o, kh, kw, _ = op.arrays["filter_bits"].shape
+        return 0, oh * ow * o * kh * kw * int(op.params["channels_in"])
+    return 0, 0
+
+
+def step_macs(model) -> list[dict]:
+    """Per step of ``model``'s batch-1 plan: {name, float_macs, binary_macs, ceiling} per image.
+
+    ``ceiling`` names the ``calibrate()`` entry the step's arithmetic runs on (None: no MACs).
+    """
+    plan = model._plan(1, parallel=False, worker=0)
+    graph = model.graph
+    shapes = [tuple(graph.input_shape)] + [tuple(s) for s in graph.validate()]
+    by_name = {op.name: i for i, op in enumerate(graph.ops)}
+    rows = []
+    for step in plan.steps:
+        f = b = 0
+        ceiling = None
+        for name in step.name.split("+"):
+            i = by_name[name]
+            op = graph.ops[i]
+            fm, bm = _op_macs(op, shapes[i], shapes[i + 1])
+            f, b = f + fm, b + bm
+            if op.kind == "conv2d":
+                ceiling = "float_fma" if products_exact(op.arrays["weights"]) else "float_mul_add"
+            elif op.kind == "depthwise_conv2d":
+                ceiling = "float_mul_add"
+            elif op.kind == "bconv2d" and ceiling is None:
+                ceiling = "binary_amx" if step.amx else "binary_popcount"
+        rows.append({"name": step.name, "float_macs": f, "binary_macs": b, "ceiling": ceiling})
+    return rows
+
+
+def roofline_rows(macs: list[dict], per_layer_ms: list[dict], ceilings: dict, batch: int = 1) -> list[dict]:
+    """Join step MACs with measured per-step times (ms for the whole batch): achieved G MAC/s and fraction.
+
+    Returns [{name, macs, kind ("float"/"binary"/None), other_macs, ms, gmacs, ceiling, ceiling_gmacs,
+    fraction}]: ``macs`` of the step's ceiling kind (float where the step has a float conv), ``other_macs``
+    of the other kind (HB-DS's first step also runs the 1x1 binary conv); G MAC/s counts ``macs`` only.
+    """
+    ms_by_name = {row["name"]: row["ms"] for row in per_layer_ms}
+    out = []
+    for step in macs:
+        ms = ms_by_name.get(step["name"])
+        kind = "float" if step["float_macs"] else "binary" if step["binary_macs"] else None
+        total = (step["float_macs"] if kind == "float" else step["binary_macs"]) * batch
+        other = step["binary_macs"] * batch if kind == "float" else 0
+        gmacs = total / (ms * 1e6) if ms and total else None
+        ceil = ceilings.get(step["ceiling"]) if step["ceiling"] else None
+        out.append({"name": step["name"], "macs": total, "kind": kind, "other_macs": other, "ms": ms, "gmacs": gmacs,
+                    "ceiling": step["ceiling"], "ceiling_gmacs": ceil,
+                    "fraction": gmacs / ceil if gmacs and ceil else None})
+    return out
