@@ -45,7 +45,7 @@ def payload_sha256(state: dict) -> str:
     """Return the hex SHA-256 of ``state`` (without ``payload_sha256``), walked in a canonical order.
 
     Dicts contribute their items sorted by ``repr(key)``; lists/tuples their items in order; a tensor its
-    dtype, shape and raw bytes (on the CPU); any other value its type name and ``repr``. Each item is
+    dtype, shape and raw bytes (on the CPU), a numpy array likewise; any other value its type name and ``repr``. Each item is
     framed by a type tag, so different structures cannot hash alike.
     """
     digest = hashlib.sha256()
@@ -67,6 +67,10 @@ def payload_sha256(state: dict) -> str:
             t = value.detach().cpu().contiguous()
             digest.update(f"T{t.dtype};{list(t.shape)};".encode())
             digest.update(t.reshape(-1).view(torch.uint8).numpy().data)
+        elif isinstance(value, np.ndarray):
+            a = np.ascontiguousarray(value)
+            digest.update(f"A{a.dtype.str};{list(a.shape)};".encode())
+            digest.update(a.view(np.uint8).reshape(-1).data if a.dtype != object else repr(a.tolist()).encode())
         elif isinstance(value, _Key):
             digest.update(b"K" + value.text.encode("utf-8", "surrogatepass") + b";")
         else:
