@@ -10,10 +10,12 @@ binary multiply-accumulates per image:
 ``calibrate()`` times tiny kernels once (~0.1 s) and returns the ceilings in G MAC/s on one thread:
 ``float_mul_add`` (separate multiply and add, 16-lane vectors: the order-keeping float convs),
 ``float_fma`` (one FMA per MAC: the exact-products float conv, see ``kernels/conv2d.py``),
-``binary_popcount`` (XOR + VPOPCNTD + add over int32 words, 32 binary MACs per word) and
-``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). The kernels keep
-their data in L1 and their accumulators in registers, so they measure the arithmetic ceiling a step
-could reach, not a memory bound.
+``binary_popcount`` (the popcount bconv's pattern: XOR + VPOPCNTD + adds over int32 words, four pixels
+sharing each filter load, 32 binary MACs per word) and
+``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). The float kernels
+are register-accumulated sums, the popcount one the popcount bconv's own pattern, all on L1-resident
+data: they estimate the arithmetic ceiling a step could reach, not a memory bound (a step can exceed
+a float estimate a little when the clock is higher than during the calibration).
 """
 
 from __future__ import annotations
@@ -34,12 +36,17 @@ __all__ = ["calibrate", "ceilings", "roofline_rows", "step_macs"]
 
 @njit(fastmath={"reassoc"}, **JIT)
 def _float_mul_add(x, reps):
-    """sum of x*x, reassociated into vector accumulators, multiply and add separate (no contraction)."""
-    s = np.float32(0.0)
+    """sum of x*x over four quarters of x at once, reassociated into vector accumulators, multiply and add
+    separate (no contraction)."""
+    q = x.shape[0] // 4
+    s0 = s1 = s2 = s3 = np.float32(0.0)
     for _ in range(reps):
-        for i in range(x.shape[0]):
-            s += x[i] * x[i]
-    return s
+        for i in range(q):
+            s0 += x[i] * x[i]
+            s1 += x[q + i] * x[q + i]
+            s2 += x[2 * q + i] * x[2 * q + i]
+            s3 += x[3 * q + i] * x[3 * q + i]
+    return (s0 + s1) + (s2 + s3)
 
 
 @njit(fastmath={"reassoc", "contract"}, **JIT)
@@ -57,14 +64,18 @@ def _float_fma(x, reps):
 
 
 @njit(**JIT)
-def _popcount_sum(w, key, reps):
-    """sum of popcount(w XOR key) over int32 words (integer sums vectorize freely)."""
-    s = 0
+def _popcount_sum(f, x, acc, reps):
+    """The popcount bconv's inner pattern for 4 pixels sharing each filter load: acc[k, o] += 4 popcounts
+    of (x_kt XOR f[t, o]); f int32 [4, O] in L1, x int32 [4, 4]."""
     for r in range(reps):
-        k = key + r
-        for i in range(w.shape[0]):
-            s += popcount(w[i] ^ k)
-    return s
+        f0, f1, f2, f3 = f[0], f[1], f[2], f[3]
+        a0, a1, a2, a3 = acc[0], acc[1], acc[2], acc[3]
+        for o in range(a0.shape[0]):
+            g0, g1, g2, g3 = f0[o] + r, f1[o], f2[o], f3[o]
+            a0[o] += (popcount(x[0, 0] ^ g0) + popcount(x[0, 1] ^ g1)) + (popcount(x[0, 2] ^ g2) + popcount(x[0, 3] ^ g3))
+            a1[o] += (popcount(x[1, 0] ^ g0) + popcount(x[1, 1] ^ g1)) + (popcount(x[1, 2] ^ g2) + popcount(x[1, 3] ^ g3))
+            a2[o] += (popcount(x[2, 0] ^ g0) + popcount(x[2, 1] ^ g1)) + (popcount(x[2, 2] ^ g2) + popcount(x[2, 3] ^ g3))
+            a3[o] += (popcount(x[3, 0] ^ g0) + popcount(x[3, 1] ^ g1)) + (popcount(x[3, 2] ^ g2) + popcount(x[3, 3] ^ g3))
 
 
 @njit(**JIT)
@@ -102,13 +113,15 @@ def _best_gmacs(run, macs: float, tries: int = 5) -> float:
 def calibrate(seconds_each: float = 0.02) -> dict:
     """Return this CPU's single-thread ceilings in G MAC/s (see module docstring), measured now."""
     x = np.linspace(0.5, 1.0, 4096, dtype=np.float32)
-    w = np.arange(4096, dtype=np.int32) * np.int32(2654435761 & 0x7FFFFFFF)
-    _float_mul_add(x, 1), _float_fma(x, 1), _popcount_sum(w, np.int32(7), 1)  # compile / load from cache
+    f = (np.arange(4 * 256, dtype=np.int64).reshape(4, 256) * 2654435761 % (1 << 31)).astype(np.int32)
+    words = (np.arange(16, dtype=np.int32) * np.int32(40503)).reshape(4, 4)
+    acc = np.zeros((4, 256), np.int32)
+    _float_mul_add(x, 1), _float_fma(x, 1), _popcount_sum(f, words, acc, 1)  # compile / load from cache
     reps = max(1, int(seconds_each * 2e9 / x.size / 16))
     out = {
         "float_mul_add": _best_gmacs(lambda: _float_mul_add(x, reps), float(x.size) * reps),
         "float_fma": _best_gmacs(lambda: _float_fma(x, reps), float(x.size) * reps),
-        "binary_popcount": _best_gmacs(lambda: _popcount_sum(w, np.int32(7), reps), 32.0 * w.size * reps),
+        "binary_popcount": _best_gmacs(lambda: _popcount_sum(f, words, acc, reps // 2), 128.0 * f.size * (reps // 2)),
         "binary_amx": None,
     }
     if amx.amx_available():
