@@ -6,6 +6,7 @@ import pytest
 
 from hbvpr.cli import main
 from hbvpr.models.complexity import complexity_of, format_millions
+from hbvpr.models.heads import HeadSpec
 
 # Ferrarini et al., IROS 2022, Table II: params 32-bit, params 1-bit, MAC 32-bit (M), MAC 1-bit (M)
 TABLE_II = {
@@ -54,9 +55,22 @@ def test_head_only_with_flag():
     without = complexity_of("HB1-FN")
     with_head = complexity_of("HB1-FN", include_head=True)
     assert not any(layer.name.startswith("head.") for layer in without.layers)
-    fc6 = next(layer for layer in with_head.layers if layer.name == "head.fc6")
-    assert (fc6.kind, fc6.params_1, fc6.macs_1) == ("bdense", 9216 * 512, 9216 * 512)
+    layers = {layer.name: layer for layer in with_head.layers}
+    # the authors' head: float dense layers with bias (32-bit), BN = 3 values per channel, ReLU free
+    assert (layers["head.fc6"].kind, layers["head.fc6"].params_32, layers["head.fc6"].macs_32,
+            layers["head.fc6"].params_1) == ("dense", 9216 * 256 + 256, 9216 * 256, 0)
+    assert (layers["head.fc7"].params_32, layers["head.fc7"].macs_32) == (256 * 256 + 256, 256 * 256)
+    assert (layers["head.fc8"].params_32, layers["head.fc8"].macs_32) == (256 * 365 + 365, 256 * 365)
+    assert layers["head.bn6"].params_32 == 3 * 256 and layers["head.pool5_bn"].params_32 == 3 * 256
+    assert (layers["head.act6"].kind, layers["head.act6"].params_32) == ("relu", 0)
+    head_32 = sum(layer.params_32 for name, layer in layers.items() if name.startswith("head."))
+    assert head_32 == (9216 * 256 + 256) + (256 * 256 + 256) + (256 * 365 + 365) + 3 * (256 + 256 + 256 + 365)
+    assert with_head.total["params_1"] == without.total["params_1"]
     assert with_head.first_stage == without.first_stage
+    binary = {layer.name: layer for layer in
+              complexity_of("HB1-FN", include_head=True, head=HeadSpec("binary", 512)).layers}
+    assert (binary["head.fc6"].kind, binary["head.fc6"].params_1, binary["head.fc6"].macs_1) == \
+        ("bdense", 9216 * 512, 9216 * 512)
 
 
 def test_cli_json_has_documented_keys(tmp_path, capsys):

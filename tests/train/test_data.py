@@ -4,16 +4,17 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 import pytest
 import torch
 from torch.utils.data import DataLoader
 
 from hbvpr.errors import HbvprError
+from hbvpr.train.augment import AugmentSettings, KerasTransform, augment_image, sample_transform
 from hbvpr.train.config import TrainConfig, apply_overrides, load_config_file
 from hbvpr.train.data import (INPUT_SIZE, PlacesDataset, check_batch, decode_image, preprocess, read_file_list,
                               scan_class_folders, scan_dataset)
+from hbvpr.train.recipes import resolve
 
 from .synthetic import make_dataset, make_image
 
@@ -35,31 +36,31 @@ def test_validation_preprocessing_matches_golden_inputs(data_dir, golden_dir):
     assert checked == 8
 
 
-def test_augmentation_is_a_crop_and_flip_of_the_larger_resize():
-    rng_img = np.random.default_rng(1)
-    img = make_image(2, 4, rng_img, size=80)
-    big = cv2.resize(img, (240, 240), interpolation=cv2.INTER_LINEAR)[:, :, ::-1].astype(np.float32) / 255
-    flips = 0
-    for seed in range(20):
-        draw = np.random.default_rng(seed)
-        y0, x0 = draw.integers(0, 14, size=2)
-        flip = draw.random() < 0.5
-        x = preprocess(img, rng=np.random.default_rng(seed), margin=13).transpose(1, 2, 0)
-        window = big[y0 : y0 + 227, x0 : x0 + 227]
-        assert np.array_equal(x, window[:, ::-1] if flip else window)
-        flips += flip
-    assert 3 <= flips <= 17
+def test_augmentation_is_one_keras_warp_of_the_decoded_image():
+    """preprocess(rng, settings) = the sampled Keras transform applied with the resize in one warpAffine."""
+    img = make_image(2, 4, np.random.default_rng(1), size=80)
+    settings = AugmentSettings()
+    for seed in range(5):
+        t = sample_transform(np.random.default_rng(seed), settings, INPUT_SIZE, INPUT_SIZE)
+        expected = augment_image(img, t, INPUT_SIZE)[:, :, ::-1].astype(np.float32) / np.float32(255)
+        x = preprocess(img, rng=np.random.default_rng(seed), augment=settings).transpose(1, 2, 0)
+        assert np.array_equal(x, expected)
+    # the identity transform is the plain resize (up to cv2's 1/32-pixel interpolation table)
+    plain = preprocess(img).transpose(1, 2, 0)
+    identity = augment_image(img, KerasTransform(), INPUT_SIZE)[:, :, ::-1].astype(np.float32) / 255
+    assert np.abs(identity - plain).max() <= 2.5 / 255 and np.abs(identity - plain).mean() < 0.5 / 255
 
 
 def test_dataset_draws_depend_only_on_seed_epoch_index(synthetic_dataset):
     images = scan_dataset(synthetic_dataset, "train")
-    a, b = PlacesDataset(images, augment=True, seed=5), PlacesDataset(images, augment=True, seed=5)
+    a, b = (PlacesDataset(images, augment=AugmentSettings(), seed=5),
+            PlacesDataset(images, augment=AugmentSettings(), seed=5))
     b.set_epoch(0)
     _ = b[3]  # other samples decoded first do not matter
     assert torch.equal(a[7][0], b[7][0])
     b.set_epoch(1)
     assert not torch.equal(a[7][0], b[7][0])
-    val = PlacesDataset(images, augment=False)
+    val = PlacesDataset(images, augment=None)
     expected = preprocess(decode_image(images.paths[7]))
     assert np.array_equal(val[7][0].numpy(), expected)
     assert int(val[7][1]) == images.labels[7] and int(val[7][2]) == 7
@@ -113,7 +114,7 @@ def test_undecodable_image_through_worker_processes(tmp_path):
     root = make_dataset(tmp_path / "ds", n_classes=2, n_train=3, n_val=1)
     (root / "train" / "class_1" / "zz_broken.jpg").write_bytes(b"\xff\xd8 truncated")
     images = scan_dataset(root, "train")
-    loader = DataLoader(PlacesDataset(images, augment=True), batch_size=7, num_workers=2)
+    loader = DataLoader(PlacesDataset(images, augment=AugmentSettings()), batch_size=7, num_workers=2)
     batch = next(iter(loader))
     with pytest.raises(HbvprError, match="cannot decode image .*zz_broken.jpg"):
         check_batch(batch, images, skip_bad_images=False)
@@ -126,15 +127,21 @@ def test_config_file_and_flag_precedence(tmp_path):
     toml = tmp_path / "c.toml"
     toml.write_text('model = "HB4-FN"\nepochs = 3\nlr = 0.001\naugment = false\n')
     config = load_config_file(toml)
-    assert (config.model, config.epochs, config.lr, config.augment, config.batch_size) == ("HB4-FN", 3, 1e-3, False, 24)
+    assert (config.model, config.epochs, config.lr, config.augment, config.batch_size) == ("HB4-FN", 3, 1e-3, False, None)
     js = tmp_path / "c.json"
     js.write_text(json.dumps({"batch_size": 48, "plateau_patience": 2}))
     config = apply_overrides(load_config_file(js, config), {"epochs": 7}, "command line")
     assert (config.model, config.epochs, config.batch_size, config.plateau_patience) == ("HB4-FN", 7, 48, 2)
+    # the recipe fills only what the file and the flags left unset
+    resolved = resolve(config)
+    assert (resolved.recipe, resolved.lr, resolved.epochs, resolved.batch_size, resolved.plateau_patience,
+            resolved.plateau_factor, resolved.min_lr) == ("hbds", 1e-3, 7, 48, 2, 0.5, 1e-5)
     defaults = TrainConfig()
-    assert (defaults.lr, defaults.batch_size, defaults.epochs, defaults.clip_latent) == (5e-4, 24, 150, True)
+    assert (defaults.lr, defaults.batch_size, defaults.epochs, defaults.clip_latent) == (None, None, None, True)
     with pytest.raises(HbvprError, match="option 'epochs' must be an integer"):
         apply_overrides(defaults, {"epochs": "many"}, "test")
+    with pytest.raises(HbvprError, match="unknown recipe 'adam'"):
+        resolve(apply_overrides(defaults, {"recipe": "adam"}, "test"))
     (tmp_path / "broken.toml").write_text("epochs = = 3")
     with pytest.raises(HbvprError, match="broken.toml is not valid"):
         load_config_file(tmp_path / "broken.toml")

@@ -33,16 +33,18 @@ def test_loss_falls_and_checkpoints_written(trained_run):
     # the synthetic classes are separable: the network must beat chance (0.25) clearly; after 16 steps
     # the batch-norm running statistics are still settling, so the validation loss is not monotone yet
     assert float(rows[1]["val_acc"]) > 0.5
-    assert float(rows[0]["lr"]) == pytest.approx(5e-4)
+    assert float(rows[0]["lr"]) == pytest.approx(2e-4)  # the hbds recipe
     for name in ("last.pt", "best.pt", "epoch_001.pt", "epoch_002.pt"):
         assert (trained_run / name).is_file(), name
     last = load_checkpoint(trained_run / "last.pt")
     assert last["epoch"] == 2 and last["model_name"] == "HB1-FN" and last["num_classes"] == 4
     assert last["classes"] == [f"class_{k}" for k in range(4)]
     assert set(last["rng"]) >= {"torch", "numpy", "python", "sampler_seed"}
-    # latent weights of the binary layers are clipped to [-1, 1]
-    for key in ("conv2.weight", "conv3.weight", "first_stage.pointwise.weight", "head.fc6.weight"):
+    # latent weights of the binary layers are clipped to [-1, 1]; the authors' head is float (bias, no clip)
+    for key in ("conv2.weight", "conv3.weight", "first_stage.pointwise.weight"):
         assert last["model"][key].abs().max() <= 1.0
+    assert last["config"]["head"] == "authors" and last["model"]["head.fc6.weight"].shape == (256, 9216)
+    assert last["model"]["head.fc6.bias"].abs().max() > 0
     assert not list(trained_run.glob(".*tmp*")), "temporary checkpoint files left behind"
 
 

@@ -1,6 +1,7 @@
 """`hbvpr train`: train (or fine-tune with ``--init``) an HB{d}-FN / FloppyNet network on Places365-style data.
 
-Settings: the paper's recipe (:mod:`hbvpr.train.config`), then ``--config FILE`` (.json/.toml), then flags.
+Settings: the authors' recipe for the model (``--recipe hbds|floppynet``, :mod:`hbvpr.train.recipes`), then
+``--config FILE`` (.json/.toml), then flags; ``--show-config`` prints the resolved settings as JSON.
 With ``--resume CKPT`` the checkpoint's own settings are the base instead of the defaults, so
 ``hbvpr train --resume runs/x/last.pt`` continues the same run (add ``--epochs N`` to extend it).
 Multi-process/GPU: launch with ``torchrun`` (see :mod:`hbvpr.train.ddp`).
@@ -12,22 +13,34 @@ import argparse
 
 from ..errors import HbvprError
 
+_FROM_RECIPE = " (default: from the recipe; see --show-config)"
 _HELP = {
     "model": "network: HB{d}-FN or FloppyNet (default HB12-FN, or the --init model's)",
     "data": "dataset root (train/<class>/..., or Places365 file lists) or a train file list",
     "val_data": "validation root/file list (default: DATA's val split)",
     "out": "output folder for checkpoints and log.csv (default runs/train)",
     "num_classes": "number of classes (default: as found in the data)",
-    "epochs": "epochs (default 150)",
-    "batch_size": "global batch size (default 24; split across DDP processes)",
-    "lr": "Adam learning rate (default 5e-4)",
+    "recipe": "hbds | floppynet: the authors' preset (default: hbds for HB{d}-FN, floppynet for FloppyNet)",
+    "epochs": "epochs" + _FROM_RECIPE,
+    "batch_size": "global batch size, split across DDP processes" + _FROM_RECIPE,
+    "lr": "Adam learning rate" + _FROM_RECIPE,
+    "adam_eps": "Adam epsilon (default 1e-7, Keras')",
     "weight_decay": "Adam weight decay (default 0)",
-    "plateau_factor": "ReduceLROnPlateau factor (default 0.1)",
-    "plateau_patience": "ReduceLROnPlateau patience in epochs (default 10)",
-    "min_lr": "ReduceLROnPlateau minimum learning rate (default 0)",
+    "plateau": "reduce the lr on a plateau of the validation loss" + _FROM_RECIPE,
+    "plateau_factor": "plateau: lr factor" + _FROM_RECIPE,
+    "plateau_patience": "plateau: epochs without improvement before a reduction (Keras')" + _FROM_RECIPE,
+    "plateau_min_delta": "plateau: absolute improvement that counts" + _FROM_RECIPE,
+    "min_lr": "plateau: lowest learning rate" + _FROM_RECIPE,
+    "head": "classification head: authors (full precision, ReLU; default) | binary",
+    "head_units": "hidden width of the head (default 256)",
     "clip_latent": "clip binary latent weights to [-1, 1] after each step (default on)",
-    "augment": "random crop + horizontal flip for training (default on)",
-    "crop_margin": "training resize is 227+MARGIN before the random 227 crop (default 13)",
+    "augment": "Keras ImageDataGenerator-equivalent augmentation for training (default on)",
+    "aug_flip": "augmentation: random horizontal flip (default on)",
+    "aug_zoom": "augmentation: zoom_range, zx, zy ~ U(1-Z, 1+Z) (default 0.2)",
+    "aug_shear": "augmentation: shear_range in degrees (default 0.2)",
+    "aug_width_shift": "augmentation: width_shift_range, fraction of the width (default 0.3)",
+    "aug_height_shift": "augmentation: height_shift_range, fraction of the height (default 0.3)",
+    "aug_rotation": "augmentation: rotation_range in degrees (default 35)",
     "num_workers": "DataLoader decoding processes (default 4)",
     "seed": "random seed (default 0)",
     "amp": "mixed precision on CUDA (default on; never on CPU)",
@@ -44,17 +57,18 @@ _HELP = {
 
 
 def add_parser(sub):
-    from ..train.config import FIELDS, TrainConfig
+    from ..train.config import FIELD_TYPES, FIELDS
 
     p = sub.add_parser("train", help="train or fine-tune an HB-DS network (Places365 recipe)",
                        description="Train (or fine-tune with --init) an HB{d}-FN / FloppyNet network on "
                                    "Places365-style data; multi-GPU via torchrun.")
     p.add_argument("--config", metavar="FILE", help="JSON or TOML file of settings (keys as the flags)")
     p.add_argument("--resume", metavar="CKPT", help="continue from this checkpoint (or output folder)")
-    defaults = TrainConfig()
+    p.add_argument("--show-config", action="store_true",
+                   help="print the resolved settings (recipe, plateau, augmentation, head) as JSON and exit")
     for name in FIELDS:
         flag = "--" + name.replace("_", "-")
-        kind = type(getattr(defaults, name))
+        kind = FIELD_TYPES[name]
         help_text = _HELP.get(name, name)
         if kind is bool:
             p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
@@ -85,6 +99,17 @@ def run(args) -> int:
     from ..train.loop import train
 
     config = build_config(args)
+    if args.show_config:
+        import dataclasses
+        import json
+
+        from ..train.loop import init_architecture
+        from ..train.recipes import resolve, show_config
+
+        if not config.model and config.init:
+            config = dataclasses.replace(config, model=init_architecture(config.init))
+        print(json.dumps(show_config(resolve(config)), indent=2))
+        return 0
     if not config.data:
         raise HbvprError("--data is required (a Places365-style dataset root or file list)")
     result = train(config, resume=args.resume)

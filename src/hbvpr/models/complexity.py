@@ -154,11 +154,15 @@ def model_complexity(model: nn.Module, include_head: bool = False) -> ModelCompl
                            first_stage=_sum(first), total=_sum(records))
 
 
-def complexity_of(name: str, include_head: bool = False) -> ModelComplexity:
-    """Build the registered model ``name`` and count it (see :func:`model_complexity`)."""
+def complexity_of(name: str, include_head: bool = False, head=None) -> ModelComplexity:
+    """Build the registered model ``name`` and count it (see :func:`model_complexity`).
+
+    ``head``: a :class:`~hbvpr.models.heads.HeadSpec` for the HB{d}-FN/FloppyNet family (default: the
+    authors' full-precision head, counted as 32-bit dense layers with their biases).
+    """
     from .registry import create_model
 
-    model = create_model(name)
+    model = create_model(name) if head is None else create_model(name, head=head)
     result = model_complexity(model, include_head=include_head)
     result.model = name
     return result

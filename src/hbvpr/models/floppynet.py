@@ -16,15 +16,13 @@ This is the op order of the authors' LCE files (docs: ``specs/lce_tflite.md`` se
 batch norms sit *after* each pool, so LCE keeps them as explicit MUL + ADD ops.
 
 Classification head (training on Places365 only; not part of the descriptor nor of the LCE
-files), as the authors' Larq code ``QuantizedShallow`` with ``fc_units=512``::
-
-    pool5_bn BatchNorm(256) -> flatten (9216) -> fc6 binary dense 512 -> bn_fc7 BatchNorm(512)
-    -> fc7 binary dense 512 -> bn_fc8 BatchNorm(512) -> fc8 binary dense num_classes
-    -> out_bn BatchNorm(num_classes) = logits (the authors apply softmax; use cross-entropy on logits)
+files): :mod:`hbvpr.models.heads`, by default the authors' full-precision head
+(``pool5_bn -> flatten -> Linear 256 -> BN -> ReLU -> Linear 256 -> BN -> ReLU -> Linear classes -> BN``).
 
 API: ``model(x)`` always returns ``pool5`` ``[N, 256, 6, 6]``; ``model.classify(x)`` returns the
 logits ``[N, num_classes]`` and needs a model built with ``num_classes`` (default 365);
-``num_classes=None`` builds the descriptor network only.
+``num_classes=None`` builds the descriptor network only; ``head`` (a :class:`HeadSpec`, default the
+authors' head) picks the head.
 """
 
 from __future__ import annotations
@@ -33,46 +31,14 @@ import torch
 from torch import nn
 
 from ..errors import HbvprError
-from ..nn import BN_EPS, BN_MOMENTUM, BinaryConv2d, BinaryDense
+from ..nn import BN_EPS, BN_MOMENTUM, BinaryConv2d
+from .heads import ClassifierHead, HeadSpec
 
 PLACES365_CLASSES = 365
-FC_UNITS = 512
 
 
 def _bn2d(channels: int) -> nn.BatchNorm2d:
     return nn.BatchNorm2d(channels, eps=BN_EPS, momentum=BN_MOMENTUM)
-
-
-def _bn1d(features: int) -> nn.BatchNorm1d:
-    return nn.BatchNorm1d(features, eps=BN_EPS, momentum=BN_MOMENTUM)
-
-
-class ClassifierHead(nn.Module):
-    """Map ``pool5`` ``[N, 256, 6, 6]`` to class logits ``[N, num_classes]`` (authors' fc6/fc7/fc8).
-
-    ``BN -> flatten -> binary dense 512 -> BN -> binary dense 512 -> BN -> binary dense
-    num_classes -> BN``; every dense layer binarizes input and weights (``ste_sign``), no bias.
-    """
-
-    def __init__(self, in_channels: int = 256, in_size: int = 6,
-                 num_classes: int = PLACES365_CLASSES, units: int = FC_UNITS) -> None:
-        super().__init__()
-        if int(num_classes) < 1:
-            raise HbvprError(f"num_classes must be >= 1 or None, got {num_classes!r}")
-        self.pool5_bn = _bn2d(in_channels)
-        self.flatten = nn.Flatten()
-        self.fc6 = BinaryDense(in_channels * in_size * in_size, units)
-        self.bn_fc7 = _bn1d(units)
-        self.fc7 = BinaryDense(units, units)
-        self.bn_fc8 = _bn1d(units)
-        self.fc8 = BinaryDense(units, int(num_classes))
-        self.out_bn = _bn1d(int(num_classes))
-
-    def forward(self, pool5: torch.Tensor) -> torch.Tensor:
-        x = self.fc6(self.flatten(self.pool5_bn(pool5)))
-        x = self.fc7(self.bn_fc7(x))
-        x = self.fc8(self.bn_fc8(x))
-        return self.out_bn(x)
 
 
 class FNNetwork(nn.Module):
@@ -88,7 +54,7 @@ class FNNetwork(nn.Module):
     kind = "BNN"
 
     def __init__(self, name: str, first_stage: nn.Module,
-                 num_classes: int | None = PLACES365_CLASSES) -> None:
+                 num_classes: int | None = PLACES365_CLASSES, head: HeadSpec | None = None) -> None:
         super().__init__()
         self.name = name
         self.first_stage = first_stage
@@ -100,7 +66,7 @@ class FNNetwork(nn.Module):
         self.conv3 = BinaryConv2d(256, 256, 3, padding="same", pad_value=1.0)
         self.pool5 = nn.MaxPool2d(2, 2)
         self.num_classes = None if num_classes is None else int(num_classes)
-        self.head = None if num_classes is None else ClassifierHead(num_classes=num_classes)
+        self.head = None if num_classes is None else ClassifierHead(head, num_classes=num_classes)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.dim() != 4 or x.shape[1] != 3:
@@ -125,7 +91,7 @@ class FloppyNet(FNNetwork):
     LCE file stores it as a float ``CONV_2D`` with weights exactly +-1 and bias 0.
     """
 
-    def __init__(self, num_classes: int | None = PLACES365_CLASSES) -> None:
+    def __init__(self, num_classes: int | None = PLACES365_CLASSES, head: HeadSpec | None = None) -> None:
         conv1 = BinaryConv2d(3, 96, 11, stride=4, padding="valid", input_quantizer=None,
                              kernel_quantizer="ste_sign")
-        super().__init__("FloppyNet", conv1, num_classes)
+        super().__init__("FloppyNet", conv1, num_classes, head)

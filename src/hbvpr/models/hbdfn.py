@@ -10,6 +10,7 @@ from __future__ import annotations
 from ..errors import HbvprError
 from ..nn import HBDS
 from .floppynet import PLACES365_CLASSES, FNNetwork
+from .heads import HeadSpec
 
 MAX_DEPTH_MULTIPLIER = 1024
 
@@ -21,10 +22,11 @@ class HBdFN(FNNetwork):
     binary 1x1 conv 3d -> 96 (``ste_sign`` on input and weights).
     """
 
-    def __init__(self, depth_multiplier: int, num_classes: int | None = PLACES365_CLASSES) -> None:
+    def __init__(self, depth_multiplier: int, num_classes: int | None = PLACES365_CLASSES,
+                 head: HeadSpec | None = None) -> None:
         d = int(depth_multiplier)
         if not 1 <= d <= MAX_DEPTH_MULTIPLIER:
             raise HbvprError(f"depth multiplier of HB{{d}}-FN must be in 1..{MAX_DEPTH_MULTIPLIER}, "
                              f"got {depth_multiplier!r}")
-        super().__init__(f"HB{d}-FN", HBDS(3, 96, 11, 4, d), num_classes)
+        super().__init__(f"HB{d}-FN", HBDS(3, 96, 11, 4, d), num_classes, head)
         self.depth_multiplier = d

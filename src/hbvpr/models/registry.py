@@ -23,6 +23,7 @@ from ..catalog import bnn_structure, is_bnn_family, paper_model_names
 from ..errors import HbvprError
 from .floppynet import PLACES365_CLASSES, FloppyNet
 from .hbdfn import HBdFN
+from .heads import HeadSpec
 
 Factory = Callable[[], nn.Module]
 
@@ -61,25 +62,27 @@ def list_models() -> list[str]:
     return paper_model_names() + sorted(_REGISTERED)
 
 
-def create_model(name: str, num_classes: int | None = PLACES365_CLASSES) -> nn.Module:
+def create_model(name: str, num_classes: int | None = PLACES365_CLASSES,
+                 head: HeadSpec | None = None) -> nn.Module:
     """Build the PyTorch network registered as ``name`` (random initialisation, train mode).
 
     ``"HB{d}-FN"`` / ``"FloppyNet"``: ``model(x)`` maps ``[N, 3, 227, 227]`` in [0, 1] to
     ``pool5`` ``[N, 256, 6, 6]``; ``model.classify(x)`` gives ``[N, num_classes]`` logits
-    (``num_classes=None``: no head). ``num_classes`` applies to that family only.
+    (``num_classes=None``: no head). ``head`` (:class:`~hbvpr.models.heads.HeadSpec`, default the authors'
+    full-precision 256-unit head) and ``num_classes`` apply to that family only.
     """
     if not isinstance(name, str):
         raise HbvprError(f"model name must be a string, got {name!r}")
     structure = bnn_structure(name)
     if structure is not None and structure[1] is None:
-        return FloppyNet(num_classes=num_classes)
+        return FloppyNet(num_classes=num_classes, head=head)
     if structure is not None:
-        return HBdFN(structure[1], num_classes=num_classes)
+        return HBdFN(structure[1], num_classes=num_classes, head=head)
     _load_plugins()
     factory = _REGISTERED.get(name)
     if factory is None:
         raise HbvprError(f"unknown model {name!r}; available: {', '.join(list_models())} "
                          "(or any HB{d}-FN)")
-    if num_classes != PLACES365_CLASSES:
-        raise HbvprError(f"num_classes applies to the HB{{d}}-FN/FloppyNet family, not {name!r}")
+    if num_classes != PLACES365_CLASSES or head is not None:
+        raise HbvprError(f"num_classes and head apply to the HB{{d}}-FN/FloppyNet family, not {name!r}")
     return factory()

@@ -17,8 +17,20 @@ from .quantizers import Quantizer, get_quantizer
 
 BN_EPS = 1e-3
 """Keras' BatchNormalization epsilon, used by the authors' networks (and by the torch bridge)."""
-BN_MOMENTUM = 0.1
-"""PyTorch momentum equal to the authors' Keras ``momentum=0.9``."""
+
+
+def keras_bn_momentum(keras_momentum: float) -> float:
+    """Return the PyTorch BatchNorm ``momentum`` equal to a Keras one: ``1 - keras_momentum``.
+
+    Keras: ``moving = moving * m + batch * (1 - m)``; PyTorch: ``running = running * (1 - p) + batch * p``.
+    """
+    return round(1.0 - float(keras_momentum), 12)
+
+
+BN_MOMENTUM = keras_bn_momentum(0.9)
+"""PyTorch momentum of the authors' conv-part batch norms (Keras ``momentum=0.9``, passed explicitly)."""
+HEAD_BN_MOMENTUM = keras_bn_momentum(0.99)
+"""PyTorch momentum of the authors' dense-head batch norms (Keras' default ``momentum=0.99``)."""
 
 
 def _pair(value: int | tuple[int, int], what: str) -> tuple[int, int]:

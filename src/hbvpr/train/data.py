@@ -11,10 +11,11 @@ Layouts understood by :func:`scan_dataset`:
 Preprocessing (the authors': Keras ``rescale=1/255`` on RGB, deployed as cv2 INTER_LINEAR → RGB → /255):
 
 - validation / evaluation: ``cv2.resize(img, (227, 227), INTER_LINEAR)``, BGR→RGB, ``x / 255`` float32.
-- training (``augment=True``): resize to ``(227 + margin)²`` (default margin 13, i.e. 240x240), take a
-  uniformly random 227x227 crop and flip horizontally with probability 0.5, then BGR→RGB, ``/ 255``.
-  The random draws come from ``numpy.random.default_rng([seed, epoch, index])``, so they do not depend on
-  the worker that decodes the sample nor on any global RNG: a resumed run sees the same crops.
+- training (``augment`` settings given): Keras ``ImageDataGenerator``-equivalent random rotation, shifts,
+  shear, zoom and horizontal flip (:mod:`hbvpr.train.augment`), composed with the 227x227 resize into one
+  ``cv2.warpAffine``, then BGR→RGB, ``/ 255``. The random draws come from
+  ``numpy.random.default_rng([seed, epoch, index])``, so they do not depend on the worker that decodes the
+  sample nor on any global RNG: a resumed run sees the same transforms.
 
 Samples are CHW float32 tensors ``[3, 227, 227]`` in ``[0, 1]``. An image that cannot be decoded is
 returned with label ``-1`` (and a zero image) so that the main process, not a worker, reports it:
@@ -36,6 +37,7 @@ from torch.utils.data import Dataset
 
 from .. import imageheader
 from ..errors import HbvprError
+from .augment import AugmentSettings, augment_image, sample_transform
 
 INPUT_SIZE = 227
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -191,22 +193,19 @@ def decode_image(path: Path) -> np.ndarray | None:
 
 
 def preprocess(
-    image_bgr: np.ndarray, *, rng: np.random.Generator | None = None, margin: int = 13
+    image_bgr: np.ndarray, *, rng: np.random.Generator | None = None, augment: AugmentSettings | None = None
 ) -> np.ndarray:
     """Return the model input for one decoded image: float32 CHW ``[3, 227, 227]`` RGB in [0, 1].
 
-    Without ``rng``: ``resize(227x227, INTER_LINEAR) → RGB → /255``. With ``rng``: resize to
-    ``227 + margin`` square, random 227 crop (offsets uniform in ``0..margin``), flip with p = 0.5.
+    Without ``rng``/``augment``: ``resize(227x227, INTER_LINEAR) → RGB → /255``. With both: one random
+    Keras-style transform drawn from ``rng`` (:func:`~hbvpr.train.augment.sample_transform`) applied
+    together with the resize by one warp (:func:`~hbvpr.train.augment.augment_image`).
     """
-    if rng is None:
+    if rng is None or augment is None:
         img = cv2.resize(image_bgr, (INPUT_SIZE, INPUT_SIZE), interpolation=cv2.INTER_LINEAR)
     else:
-        size = INPUT_SIZE + margin
-        img = cv2.resize(image_bgr, (size, size), interpolation=cv2.INTER_LINEAR)
-        y0, x0 = (int(v) for v in rng.integers(0, margin + 1, size=2))
-        img = img[y0 : y0 + INPUT_SIZE, x0 : x0 + INPUT_SIZE]
-        if rng.random() < 0.5:
-            img = img[:, ::-1]
+        transform = sample_transform(rng, augment, INPUT_SIZE, INPUT_SIZE)
+        img = augment_image(image_bgr, transform, INPUT_SIZE)
     rgb = img[:, :, ::-1].astype(np.float32) / np.float32(255.0)
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
 
@@ -214,15 +213,14 @@ def preprocess(
 class PlacesDataset(Dataset):
     """Map-style dataset of ``(image float32 [3,227,227], label int64, index int64)`` samples.
 
-    ``augment`` turns on the training augmentation; call :meth:`set_epoch` before each epoch so the
-    per-sample random crops change between epochs (deterministically).
+    ``augment`` (settings, or None for none) turns on the training augmentation; call :meth:`set_epoch`
+    before each epoch so the per-sample random transforms change between epochs (deterministically).
     """
 
-    def __init__(self, images: ImageList, *, augment: bool, seed: int = 0, margin: int = 13):
+    def __init__(self, images: ImageList, *, augment: AugmentSettings | None, seed: int = 0):
         self.images = images
         self.augment = augment
         self.seed = int(seed)
-        self.margin = int(margin)
         self.epoch = 0
 
     def set_epoch(self, epoch: int) -> None:
@@ -236,8 +234,8 @@ class PlacesDataset(Dataset):
         image = decode_image(self.images.paths[index])
         if image is None:
             return torch.zeros(3, INPUT_SIZE, INPUT_SIZE), torch.tensor(-1), torch.tensor(index)
-        rng = np.random.default_rng([self.seed, self.epoch, index]) if self.augment else None
-        x = preprocess(image, rng=rng, margin=self.margin)
+        rng = np.random.default_rng([self.seed, self.epoch, index]) if self.augment is not None else None
+        x = preprocess(image, rng=rng, augment=self.augment)
         return torch.from_numpy(x), torch.tensor(self.images.labels[index]), torch.tensor(index)
 
 

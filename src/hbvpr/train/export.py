@@ -13,21 +13,36 @@ from pathlib import Path
 from ..errors import HbvprError
 
 FORMATS = {"engine": ".hbvpr", "tflite": ".tflite"}
+_OLD_HEAD_NAMES = {"bn_fc7": "bn6", "bn_fc8": "bn7", "out_bn": "bn8"}  # binary head before the authors' head
+
+
+def _renamed_old_head(weights: dict) -> dict:
+    """Return ``weights`` with the old binary head's batch-norm names (``head.bn_fc7`` ...) renamed."""
+    renamed = {}
+    for key, value in weights.items():
+        parts = key.split(".")
+        if parts[0] == "head" and len(parts) > 2:
+            parts[1] = _OLD_HEAD_NAMES.get(parts[1], parts[1])
+        renamed[".".join(parts)] = value
+    return renamed
 
 
 def checkpoint_to_torch(path: str | Path):
     """Return the eval-mode torch network stored in a training checkpoint (head included)."""
     from ..models.registry import create_model
     from .checkpoint import load_checkpoint
+    from .config import head_spec
 
     state = load_checkpoint(path)
     name = state.get("model_name")
     if not name:
         raise HbvprError(f"checkpoint {path} does not name its model")
     num_classes = state.get("num_classes")
-    model = create_model(name, num_classes=num_classes)
+    config = state.get("config") if isinstance(state.get("config"), dict) else {}
+    model = create_model(name, num_classes=num_classes, head=head_spec(config))
+    weights = state["model"] if "head" in config else _renamed_old_head(state["model"])
     try:
-        model.load_state_dict(state["model"])
+        model.load_state_dict(weights)
     except RuntimeError as exc:
         raise HbvprError(f"checkpoint {path} does not fit {name}: {str(exc).splitlines()[0]}") from None
     return model.eval()

@@ -37,11 +37,11 @@ from ..errors import HbvprError
 from ..nn import clip_latent_weights
 from . import ddp
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
-from .config import TrainConfig, validate
+from .config import TrainConfig, augment_settings, head_spec, validate
 from .data import ImageList, PlacesDataset, check_batch, read_file_list, scan_class_folders, scan_dataset
+from .recipes import DEFAULT_MODEL, make_plateau, resolve
 
 LOG_FIELDS = ["epoch", "train_loss", "train_acc", "val_loss", "val_acc", "lr", "epoch_s", "train_images_per_s"]
-DEFAULT_MODEL = "HB12-FN"
 
 
 @dataclass
@@ -108,11 +108,19 @@ def _init_state(path: Path) -> tuple[str | None, dict]:
     return state.get("model_name"), state["model"]
 
 
+def init_architecture(path: str) -> str:
+    """Return the registry name of the network in a ``--init`` file (.tflite / .hbvpr / checkpoint)."""
+    name, _ = _init_state(Path(path))
+    if not name:
+        raise HbvprError(f"--init {path} does not name its model; pass --model")
+    return name
+
+
 def build_model(config: TrainConfig, num_classes: int) -> tuple[nn.Module, str]:
     """Create ``config.model`` with a ``num_classes`` head; load the ``config.init`` body weights if set.
 
-    The head (``head.*``) is always freshly initialised; every other parameter/buffer must come from the
-    init source. Returns (model, model name).
+    The head (``head.*``, built per ``config.head``/``head_units``) is always freshly initialised; every
+    other parameter/buffer must come from the init source. Returns (model, model name).
     """
     from ..models.registry import create_model
 
@@ -122,7 +130,7 @@ def build_model(config: TrainConfig, num_classes: int) -> tuple[nn.Module, str]:
     name = config.model or init_name or DEFAULT_MODEL
     if init_name and config.model and config.model != init_name:
         raise HbvprError(f"--init {config.init} holds a {init_name} network, but --model is {config.model}")
-    model = create_model(name, num_classes=num_classes)
+    model = create_model(name, num_classes=num_classes, head=head_spec(config))
     if init_body is not None:
         body = {k: v for k, v in init_body.items() if not k.startswith("head.")}
         expected = {k for k in model.state_dict() if not k.startswith("head.")}
@@ -241,9 +249,14 @@ def _run_epoch(model, loader, images, optimizer, scaler, config, device, info, t
 def train(config: TrainConfig, *, resume: str | None = None) -> TrainResult:
     """Train per ``config``, resuming from the checkpoint ``resume`` (file or output folder) if given.
 
-    ``config`` is used as given (the CLI starts from the checkpoint's stored config and applies explicit
-    flags on top, e.g. a larger ``epochs``). Returns the per-epoch history and the checkpoint paths.
+    ``config`` is resolved against its recipe first (:func:`hbvpr.train.recipes.resolve`; with ``--init``
+    and no ``model`` the file's architecture names the model); the CLI starts from the checkpoint's stored
+    config and applies explicit flags on top, e.g. a larger ``epochs``. Returns the per-epoch history and
+    the checkpoint paths.
     """
+    if not config.model and config.init and resume is None:
+        config = dataclasses.replace(config, model=init_architecture(config.init))
+    config = resolve(config)
     validate(config)
     device = ddp.resolve_device(config.device, ddp.env_int("LOCAL_RANK", 0))
     info = ddp.init_distributed(device)
@@ -297,10 +310,9 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
 
         module = DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
 
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(
-        optimizer, mode="min", factor=config.plateau_factor, patience=config.plateau_patience,
-        min_lr=config.min_lr)
+    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, betas=(0.9, 0.999), eps=config.adam_eps,
+                                 weight_decay=config.weight_decay)
+    scheduler = make_plateau(optimizer, config)
     scaler = torch.amp.GradScaler("cuda") if (config.amp and device.type == "cuda") else None
 
     start_epoch, best_acc, history = 0, -1.0, []
@@ -308,7 +320,8 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
     if state is not None:
         try:
             optimizer.load_state_dict(state["optimizer"])
-            scheduler.load_state_dict(state["scheduler"])
+            if scheduler is not None:
+                scheduler.load_state_dict(state["scheduler"])
             if scaler is not None and state.get("scaler"):
                 scaler.load_state_dict(state["scaler"])
         except (KeyError, ValueError, RuntimeError) as exc:
@@ -321,10 +334,10 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
             warnings.warn(f"checkpoint {resume} has already completed {start_epoch} of {config.epochs} "
                           "epochs; nothing to do (raise --epochs to continue)", stacklevel=2)
 
-    train_ds = PlacesDataset(train_images, augment=config.augment, seed=config.seed, margin=config.crop_margin)
+    train_ds = PlacesDataset(train_images, augment=augment_settings(config), seed=config.seed)
     train_sampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True,
                                        seed=sampler_seed, drop_last=True)
-    val_ds = PlacesDataset(val_images, augment=False) if val_images is not None else None
+    val_ds = PlacesDataset(val_images, augment=None) if val_images is not None else None
 
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -348,7 +361,8 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
                "val_loss": float(va[0] / max(va[2], 1)), "val_acc": float(va[1] / max(va[2], 1)),
                "lr": optimizer.param_groups[0]["lr"], "epoch_s": time.perf_counter() - t0,
                "train_images_per_s": float(tr[2]) / train_s if train_s > 0 else 0.0}
-        scheduler.step(row["val_loss"])
+        if scheduler is not None:
+            scheduler.step(row["val_loss"])
         history.append(row)
         improved = row["val_acc"] > best_acc
         best_acc = max(best_acc, row["val_acc"])
@@ -359,7 +373,8 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
                     writer.add_scalar(key, row[key], epoch + 1)
             payload = {
                 "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict() if scheduler is not None else {},
                 "scaler": scaler.state_dict() if scaler is not None else {},
                 "epoch": epoch + 1, "best_acc": best_acc, "history": history,
                 "config": config.to_dict(), "model_name": model_name, "num_classes": num_classes,
