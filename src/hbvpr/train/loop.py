@@ -1,8 +1,9 @@
-"""Train an HB{d}-FN / FloppyNet classifier on Places365-style data (the paper's recipe by default).
+"""Train an HB{d}-FN / FloppyNet classifier on Places365-style data (the authors' recipes by default).
 
 One epoch: ``sampler.set_epoch(e)`` → for each global batch: ``logits = model.classify(x)``,
-``loss = cross_entropy(logits, y)`` (mean over the batch), Adam step, latent-weight clip to [-1, 1]
-(:func:`hbvpr.nn.clip_latent_weights`) → validation loss/top-1 → ``ReduceLROnPlateau.step(val_loss)`` →
+``loss = cross_entropy(logits, y)`` (mean over the batch), Adam step (Keras' eps 1e-7), latent-weight clip
+to [-1, 1] (:func:`hbvpr.nn.clip_latent_weights`) → validation loss/top-1 → the Keras-equivalent plateau
+scheduler's ``step(val_loss)`` if the recipe has one (:func:`hbvpr.train.recipes.make_plateau`) →
 CSV row → checkpoints (``last.pt`` every epoch, ``best.pt`` when validation top-1 improves,
 ``epoch_NNN.pt`` every ``keep_every`` epochs), all written atomically by rank 0.
 
