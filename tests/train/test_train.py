@@ -73,13 +73,14 @@ def test_ddp_gradients_equal_single_process_gradients(synthetic_dataset, tmp_pat
     import torch.nn.functional as F
 
     from hbvpr.models.registry import create_model
+    from hbvpr.train.augment import AugmentSettings
     from hbvpr.train.data import PlacesDataset, scan_dataset
     from hbvpr.train.ddp import prepare_batchnorm
 
     from .ddp_worker import one_step_gradients
 
     images = scan_dataset(synthetic_dataset, "train")
-    ds = PlacesDataset(images, augment=True, seed=1)
+    ds = PlacesDataset(images, augment=AugmentSettings(), seed=1)
     idx = list(range(0, len(ds), len(ds) // 24))[:24]
     x = torch.stack([ds[i][0] for i in idx])
     y = torch.tensor([images.labels[i] for i in idx])
@@ -90,8 +91,11 @@ def test_ddp_gradients_equal_single_process_gradients(synthetic_dataset, tmp_pat
     net = prepare_batchnorm(create_model("HB1-FN", num_classes=4), torch.device("cpu"),
                             distributed=False, sync=True)
     F.cross_entropy(net.classify(x), y).backward()
+    # biases just before a training-mode batch norm (the head's pool5_bn shift and dense biases) have an
+    # analytically zero gradient: compare those against the network's gradient scale, not their own noise
+    scale = max(float(p.grad.abs().max()) for p in net.parameters())
     for name, p in net.named_parameters():
-        rel = ((ddp_grads[name] - p.grad).abs().max() / p.grad.abs().max()).item()
+        rel = float((ddp_grads[name] - p.grad).abs().max()) / max(float(p.grad.abs().max()), 1e-3 * scale)
         assert rel < 1e-4, (name, rel)
 
 
