@@ -72,3 +72,20 @@ def test_plateau_reduces_like_keras(patience):
     assert ours == pytest.approx(expected, rel=1e-12)
     assert min(ours) < config.lr  # the sequence does trigger reductions
     assert make_plateau(optimizer, resolve(TrainConfig(model="FloppyNet"))) is None
+
+
+@pytest.mark.slow
+def test_floppynet_recipe_trains_at_constant_lr_and_resumes(synthetic_dataset, tmp_path):
+    """No plateau: no scheduler state in the checkpoint, the lr stays 5e-4, and --resume extends the run."""
+    from hbvpr.train.checkpoint import load_checkpoint
+
+    out = tmp_path / "fn"
+    args = ["train", "--model", "FloppyNet", "--data", str(synthetic_dataset), "--out", str(out), "--epochs", "1",
+            "--batch-size", "24", "--max-train-batches", "1", "--num-workers", "0", "--no-progress"]
+    assert main(args) == 0
+    state = load_checkpoint(out / "last.pt")
+    assert state["config"]["recipe"] == "floppynet" and state["config"]["plateau"] is False
+    assert state["scheduler"] == {} and state["history"][0]["lr"] == 5e-4
+    assert main(["train", "--resume", str(out / "last.pt"), "--epochs", "2"]) == 0
+    resumed = load_checkpoint(out / "last.pt")
+    assert resumed["epoch"] == 2 and [r["lr"] for r in resumed["history"]] == [5e-4, 5e-4]
