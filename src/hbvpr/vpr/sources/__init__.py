@@ -1,0 +1,46 @@
+"""Image sources: ``open_source(spec, options)`` -> a stream of :class:`Frame` (see ``base.py``).
+
+Types, tried in ``SOURCE_MODULES`` order (the first whose ``accepts(spec)`` is true opens it):
+``video`` (a video file, OpenCV), ``files`` (a folder, a glob pattern, a ``.txt`` list of paths).
+A new type (e.g. ROS bags) is one module here with ``accepts`` and ``open``, added to ``SOURCE_MODULES``.
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from pathlib import Path
+
+from ...errors import HbvprError
+from .base import Frame, Source, SourceOptions, expected_length
+
+SOURCE_MODULES = ["hbvpr.vpr.sources.video", "hbvpr.vpr.sources.files"]
+
+__all__ = ["Frame", "Source", "SourceOptions", "expected_length", "open_source", "iter_frames"]
+
+
+def open_source(spec, options: SourceOptions | None = None) -> Source:
+    """Open ``spec`` (a path or pattern) as a source; HbvprError if no source type takes it or it is empty."""
+    options = (options or SourceOptions()).check()
+    spec = str(spec)
+    for name in SOURCE_MODULES:
+        module = import_module(name)
+        if module.accepts(spec):
+            return module.open(spec, options)
+    if not Path(spec).exists():
+        raise HbvprError(f"source not found: {spec}")
+    raise HbvprError(f"cannot read {spec} as a source (a folder, a glob, a .txt list of paths or a video)")
+
+
+def iter_frames(source: Source, progress: bool = False, what: str = "frames"):
+    """Yield the source's frames, with a tqdm progress bar when ``progress``; HbvprError if it yields none."""
+    n = 0
+    iterator = iter(source)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, total=expected_length(source), desc=what, unit="frame", leave=False)
+    for frame in iterator:
+        n += 1
+        yield frame
+    if n == 0:
+        raise HbvprError(f"source {source.label} yields no frames")

@@ -1,0 +1,94 @@
+"""Frames and sources: the one protocol every image source implements (folder, glob, list, video, ...).
+
+A *source* is an iterable of :class:`Frame` in traversal order with ``len()`` (the number of frames it will
+yield when known in advance, else None via :func:`expected_length`), a ``label`` for messages and a
+``close()``. Adding a source type = one module in this package with ``accepts(spec) -> bool`` and
+``open(spec, options) -> Source``, named in ``SOURCE_MODULES`` of ``__init__.py`` (checked in order).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator, Protocol
+
+import numpy as np
+
+from ...errors import HbvprError
+
+
+@dataclass
+class Frame:
+    """One image of a source.
+
+    ``image`` RGB uint8 [H, W, 3]; ``index`` position in the source's selected frames (0, 1, ...);
+    ``path`` the image file (None for video/bag frames); ``video`` the container file and ``frame_index``
+    the frame number inside it (None for image files); ``timestamp_s`` seconds in the source's time
+    (video position, bag time) or None; ``meta`` further per-frame values (str/int/float), e.g. a topic.
+    """
+
+    image: np.ndarray
+    index: int
+    path: str | None = None
+    video: str | None = None
+    frame_index: int | None = None
+    timestamp_s: float | None = None
+    meta: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        """Return the frame's display name: its path, or ``video#frame_index``."""
+        if self.path is not None:
+            return self.path
+        return f"{self.video}#{self.frame_index}"
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """Frame selection shared by every source type.
+
+    ``every``: keep every N-th frame (N >= 1) of the range; ``start``/``stop``: the range, in seconds of the
+    source's time for timed sources (video, bag) and as 0-based positions (stop exclusive) for image lists;
+    None = from the beginning / to the end. ``progress``: show a progress bar on long work.
+    """
+
+    every: int = 1
+    start: float | None = None
+    stop: float | None = None
+    progress: bool = False
+
+    def check(self) -> "SourceOptions":
+        """Return self; HbvprError for a bad --every/--start/--stop."""
+        if not isinstance(self.every, (int, np.integer)) or self.every < 1:
+            raise HbvprError(f"--every must be an integer >= 1, got {self.every!r}")
+        for name in ("start", "stop"):
+            value = getattr(self, name)
+            if value is not None and not (np.isfinite(value) and value >= 0):
+                raise HbvprError(f"--{name} must be a number >= 0, got {value!r}")
+        if self.start is not None and self.stop is not None and self.stop <= self.start:
+            raise HbvprError(f"--stop ({self.stop}) must be greater than --start ({self.start})")
+        return self
+
+
+class Source(Protocol):
+    """An ordered stream of frames (see the module docstring)."""
+
+    label: str
+
+    def __iter__(self) -> Iterator[Frame]: ...
+
+    def close(self) -> None: ...
+
+
+def expected_length(source) -> int | None:
+    """Return ``len(source)`` when the source knows it, else None."""
+    try:
+        return int(len(source))
+    except TypeError:
+        return None
+
+
+def select_positions(n: int, options: SourceOptions) -> range:
+    """Return the positions 0..n-1 kept by an image list's start/stop (positions) and every."""
+    start = 0 if options.start is None else int(options.start)
+    stop = n if options.stop is None else min(n, int(options.stop))
+    return range(start, stop, int(options.every))

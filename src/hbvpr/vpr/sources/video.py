@@ -1,0 +1,82 @@
+"""Video-file source read with OpenCV (``cv2.VideoCapture``): frames in order, BGR converted to RGB.
+
+Frame ``i`` has ``timestamp_s = i / fps`` (fps from the container; 0 or unknown fps gives None and
+``--start/--stop`` are then refused). ``--start/--stop`` are seconds of video time; ``--every N`` keeps
+every N-th frame from the first one at or after ``--start``. Skipped frames are only grabbed, not decoded.
+Any size is accepted: the model's own preprocessing resizes (e.g. 640x480 to 227x227).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Iterator
+
+from ...errors import HbvprError
+from .base import Frame, SourceOptions
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
+
+
+def accepts(spec: str) -> bool:
+    """Return True for a file name with a video extension."""
+    return Path(spec).suffix.lower() in VIDEO_SUFFIXES
+
+
+class VideoSource:
+    """Frames of one video file (see the module docstring)."""
+
+    def __init__(self, path: Path, options: SourceOptions):
+        import cv2
+
+        self.path, self.options, self.label = path, options, str(path)
+        if not path.is_file():
+            raise HbvprError(f"video not found: {path}")
+        cap = cv2.VideoCapture(str(path))
+        ok = cap.isOpened()
+        self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if ok else 0.0
+        self.n_frames = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if ok else 0
+        cap.release()
+        if not ok:
+            raise HbvprError(f"cannot open video {path} (not a video, or a codec OpenCV cannot read)")
+        if (options.start is not None or options.stop is not None) and not (self.fps > 0):
+            raise HbvprError(f"video {path} has no frame rate: --start/--stop (seconds) cannot be applied")
+        self.first = 0 if options.start is None else int(math.ceil(options.start * self.fps - 1e-9))
+        self.end = None if options.stop is None else int(math.ceil(options.stop * self.fps - 1e-9))
+
+    def __len__(self) -> int:
+        """Return the number of frames expected from the container's frame count (may be approximate)."""
+        end = self.n_frames if self.end is None else min(self.end, self.n_frames)
+        return max(0, -(-(end - self.first) // self.options.every))
+
+    def __iter__(self) -> Iterator[Frame]:
+        import cv2
+
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise HbvprError(f"cannot open video {self.path}")
+        try:
+            i, index = 0, 0
+            while self.end is None or i < self.end:
+                keep = i >= self.first and (i - self.first) % self.options.every == 0
+                if not cap.grab():
+                    break
+                if keep:
+                    ok, bgr = cap.retrieve()
+                    if not ok or bgr is None:
+                        raise HbvprError(f"cannot decode frame {i} of video {self.path}")
+                    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                    ts = i / self.fps if self.fps > 0 else None
+                    yield Frame(rgb, index, video=str(self.path), frame_index=i, timestamp_s=ts)
+                    index += 1
+                i += 1
+        finally:
+            cap.release()
+
+    def close(self) -> None:
+        """Nothing held between iterations."""
+
+
+def open(spec: str, options: SourceOptions) -> VideoSource:  # noqa: A001 - the source-module protocol
+    """Open a video file."""
+    return VideoSource(Path(spec), options)
