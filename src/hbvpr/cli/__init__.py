@@ -23,7 +23,7 @@ from .. import __version__
 from ..errors import ConfigError, HbvprError, did_you_mean
 from . import common
 
-COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data"]
+COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data", "map", "loop"]
 
 
 DESCRIPTION = (

@@ -1,0 +1,68 @@
+"""`hbvpr loop`: online loop-closure decisions for every frame of a traversal (optionally against a map)."""
+
+from __future__ import annotations
+
+import sys
+from collections import Counter
+from pathlib import Path
+
+from ..errors import HbvprError
+from .sourceargs import add_source_arguments, frames_from_args, write_json
+
+
+def add_parser(sub):
+    p = sub.add_parser("loop", help="loop-closure decisions (loop / new_place / ...) for each frame of a source",
+                       description="Run a LoopCloser over a traversal: each frame is queried against the map "
+                                   "(a prior map and/or the frames before it), decided, and added.")
+    p.add_argument("source", metavar="SOURCE")
+    p.add_argument("--map", type=Path, metavar="MAP", help="prior map to start from (default: an empty map)")
+    p.add_argument("--model", default=None, help="network for a new map (default HB12-FN; with --map: checked)")
+    p.add_argument("--threshold", type=float, metavar="T", help="decision threshold (default: the map's calibrated one)")
+    p.add_argument("--exclude-recent", type=int, default=50, metavar="N",
+                   help="the newest N places are never loop candidates (default 50)")
+    p.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
+    p.add_argument("--tolerance", type=int, metavar="N",
+                   help="also report precision/recall of the loop events (correct: frame numbers within N)")
+    p.add_argument("--save", type=Path, metavar="MAP", help="write the grown map here afterwards")
+    p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
+    p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
+    add_source_arguments(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from ..maps.calibrate import PlaceTruth, precision_recall, run_records, score_run
+    from ..maps.map import Map
+
+    if args.map is not None:
+        m = Map.open(args.map, threads=args.threads)
+        if args.model:
+            from ..maps.describe import check_identity, load_describer
+
+            check_identity(m.identity, load_describer(args.model, args.threads), args.map)
+    else:
+        m = Map.create(args.model or "HB12-FN", threads=args.threads)
+    threshold = args.threshold if args.threshold is not None else m.threshold
+    if threshold is None:
+        raise HbvprError("no threshold: give --threshold T or a --map calibrated with hbvpr map calibrate")
+    _, frames = frames_from_args(args.source, args, "loop")
+    records = run_records(m, frames, threshold, args.sequence, args.exclude_recent)
+    events = [ev.to_json(m) for _, ev, _ in records]
+    counts = Counter(e["status"] for e in events)
+    summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
+               "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
+    if args.tolerance is not None:
+        scored = score_run(m, PlaceTruth(tolerance=args.tolerance), records, args.exclude_recent)
+        summary["accuracy"] = precision_recall(scored, threshold)
+    print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
+    if "accuracy" in summary:
+        a = summary["accuracy"]
+        print(f"precision {a['precision']:.4f}, recall {a['recall']:.4f} ({a['correct']} correct of {a['loops']} "
+              f"loops; {a['with_match']} frames with a match)")
+    if args.save:
+        m.save(args.save)
+    if args.json:
+        write_json(args.json, {"summary": summary, "events": events})
+        print(f"{len(events)} events -> {args.json}", file=sys.stderr)
+    return 0

@@ -1,0 +1,176 @@
+"""`hbvpr map build|add|info|query|calibrate`: persistent place maps (``.hbmap``) and their threshold."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from ..errors import HbvprError
+from .sourceargs import add_source_arguments, frames_from_args, write_json
+
+
+def add_parser(sub):
+    p = sub.add_parser("map", help="build, grow, inspect, query and calibrate a place map (.hbmap)",
+                       description="Persistent maps of places: binary descriptors + metadata + model identity.")
+    msub = p.add_subparsers(dest="map_command", metavar="ACTION")
+    msub.required = True
+
+    b = msub.add_parser("build", help="describe a source's frames into a new map")
+    b.add_argument("source", metavar="SOURCE")
+    b.add_argument("-o", "--output", type=Path, required=True, metavar="MAP", help="the .hbmap file to write")
+    b.add_argument("--model", default="HB12-FN", help="binary network (default HB12-FN) or a .tflite/.hbvpr path")
+    b.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns (pose, GPS; see docs)")
+    b.add_argument("--float", action="store_true", help="also store the float32 descriptors (36,864 B/place)")
+    b.add_argument("--index", default="exact", choices=["exact", "faiss-hnsw", "faiss-flat"],
+                   help="search index stored with the map (default exact numba search)")
+    b.add_argument("--executor", default="local", choices=["local", "ray"],
+                   help="describe locally (default) or with Ray Data (pip install 'hbvpr[distributed]')")
+    b.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start a local Ray)")
+    _threads(b)
+    add_source_arguments(b)
+    b.set_defaults(func=run_build)
+
+    a = msub.add_parser("add", help="append a source's frames to a map (atomic)")
+    a.add_argument("map", type=Path, metavar="MAP")
+    a.add_argument("source", metavar="SOURCE")
+    a.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns")
+    a.add_argument("--model", help="must be the map's model (checked)")
+    _threads(a)
+    add_source_arguments(a)
+    a.set_defaults(func=run_add)
+
+    i = msub.add_parser("info", help="print a map's places, model, threshold and index")
+    i.add_argument("map", type=Path, metavar="MAP")
+    i.add_argument("--verify", action="store_true", help="check every checksum, codes included")
+    i.add_argument("--json", type=Path, metavar="FILE", help="write the summary as JSON")
+    i.set_defaults(func=run_info)
+
+    q = msub.add_parser("query", help="top-k places for each frame of a source")
+    q.add_argument("map", type=Path, metavar="MAP")
+    q.add_argument("source", metavar="SOURCE")
+    q.add_argument("--k", type=int, default=5, help="places per frame (default 5)")
+    q.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
+    q.add_argument("--model", help="must be the map's model (checked)")
+    q.add_argument("--json", type=Path, metavar="FILE", help='write {"queries": [...]}')
+    _threads(q)
+    add_source_arguments(q)
+    q.set_defaults(func=run_query)
+
+    c = msub.add_parser("calibrate", help="choose the loop-closure threshold on a calibration traversal")
+    c.add_argument("map", type=Path, metavar="MAP")
+    c.add_argument("source", metavar="SOURCE")
+    g = c.add_mutually_exclusive_group(required=True)
+    g.add_argument("--gt", type=Path, metavar="FILE", help="ground truth frames x map places (formats of evaluate --gt)")
+    g.add_argument("--tolerance", type=int, metavar="N", help="correct when frame numbers differ by <= N")
+    c.add_argument("--precision", type=float, default=1.0, help="target precision (default 1.0)")
+    c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
+    c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
+    c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
+    _threads(c)
+    add_source_arguments(c)
+    c.set_defaults(func=run_calibrate)
+    p.set_defaults(func=lambda args: p.error("choose an action"))
+    return p
+
+
+def _threads(p) -> None:
+    p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
+
+
+def _open(path: Path, args, verify=None):
+    from ..maps.map import Map
+
+    m = Map.open(path, threads=args.threads, verify=verify)
+    model = getattr(args, "model", None)
+    if model:
+        from ..maps.describe import check_identity, load_describer
+
+        check_identity(m.identity, load_describer(model, args.threads), path)
+    return m
+
+
+def run_build(args) -> int:
+    from ..maps.map import Map
+
+    if args.executor == "ray":
+        from ..maps.distributed import build_with_ray
+
+        source, frames = frames_from_args(args.source, args, "describing", args.meta)
+        m = build_with_ray(args.model, list(frames), threads=args.threads, float_descriptors=args.float,
+                           address=args.ray_address)
+    else:
+        m = Map.create(args.model, threads=args.threads, float_descriptors=args.float)
+        source, frames = frames_from_args(args.source, args, "describing", args.meta)
+        m.add(frames)
+    if args.index != "exact":
+        m.build_index(args.index)
+    m.save(args.output)
+    print(f"map {args.output}: {len(m)} places from {source.label} ({m.identity['name']}, {m.code_bytes} B/place)")
+    return 0
+
+
+def run_add(args) -> int:
+    m = _open(args.map, args)
+    before = len(m)
+    source, frames = frames_from_args(args.source, args, "describing", args.meta)
+    m.add(frames)
+    m.append_to(args.map)
+    print(f"map {args.map}: {len(m) - before} places added from {source.label}, {len(m)} in all")
+    return 0
+
+
+def run_info(args) -> int:
+    from ..maps.map import Map
+
+    m = Map.open(args.map, verify=True if args.verify else None)
+    info = m.info()
+    info["file_bytes"] = args.map.stat().st_size
+    if args.json:
+        write_json(args.json, info)
+    for key in ("path", "places", "n_bits", "code_bytes", "float_descriptors", "threshold", "index", "segments",
+                "file_bytes"):
+        print(f"{key:18s} {info[key]}")
+    ident = info["model"]
+    print(f"{'model':18s} {ident.get('name')} (weights sha256 {ident.get('weights_sha256')})")
+    print(f"{'preprocess':18s} {ident.get('preprocess')}")
+    if info["calibration"]:
+        print(f"{'calibration':18s} {json.dumps(info['calibration'])}")
+    return 0
+
+
+def run_query(args) -> int:
+    from ..maps.query import query_stream
+
+    if args.k < 1:
+        raise HbvprError(f"--k must be >= 1, got {args.k}")
+    if args.sequence < 1:
+        raise HbvprError(f"--sequence must be >= 1, got {args.sequence}")
+    m = _open(args.map, args)
+    _, frames = frames_from_args(args.source, args, "querying")
+    out = []
+    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, args.k, args.sequence):
+        hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
+        out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
+        if not args.json:
+            top = hits[0] if hits else {}
+            print(f"{row.get('path') or row.get('frame')}\t{top.get('id')}\t{top.get('score', float('nan')):.4f}\t"
+                  f"{top.get('path') or top.get('frame')}")
+    if args.json:
+        write_json(args.json, {"map": str(args.map), "k": args.k, "sequence": args.sequence, "queries": out})
+        print(f"{len(out)} queries -> {args.json}", file=sys.stderr)
+    return 0
+
+
+def run_calibrate(args) -> int:
+    from ..maps.calibrate import CalibrationConfig, calibrate_map
+
+    _, frames = frames_from_args(args.source, args, "calibrating")
+    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads)
+    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt)
+    print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
+          f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
+          f"{result['frames']} frames){' - ' + result['note'] if 'note' in result else ''}")
+    if args.json:
+        write_json(args.json, result)
+    return 0

@@ -1,0 +1,66 @@
+"""Source arguments shared by every command that reads a SOURCE (folder, glob, list file, video, ...)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ..errors import HbvprError
+
+
+def add_source_arguments(p) -> None:
+    """Add ``--every``, ``--start``, ``--stop`` and ``--quiet`` to a subcommand parser."""
+    g = p.add_argument_group("source (a folder, a glob, a .txt list of image paths, or a video file)")
+    g.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
+    g.add_argument("--start", type=float, default=None, metavar="T",
+                   help="first frame: seconds for a video, 0-based position for image lists")
+    g.add_argument("--stop", type=float, default=None, metavar="T",
+                   help="end (exclusive): seconds for a video, position for image lists")
+    g.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+
+
+def open_source_from_args(spec, args):
+    """Open SOURCE with the selection options of ``args``."""
+    from ..vpr.sources import SourceOptions, open_source
+
+    return open_source(spec, SourceOptions(every=args.every, start=args.start, stop=args.stop,
+                                           progress=not args.quiet))
+
+
+def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):
+    """Return (source, frame iterator with progress bar and the --meta CSV columns joined)."""
+    from ..maps.describe import frame_meta
+    from ..vpr.sources import iter_frames
+
+    source = open_source_from_args(spec, args)
+    frames = iter_frames(source, progress=not args.quiet, what=what)
+    if meta_csv is None:
+        return source, frames
+    from ..maps.meta import MetaTable
+
+    table = MetaTable(meta_csv)
+
+    def joined():
+        for frame in frames:
+            frame.meta.update(table.row_for(frame_meta(frame, frame.index), frame.index))
+            yield frame
+
+    return source, joined()
+
+
+def write_json(path: Path, obj) -> None:
+    """Write ``obj`` as indented JSON atomically; HbvprError if it cannot be written."""
+    from ..fileio import atomic_write
+
+    with atomic_write(path, "JSON output") as fh:
+        fh.write(json.dumps(obj, indent=2, allow_nan=False, default=_plain).encode())
+
+
+def _plain(value):
+    import numpy as np
+
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    raise HbvprError(f"cannot write {type(value).__name__} to JSON")

@@ -1,0 +1,147 @@
+"""``LoopCloser``: one call per camera frame that queries the map, decides, and adds the frame.
+
+Per step (frame t; the map holds n places before it is added):
+
+1. ``S_t[r] = 1 - 2 * hamming(frame, place r) / D`` for every place r < n (``search.py``);
+2. decision score ``D_t = S_t`` (``sequence=1``) or the causal sequence score of the last L frames
+   ``D_t[r] = mean_{i < min(L, t+1), i <= r} S_{t-i}[r-i]`` (= row t of
+   ``vpr.sequence.sequence_similarity(S, L, mode="causal")``); rows are kept in a ring of L rows;
+3. candidates are the places with id < n - ``exclude_recent``; ``best`` = argmax of D over them
+   (ties: lowest id); status, in this order:
+
+   - ``new_place``: no place is old enough to be a candidate (start of a stream / empty map);
+   - ``loop``: ``D_t[best] >= threshold``;
+   - ``inconsistent``: (sequence > 1) some candidate's single-image score reaches the threshold but no
+     candidate's sequence score does: the frames before do not confirm it;
+   - ``too_recent``: only places within the last ``exclude_recent`` reach the threshold;
+   - ``low_score``: no place reaches it;
+4. the frame is added to the map as a new place (``add=True``, the default), whatever the status.
+
+``Event.score`` is ``D_t[best]`` (None for ``new_place``), ``Event.id`` the candidate ``best``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import HbvprError
+from .describe import frame_meta, pack_codes, as_rgb, describe_batch
+from . import search
+
+STATUSES = ("loop", "new_place", "too_recent", "low_score", "inconsistent")
+
+
+@dataclass
+class Event:
+    """One decision: ``status``, candidate place ``id`` (None if none), ``score``, ``latency_ms``, ``frame`` meta."""
+
+    status: str
+    id: int | None
+    score: float | None
+    latency_ms: float
+    single_score: float | None = None
+    frame: dict = field(default_factory=dict)
+
+    def to_json(self, m=None) -> dict:
+        """Return the JSON event: frame path (or video + frame), status, score, id/match_path for a loop."""
+        out = dict(self.frame)
+        out.update({"status": self.status, "score": self.score, "latency_ms": round(self.latency_ms, 4)})
+        if self.status == "loop":
+            out["id"] = self.id
+            if m is not None:
+                meta = m.meta(self.id)
+                out["match_path"] = meta.get("path") or f"{meta.get('video')}#{meta.get('frame')}"
+        elif self.id is not None:
+            out["candidate"] = self.id
+        return out
+
+
+class LoopCloser:
+    """Online loop-closure decisions against a map (see the module docstring).
+
+    ``threshold``: the decision threshold (None: the map's stored, calibrated value); ``exclude_recent``:
+    the newest places that are never candidates; ``sequence``: length L of the causal sequence score.
+    """
+
+    def __init__(self, m, threshold: float | None = None, exclude_recent: int = 50, sequence: int = 1,
+                 add: bool = True):
+        if threshold is None:
+            threshold = m.threshold
+        if threshold is None:
+            raise HbvprError("no loop-closure threshold: give --threshold or calibrate the map first "
+                             "(hbvpr map calibrate)")
+        if not isinstance(exclude_recent, (int, np.integer)) or exclude_recent < 0:
+            raise HbvprError(f"--exclude-recent must be an integer >= 0, got {exclude_recent!r}")
+        if not isinstance(sequence, (int, np.integer)) or sequence < 1:
+            raise HbvprError(f"--sequence must be an integer >= 1, got {sequence!r}")
+        self.map, self.threshold = m, float(threshold)
+        self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)
+        self._ring = np.zeros((self.sequence, 0), np.float32)
+        self._dist = np.zeros(0, np.int32)
+        self._seq = np.zeros(0, np.float32)
+        self._seen = 0
+
+    def _grow(self, n: int) -> None:
+        if n > self._ring.shape[1]:
+            cap = max(n, 2 * self._ring.shape[1], 1024)
+            ring = np.zeros((self.sequence, cap), np.float32)
+            ring[:, : self._ring.shape[1]] = self._ring
+            self._ring, self._dist, self._seq = ring, np.empty(cap, np.int32), np.empty(cap, np.float32)
+
+    def step(self, frame, add: bool | None = None) -> Event:
+        """Describe one frame (Frame, path or RGB uint8 array), decide, and add it; return the Event."""
+        t0 = time.perf_counter()
+        desc = describe_batch(self.map.describer, [as_rgb(frame)])
+        codes = pack_codes(desc)
+        return self.step_codes(codes[0], desc[0] if self.map.float_descriptors else None, frame_meta(frame, 0),
+                               add=add, t0=t0)
+
+    def step_codes(self, code_bits: np.ndarray, floats=None, meta: dict | None = None, add: bool | None = None,
+                   t0: float | None = None) -> Event:
+        """Decide for one packed code uint8 [W] (the part of ``step`` after describing)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        m = self.map
+        n = len(m)
+        self._grow(n)
+        slot = self._seen % self.sequence
+        row = self._ring[slot, :n]
+        dist = m.hamming_row(code_bits, n, self._dist)
+        row[...] = search.similarity_from_distance(dist, m.n_bits)
+        self._seen += 1
+        if self.sequence > 1:
+            with search.numba_threads(m.threads):
+                scores = search.causal_sequence_scores(self._ring, slot, min(self.sequence, self._seen), n, self._seq)
+        else:
+            scores = row
+        event = self._decide(scores, row, n)
+        if self.add if add is None else add:
+            m.add_codes(code_bits[None, :], None if floats is None else floats[None, :], [meta or {}])
+        event.latency_ms = (time.perf_counter() - t0) * 1e3
+        event.frame = dict(meta or {})
+        return event
+
+    def _decide(self, scores: np.ndarray, single: np.ndarray, n: int) -> Event:
+        thr = self.threshold
+        stop = n - self.exclude_recent
+        if stop <= 0:
+            best_recent = float(scores.max()) if n else None
+            return Event("new_place", None, None, 0.0, best_recent)
+        best = int(np.argmax(scores[:stop]))
+        score = float(scores[best])
+        single_best = float(single[:stop].max())
+        if score >= thr:
+            status = "loop"
+        elif self.sequence > 1 and single_best >= thr:
+            status = "inconsistent"
+        elif n > stop and float(scores[stop:n].max()) >= thr:
+            status = "too_recent"
+        else:
+            status = "low_score"
+        return Event(status, best, score, 0.0, single_best)
+
+    def reset_sequence(self) -> None:
+        """Forget the frames before (e.g. after a jump in the stream): the next step starts a new sequence."""
+        self._seen = 0

@@ -1,0 +1,55 @@
+"""Querying a map with a stream of frames: top-k per frame, single-image or causal sequence scores.
+
+Single image (``sequence=1``): ``Map.search_bits`` (exact numba top-k, or the map's faiss index).
+Sequence (``sequence=L > 1``): the whole similarity row of each frame is kept for the last L frames and
+the top-k of the causal sequence score ``mean_{i < min(L, t+1), i <= r} S_{t-i}[r-i]`` is returned
+(``search.causal_sequence_scores``; frames in traversal order), ties to the lower id.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import search
+from .describe import iter_described
+
+
+def query_stream(m, frames, k: int = 5, sequence: int = 1):
+    """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order."""
+    ring = np.zeros((max(1, sequence), len(m)), np.float32)
+    seq = np.empty(len(m), np.float32)
+    seen = 0
+    t0 = time.perf_counter()
+    for codes, _desc, rows in iter_described(m.describer, frames):
+        describe_ms = (time.perf_counter() - t0) * 1e3 / len(rows)
+        for i, row in enumerate(rows):
+            t1 = time.perf_counter()
+            if sequence <= 1:
+                scores, ids = m.search_bits(codes[i : i + 1], k)
+                scores, ids = scores[0], ids[0]
+            else:
+                slot = seen % sequence
+                ring[slot] = search.similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
+                seen += 1
+                with search.numba_threads(m.threads):
+                    search.causal_sequence_scores(ring, slot, min(sequence, seen), len(m), seq)
+                ids = topk_indices(seq, k)
+                scores = seq[ids]
+            yield row, scores, ids, describe_ms, (time.perf_counter() - t1) * 1e3
+        t0 = time.perf_counter()
+
+
+def topk_indices(values: np.ndarray, k: int) -> np.ndarray:
+    """Return int64 indices of the k largest values, descending, ties to the lower index."""
+    k = min(int(k), len(values))
+    if k <= 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(-values, kind="stable")[:k] if k * 8 >= len(values) else None
+    if order is None:
+        part = np.argpartition(-values, k - 1)[:k]
+        kth = values[part].min()
+        cand = np.flatnonzero(values >= kth)
+        order = cand[np.argsort(-values[cand], kind="stable")][:k]
+    return order.astype(np.int64)
