@@ -21,6 +21,8 @@ def add_parser(sub):
     p.add_argument("--exclude-recent", type=int, default=50, metavar="N",
                    help="the newest N places are never loop candidates (default 50)")
     p.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
+    p.add_argument("--contrast", type=int, default=None, metavar="R",
+                   help="local contrast normalisation over R places (default 10 with --sequence > 1; 0 = none)")
     p.add_argument("--tolerance", type=int, metavar="N",
                    help="also report precision/recall of the loop events (correct: frame numbers within N)")
     p.add_argument("--save", type=Path, metavar="MAP", help="write the grown map here afterwards")
@@ -32,7 +34,8 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ..maps.calibrate import PlaceTruth, precision_recall, run_records, score_run
+    from ..maps.calibrate import CalibrationConfig, PlaceTruth, precision_recall, run_records, score_run
+    from ..maps.loop import default_contrast
     from ..maps.map import Map
 
     if args.map is not None:
@@ -47,10 +50,13 @@ def run(args) -> int:
     if threshold is None:
         raise HbvprError("no threshold: give --threshold T or a --map calibrated with hbvpr map calibrate")
     _, frames = frames_from_args(args.source, args, "loop")
-    records = run_records(m, frames, threshold, args.sequence, args.exclude_recent)
+    config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
+                               contrast=args.contrast)
+    records = run_records(m, frames, threshold, config)
     events = [ev.to_json(m) for _, ev, _ in records]
     counts = Counter(e["status"] for e in events)
     summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
+               "contrast": default_contrast(args.sequence, args.contrast),
                "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
     if args.tolerance is not None:
         scored = score_run(m, PlaceTruth(tolerance=args.tolerance), records, args.exclude_recent)

@@ -65,6 +65,8 @@ def add_parser(sub):
     g.add_argument("--tolerance", type=int, metavar="N", help="correct when frame numbers differ by <= N")
     c.add_argument("--precision", type=float, default=1.0, help="target precision (default 1.0)")
     c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
+    c.add_argument("--contrast", type=int, default=None, metavar="R",
+                   help="as hbvpr loop (default 10 with --sequence > 1; 0 = none)")
     c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
@@ -166,7 +168,7 @@ def run_calibrate(args) -> int:
     from ..maps.calibrate import CalibrationConfig, calibrate_map
 
     _, frames = frames_from_args(args.source, args, "calibrating")
-    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads)
+    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "

@@ -8,8 +8,14 @@ frame index. Or a ground-truth file (``vpr.groundtruth.load_gt_file``) for frame
 Scoring: a frame is *positive* when its decision score >= threshold (a ``loop`` event); it is correct
 when its candidate is a correct place. ``precision = correct positives / positives``, ``recall =
 correct positives / frames that have a correct place among their candidates`` (ids < n - exclude_recent).
-Calibration picks, over all thresholds (the frames' own scores), the one with the highest recall among
-those with precision >= the target (the highest such threshold when several give that recall).
+
+Calibration must also keep frames that have *no* correct place in the map from closing loops (a robot's
+first pass), but a calibration traversal usually has a correct place for every frame. So each frame is
+also replayed as if its correct places were missing: its *replay score* is the best decision score among
+its wrong candidates, and a replay score >= threshold counts as one more false loop. Calibration picks,
+over all thresholds (the frames' scores and replay scores), the one with the highest recall among those
+whose precision ``correct / (positives + replay positives)`` is >= the target (the highest such
+threshold when several give that recall). ``hbvpr loop --tolerance`` reports the plain precision.
 """
 
 from __future__ import annotations
@@ -89,34 +95,49 @@ def run_stream(closer, frames, progress: bool = False):
         t0 = time.perf_counter()
 
 
+REPLAY_TOP = 64  # candidates kept per frame for the replay score
+
+
 @dataclass
 class Scored:
-    """Per-frame arrays of a run: ``score`` float64 (nan = no candidate), ``correct``, ``has_match`` bool."""
+    """Per-frame arrays of a run: ``score``, ``replay`` float64 (nan = none), ``correct``, ``has_match`` bool."""
 
     score: np.ndarray
+    replay: np.ndarray
     correct: np.ndarray
     has_match: np.ndarray
 
 
 def score_run(m, truth: PlaceTruth, records, exclude_recent: int) -> Scored:
-    """Return the Scored arrays of (frame_meta, Event, n_places_before) records."""
-    score, correct, has = [], [], []
-    for i, (meta, ev, n_before) in enumerate(records):
+    """Return the Scored arrays of ``run_records`` records."""
+    score, replay, correct, has = [], [], [], []
+    for i, (meta, ev, n_before, top_ids, top_scores) in enumerate(records):
         stop = n_before - exclude_recent
         score.append(np.nan if ev.score is None else ev.score)
         correct.append(ev.id is not None and bool(truth.correct(m, i, meta, np.array([ev.id]))[0]))
         has.append(truth.has_match(m, i, meta, stop))
-    return Scored(np.asarray(score, np.float64), np.asarray(correct, bool), np.asarray(has, bool))
+        wrong = ~truth.correct(m, i, meta, top_ids) if len(top_ids) else np.zeros(0, bool)
+        replay.append(float(top_scores[wrong].max()) if wrong.any() else np.nan)
+    return Scored(np.asarray(score, np.float64), np.asarray(replay, np.float64), np.asarray(correct, bool),
+                  np.asarray(has, bool))
 
 
-def precision_recall(s: Scored, threshold: float) -> dict:
-    """Return {"threshold", "precision", "recall", "loops", "correct", "with_match", "frames"} at a threshold."""
+def precision_recall(s: Scored, threshold: float, replay: bool = False) -> dict:
+    """Return {"threshold", "precision", "recall", "loops", "correct", "with_match", "frames"} at a threshold.
+
+    ``replay``: count replay positives as false loops in the precision (calibration, module docstring).
+    """
     pos = np.nan_to_num(s.score, nan=-np.inf) >= threshold
+    n_replay = int((np.nan_to_num(s.replay, nan=-np.inf) >= threshold).sum())
     tp = int((pos & s.correct).sum())
     n_pos, n_has = int(pos.sum()), int(s.has_match.sum())
-    return {"threshold": float(threshold), "precision": tp / n_pos if n_pos else 1.0,
-            "recall": tp / n_has if n_has else 0.0, "loops": n_pos, "correct": tp, "with_match": n_has,
-            "frames": len(s.score)}
+    denominator = n_pos + (n_replay if replay else 0)
+    out = {"threshold": float(threshold), "precision": tp / denominator if denominator else 1.0,
+           "recall": tp / n_has if n_has else 0.0, "loops": n_pos, "correct": tp, "with_match": n_has,
+           "frames": len(s.score)}
+    if replay:
+        out["replay_false_loops"] = n_replay
+    return out
 
 
 def choose_threshold(s: Scored, target_precision: float = 1.0) -> dict:
@@ -126,21 +147,23 @@ def choose_threshold(s: Scored, target_precision: float = 1.0) -> dict:
     valid = np.isfinite(s.score)
     if not valid.any() or not s.has_match.any():
         raise HbvprError("calibration needs frames with a correct place in the map (check the ground truth)")
-    values = np.unique(s.score[valid])[::-1]  # candidate thresholds, high to low
-    order = np.argsort(-s.score[valid], kind="stable")
-    sc, ok = s.score[valid][order], s.correct[valid][order]
-    tp = np.cumsum(ok)
-    # at threshold v, positives are the frames with score >= v: the prefix up to the last index of v
-    ends = np.searchsorted(-sc, -values, side="right")
-    precision = tp[ends - 1] / ends
-    recall = tp[ends - 1] / int(s.has_match.sum())
-    good = precision >= target_precision - 1e-12
+    values = np.unique(np.concatenate([s.score[valid], s.replay[np.isfinite(s.replay)]]))[::-1]
+    sc = np.sort(s.score[valid])
+    ok_sc = np.sort(s.score[valid & s.correct])
+    rp = np.sort(s.replay[np.isfinite(s.replay)])
+    n_pos = len(sc) - np.searchsorted(sc, values, side="left")  # frames with score >= v
+    tp = len(ok_sc) - np.searchsorted(ok_sc, values, side="left")
+    n_rep = len(rp) - np.searchsorted(rp, values, side="left")
+    denominator = n_pos + n_rep
+    precision = np.where(denominator > 0, tp / np.maximum(denominator, 1), 1.0)
+    recall = tp / int(s.has_match.sum())
+    good = (precision >= target_precision - 1e-12) & (tp > 0)
     if not good.any():
-        best = precision_recall(s, float(values[0]) + 1e-6)
-        best["note"] = f"no threshold reaches precision {target_precision}: none accepted"
+        best = precision_recall(s, float(values[0]) + 1e-6, replay=True)
+        best["note"] = f"no threshold reaches precision {target_precision} with a correct loop: none accepted"
         return best
     i = int(np.flatnonzero(good)[np.argmax(recall[good])])
-    return precision_recall(s, float(values[i]))
+    return precision_recall(s, float(values[i]), replay=True)
 
 
 @dataclass(frozen=True)
@@ -151,16 +174,26 @@ class CalibrationConfig:
     sequence: int = 1
     exclude_recent: int = 50
     threads: int = 1
+    contrast: int | None = None
 
 
-def run_records(m, frames, threshold: float, sequence: int, exclude_recent: int, progress: bool = False):
-    """Return [(frame_meta, Event, n_places_before)] of a LoopCloser run (frames added to ``m`` in memory)."""
+def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
+    """Return [(frame_meta, Event, n_places_before, top ids, top scores)] of a LoopCloser run.
+
+    The frames are added to ``m`` (in memory); the top ``REPLAY_TOP`` candidates by decision score are
+    kept per frame for the replay score.
+    """
     from .loop import LoopCloser
+    from .query import topk_indices
 
-    closer = LoopCloser(m, threshold=threshold, exclude_recent=exclude_recent, sequence=sequence)
+    closer = LoopCloser(m, threshold=threshold, exclude_recent=config.exclude_recent, sequence=config.sequence,
+                        contrast=config.contrast)
     records = []
-    for meta, ev in run_stream(closer, frames, progress):
-        records.append((meta, ev, len(m) - 1))
+    for meta, ev in run_stream(closer, frames):
+        lo, stop = closer.last_lo, closer.last_stop
+        cand = closer.last_scores[lo:stop]
+        top = topk_indices(cand, REPLAY_TOP)
+        records.append((meta, ev, len(m) - 1, top + lo, cand[top].astype(np.float64)))
     return records
 
 
@@ -186,11 +219,14 @@ def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | 
 
     m = Map.open(map_path, threads=config.threads)
     n_places = len(m)
-    records = run_records(m, frames, float("inf"), config.sequence, config.exclude_recent)
+    records = run_records(m, frames, float("inf"), config)
     truth = truth_for(m, records, tolerance, gt_file, n_places)
     scored = score_run(m, truth, records, config.exclude_recent)
     result = choose_threshold(scored, config.precision)
+    from .loop import default_contrast
+
     result.update({"target_precision": config.precision, "sequence": config.sequence,
+                   "contrast": default_contrast(config.sequence, config.contrast),
                    "exclude_recent": config.exclude_recent, "tolerance": tolerance,
                    "gt": str(gt_file) if gt_file else None})
     stored = Map.open(map_path, threads=config.threads)

@@ -23,7 +23,7 @@ IDENTITY_KEYS = ("model", "weights_sha256", "preprocess", "descriptor")
 
 def load_describer(model: str, threads: int):
     """Return the engine describer of ``model`` (a BNN name or a .tflite/.hbvpr path)."""
-    from ..vpr.methods import get_describer, method_kind
+    from ..vpr.describers.registry import get_describer, method_kind
 
     if method_kind(model) != "BNN":
         raise HbvprError(f"maps hold binary descriptors: {model} is not a binary network (HB*-FN, FloppyNet)")

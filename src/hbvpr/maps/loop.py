@@ -3,11 +3,16 @@
 Per step (frame t; the map holds n places before it is added):
 
 1. ``S_t[r] = 1 - 2 * hamming(frame, place r) / D`` for every place r < n (``search.py``);
-2. decision score ``D_t = S_t`` (``sequence=1``) or the causal sequence score of the last L frames
-   ``D_t[r] = mean_{i < min(L, t+1), i <= r} S_{t-i}[r-i]`` (= row t of
-   ``vpr.sequence.sequence_similarity(S, L, mode="causal")``); rows are kept in a ring of L rows;
-3. candidates are the places with id < n - ``exclude_recent``; ``best`` = argmax of D over them
-   (ties: lowest id); status, in this order:
+2. ``C_t`` = SeqSLAM's local contrast normalisation of the row over ``contrast`` = R places
+   (``vpr.sequence.contrast_normalise``; windows clipped at the ends of the map as it is at step t;
+   R is capped at n while the map is smaller), or ``C_t = S_t`` without contrast;
+3. decision score ``D_t = C_t`` (``sequence=1``) or the causal sequence score of the last L frames
+   ``D_t[r] = mean_{i < m, i <= r} C_{t-i}[r-i]``, m = min(L, t+1) (= row t of
+   ``vpr.sequence.sequence_similarity(S, L, mode="causal", contrast=R)`` for a map that does not grow;
+   for a growing map, of the rows as they were at each step); rows are kept in a ring of L rows;
+4. candidates are the places ``m - 1 <= id < n - exclude_recent`` (every candidate's score averages the
+   same m frames: places near the map's start would otherwise be scored on fewer, noisier frames);
+   ``best`` = argmax of D over them (ties: lowest id); status, in this order:
 
    - ``new_place``: no place is old enough to be a candidate (start of a stream / empty map);
    - ``loop``: ``D_t[best] >= threshold``;
@@ -15,9 +20,10 @@ Per step (frame t; the map holds n places before it is added):
      candidate's sequence score does: the frames before do not confirm it;
    - ``too_recent``: only places within the last ``exclude_recent`` reach the threshold;
    - ``low_score``: no place reaches it;
-4. the frame is added to the map as a new place (``add=True``, the default), whatever the status.
+5. the frame is added to the map as a new place (``add=True``, the default), whatever the status.
 
 ``Event.score`` is ``D_t[best]`` (None for ``new_place``), ``Event.id`` the candidate ``best``.
+``contrast`` default: 10 (SeqSLAM's R) with ``sequence > 1``, none with ``sequence = 1``; 0 = none.
 """
 
 from __future__ import annotations
@@ -67,7 +73,7 @@ class LoopCloser:
     """
 
     def __init__(self, m, threshold: float | None = None, exclude_recent: int = 50, sequence: int = 1,
-                 add: bool = True):
+                 add: bool = True, contrast: int | None = None):
         if threshold is None:
             threshold = m.threshold
         if threshold is None:
@@ -79,15 +85,17 @@ class LoopCloser:
             raise HbvprError(f"--sequence must be an integer >= 1, got {sequence!r}")
         self.map, self.threshold = m, float(threshold)
         self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)
-        self._ring = np.zeros((self.sequence, 0), np.float32)
+        self.contrast = default_contrast(self.sequence, contrast)
+        self._ring = np.zeros((self.sequence, 0), np.float64)
         self._dist = np.zeros(0, np.int32)
         self._seq = np.zeros(0, np.float32)
         self._seen = 0
+        self.last_scores, self.last_lo, self.last_stop = np.zeros(0, np.float32), 0, 0
 
     def _grow(self, n: int) -> None:
         if n > self._ring.shape[1]:
             cap = max(n, 2 * self._ring.shape[1], 1024)
-            ring = np.zeros((self.sequence, cap), np.float32)
+            ring = np.zeros((self.sequence, cap), np.float64)
             ring[:, : self._ring.shape[1]] = self._ring
             self._ring, self._dist, self._seq = ring, np.empty(cap, np.int32), np.empty(cap, np.float32)
 
@@ -107,31 +115,32 @@ class LoopCloser:
         n = len(m)
         self._grow(n)
         slot = self._seen % self.sequence
-        row = self._ring[slot, :n]
-        dist = m.hamming_row(code_bits, n, self._dist)
-        row[...] = search.similarity_from_distance(dist, m.n_bits)
+        single = search.similarity_from_distance(m.hamming_row(code_bits, n, self._dist), m.n_bits)
+        self._ring[slot, :n] = contrast_row(single, self.contrast)
         self._seen += 1
+        window = min(self.sequence, self._seen)
         if self.sequence > 1:
             with search.numba_threads(m.threads):
-                scores = search.causal_sequence_scores(self._ring, slot, min(self.sequence, self._seen), n, self._seq)
+                scores = search.causal_sequence_scores(self._ring, slot, window, n, self._seq)
         else:
-            scores = row
-        event = self._decide(scores, row, n)
+            scores = self._seq[:n]
+            scores[...] = self._ring[slot, :n]
+        event = self._decide(scores, self._ring[slot, :n], n, window - 1)
         if self.add if add is None else add:
             m.add_codes(code_bits[None, :], None if floats is None else floats[None, :], [meta or {}])
         event.latency_ms = (time.perf_counter() - t0) * 1e3
         event.frame = dict(meta or {})
         return event
 
-    def _decide(self, scores: np.ndarray, single: np.ndarray, n: int) -> Event:
+    def _decide(self, scores: np.ndarray, single: np.ndarray, n: int, lo: int) -> Event:
         thr = self.threshold
         stop = n - self.exclude_recent
-        if stop <= 0:
-            best_recent = float(scores.max()) if n else None
-            return Event("new_place", None, None, 0.0, best_recent)
-        best = int(np.argmax(scores[:stop]))
+        self.last_scores, self.last_lo, self.last_stop = scores, lo, max(lo, stop)
+        if stop <= lo:
+            return Event("new_place", None, None, 0.0, None)
+        best = lo + int(np.argmax(scores[lo:stop]))
         score = float(scores[best])
-        single_best = float(single[:stop].max())
+        single_best = float(single[lo:stop].max())
         if score >= thr:
             status = "loop"
         elif self.sequence > 1 and single_best >= thr:
@@ -145,3 +154,23 @@ class LoopCloser:
     def reset_sequence(self) -> None:
         """Forget the frames before (e.g. after a jump in the stream): the next step starts a new sequence."""
         self._seen = 0
+
+
+def default_contrast(sequence: int, contrast: int | None) -> int | None:
+    """Return the contrast window: None -> 10 with sequence > 1 (else none); 0 -> none; else R (>= 2)."""
+    if contrast is None:
+        return 10 if sequence > 1 else None
+    if not isinstance(contrast, (int, np.integer)) or contrast < 0 or contrast == 1:
+        raise HbvprError(f"--contrast must be 0 (none) or an integer >= 2, got {contrast!r}")
+    return int(contrast) or None
+
+
+def contrast_row(single: np.ndarray, contrast: int | None) -> np.ndarray:
+    """Return float64 [n]: the contrast-normalised row (``vpr.sequence.contrast_normalise``), R capped at n."""
+    if contrast is None or len(single) == 0:
+        return single.astype(np.float64)
+    if len(single) < 2:
+        return np.zeros(len(single), np.float64)
+    from ..vpr.sequence import contrast_normalise
+
+    return contrast_normalise(single[None, :], min(contrast, len(single)))[0]

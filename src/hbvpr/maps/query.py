@@ -1,9 +1,9 @@
 """Querying a map with a stream of frames: top-k per frame, single-image or causal sequence scores.
 
 Single image (``sequence=1``): ``Map.search_bits`` (exact numba top-k, or the map's faiss index).
-Sequence (``sequence=L > 1``): the whole similarity row of each frame is kept for the last L frames and
-the top-k of the causal sequence score ``mean_{i < min(L, t+1), i <= r} S_{t-i}[r-i]`` is returned
-(``search.causal_sequence_scores``; frames in traversal order), ties to the lower id.
+Sequence (``sequence=L > 1``): each frame's whole similarity row is pushed into
+``vpr.sequence.OnlineSequence`` (causal, the rows of ``sequence_similarity(S, L, mode="causal")``) and the
+top-k of its sequence scores is returned (frames in traversal order), ties to the lower id.
 """
 
 from __future__ import annotations
@@ -18,9 +18,11 @@ from .describe import iter_described
 
 def query_stream(m, frames, k: int = 5, sequence: int = 1):
     """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order."""
-    ring = np.zeros((max(1, sequence), len(m)), np.float32)
-    seq = np.empty(len(m), np.float32)
-    seen = 0
+    online = None
+    if sequence > 1:
+        from ..vpr.sequence import OnlineSequence
+
+        online = OnlineSequence(len(m), sequence)
     t0 = time.perf_counter()
     for codes, _desc, rows in iter_described(m.describer, frames):
         describe_ms = (time.perf_counter() - t0) * 1e3 / len(rows)
@@ -30,11 +32,9 @@ def query_stream(m, frames, k: int = 5, sequence: int = 1):
                 scores, ids = m.search_bits(codes[i : i + 1], k)
                 scores, ids = scores[0], ids[0]
             else:
-                slot = seen % sequence
-                ring[slot] = search.similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
-                seen += 1
+                row_s = search.similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
                 with search.numba_threads(m.threads):
-                    search.causal_sequence_scores(ring, slot, min(sequence, seen), len(m), seq)
+                    seq = online.push(row_s)
                 ids = topk_indices(seq, k)
                 scores = seq[ids]
             yield row, scores, ids, describe_ms, (time.perf_counter() - t1) * 1e3

@@ -95,14 +95,15 @@ def _topk_blocks(queries, codes, block, out_d, out_i):
 def _sequence_scores(ring, newest, m, n, out):
     length = ring.shape[0]
     for r in prange(n):
-        acc = np.float32(0.0)
+        acc = 0.0
         c = 0
-        for i in range(m):
+        for j in range(m):  # oldest frame first, as vpr.sequence sums j = 0 .. L-1
+            i = m - 1 - j
             if i > r:
-                break
-            acc += ring[(newest - i) % length, r - i]
+                continue
+            acc += np.float64(ring[(newest - i) % length, r - i])
             c += 1
-        out[r] = acc / np.float32(c)
+        out[r] = np.float32(acc / c)
 
 
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
@@ -168,9 +169,11 @@ def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BL
 def causal_sequence_scores(ring: np.ndarray, newest: int, m: int, n: int, out: np.ndarray | None = None):
     """Return float32 [n]: causal sequence scores of places [0, n) from the last ``m`` similarity rows.
 
-    ``ring`` float32 [L, capacity]: row ``(newest - i) % L`` holds S of the frame i steps back (i < m).
-    ``out[r] = (sum_{i=0}^{min(m, r+1)-1} ring[newest - i][r - i]) / min(m, r+1)``, summed in order of i in
-    float32.
+    ``ring`` float64 [L, capacity]: row ``(newest - i) % L`` holds the (contrast-normalised) similarity row
+    of the frame i steps back (i < m).
+    ``out[r] = f32((sum_{i=0}^{min(m, r+1)-1} ring[newest - i][r - i]) / min(m, r+1))``, summed in float64
+    from the oldest frame to the newest: the arithmetic of ``vpr.sequence`` (causal, velocity 1, no
+    contrast), so the scores are bit-identical to ``sequence_similarity(S, L, mode="causal")`` row t.
     """
     out = np.empty(n, np.float32) if out is None else out
     _sequence_scores(ring, int(newest), int(m), int(n), out)
