@@ -8,6 +8,8 @@ for Visual Place Recognition" (IROS 2022). Public API (imported lazily, so that
 - ``list_models()``        registered network names
 - ``load_model(source)``   bit-packed inference engine model (numpy + numba, no torch)
 - ``evaluate(...)``        VPR evaluation with VPR-Bench metrics
+- ``Map``                  persistent place map (``Map.create("HB12-FN")``, ``Map.open("x.hbmap")``)
+- ``LoopCloser``           online loop-closure decisions against a Map (``step(frame) -> Event``)
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ _LAZY = {
     "list_models": "hbvpr.models.registry",
     "load_model": "hbvpr.formats.loader",
     "evaluate": "hbvpr.vpr.evaluate",
+    "Map": "hbvpr.maps.map",
+    "LoopCloser": "hbvpr.maps.loop",
 }
 
 __all__ = ["HbvprError", "__version__", *_LAZY]

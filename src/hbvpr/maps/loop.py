@@ -14,7 +14,9 @@ Per step (frame t; the map holds n places before it is added):
    same m frames: places near the map's start would otherwise be scored on fewer, noisier frames);
    ``best`` = argmax of D over them (ties: lowest id); status, in this order:
 
-   - ``new_place``: no place is old enough to be a candidate (start of a stream / empty map);
+   - ``new_place``: no place can be a candidate: none is old enough (start of a stream / empty map), or
+     fewer than L frames have been seen (a sequence decision needs the whole window: scores over
+     fewer frames are noisier and would pass a threshold calibrated on full windows);
    - ``loop``: ``D_t[best] >= threshold``;
    - ``inconsistent``: (sequence > 1) some candidate's single-image score reaches the threshold but no
      candidate's sequence score does: the frames before do not confirm it;
@@ -125,16 +127,16 @@ class LoopCloser:
         else:
             scores = self._seq[:n]
             scores[...] = self._ring[slot, :n]
-        event = self._decide(scores, self._ring[slot, :n], n, window - 1)
+        event = self._decide(scores, self._ring[slot, :n], n, window - 1, window < self.sequence)
         if self.add if add is None else add:
             m.add_codes(code_bits[None, :], None if floats is None else floats[None, :], [meta or {}])
         event.latency_ms = (time.perf_counter() - t0) * 1e3
         event.frame = dict(meta or {})
         return event
 
-    def _decide(self, scores: np.ndarray, single: np.ndarray, n: int, lo: int) -> Event:
+    def _decide(self, scores: np.ndarray, single: np.ndarray, n: int, lo: int, filling: bool) -> Event:
         thr = self.threshold
-        stop = n - self.exclude_recent
+        stop = lo if filling else n - self.exclude_recent
         self.last_scores, self.last_lo, self.last_stop = scores, lo, max(lo, stop)
         if stop <= lo:
             return Event("new_place", None, None, 0.0, None)

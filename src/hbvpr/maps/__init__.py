@@ -1,0 +1,11 @@
+"""Persistent place maps, search at scale and loop-closure decisions (no torch).
+
+- ``map.Map``: places (sign-bit codes, optional floats, metadata), model identity, threshold, index;
+- ``store`` / ``persist``: the ``.hbmap`` file (versioned, checksummed, atomic appends, memory-mapped);
+- ``search``: exact Hamming top-k and causal sequence scores in numba; ``index``: faiss binary indexes;
+- ``loop.LoopCloser``: one call per frame -> Event(status, id, score, latency_ms);
+- ``calibrate``: scoring runs against ground truth and choosing the threshold; ``query``: stream queries;
+- ``meta``: pose/GPS columns from CSV; ``distributed``: Ray Data map building.
+
+Submodules are imported on use (``import hbvpr.maps`` loads neither numba nor faiss nor Ray).
+"""
