@@ -25,11 +25,42 @@ def add_parser(sub):
         "float32, and LCE when installed) and baseline describers, all in one run.",
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the full result as JSON")
+    p.add_argument("--map-search", type=_sizes, default=None, metavar="N[,N]",
+                   help="instead: time map search (exact numba and faiss HNSW, 1 and 2 threads) on maps of "
+                        "N places (real descriptors padded with random codes); e.g. 10000,1000000")
     p.set_defaults(func=run)
     return p
 
 
+def _sizes(text: str) -> list[int]:
+    import argparse
+
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated map sizes, got {text!r}") from None
+    if not values or any(v < 1 for v in values):
+        raise argparse.ArgumentTypeError(f"map sizes must be >= 1, got {text!r}")
+    return values
+
+
+def run_map_search(args) -> int:
+    from ..bench.map_search import format_records, run_map_search as run_search
+    from ..settings import split_list
+
+    models = [str(m) for m in split_list(getattr(args, "models", None) or ())] or ["HB12-FN"]
+    threads = sorted({1, 2} | {int(t) for t in (getattr(args, "threads", None) or ())})
+    records = run_search(args.map_search, model=models[0], threads=threads, log=log_to_stderr)
+    print(format_records(records))
+    if args.json is not None:
+        write_json(args.json, {"map_search": records})
+        print(f"\nwrote {args.json}")
+    return 0
+
+
 def run(args) -> int:
+    if args.map_search:
+        return run_map_search(args)
     from ..bench.benchmark import run_benchmark
     from ..bench.report import format_report
     from ..bench.result import json_safe

@@ -53,7 +53,7 @@ def run(args) -> int:
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
                                contrast=args.contrast)
     records = run_records(m, frames, threshold, config)
-    events = [ev.to_json(m) for _, ev, _ in records]
+    events = [rec[1].to_json(m) for rec in records]
     counts = Counter(e["status"] for e in events)
     summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
                "contrast": default_contrast(args.sequence, args.contrast),

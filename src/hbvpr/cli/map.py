@@ -172,7 +172,7 @@ def run_calibrate(args) -> int:
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
-          f"{result['frames']} frames){' - ' + result['note'] if 'note' in result else ''}")
+          f"{result['frames']} frames)")
     if args.json:
         write_json(args.json, result)
     return 0

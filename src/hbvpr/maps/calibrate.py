@@ -159,9 +159,10 @@ def choose_threshold(s: Scored, target_precision: float = 1.0) -> dict:
     recall = tp / int(s.has_match.sum())
     good = (precision >= target_precision - 1e-12) & (tp > 0)
     if not good.any():
-        best = precision_recall(s, float(values[0]) + 1e-6, replay=True)
-        best["note"] = f"no threshold reaches precision {target_precision} with a correct loop: none accepted"
-        return best
+        j = int(np.argmax(np.where(tp > 0, precision, -1.0)))
+        raise HbvprError(f"no threshold reaches precision {target_precision} on this traversal (the best is "
+                         f"{precision[j]:.4f} at recall {recall[j]:.4f}, threshold {values[j]:.6f}); nothing was "
+                         "stored: try a longer --sequence or a lower --precision")
     i = int(np.flatnonzero(good)[np.argmax(recall[good])])
     return precision_recall(s, float(values[i]), replay=True)
 

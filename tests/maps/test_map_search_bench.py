@@ -1,0 +1,35 @@
+"""`hbvpr benchmark --map-search`: the records it writes, on small maps of nordland_sample codes."""
+
+from __future__ import annotations
+
+import pytest
+
+from hbvpr.bench.map_search import padded_map, run_map_search
+
+pytest.importorskip("faiss")
+
+
+def test_padded_map_keeps_the_real_codes_first():
+    import numpy as np
+
+    real = np.arange(3 * 1152, dtype=np.uint64).astype(np.uint8).reshape(3, 1152)
+    m = padded_map(real, 10)
+    assert len(m) == 10
+    np.testing.assert_array_equal(m.codes([0, 1, 2]), real)
+
+
+@pytest.mark.slow
+def test_map_search_records(sample_dir, models_dir):
+    records = run_map_search([200, 5000], threads=(1, 2), repeats=3, dataset="nordland_sample")
+    timed = [r for r in records if r["backend"] in ("map-exact", "map-faiss-hnsw")]
+    steps = [r for r in records if r["backend"] == "loop-step"]
+    assert {(r["map_size"], r["sequence"]) for r in steps} == {(200, 1), (200, 20), (5000, 1), (5000, 20)}
+    assert all(r["median_ms"] > 0 and r["threads"] == 1 for r in steps)
+    assert {(r["backend"], r["map_size"], r["threads"]) for r in timed} == {
+        (b, n, t) for b in ("map-exact", "map-faiss-hnsw") for n in (200, 5000) for t in (1, 2)}
+    for r in timed:
+        assert r["median_ms"] > 0 and r["repeats"] == 3
+        if r["backend"] == "map-faiss-hnsw":
+            assert 0.95 <= r["recall_at_1"] <= 1.0
+    (mem,) = [r for r in records if r["backend"] == "map-open"]
+    assert mem["map_size"] == 5000 and mem["opened_rss_mb"] - mem["rss_before_mb"] < mem["codes_mb"]
