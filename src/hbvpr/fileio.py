@@ -1,16 +1,23 @@
-"""File helpers: atomic writes and file hashing (every writer), bounded text lines (CSV readers).
+"""File helpers: atomic writes (bytes, text, JSON, figures; every writer), file hashing, bounded text lines
+(CSV readers).
 
 An atomic write goes to a temporary file in the destination folder, is flushed and fsync'ed, and is
 then moved over the destination with ``os.replace``; on any failure (including KeyboardInterrupt)
 the temporary file is removed and the previous destination file, if any, is untouched. Readers
-therefore see either the old complete file or the new complete file, never a torn one.
+therefore see either the old complete file or the new complete file, never a torn one. The file gets
+the permissions a plain ``open(path, "w")`` would give it (``0o666 & ~umask``), not ``mkstemp``'s 0600.
+Every file hbvpr writes goes through ``atomic_write`` or one of ``write_bytes``/``write_text``/
+``write_json``/``save_figure`` built on it.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
+import sys
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import BinaryIO, Iterator
@@ -32,6 +39,7 @@ def atomic_write(path: str | os.PathLike, what: str = "file") -> Iterator[Binary
     except OSError as exc:
         raise HbvprError(f"cannot write {what} {str(path)!r}: {exc.strerror or exc}") from None
     try:
+        os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, "wb") as fh:
             yield fh
             fh.flush()
@@ -43,6 +51,94 @@ def atomic_write(path: str | os.PathLike, what: str = "file") -> Iterator[Binary
     except BaseException:
         _unlink_quietly(tmp)
         raise
+
+
+_UMASK_LOCK = threading.Lock()
+
+
+def current_umask() -> int:
+    """Return the process umask (read from /proc where possible; else set and restored under a lock)."""
+    try:
+        with open("/proc/self/status", encoding="ascii", errors="replace") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    with _UMASK_LOCK:
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def write_bytes(path: str | os.PathLike, data: bytes, what: str = "file", parents: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (``parents``: create missing folders); return the path."""
+    path = Path(path)
+    if parents:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise HbvprError(f"cannot write {what} {str(path)!r}: {exc.strerror or exc}") from None
+    with atomic_write(path, what) as fh:
+        fh.write(data)
+    return path
+
+
+def write_text(path: str | os.PathLike, text: str, what: str = "file", parents: bool = False) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically; return the path."""
+    return write_bytes(path, text.encode("utf-8"), what, parents)
+
+
+def json_text(obj, indent: int = 2) -> str:
+    """Return ``obj`` as indented JSON text, lists of plain values (numbers, strings) kept on one line.
+
+    ``json.loads(json_text(obj)) == json.loads(json.dumps(obj))``; PR curves of thousands of points then
+    take two lines instead of thousands.
+    """
+
+    def enc(o, level: int) -> str:
+        pad, end = " " * (indent * (level + 1)), " " * (indent * level)
+        if isinstance(o, dict):
+            if not o:
+                return "{}"
+            items = [f"{pad}{json.dumps(str(k))}: {enc(v, level + 1)}" for k, v in o.items()]
+            return "{\n" + ",\n".join(items) + "\n" + end + "}"
+        if isinstance(o, (list, tuple)):
+            if all(o_ is None or isinstance(o_, (bool, int, float, str)) for o_ in o):
+                return json.dumps(list(o))
+            return "[\n" + ",\n".join(pad + enc(v, level + 1) for v in o) + "\n" + end + "]"
+        return json.dumps(o)
+
+    return enc(obj, 0)
+
+
+def write_json(path: str | os.PathLike, obj, what: str = "JSON file", parents: bool = False) -> Path:
+    """Write ``obj`` as ``json_text(obj)`` plus a newline to ``path`` atomically; return the path.
+
+    Values JSON cannot hold (sets, numpy scalars, ...) raise an HbvprError naming the file; nothing is
+    written then.
+    """
+    try:
+        text = json_text(obj) + "\n"
+    except (TypeError, ValueError) as exc:
+        raise HbvprError(f"cannot write {what} {str(path)!r}: {exc}") from None
+    return write_text(path, text, what, parents)
+
+
+def save_figure(fig, path: str | os.PathLike, what: str = "figure") -> Path:
+    """Write a matplotlib figure (format from the suffix, tight bounding box) to ``path`` atomically.
+
+    The figure is closed afterwards (also in pyplot's registry, when pyplot made it), written or not.
+    """
+    path = Path(path)
+    try:
+        with atomic_write(path, what) as fh:
+            fig.savefig(fh, format=path.suffix.lstrip(".").lower() or "png", bbox_inches="tight")
+    finally:
+        pyplot = sys.modules.get("matplotlib.pyplot")
+        if pyplot is not None:
+            pyplot.close(fig)
+    return path
 
 
 def _unlink_quietly(path: str) -> None:

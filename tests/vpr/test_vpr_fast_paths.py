@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from hbvpr.vpr.cache import DescriptorCache
-from hbvpr.vpr.evaluate import _WarmUp, evaluate, json_text
+from hbvpr.fileio import json_text
+from hbvpr.vpr.evaluate import _WarmUp, evaluate
 from hbvpr.vpr.extract import extract
 from hbvpr.vpr.images import list_images, read_rgb
 from hbvpr.vpr.metrics import pr_curve, pr_summary

@@ -24,6 +24,7 @@ from typing import Callable
 
 from ..catalog import REFERENCE_MODEL, bnn_structure, is_bnn_family, paper_model_names
 from ..errors import ConfigError, HbvprError
+from ..fileio import write_json
 from ..settings import split_list, updated
 from .benchmark import run_benchmark
 from .config import StudyConfig, check_positive_ints
@@ -164,7 +165,7 @@ def run_study(dataset: str | None = None, out_dir: Path | str | None = None, con
     ``config.benchmark_config(models, threads)``.
     """
     from ..vpr.datasets import load_dataset
-    from ..vpr.evaluate import evaluate, json_text
+    from ..vpr.evaluate import evaluate
     from .study_report import write_plots, write_report
 
     start = time.perf_counter()
@@ -208,9 +209,6 @@ def run_study(dataset: str | None = None, out_dir: Path | str | None = None, con
     result.elapsed_s = time.perf_counter() - start
     write_plots(result, out)
     write_report(result, out)
-    try:
-        # number lists (the PR curves in "evaluation") on one line each
-        (out / "study.json").write_text(json_text(json_safe(result.to_json())) + "\n")
-    except OSError as exc:
-        raise HbvprError(f"cannot write {out / 'study.json'}: {exc.strerror or exc}") from None
+    # number lists (the PR curves in "evaluation") on one line each
+    write_json(out / "study.json", json_safe(result.to_json()), "study results")
     return result

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import HbvprError
-from ..vpr.plots import save_figure
+from ..fileio import save_figure, write_text
 from .machine import machine_summary
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 
@@ -238,11 +238,7 @@ def write_report(result, out_dir: Path) -> Path:
     if bench.notes:
         lines += ["", "Notes:", *[f"- {n}" for n in bench.notes]]
     path = out_dir / "report.md"
-    try:
-        path.write_text("\n".join(lines) + "\n")
-    except OSError as exc:
-        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
-    return path
+    return write_text(path, "\n".join(lines) + "\n", "study report")
 
 
 def _pyplot():
@@ -287,7 +283,7 @@ def plot_ep_vs_time(result, path: Path) -> None:
         pad = max(0.02, (max(ys) - min(ys)) * 0.2)
         ax.set_ylim(min(ys) - pad, max(ys) + pad)
         ax.set_xlim(0, max(r["total_ms_1t"] for r in rows) * 1.25)
-    save_figure(fig, path, plt)
+    save_figure(fig, path)
 
 
 def plot_layer_time(result, path: Path) -> None:
@@ -321,7 +317,7 @@ def plot_layer_time(result, path: Path) -> None:
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, bbox_to_anchor=(0.5, -0.17),
                title="bar = median T_i total; red = first-stage share x T_i", title_fontsize=8)
-    save_figure(fig, path, plt)
+    save_figure(fig, path)
 
 
 def write_plots(result, out_dir: Path) -> None:

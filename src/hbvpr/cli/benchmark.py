@@ -9,11 +9,10 @@ The options are generated from :class:`hbvpr.bench.config.BenchmarkConfig` (one 
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..bench.config import BenchmarkConfig
-from ..errors import HbvprError
+from ..fileio import write_json
 from ._options import add_config_parser, config_from_args, log_to_stderr
 
 
@@ -68,15 +67,8 @@ def run(args) -> int:
     result = run_benchmark(config=config_from_args(BenchmarkConfig, args), log=log_to_stderr)
     print(format_report(result))
     if args.json is not None:
-        write_json(args.json, json_safe(result.to_json()))
+        write_json(args.json, json_safe(result.to_json()), "--json file", parents=True)
         print(f"\nwrote {args.json}")
     return 0
 
 
-def write_json(path: Path, data: dict) -> None:
-    """Write ``data`` as indented JSON to ``path`` (parent folders created), HbvprError on failure."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
-    except (OSError, ValueError) as exc:
-        raise HbvprError(f"cannot write --json {path}: {exc}") from None

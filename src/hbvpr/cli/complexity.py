@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 from ..catalog import paper_model_names
-from ..errors import HbvprError
+from ..fileio import write_json
 
 
 
@@ -46,9 +45,6 @@ def run(args) -> int:
     text, data = complexity_report(models, include_head=args.head)
     print(text)
     if args.json is not None:
-        try:
-            args.json.write_text(json.dumps(data, indent=2) + "\n")
-        except OSError as exc:
-            raise HbvprError(f"cannot write --json file {str(args.json)!r}: {exc.strerror}") from None
+        write_json(args.json, data, "--json file")
         print(f"\nwrote {args.json}")
     return 0

@@ -9,7 +9,7 @@ import json
 import math
 from pathlib import Path
 
-from ..fileio import atomic_write
+from ..fileio import atomic_write, write_json
 from ..vpr.config import EvaluateConfig
 from ._options import add_config_options, config_from_args
 from .outputs import prepare_output_dir, prepare_output_file
@@ -120,7 +120,7 @@ def _list() -> str:
 
 
 def run(args) -> int:
-    from ..vpr.evaluate import evaluate, json_text
+    from ..vpr.evaluate import evaluate
 
     if args.list:
         print(_list())
@@ -141,8 +141,7 @@ def run(args) -> int:
             print(f"skipped {len(r['skipped_images'])} unreadable image(s) for {r['method']}: "
                   + ", ".join(r["skipped_images"][:5]))
     if json_path is not None:
-        with atomic_write(json_path, "--json file") as fh:
-            fh.write((json_text({"results": results}) + "\n").encode())
+        write_json(json_path, {"results": results}, "--json file")
         print(f"wrote {json_path}")
     if per_query_path is not None:
         write_per_query(per_query_path, per_query)

@@ -19,6 +19,7 @@ Distributed: see :mod:`hbvpr.train.ddp` for the ``torchrun`` commands. Mixed pre
 from __future__ import annotations
 
 import csv
+import io
 import dataclasses
 import math
 import os
@@ -35,6 +36,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, Sampler
 
 from ..errors import HbvprError
+from ..fileio import write_text
 from ..nn import clip_latent_weights
 from . import ddp
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
@@ -173,13 +175,14 @@ def _loader(dataset, batch_size: int, sampler, config: TrainConfig, device: torc
 
 # ---- logging ----------------------------------------------------------------------------------
 
-def _append_csv(path: Path, row: dict) -> None:
-    new = not path.exists()
-    with open(path, "a", newline="", encoding="utf-8") as fh:
-        writer = csv.DictWriter(fh, fieldnames=LOG_FIELDS)
-        if new:
-            writer.writeheader()
+def _write_log(path: Path, history: list[dict]) -> None:
+    """Rewrite the CSV log (header + one row per epoch of ``history``) atomically: never a torn row."""
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=LOG_FIELDS)
+    writer.writeheader()
+    for row in history:
         writer.writerow({k: row.get(k, "") for k in LOG_FIELDS})
+    write_text(path, text.getvalue(), "training log")
 
 
 def _tensorboard(out_dir: Path, enabled: bool):
@@ -368,7 +371,7 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
         improved = row["val_acc"] > best_acc
         best_acc = max(best_acc, row["val_acc"])
         if info.is_main:
-            _append_csv(out_dir / "log.csv", row)
+            _write_log(out_dir / "log.csv", history)
             if writer is not None:
                 for key in ("train_loss", "train_acc", "val_loss", "val_acc", "lr", "train_images_per_s"):
                     writer.add_scalar(key, row[key], epoch + 1)

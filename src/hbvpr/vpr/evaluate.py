@@ -15,12 +15,11 @@ decreasing-threshold order, the first being VPR-Bench's appended end point (R=0,
 one more per distinct best-match score (so at most n_query + 1); point i accepts the queries whose best
 score is >= ``threshold[i]`` (pick an operating point from it); ``auc == trapezoid(precision, recall)``.
 With ``per_query=True`` each result also has ``per_query``: one row per query (:func:`per_query_rows`).
-:func:`json_text` writes results with these lists on one line.
+``hbvpr.fileio.json_text`` writes results with these lists on one line.
 """
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 import warnings
@@ -32,7 +31,7 @@ import numpy as np
 from .. import arrayio
 from ..errors import ConfigError, HbvprError
 from ..settings import split_list as _split
-from ..fileio import atomic_write
+from ..fileio import atomic_write, json_text  # noqa: F401  (json_text: re-exported for callers)
 from ..settings import updated
 from . import datasets as dsmod
 from . import groundtruth as gtmod
@@ -212,29 +211,6 @@ def result_label(result: dict) -> str:
     if result.get("weights") == "random":
         label += " (random weights)"
     return label
-
-
-def json_text(obj, indent: int = 2) -> str:
-    """Return ``obj`` as indented JSON text, lists of plain values (numbers, strings) kept on one line.
-
-    ``json.loads(json_text(obj)) == json.loads(json.dumps(obj))``; PR curves of thousands of points then
-    take two lines instead of thousands.
-    """
-
-    def enc(o, level: int) -> str:
-        pad, end = " " * (indent * (level + 1)), " " * (indent * level)
-        if isinstance(o, dict):
-            if not o:
-                return "{}"
-            items = [f"{pad}{json.dumps(str(k))}: {enc(v, level + 1)}" for k, v in o.items()]
-            return "{\n" + ",\n".join(items) + "\n" + end + "}"
-        if isinstance(o, (list, tuple)):
-            if all(o_ is None or isinstance(o_, (bool, int, float, str)) for o_ in o):
-                return json.dumps(list(o))
-            return "[\n" + ",\n".join(pad + enc(v, level + 1) for v in o) + "\n" + end + "]"
-        return json.dumps(o)
-
-    return enc(obj, 0)
 
 
 def _result(method: str, kind: str, dataset: str, n_ref: int, n_query: int, metrics, **extra) -> dict:

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
+from ..fileio import save_figure
 from .metrics import PrCurve
 
 
@@ -44,7 +45,7 @@ def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir)
         ax.grid(alpha=0.3)
         ax.legend(loc="lower left", fontsize=8)
         path = out_dir / f"pr_{_safe(dataset)}.png"
-        save_figure(fig, path, plt)
+        save_figure(fig, path)
         written.append(path)
     return written
 
@@ -74,16 +75,6 @@ def plot_dir(out_dir) -> Path:
 def safe_name(name: str) -> str:
     """Return ``name`` with every run of characters other than letters, digits, ``_.-`` as one ``_``."""
     return _safe(name)
-
-
-def save_figure(fig, path: Path, plt) -> None:
-    """Write ``fig`` to ``path`` (tight bounding box) and close it; an OSError becomes an HbvprError."""
-    try:
-        fig.savefig(path, bbox_inches="tight")
-    except OSError as exc:
-        raise HbvprError(f"cannot write {path}: {exc.strerror or exc}") from None
-    finally:
-        plt.close(fig)
 
 
 def _block_max(a: np.ndarray, max_side: int) -> tuple[np.ndarray, int, int]:
@@ -155,7 +146,7 @@ def plot_similarity(similarity: np.ndarray, gt: np.ndarray | None, path, *, titl
     ax.set_facecolor("black")
     leg = ax.legend(loc="upper right", fontsize=7, framealpha=0.6, markerscale=max(1.0, 20.0 / size))
     leg.get_frame().set_facecolor("gray")
-    save_figure(fig, path, plt)
+    save_figure(fig, path)
     return path
 
 
@@ -195,7 +186,7 @@ def plot_loop_events(scores: np.ndarray, statuses: list[str], threshold: float |
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)
-    save_figure(fig, path, plt)
+    save_figure(fig, path)
     return path
 
 
@@ -227,5 +218,5 @@ def plot_trajectory(xy: np.ndarray, loops: list[tuple[int, int, bool | None]], p
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=7)
-    save_figure(fig, path, plt)
+    save_figure(fig, path)
     return path
