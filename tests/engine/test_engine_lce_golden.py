@@ -70,7 +70,7 @@ def test_describe_of_the_real_image_is_the_normalized_golden_output(data_dir, lc
     assert desc.shape == (1, 9216) and desc.dtype == np.float32
     assert np.array_equal(desc[0], ref)
     # the same image as a uint8 array (any size), and as the golden prepared input
-    from hbvpr.engine.preprocess import load_image_rgb
+    from hbvpr.imagefile import read_rgb as load_image_rgb
 
     rgb = load_image_rgb(path)
     assert rgb.shape == (360, 640, 3)

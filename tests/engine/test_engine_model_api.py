@@ -10,7 +10,8 @@ import pytest
 
 import hbvpr
 from hbvpr.formats import load_model
-from hbvpr.engine.preprocess import load_image_rgb, prepare_image
+from hbvpr.engine.preprocess import prepare_image
+from hbvpr.imagefile import read_rgb as load_image_rgb
 from hbvpr.errors import HbvprError
 
 
@@ -91,7 +92,7 @@ def test_describe_inputs_and_errors(hb1, data_dir, tmp_path):
     assert hb1.describe([gray]).shape == (1, 9216)
     bad = tmp_path / "bad.jpg"
     bad.write_bytes(b"not an image")
-    with pytest.raises(HbvprError, match="cannot decode image"):
+    with pytest.raises(HbvprError, match="cannot (read|decode) image"):
         hb1.describe([bad])
     with pytest.raises(HbvprError, match="not found"):
         load_image_rgb(tmp_path / "none.png")

@@ -12,6 +12,8 @@ import sys
 from importlib import metadata
 from pathlib import Path
 
+from ..util import usable_cpus
+
 # Distribution names whose versions a benchmark result should carry.
 LIBRARIES = (
     "hbvpr",
@@ -69,10 +71,7 @@ def library_versions(names: tuple[str, ...] = LIBRARIES) -> dict[str, str | None
 
 def usable_cores() -> int:
     """Return the number of CPU cores this process may run on (sched affinity, else os.cpu_count)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
+    return usable_cpus()
 
 
 def describe_machine() -> dict:

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
+from ..util import fmt as _fmt
 from .result import BenchmarkResult
 
 __all__ = ["TABLE_HEADER", "format_report", "format_row"]
-
-
-def _fmt(value, spec: str) -> str:
-    return "n/a" if value is None else format(value, spec)
 
 
 def format_row(row: dict) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Callable
 
 from ..catalog import REFERENCE_MODEL, bnn_structure, is_bnn_family, paper_model_names
-from ..errors import ConfigError, HbvprError
+from ..errors import ConfigError
 from ..fileio import write_json
 from ..settings import split_list, updated
 from .benchmark import run_benchmark

@@ -10,18 +10,14 @@ from pathlib import Path
 
 from ..errors import HbvprError
 from ..fileio import save_figure, write_text
+from ..util import fmt
 from .machine import machine_summary
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 
 
-def fmt(value, spec: str) -> str:
-    """Format a number with ``spec`` ("n/a" for None)."""
-    return "n/a" if value is None else format(value, spec)
-
-
 def fmt_pub(value, spec: str) -> str:
     """Format a published value ("--" where the paper's figure is not available to us)."""
-    return "--" if value is None else format(value, spec)
+    return fmt(value, spec, "--")
 
 
 def fmt_pct(share) -> str:

@@ -6,11 +6,12 @@ import csv
 import dataclasses
 import io
 import json
-import math
+import functools
 from pathlib import Path
 
 from ..fileio import atomic_write, write_json
 from ..vpr.config import EvaluateConfig
+from ..util import fmt
 from ._options import add_config_options, config_from_args
 from .outputs import prepare_output_dir, prepare_output_file
 
@@ -32,10 +33,7 @@ def add_parser(sub):
     return p
 
 
-def _fmt(value, spec: str) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return format(value, spec)
+_fmt = functools.partial(fmt, missing="-")  # table gaps as "-"
 
 
 def _sequence_label(result: dict) -> str:

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from ..ir.graph import EngineGraph
+from ..util import l2_normalize_rows
 from .threadpolicy import SPLIT, SplitPolicy
 
 _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
@@ -32,22 +33,6 @@ _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 # - T > 1 threads and N < T (batch 1): the kernels' prange loops split each op over the threads, or,
 #   when that is slower (another process holds a core and each prange barrier waits for our descheduled
 #   thread), the 1-thread plan: ``threadpolicy.SplitPolicy`` times both and runs the faster.
-
-
-def l2_normalize_rows(out: np.ndarray) -> np.ndarray:
-    """Divide each row of float32 out [N, D] by its L2 norm, in place; return out (zero rows stay zero).
-
-    d = f32(x / sqrt(sum(f64(x)^2))) computed in float64, one row at a time: the float64 temporaries of
-    a whole batch (~8 MB for 32 descriptors) would be fresh memory maps on every call, and on a VM their
-    page faults cost more than the arithmetic.
-    """
-    tmp = np.empty(out.shape[1], np.float64)
-    for row in out:
-        np.multiply(row, row, out=tmp, dtype=np.float64)
-        norm = np.sqrt(np.sum(tmp))
-        np.divide(row, norm if norm > 0 else 1.0, out=tmp, dtype=np.float64)
-        row[...] = tmp
-    return out
 
 
 def _max_threads() -> int:
@@ -263,11 +248,12 @@ class EngineModel:
         ``color``: the channel order of an array, ``"rgb"`` (default) or ``"bgr"`` (OpenCV's
         ``cv2.imread``/``VideoCapture`` frames); files are decoded to RGB whatever ``color`` says.
         """
-        from .preprocess import load_image_rgb, prepare_image
+        from ..imagefile import read_rgb
+        from .preprocess import prepare_image
 
         self._check_color(color)
         if isinstance(image, (str, os.PathLike)):
-            image = load_image_rgb(image)
+            image = read_rgb(image)
         elif color == "bgr" and isinstance(image, np.ndarray) and image.ndim == 3 and image.shape[2] == 3:
             image = np.ascontiguousarray(image[:, :, ::-1])
         return prepare_image(image, self.input_shape[:2])
@@ -297,7 +283,8 @@ class EngineModel:
             if not items:
                 raise HbvprError(f"{self.name}: describe got no images")
             batch = np.stack([self.prepare(img, color) for img in items])
-        return l2_normalize_rows(self.forward(batch).reshape(batch.shape[0], -1))
+        flat = self.forward(batch).reshape(batch.shape[0], -1)
+        return l2_normalize_rows(flat, out=flat)
 
     # ---- timing -------------------------------------------------------------------------------
     def layer_times(self) -> list:

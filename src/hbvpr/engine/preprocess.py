@@ -6,37 +6,11 @@ numpy and numba.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from .. import imageheader
 from ..errors import HbvprError
 
 INPUT_SIZE = 227
-
-
-def load_image_rgb(path) -> np.ndarray:
-    """Read an image file (any format OpenCV decodes) as uint8 RGB [H, W, 3]; HbvprError if unreadable."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise HbvprError(f"image not found: {path}")
-    try:
-        data = np.fromfile(str(path), dtype=np.uint8)
-    except OSError as exc:
-        raise HbvprError(f"cannot read image {path}: {exc.strerror or exc}") from None
-    problem = imageheader.header_problem(data)
-    if problem:
-        raise HbvprError(f"cannot decode image: {path} {problem}")
-    try:
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    except cv2.error:
-        img = None
-    if img is None:
-        raise HbvprError(f"cannot decode image: {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def prepare_image(rgb: np.ndarray, size=INPUT_SIZE) -> np.ndarray:

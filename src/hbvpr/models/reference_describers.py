@@ -22,6 +22,7 @@ from torch import nn
 
 from ..contracts import prepared_batch, rgb_uint8
 from ..errors import HbvprError
+from ..util import l2_normalize_rows
 from ..fileio import sha256_file
 from .references import (CALC_HEIGHT_PX, CALC_WIDTH_PX, IMAGENET_SIZE_PX, RANDOM_SEED, build_network,
                          canonical_arch, load_weights)
@@ -84,9 +85,8 @@ class CnnDescriber:
         batch = prepared_batch(batch, self.name, self.input_shape)
         with torch.inference_mode():
             features = self.network(torch.from_numpy(np.ascontiguousarray(batch, dtype=np.float32)))
-            flat = features.reshape(features.shape[0], -1)
-            norm = flat.norm(dim=1, keepdim=True).clamp_min(torch.finfo(torch.float32).tiny)
-            return (flat / norm).numpy().astype(np.float32, copy=False)
+            flat = features.reshape(features.shape[0], -1).numpy().astype(np.float32, copy=False)
+        return l2_normalize_rows(flat)
 
 
 def create_describer(arch: str, weights: str | Path | None = None, allow_random_weights: bool = False,

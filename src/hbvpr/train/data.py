@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .. import imageheader
 from ..errors import HbvprError
+from ..imagefile import BadImageError, read_image
 from .augment import AugmentSettings, augment_image, sample_transform
 
 INPUT_SIZE = 227
@@ -179,16 +179,10 @@ def scan_dataset(
 
 
 def decode_image(path: Path) -> np.ndarray | None:
-    """Return the image at ``path`` as uint8 BGR ``[H, W, 3]``, or None if it cannot be decoded."""
+    """Return the image at ``path`` as uint8 BGR ``[H, W, 3]``, or None if ``hbvpr.imagefile`` rejects it."""
     try:
-        data = np.fromfile(str(path), dtype=np.uint8)
-    except OSError:
-        return None
-    if data.size == 0 or imageheader.header_problem(data):  # pixel limit, corrupt PNG chunks
-        return None
-    try:
-        return cv2.imdecode(data, cv2.IMREAD_COLOR)
-    except cv2.error:
+        return read_image(path, bgr=True)
+    except BadImageError:
         return None
 
 

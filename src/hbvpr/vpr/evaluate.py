@@ -31,7 +31,7 @@ import numpy as np
 from .. import arrayio
 from ..errors import ConfigError, HbvprError
 from ..settings import split_list as _split
-from ..fileio import atomic_write, json_text  # noqa: F401  (json_text: re-exported for callers)
+from ..fileio import atomic_write
 from ..settings import updated
 from . import datasets as dsmod
 from . import groundtruth as gtmod

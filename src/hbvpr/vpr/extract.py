@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import os
 import statistics
 import sys
 import threading
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
+from ..util import usable_cpus
 from .cache import CacheEntry, DescriptorCache
 from .config import check_run_settings
 from .describers import base
@@ -64,10 +64,7 @@ class Extraction:
 
 def default_threads() -> int:
     """Return the default decode thread count (the CPUs this process may use)."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
+    return usable_cpus()
 
 
 @contextlib.contextmanager

@@ -20,7 +20,6 @@ toward the lowest reference index, top-k lists are ordered by (score descending,
 from __future__ import annotations
 
 import itertools
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import HbvprError
+from ..util import l2_normalize_rows, usable_cpus
 
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
 DEFAULT_TOPK = 20
@@ -61,11 +61,9 @@ def l2_normalize(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     if x.ndim != 2:
         raise HbvprError(f"descriptors must be 2-D [N, D], got shape {x.shape}")
-    sq = np.einsum("ij,ij->i", x, x, dtype=np.float64)
-    if np.all(np.abs(sq - 1.0) <= 1e-5):
+    if np.all(np.abs(np.einsum("ij,ij->i", x, x, dtype=np.float64) - 1.0) <= 1e-5):
         return x
-    norm = np.sqrt(sq)[:, None]
-    return (x / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+    return l2_normalize_rows(x)
 
 
 def cosine_similarity(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -217,13 +215,6 @@ def _faiss_match(query, ref, *, binary: bool, n_bits: int | None, hnsw: bool, k:
     return Matches(idx[:, 0].copy(), score[:, 0].copy(), idx, score)
 
 
-def _cpu_count() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - non-Linux
-        return max(1, os.cpu_count() or 1)
-
-
 def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray:
     """Return the dense [n_q, n_r] similarity of a cosine/hamming ``_Similarity``, rows split over threads.
 
@@ -235,7 +226,7 @@ def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray
     calls) and a band never waits on another (no stall when another process holds a core).
     """
     n_q, n_r = sim.n_query, sim.n_ref
-    threads = _cpu_count() if threads is None else max(1, int(threads))
+    threads = usable_cpus() if threads is None else max(1, int(threads))
     ref_block = sim.ref_block(0, n_r)
     if threads == 1 or n_q < 2 * PARALLEL_MIN_ROWS or callable(sim.metric):
         return sim.block(0, n_q, 0, n_r, ref_block)

@@ -30,7 +30,6 @@ a decoder's own grayscale by one grey level. Matching runs in float32 BLAS as th
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -41,6 +40,7 @@ from numba import njit
 
 from ...contracts import prepared_batch, rgb_uint8
 from ...errors import HbvprError
+from ...util import usable_cpus
 from .base import BaseDescriber
 
 VARIANTS = ("authors", "vprbench")
@@ -315,7 +315,7 @@ def match_threads() -> int:
     try:
         import numba
     except ImportError:
-        return os.cpu_count() or 1
+        return usable_cpus()
     return int(numba.get_num_threads())
 
 
