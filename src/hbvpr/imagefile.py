@@ -42,8 +42,6 @@ def read_image(path: str | os.PathLike, *, bgr: bool = False) -> np.ndarray:
             raise BadImageError(path, f"{size:,} bytes, larger than any image within the pixel limit "
                                       "(max_image_pixels; --max-image-pixels)")
         data = np.fromfile(str(path), dtype=np.uint8)
-    except FileNotFoundError:
-        raise BadImageError(path, "file not found") from None
     except OSError as exc:
         raise BadImageError(path, exc.strerror or str(exc)) from None
     if data.size == 0:

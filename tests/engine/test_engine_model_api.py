@@ -94,7 +94,7 @@ def test_describe_inputs_and_errors(hb1, data_dir, tmp_path):
     bad.write_bytes(b"not an image")
     with pytest.raises(HbvprError, match="cannot (read|decode) image"):
         hb1.describe([bad])
-    with pytest.raises(HbvprError, match="not found"):
+    with pytest.raises(HbvprError, match="none.png: No such file"):
         load_image_rgb(tmp_path / "none.png")
     with pytest.raises(HbvprError, match="uint8"):
         hb1.describe([small.astype(np.float64)])
