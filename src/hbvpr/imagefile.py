@@ -19,22 +19,22 @@ import numpy as np
 from . import imageheader, limits
 from .errors import HbvprError
 
-__all__ = ["BadImageError", "read_image", "read_rgb"]
+__all__ = ["BadImageError", "decode_image", "read_image", "read_rgb"]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 class BadImageError(HbvprError):
-    """An image file that cannot be read or decoded (carries ``path``)."""
+    """An image that cannot be read or decoded (carries ``path`` and ``reason``)."""
 
     def __init__(self, path, reason: str):
         super().__init__(f"cannot read image {path}: {reason} (use --skip-bad-images to skip such files)")
         self.path = Path(path)
+        self.reason = reason
 
 
 def read_image(path: str | os.PathLike, *, bgr: bool = False) -> np.ndarray:
     """Decode an image file to uint8 [H, W, 3], RGB (``bgr=True``: OpenCV's BGR); BadImageError on failure."""
-    cv2 = _quiet_cv2()
     max_bytes = 8 * limits.current().max_image_pixels
     try:
         size = os.stat(path).st_size
@@ -44,19 +44,30 @@ def read_image(path: str | os.PathLike, *, bgr: bool = False) -> np.ndarray:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:
         raise BadImageError(path, exc.strerror or str(exc)) from None
+    return decode_image(data, path, bgr=bgr)
+
+
+def decode_image(data, source, *, bgr: bool = False) -> np.ndarray:
+    """Decode encoded image bytes (uint8 [n]; a file's or a message's) to uint8 [H, W, 3] RGB (or BGR).
+
+    ``source`` names the image in the ``BadImageError`` (a path, or e.g. ``"bag.mcap:/cam message 7"``).
+    """
+    cv2 = _quiet_cv2()
+    data = np.frombuffer(data, dtype=np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else \
+        np.ascontiguousarray(data, dtype=np.uint8).reshape(-1)
     if data.size == 0:
-        raise BadImageError(path, "empty file")
+        raise BadImageError(source, "empty file")
     problem = imageheader.header_problem(data)
     if problem:
-        raise BadImageError(path, problem)
+        raise BadImageError(source, problem)
     try:
         image = cv2.imdecode(data, cv2.IMREAD_COLOR)
     except cv2.error as exc:
-        raise BadImageError(path, f"OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]})") from None
+        raise BadImageError(source, f"OpenCV cannot decode it ({' '.join(str(exc).split())[-200:]})") from None
     if image is None or image.size == 0:
-        raise BadImageError(path, "not a decodable image (corrupt, truncated or not an image)")
+        raise BadImageError(source, "not a decodable image (corrupt, truncated or not an image)")
     if _truncated_png(data):
-        raise BadImageError(path, "truncated PNG (no IEND chunk)")
+        raise BadImageError(source, "truncated PNG (no IEND chunk)")
     return image if bgr else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 

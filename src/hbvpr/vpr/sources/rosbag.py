@@ -29,6 +29,7 @@ from typing import Iterator
 import numpy as np
 
 from ...errors import HbvprError
+from ...imagefile import BadImageError, decode_image
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -188,11 +189,11 @@ def image_to_rgb(msg, where: str) -> np.ndarray:
         conv = {"rgb8": None, "bgr8": cv2.COLOR_BGR2RGB, "mono8": cv2.COLOR_GRAY2RGB,
                 "bgra8": cv2.COLOR_BGRA2RGB, "rgba8": cv2.COLOR_RGBA2RGB}[enc]
         return np.ascontiguousarray(px) if conv is None else cv2.cvtColor(px, conv)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if bgr is None:
-        raise HbvprError(f"{where}: CompressedImage with format {msg.format!r} is not decodable JPEG/PNG data")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    try:  # the one decoder: header and pixel-limit checks before OpenCV allocates
+        return decode_image(np.asarray(msg.data, dtype=np.uint8), where)
+    except BadImageError as exc:
+        raise HbvprError(f"{where}: CompressedImage with format {msg.format!r} is not decodable JPEG/PNG data "
+                         f"({exc.reason})") from None
 
 
 def read_frames(path, topic: str, *, every: int = 1, start_s: float | None = None,
