@@ -32,6 +32,7 @@ demo: $(STAMP)
 	$(BIN)/hbvpr demo
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 	$(MAKE) test-boundscheck
 
