@@ -11,3 +11,5 @@
 - :mod:`hbvpr.bench.machine`: CPU model, cores, library versions.
 - :mod:`hbvpr.bench.study`, :mod:`hbvpr.bench.study_report`: the study, its report and figures.
 """
+
+__all__: list[str] = []  # a namespace of submodules, each imported on use

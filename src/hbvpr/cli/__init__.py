@@ -23,6 +23,8 @@ from .. import __version__
 from ..errors import ConfigError, HbvprError, did_you_mean
 from . import common
 
+__all__ = ["COMMANDS", "HbvprParser", "build_parser", "entry", "main"]
+
 COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data", "map", "loop"]
 
 

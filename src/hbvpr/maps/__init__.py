@@ -9,3 +9,5 @@
 
 Submodules are imported on use (``import hbvpr.maps`` loads neither numba nor faiss nor Ray).
 """
+
+__all__: list[str] = []  # a namespace of submodules, each imported on use
