@@ -24,6 +24,7 @@ import pickle
 import re
 import struct
 import tokenize
+import warnings
 import zipfile
 import zlib
 from pathlib import Path
@@ -71,10 +72,12 @@ def _read_header(fh, what: str, path, label: str = ""):
         if len(size_field) < (2 if version == (1, 0) else 4) or length > _MAX_HEADER_BYTES:
             raise ValueError(f"header length {length} (at most {_MAX_HEADER_BYTES})")
         header = io.BytesIO(size_field + fh.read(length))
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(header)
-        else:
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(header)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # numpy's "created on Python 2" note on old headers
+            if version == (1, 0):
+                shape, fortran, dtype = np.lib.format.read_array_header_1_0(header)
+            else:
+                shape, fortran, dtype = np.lib.format.read_array_header_2_0(header)
     except (ValueError, EOFError, OSError, SyntaxError, TypeError, struct.error, tokenize.TokenError) as exc:
         raise _fail(what, path, f"{label}not a valid .npy array ({_one_line(exc)})") from None
     if dtype.kind == "V" or dtype.fields is not None or dtype.subdtype is not None:

@@ -22,6 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "src"))
 
 import atheris  # noqa: E402
 
+try:  # imported before instrumentation: only hbvpr's readers are instrumented, not torch/numpy/cv2
+    import torch  # noqa: E402,F401
+except ImportError:
+    pass
+import cv2  # noqa: E402,F401
+import numpy  # noqa: E402,F401
+
 with atheris.instrument_imports():
     import harness  # noqa: E402
     import hbvpr.arrayio  # noqa: E402,F401
