@@ -80,13 +80,17 @@ def test_report_prints_the_same_numbers(study):
     report = (out / "report.md").read_text()
     for row in result.rows:
         line = next(l for l in report.splitlines() if l.startswith("| ") and f"| {row['model']} |" in l)
-        for cell in (fmt(row["params_32"], "d"), millions(row["macs_32"]), fmt(row["total_ms_1t"], ".3f"),
+        for cell in (fmt(row["params_32"], "d"), millions(row["macs_32"]),
+                         fmt(row["total_ms_1t"], ".3f") + (" (UNSTABLE)" if row["unstable_1t"] else ""),
                      fmt(row["first_ms_1t"], ".3f"), fmt_pct(row["first_share_1t"]),
                      fmt(row["energy_mj_1t"], ".3f"), fmt(row["ep"], ".3f"), fmt(row["auc"], ".3f"),
                      fmt(row["tp_pct"], ".1f")):
             assert f"| {cell} |" in line, (cell, line)
     ratio = result.summary["time_ratio"]["1t"]["HB12-FN"]
-    assert f"Measured HB12-FN / FloppyNet time, 1 thread(s), batch 1: **{ratio:.3f}**" in report
+    if "HB12-FN" in result.summary["time_ratio_unstable"]["1t"]:  # this busy run: flagged, not headlined
+        assert f"HB12-FN / FloppyNet time, 1 thread(s), batch 1: {ratio:.3f}, **FLAGGED" in report
+    else:
+        assert f"Measured HB12-FN / FloppyNet time, 1 thread(s), batch 1: **{ratio:.3f}**" in report
     assert "published values" in report and "9.1 ms / FloppyNet 18.2 ms = 50%" in report
     assert "power_watts" in report
     for model in MODELS:
@@ -119,3 +123,58 @@ def test_study_bad_dataset_fails_fast(tmp_path, capsys, shared_env):
     assert main(["study", "--dataset", "no_such_set", "--out", str(tmp_path / "r")]) == 2
     assert "no_such_set" in capsys.readouterr().err
     assert not (tmp_path / "r" / "report.md").exists()
+
+
+def test_unstable_samples_are_flagged_in_table_json_and_report_and_never_headlined(study, tmp_path):
+    import copy
+
+    from hbvpr.bench.report import format_report
+    from hbvpr.bench.result import compute_ratios, summarize
+    from hbvpr.bench.study_report import write_report
+    from hbvpr.bench.timing import Timing
+
+    result, _, _ = study
+    bench = copy.deepcopy(result.benchmark)
+    for r in bench.results:  # start from a steady run (this shared test machine may be busy)
+        r["unstable"] = False
+
+    class Runner:
+        model, backend, type, weights = "HB12-FN", "engine", "BNN", "pretrained"
+
+        def extra_fields(self, threads, batch):
+            return {}
+
+    # injected samples: median 1 ms, but a tail of 3 ms calls (p90/median = 3)
+    unstable = summarize(Runner(), 1, 1, Timing([1.0] * 8 + [3.0] * 4, [], None))
+    steady = summarize(Runner(), 1, 1, Timing([1.0] * 10 + [1.1] * 2, [], None))
+    assert unstable["unstable"] and unstable["p90_over_median"] == pytest.approx(3.0)
+    assert not steady["unstable"]
+    bench.results = [unstable if (r["model"], r["backend"], r["threads"], r["batch"]) == ("HB12-FN", "engine", 1, 1)
+                     else r for r in bench.results]
+    bench.ratios = compute_ratios(bench)
+    text = format_report(bench)
+    assert any(line.startswith("HB12-FN ") and line.endswith("UNSTABLE") for line in text.splitlines())
+    assert "UNSTABLE: 1 setting(s)" in text
+    assert any("HB12-FN / FloppyNet" in r["description"] and r["unstable"] for r in bench.ratios)
+
+    def study_with(benchmark):
+        out = copy.deepcopy(result)
+        out.benchmark = benchmark
+        out.rows = build_rows(out.models, out.threads, out.complexity, benchmark, out.evaluation)
+        out.summary = summarize_study(out.rows, out.threads)
+        return out
+
+    steady_bench = copy.deepcopy(bench)
+    steady_bench.results = [dict(r, unstable=False) for r in bench.results]
+    flagged = study_with(bench)
+    assert flagged.summary["time_ratio_unstable"]["1t"] == ["HB12-FN"]
+    report = write_report(flagged, tmp_path).read_text()
+    row = next(line for line in report.splitlines() if line.startswith("| HB-DS | 12 |"))
+    assert "(UNSTABLE)" in row
+    ratio_line = next(line for line in report.splitlines() if "HB12-FN / FloppyNet time, 1 thread(s)" in line)
+    assert "FLAGGED: unstable samples" in ratio_line and "**0." not in ratio_line
+    # the unflagged study headlines its ratio in bold
+    (tmp_path / "plain").mkdir()
+    plain = write_report(study_with(steady_bench), tmp_path / "plain").read_text()
+    assert not any(line.startswith("| ") and "(UNSTABLE)" in line for line in plain.splitlines())
+    assert "Measured HB12-FN / FloppyNet time, 1 thread(s), batch 1: **" in plain

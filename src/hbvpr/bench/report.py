@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from ..util import fmt as _fmt
-from .result import BenchmarkResult
+from .result import UNSTABLE_P90_OVER_MEDIAN, BenchmarkResult
 
 __all__ = ["TABLE_HEADER", "format_report", "format_row"]
 
@@ -16,6 +16,7 @@ def format_row(row: dict) -> str:
         f"{row['median_ms']:>10.3f} {row['p90_ms']:>10.3f} {row['per_image_ms']:>9.3f} "
         f"{row['images_per_s']:>9.1f} {_fmt(row.get('first_stage_ms'), '>9.3f'):>9} "
         f"{_fmt(None if share is None else 100 * share, '>6.1f'):>6} {_fmt(row.get('energy_mj_per_image'), '>8.2f'):>8}"
+        + ("  UNSTABLE" if row.get("unstable") else "")
     )
 
 
@@ -29,6 +30,10 @@ def format_report(result: BenchmarkResult) -> str:
     """Return the readable multi-section text report of a BenchmarkResult."""
     lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)]
     lines += [format_row(row) for row in result.results]
+    unstable = [r for r in result.results if r.get("unstable")]
+    if unstable:
+        lines += ["", f"UNSTABLE: {len(unstable)} setting(s) have p90/median > {UNSTABLE_P90_OVER_MEDIAN} (the "
+                      "machine was busy?): their medians are not steady figures; rerun them on a quiet machine."]
     randoms = list(dict.fromkeys(f"{r['model']} ({r['backend']})" for r in result.results
                                  if str(r.get("weights", "")).startswith("random")))
     if randoms:
@@ -56,7 +61,8 @@ def format_report(result: BenchmarkResult) -> str:
         lines += ["", "Ratios (from this run; numerator median / denominator median):"]
         for r in result.ratios:
             n = r["numerator"]
-            lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}")
+            lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}"
+                         + ("  (UNSTABLE samples: not a steady figure)" if r.get("unstable") else ""))
     lines += ["", f"Energy: {result.energy['note']}"]
     if result.notes:
         lines += ["", "Notes:"] + [f"  - {n}" for n in result.notes]

@@ -16,8 +16,12 @@ Reported per row (:func:`summarize`):
   of all ops; ``first_stage_share``: median over the repeats of first-stage / all-ops time of the same
   call (the paper's Fig. 7); ``layer_coverage = layers_ms / median_ms`` (a note flags rows below 0.5).
 - energy: ``power_w`` and ``energy_mj_per_image = power_w * per_image_ms`` (Eq. 9) when a source exists.
+- ``p90_over_median = p90_ms / median_ms`` and ``unstable = p90_over_median > UNSTABLE_P90_OVER_MEDIAN``
+  (1.5): the samples of a setting spread so widely (a busy machine, frequency changes) that its median is
+  no steady figure. Flagged in the table, the JSON and the study report; never used for a headline ratio.
 
-Ratios (``ratios``, :func:`compute_ratios`) are computed from rows of this same run only.
+Ratios (``ratios``, :func:`compute_ratios`) are computed from rows of this same run only; a ratio with an
+unstable numerator or denominator carries ``unstable: true``.
 """
 
 from __future__ import annotations
@@ -32,7 +36,15 @@ from .energy import energy_per_image_mj
 from .runners import Runner
 from .timing import Timing
 
-__all__ = ["BenchmarkResult", "compute_ratios", "json_safe", "median_layers", "summarize"]
+__all__ = ["UNSTABLE_P90_OVER_MEDIAN", "BenchmarkResult", "compute_ratios", "is_unstable", "json_safe",
+           "median_layers", "summarize"]
+
+UNSTABLE_P90_OVER_MEDIAN = 1.5  # p90 / median above this: the setting's samples are unstable
+
+
+def is_unstable(median_ms: float, p90_ms: float) -> bool:
+    """Return True when ``p90_ms / median_ms > UNSTABLE_P90_OVER_MEDIAN`` (see the module docstring)."""
+    return bool(median_ms > 0 and p90_ms / median_ms > UNSTABLE_P90_OVER_MEDIAN)
 
 
 def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], dict]:
@@ -91,6 +103,8 @@ def summarize(runner: Runner, threads: int, batch: int, timing: Timing) -> dict:
         "median_ms": median_ms,
         "p90_ms": p90_ms,
         "p99_ms": p99_ms,
+        "p90_over_median": p90_ms / median_ms if median_ms > 0 else None,
+        "unstable": is_unstable(median_ms, p90_ms),
         "min_ms": float(samples.min()),
         "per_image_ms": per_image_ms,
         "images_per_s": 1000.0 * batch / median_ms if median_ms > 0 else math.inf,
@@ -147,6 +161,7 @@ def _ratio(description: str, num: dict, den: dict) -> dict:
         "numerator_ms": num["median_ms"],
         "denominator_ms": den["median_ms"],
         "ratio": num["median_ms"] / den["median_ms"],
+        "unstable": bool(num.get("unstable") or den.get("unstable")),
     }
 
 

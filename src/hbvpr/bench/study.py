@@ -101,7 +101,8 @@ def build_rows(models_labels: list[str], threads: list[int], complexity: dict,
     """Return one Table II row per model, every value copied from the three results (nothing recomputed).
 
     Keys: model, structure, d, params_32, params_1, macs_32, macs_1 (first stage), and for each thread
-    count N: first_ms_<N>t, rest_ms_<N>t, total_ms_<N>t, first_share_<N>t, energy_mj_<N>t, power_w_<N>t;
+    count N: first_ms_<N>t, rest_ms_<N>t, total_ms_<N>t, first_share_<N>t, energy_mj_<N>t, power_w_<N>t,
+    unstable_<N>t (the benchmark row's samples are unstable, ``bench.result.is_unstable``);
     ep, auc, tp_pct, p_r0, r_p100, published (the paper's values for this model, or {}).
     """
     rows = []
@@ -116,6 +117,7 @@ def build_rows(models_labels: list[str], threads: list[int], complexity: dict,
             b = bench.find(model, "engine", t, 1)
             row[f"first_ms_{t}t"] = b["first_stage_ms"] if b else None
             row[f"total_ms_{t}t"] = b["median_ms"] if b else None
+            row[f"unstable_{t}t"] = bool(b.get("unstable")) if b else False
             row[f"rest_ms_{t}t"] = b["rest_ms"] if b else None
             row[f"first_share_{t}t"] = b["first_stage_share"] if b else None
             row[f"energy_mj_{t}t"] = b["energy_mj_per_image"] if b else None
@@ -132,12 +134,14 @@ def summarize_study(rows: list[dict], threads: list[int]) -> dict:
     """Return first-stage shares of every model vs FloppyNet's and HB12-FN/FloppyNet time ratios.
 
     ``time_ratio_<N>t[model] = total_ms_<N>t(model) / total_ms_<N>t(FloppyNet)`` and
-    ``share_below_floppynet_1t[model] = first_share_1t(model) < first_share_1t(FloppyNet)``.
+    ``share_below_floppynet_1t[model] = first_share_1t(model) < first_share_1t(FloppyNet)``;
+    ``time_ratio_unstable[<N>t]``: the models whose ratio at N threads uses an unstable setting (theirs or
+    FloppyNet's); the report never headlines those.
     """
     by_model = {r["model"]: r for r in rows}
     ref = by_model.get(REFERENCE_MODEL)
     summary: dict = {"reference": REFERENCE_MODEL, "first_share_1t": {}, "time_ratio": {},
-                     "share_below_reference_1t": {}}
+                     "share_below_reference_1t": {}, "time_ratio_unstable": {}}
     for r in rows:
         summary["first_share_1t"][r["model"]] = r.get("first_share_1t")
     if ref is None:
@@ -148,6 +152,8 @@ def summarize_study(rows: list[dict], threads: list[int]) -> dict:
             if r["model"] != REFERENCE_MODEL and r.get(f"total_ms_{t}t") and ref.get(f"total_ms_{t}t"):
                 ratios[r["model"]] = r[f"total_ms_{t}t"] / ref[f"total_ms_{t}t"]
         summary["time_ratio"][f"{t}t"] = ratios
+        summary["time_ratio_unstable"][f"{t}t"] = sorted(
+            m for m in ratios if by_model[m].get(f"unstable_{t}t") or ref.get(f"unstable_{t}t"))
     ref_share = ref.get("first_share_1t")
     for r in rows:
         if r["model"] != REFERENCE_MODEL and r.get("first_share_1t") is not None and ref_share is not None:

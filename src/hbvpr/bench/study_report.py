@@ -13,6 +13,7 @@ from ..fileio import save_figure, write_text
 from ..util import fmt
 from .machine import machine_summary
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
+from .result import UNSTABLE_P90_OVER_MEDIAN
 
 
 def fmt_pub(value, spec: str) -> str:
@@ -30,6 +31,11 @@ def millions(macs) -> str:
     return "n/a" if macs is None else f"{macs / 1e6:.1f}"
 
 
+def _flag(row: dict, threads: int) -> str:
+    """Return the table mark of an unstable benchmark setting ("" when steady)."""
+    return " (UNSTABLE)" if row.get(f"unstable_{threads}t") else ""
+
+
 def table_ii(result) -> list[str]:
     """Return the markdown lines of Table II measured here."""
     many = [t for t in result.threads if t != 1]
@@ -42,9 +48,9 @@ def table_ii(result) -> list[str]:
     for r in result.rows:
         cells = [r["structure"], "-" if r["d"] is None else str(r["d"]), r["model"], fmt(r["params_32"], "d"),
                  fmt(r["params_1"], "d"), millions(r["macs_32"]), millions(r["macs_1"]),
-                 fmt(r["first_ms_1t"], ".3f"), fmt(r["total_ms_1t"], ".3f")]
+                 fmt(r["first_ms_1t"], ".3f"), fmt(r["total_ms_1t"], ".3f") + _flag(r, 1)]
         for t in many:
-            cells += [fmt(r[f"first_ms_{t}t"], ".3f"), fmt(r[f"total_ms_{t}t"], ".3f")]
+            cells += [fmt(r[f"first_ms_{t}t"], ".3f"), fmt(r[f"total_ms_{t}t"], ".3f") + _flag(r, t)]
         cells += [fmt_pct(r["first_share_1t"]), fmt(r["energy_mj_1t"], ".3f"), fmt(r["ep"], ".3f"),
                   fmt(r["auc"], ".3f"), fmt(r["tp_pct"], ".1f"),
                   fmt_pub(r["published"].get("total_ms_rpi4"), ".1f")]
@@ -96,10 +102,16 @@ def ratio_lines(result) -> list[str]:
     lines = []
     for key, ratios in result.summary.get("time_ratio", {}).items():
         thr = key.rstrip("t")
-        if "HB12-FN" in ratios:
+        flagged = set(result.summary.get("time_ratio_unstable", {}).get(key, []))
+        if "HB12-FN" in ratios and "HB12-FN" in flagged:
+            lines.append(f"- HB12-FN / {ref} time, {thr} thread(s), batch 1: {ratios['HB12-FN']:.3f}, **FLAGGED: "
+                         f"unstable samples** (p90/median > {UNSTABLE_P90_OVER_MEDIAN} in HB12-FN's or {ref}'s "
+                         "setting), not a steady figure; rerun on a quiet machine.")
+        elif "HB12-FN" in ratios:
             lines.append(f"- Measured HB12-FN / {ref} time, {thr} thread(s), batch 1: "
                          f"**{ratios['HB12-FN']:.3f}** ({100 * ratios['HB12-FN']:.1f}%).")
-        others = ", ".join(f"{m} {v:.3f}" for m, v in ratios.items() if m != "HB12-FN")
+        others = ", ".join(f"{m} {v:.3f}" + (" (unstable)" if m in flagged else "")
+                           for m, v in ratios.items() if m != "HB12-FN")
         if others:
             lines.append(f"- Other models / {ref}, {thr} thread(s): {others}.")
     if not lines:
@@ -183,7 +195,9 @@ def write_report(result, out_dir: Path) -> Path:
         "`hbvpr benchmark` (engine, batch 1, median of the timed calls; first = HB-DS depthwise + quantize + "
         "1x1 binary conv, or FloppyNet's first conv); first-stage share = median over the timed calls of "
         "first-stage time / time of all ops in that call; E_i = P_w x T_i (Eq. 9, 1 thread); EP/AUC/TP% from "
-        f"`hbvpr evaluate` on {result.dataset}.",
+        f"`hbvpr evaluate` on {result.dataset}. (UNSTABLE) marks a setting whose timed calls spread too widely "
+        f"(p90/median > {UNSTABLE_P90_OVER_MEDIAN}: a busy machine); its T_i is no steady figure and no ratio "
+        "from it is headlined.",
         "",
         f"## Published figures ({PUBLISHED_SOURCE})",
         "",
