@@ -138,11 +138,13 @@ def test_unstable_samples_are_flagged_in_table_json_and_report_and_never_headlin
     for r in bench.results:  # start from a steady run (this shared test machine may be busy)
         r["unstable"] = False
 
-    class Runner:
-        model, backend, type, weights = "HB12-FN", "engine", "BNN", "pretrained"
+    from hbvpr.bench.runners import Runner as BaseRunner
 
-        def extra_fields(self, threads, batch):
-            return {}
+    class Runner(BaseRunner):
+        backend = "engine"
+
+        def __init__(self):
+            super().__init__("HB12-FN")
 
     # injected samples: median 1 ms, but a tail of 3 ms calls (p90/median = 3)
     unstable = summarize(Runner(), 1, 1, Timing([1.0] * 8 + [3.0] * 4, [], None))
