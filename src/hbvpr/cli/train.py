@@ -13,47 +13,66 @@ import argparse
 
 from ..errors import HbvprError
 
+# help per TrainConfig field; "(default X)" is added from the field's default by help_text (one place for
+# the values); a field whose default is None takes the recipe's value; texts that explain a sentinel
+# default ("" or 0 meaning "found in the data", ...) say so themselves
 _FROM_RECIPE = " (default: from the recipe; see --show-config)"
 _HELP = {
     "model": "network: HB{d}-FN or FloppyNet (default HB12-FN, or the --init model's)",
     "data": "dataset root (train/<class>/..., or Places365 file lists) or a train file list",
     "val_data": "validation root/file list (default: DATA's val split)",
-    "out": "output folder for checkpoints and log.csv (default runs/train)",
+    "out": "output folder for checkpoints and log.csv",
     "num_classes": "number of classes (default: as found in the data)",
     "recipe": "hbds | floppynet: the authors' preset (default: hbds for HB{d}-FN, floppynet for FloppyNet)",
-    "epochs": "epochs" + _FROM_RECIPE,
-    "batch_size": "global batch size, split across DDP processes" + _FROM_RECIPE,
-    "lr": "Adam learning rate" + _FROM_RECIPE,
-    "adam_eps": "Adam epsilon (default 1e-7, Keras')",
-    "weight_decay": "Adam weight decay (default 0)",
-    "plateau": "reduce the lr on a plateau of the validation loss" + _FROM_RECIPE,
-    "plateau_factor": "plateau: lr factor" + _FROM_RECIPE,
-    "plateau_patience": "plateau: epochs without improvement before a reduction (Keras')" + _FROM_RECIPE,
-    "plateau_min_delta": "plateau: absolute improvement that counts" + _FROM_RECIPE,
-    "min_lr": "plateau: lowest learning rate" + _FROM_RECIPE,
-    "head": "classification head: authors (full precision, ReLU; default) | binary",
-    "head_units": "hidden width of the head (default 256)",
-    "clip_latent": "clip binary latent weights to [-1, 1] after each step (default on)",
-    "augment": "Keras ImageDataGenerator-equivalent augmentation for training (default on)",
-    "aug_flip": "augmentation: random horizontal flip (default on)",
-    "aug_zoom": "augmentation: zoom_range, zx, zy ~ U(1-Z, 1+Z) (default 0.2)",
-    "aug_shear": "augmentation: shear_range in degrees (default 0.2)",
-    "aug_width_shift": "augmentation: width_shift_range, fraction of the width (default 0.3)",
-    "aug_height_shift": "augmentation: height_shift_range, fraction of the height (default 0.3)",
-    "aug_rotation": "augmentation: rotation_range in degrees (default 35)",
-    "num_workers": "DataLoader decoding processes (default 4)",
-    "seed": "random seed (default 0)",
-    "amp": "mixed precision on CUDA (default on; never on CPU)",
-    "sync_bn": "batch-norm statistics over the global batch under DDP (default on)",
-    "device": "auto | cpu | cuda | cuda:N (default auto)",
+    "epochs": "epochs",
+    "batch_size": "global batch size, split across DDP processes",
+    "lr": "Adam learning rate",
+    "adam_eps": "Adam epsilon (Keras')",
+    "weight_decay": "Adam weight decay",
+    "plateau": "reduce the lr on a plateau of the validation loss",
+    "plateau_factor": "plateau: lr factor",
+    "plateau_patience": "plateau: epochs without improvement before a reduction (Keras')",
+    "plateau_min_delta": "plateau: absolute improvement that counts",
+    "min_lr": "plateau: lowest learning rate",
+    "head": "classification head: authors (full precision, ReLU) | binary",
+    "head_units": "hidden width of the head",
+    "clip_latent": "clip binary latent weights to [-1, 1] after each step",
+    "augment": "Keras ImageDataGenerator-equivalent augmentation for training",
+    "aug_flip": "augmentation: random horizontal flip",
+    "aug_zoom": "augmentation: zoom_range, zx, zy ~ U(1-Z, 1+Z)",
+    "aug_shear": "augmentation: shear_range in degrees",
+    "aug_width_shift": "augmentation: width_shift_range, fraction of the width",
+    "aug_height_shift": "augmentation: height_shift_range, fraction of the height",
+    "aug_rotation": "augmentation: rotation_range in degrees",
+    "num_workers": "DataLoader decoding processes",
+    "seed": "random seed",
+    "amp": "mixed precision on CUDA (never on CPU)",
+    "sync_bn": "batch-norm statistics over the global batch under DDP",
+    "device": "auto | cpu | cuda | cuda:N",
     "init": "start from these weights (.tflite / .hbvpr / checkpoint); the head is trained afresh",
     "skip_bad_images": "skip (with a warning) files that are not decodable images",
     "keep_every": "also keep epoch_NNN.pt every N epochs (default 0: last.pt and best.pt only)",
     "max_train_batches": "at most N batches per epoch (smoke runs; default 0 = all)",
     "tensorboard": "also log to TensorBoard (if installed)",
-    "progress": "tqdm progress bars (default on)",
+    "progress": "tqdm progress bars",
     "deterministic": "torch.use_deterministic_algorithms(True)",
 }
+
+
+def help_text(name: str, default) -> str:
+    """Return the help of TrainConfig field ``name``: its text, then ``(default X)`` from the field default.
+
+    ``None`` (the recipe's value) shows where it comes from; texts that already explain their default
+    (a sentinel such as "" or 0) are kept as they are.
+    """
+    text = _HELP.get(name, name)
+    if "(default" in text or default == "":
+        return text
+    if default is None:
+        return text + _FROM_RECIPE
+    if isinstance(default, bool):
+        return f"{text} (default {'on' if default else 'off'})"
+    return f"{text} (default {default:g})" if isinstance(default, float) else f"{text} (default {default})"
 
 
 def add_parser(sub):
@@ -69,11 +88,11 @@ def add_parser(sub):
     for name in FIELDS:
         flag = "--" + name.replace("_", "-")
         kind = FIELD_TYPES[name]
-        help_text = _HELP.get(name, name)
+        text = help_text(name, FIELDS[name].default)
         if kind is bool:
-            p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+            p.add_argument(flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=text)
         else:
-            p.add_argument(flag, dest=name, type=kind, default=None, help=help_text,
+            p.add_argument(flag, dest=name, type=kind, default=None, help=text,
                            metavar=name.upper())
     p.set_defaults(func=run)
     return p
