@@ -50,3 +50,36 @@ def test_fuzzed_readers_give_a_result_or_a_clear_error():
     for target, s in summaries.items():
         assert s["ok"] + s["refused"] == CASES[target]
         assert s["refused"] > 0, f"{target}: no mutation was refused, the mutator does nothing"
+
+
+@pytest.mark.slow
+def test_fuzzed_files_through_the_cli_exit_2_with_one_line(tmp_path):
+    """A sample of mutants through the real CLI (memory-limited child): exit 0, or 2 with one error line."""
+    import random
+
+    sys.path.insert(0, str(HARNESS.parent))
+    sys.path.insert(0, str(HARNESS.parents[1]))
+    import harness
+    from test_hostile import run_limited
+
+    rng = random.Random(7)
+    S = tmp_path / "S.npy"
+    import numpy as np
+
+    np.save(S, np.random.default_rng(0).random((harness.N_QUERY, harness.N_REF)).astype(np.float32))
+    commands = []
+    for target in ("gt", "hbvpr", "tflite"):
+        seeds = harness.seeds(target, tmp_path / "seeds" / target)
+        for i in range(4):
+            case = harness.make_case(target, seeds, rng, tmp_path, len(commands))
+            if target == "gt":
+                commands.append((case, ["evaluate", "--similarity", str(S), "--gt", str(case), "--no-cache"]))
+            else:
+                commands.append((case, ["export", str(case), "--format", "engine", "-o", str(case) + ".out.hbvpr"]))
+    for case, args in commands:
+        status, out, err, peak_mb = run_limited(args, tmp_path)
+        assert status in (0, 2) and "Traceback" not in err, (case.name, status, err[-1500:])
+        if status == 2:
+            lines = [ln for ln in err.splitlines() if ln.startswith("hbvpr: error:")]
+            assert len(lines) == 1 and case.name in lines[0], err
+        assert peak_mb < 1024
