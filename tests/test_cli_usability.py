@@ -78,3 +78,39 @@ def test_unknown_methods_and_datasets_and_checkpoints(argv, expected, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("hbvpr: error: ") and expected in err
+
+
+@pytest.mark.parametrize("terminal", [True, False])
+def test_benchmark_prints_one_table_per_run(terminal, capsys, monkeypatch, data_dir):
+    import sys
+
+    from hbvpr.bench.report import TABLE_HEADER
+
+    if terminal:
+        monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+        monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert main(["benchmark", "--method", "HOG", "--repeats", "2", "--warmup", "1", "--min-seconds", "0",
+                 "--max-seconds", "0.1", "--no-cold-start"]) == 0
+    captured = capsys.readouterr()
+    on_terminal = captured.out + captured.err
+    assert on_terminal.count(TABLE_HEADER) == (1 if terminal else 2)  # piped: the full report on stdout too
+    assert captured.out.count(TABLE_HEADER) == (0 if terminal else 1)
+
+
+def test_warnings_reach_the_user_as_one_line_hbvpr_messages(capsys, monkeypatch):
+    import warnings
+
+    import hbvpr.cli.models as models_cli
+
+    def warn_and_list(args):
+        warnings.warn("hbvpr: something odd\n  about the input", UserWarning, stacklevel=1)
+        warnings.warn("a library's own warning", DeprecationWarning, stacklevel=1)
+        return 0
+
+    monkeypatch.setattr(models_cli, "run_list", warn_and_list)
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert main(["models", "list"]) == 0
+    err = capsys.readouterr().err.splitlines()
+    assert err == ["hbvpr: warning: something odd about the input", "hbvpr: warning: a library's own warning"]

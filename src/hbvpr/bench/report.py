@@ -26,10 +26,13 @@ TABLE_HEADER = (
 )
 
 
-def format_report(result: BenchmarkResult) -> str:
-    """Return the readable multi-section text report of a BenchmarkResult."""
-    lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)]
-    lines += [format_row(row) for row in result.results]
+def format_report(result: BenchmarkResult, table: bool = True) -> str:
+    """Return the readable multi-section text report of a BenchmarkResult.
+
+    ``table=False`` leaves out the result table (the CLI on a terminal: its rows were already shown live).
+    """
+    lines = [TABLE_HEADER, "-" * len(TABLE_HEADER)] if table else []
+    lines += [format_row(row) for row in result.results] if table else []
     unstable = [r for r in result.results if r.get("unstable")]
     if unstable:
         lines += ["", f"UNSTABLE: {len(unstable)} setting(s) have p90/median > {UNSTABLE_P90_OVER_MEDIAN} (the "

@@ -17,6 +17,7 @@ import argparse
 import os
 import re
 import sys
+import warnings
 from importlib import import_module
 
 from .. import __version__
@@ -80,9 +81,18 @@ def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
     return args
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Print a warning as one line ``hbvpr: warning: ...`` (no source path; --debug keeps Python's format)."""
+    text = " ".join(str(message).split())
+    text = text[len("hbvpr: "):] if text.startswith("hbvpr: ") else text
+    print(f"hbvpr: warning: {text}", file=file or sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = _parse(parser, argv)
+    if not common.debug_requested(args):
+        warnings.showwarning = _show_warning
     try:
         common.apply(args)
         return int(args.func(args) or 0)

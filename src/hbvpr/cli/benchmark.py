@@ -9,6 +9,8 @@ The options are generated from :class:`hbvpr.bench.config.BenchmarkConfig` (one 
 
 from __future__ import annotations
 
+import sys
+
 from pathlib import Path
 
 from ..bench.config import BenchmarkConfig
@@ -65,7 +67,9 @@ def run(args) -> int:
     from ..bench.result import json_safe
 
     result = run_benchmark(config=config_from_args(BenchmarkConfig, args), log=log_to_stderr)
-    print(format_report(result))
+    # on a terminal the rows were just shown live (stderr): one table per run, then the rest of the report
+    live = sys.stdout.isatty() and sys.stderr.isatty()
+    print(format_report(result, table=not live).lstrip("\n"))
     if args.json is not None:
         write_json(args.json, json_safe(result.to_json()), "--json file", parents=True)
         print(f"\nwrote {args.json}")
