@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from . import limits
-from .errors import HbvprError
+from .errors import HbvprError, printable
 
 _NPY_MAGIC = b"\x93NUMPY"
 _CHUNK_BYTES = 16 << 20
@@ -195,6 +195,10 @@ class NpzArchive:
     def __exit__(self, *exc) -> None:
         self._zip.close()
 
+    def listing(self) -> str:
+        """Return the member names for an error message (printable, shortened), or ``"none"``."""
+        return printable(", ".join(self.files), 200) if self.files else "none"
+
     def uncompressed_bytes(self) -> int:
         """Return the sum of the members' declared uncompressed sizes (from the zip directory)."""
         return sum(i.file_size for i in self._infos.values())
@@ -204,7 +208,7 @@ class NpzArchive:
         info = self._infos.get(name)
         label = f"member {name!r}: "
         if info is None:
-            raise _fail(self.what, self.path, f"no array {name!r} (found: {', '.join(self.files) or 'none'})")
+            raise _fail(self.what, self.path, f"no array {name!r} (found: {self.listing()})")
         check_array_bytes(info.file_size, self.what, self.path, f"member {name!r}")
         try:
             with self._zip.open(info) as fh:

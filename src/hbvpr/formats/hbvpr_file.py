@@ -105,7 +105,7 @@ def read_hbvpr(path: str | os.PathLike) -> EngineGraph:
             raise _fail(path, "missing format tag 'hbvpr'")
         version = document.get("format_version")
         if version != FORMAT_VERSION:
-            raise HbvprError(f"model file {str(path)!r} has format version {version!r}; this "
+            raise HbvprError(f"model file {str(path)!r} has format version {version!r:.40}; this "
                              f"hbvpr reads version {FORMAT_VERSION}")
         listed = document.get("arrays")
         if not isinstance(listed, list):
@@ -117,10 +117,10 @@ def read_hbvpr(path: str | os.PathLike) -> EngineGraph:
                 raise _fail(path, f"malformed 'arrays' entry {str(item)[:100]}")
             key, member = item["key"], item["member"]
             if member not in npz.files or member == _GRAPH_MEMBER:
-                raise _fail(path, f"array {key!r} (member {member!r}) is missing")
+                raise _fail(path, f"array {key!r:.80} (member {member!r:.80}) is missing")
             arr = npz.read(member)
             if arr.dtype.str != item["dtype"] or list(arr.shape) != item["shape"]:
-                raise _fail(path, f"array {key!r} has dtype {arr.dtype.str} shape "
+                raise _fail(path, f"array {key!r:.80} has dtype {arr.dtype.str} shape "
                                   f"{list(arr.shape)}, the graph says {item['dtype']} {item['shape']}")
             entries.append((key, arr))
             arrays[key] = arr

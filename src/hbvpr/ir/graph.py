@@ -126,7 +126,7 @@ class EngineGraph:
                           arrays={k: np.asarray(arrays[f"{i}/{k}"]) for k in o["arrays"]}))
         shape = spec.get("input_shape")
         if not isinstance(shape, list) or not all(type(v) is int for v in shape):
-            raise HbvprError(f"malformed engine graph: input_shape must be a list of integers, got {shape!r}")
+            raise HbvprError(f"malformed engine graph: input_shape must be a list of integers, got {shape!r:.80}")
         metadata = spec.get("metadata", {})
         if not isinstance(metadata, dict):
             raise HbvprError("malformed engine graph: metadata must be an object")
@@ -233,7 +233,7 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
     if op.kind not in _SCHEMA:
         raise HbvprError(f"{desc}: unsupported op kind; supported: {', '.join(OP_KINDS)}")
     if op.stage not in STAGES:
-        raise HbvprError(f"{desc}: stage must be 'first' or 'rest', got {op.stage!r}")
+        raise HbvprError(f"{desc}: stage must be 'first' or 'rest', got {op.stage!r:.80}")
     required, dtypes = _SCHEMA[op.kind]
     for key in required:
         if key not in op.params:
@@ -243,7 +243,7 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
             raise HbvprError(f"{desc}: missing array {key!r}")
     _check_finite(desc, op)
     if "padding" in op.params and (not isinstance(op.params["padding"], str) or op.params["padding"] not in PADDINGS):
-        raise HbvprError(f"{desc}: padding must be SAME or VALID, got {op.params['padding']!r}")
+        raise HbvprError(f"{desc}: padding must be SAME or VALID, got {op.params['padding']!r:.80}")
     h, w, c = shape
     if op.kind in ("depthwise_conv2d", "conv2d", "max_pool2d", "mul", "add") and packed:
         raise HbvprError(f"{desc}: expects a float32 input but gets a bit-packed tensor")

@@ -58,7 +58,7 @@ def load_similarity(path) -> np.ndarray:
                 elif len(z.files) == 1:
                     s = z.read(z.files[0])
                 else:
-                    raise HbvprError(f"similarity {path}: no 'similarity' array (found {', '.join(z.files)})")
+                    raise HbvprError(f"similarity {path}: no 'similarity' array (found {z.listing()})")
         elif path.suffix.lower() in (".csv", ".txt"):
             s = np.loadtxt(path, delimiter=",", ndmin=2)
         else:

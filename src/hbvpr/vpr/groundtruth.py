@@ -222,7 +222,7 @@ def load_vprbench_npy(path: Path, n_query: int, n_ref: int) -> GroundTruth:
     for row in arr:
         q = _as_int_list(row[0], path)
         if len(q) != 1 or not 0 <= q[0] < n_query:
-            raise HbvprError(f"ground truth {path}: query index {row[0]!r} outside 0..{n_query - 1}")
+            raise HbvprError(f"ground truth {path}: query index {row[0]!r:.80} outside 0..{n_query - 1}")
         refs = np.unique(np.asarray(_as_int_list(row[1], path), np.int64))
         if len(refs) and refs[-1] >= n_ref + TOP_OVERFLOW_SLACK:
             raise HbvprError(
@@ -238,7 +238,7 @@ def load_tutorial_npz(path: Path, n_query: int, n_ref: int) -> GroundTruth:
     path = Path(path)
     with arrayio.NpzArchive(path, "ground truth") as z:
         if "GThard" not in z.files:
-            raise HbvprError(f"ground truth {path} has no 'GThard' array (found: {', '.join(z.files)})")
+            raise HbvprError(f"ground truth {path} has no 'GThard' array (found: {z.listing()})")
         hard = dense_bool(z.read("GThard"), f"ground truth {str(path)!r}: GThard")
     if hard.ndim != 2:
         raise HbvprError(f"ground truth {path}: GThard must be 2-D [n_ref, n_query], got {hard.shape}")
