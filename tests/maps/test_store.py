@@ -190,3 +190,20 @@ def test_missing_map_and_folder(tmp_path):
         Map.open(tmp_path / "nope.hbmap")
     with pytest.raises(HbvprError, match="not a file"):
         Map.open(tmp_path)
+
+
+def test_metadata_inflation_and_nesting_are_bounded(tmp_path):
+    import zlib
+
+    from hbvpr import limits
+    from hbvpr.maps.store import MapFileError, decode_meta
+
+    bomb = zlib.compress(b"[" + b"0," * (1 << 20) + b"0]", 9)  # 2 MiB of JSON from a few KB
+    try:
+        limits.set_limits(max_array_bytes=1 << 20)
+        with pytest.raises(MapFileError, match=r"m.hbmap: metadata inflates beyond 1.0 MiB"):
+            decode_meta(bomb, tmp_path / "m.hbmap")
+    finally:
+        limits.reset_limits()
+    with pytest.raises(MapFileError, match="metadata is corrupt"):
+        decode_meta(zlib.compress(b"[" * 100000 + b"]" * 100000), tmp_path / "m.hbmap")

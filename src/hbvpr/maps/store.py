@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import limits
 from ..errors import HbvprError
 from ..fileio import atomic_write
 
@@ -115,10 +116,16 @@ def encode_meta(columns: dict) -> bytes:
 
 def decode_meta(data: bytes, path) -> dict:
     """Return metadata columns from ``encode_meta`` bytes; MapFileError if they do not decode."""
+    lim = limits.current().max_array_bytes
     try:
-        return json.loads(zlib.decompress(data).decode())
-    except (zlib.error, UnicodeDecodeError, ValueError) as exc:
-        raise MapFileError(f"map {path}: metadata is corrupt ({exc})") from None
+        inflater = zlib.decompressobj()
+        raw = inflater.decompress(data, lim + 1)  # bounded: a crafted blob cannot inflate to gigabytes
+        if len(raw) > lim or inflater.unconsumed_tail:
+            raise MapFileError(f"map {path}: metadata inflates beyond {limits.format_bytes(lim)} "
+                               "(max_array_bytes; --max-array-bytes)")
+        return json.loads(raw.decode())
+    except (zlib.error, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise MapFileError(f"map {path}: metadata is corrupt ({type(exc).__name__})") from None
 
 
 def write_new(path, build) -> None:
@@ -181,7 +188,7 @@ def read_published(fh, path) -> Published:
             continue
         try:
             manifest = json.loads(data.decode())
-        except (UnicodeDecodeError, ValueError):
+        except (UnicodeDecodeError, ValueError, RecursionError):
             problems.append("its manifest does not parse")
             continue
         _check_extent(manifest, size, path)
