@@ -1,4 +1,4 @@
-"""Bounded in-suite fuzzing of the readers (.hbvpr, .tflite, ground truth, images, checkpoints): seeded mutations.
+"""Bounded in-suite fuzzing of the readers (.hbvpr, .tflite, ground truth, images, checkpoints, maps).
 
 Each target runs its cases in one child process (``tests/fuzz/harness.py``) under an address-space
 ``setrlimit``, so a mutated file that makes a reader allocate what its header declares fails the test
@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 HARNESS = Path(__file__).resolve().parent / "fuzz" / "harness.py"
-CASES = {"hbvpr": 120, "tflite": 100, "gt": 150, "image": 100}  # + 80 checkpoints: well under a minute
+CASES = {"hbvpr": 120, "tflite": 100, "gt": 150, "image": 100, "map": 80}  # + 80 checkpoints: < 1 minute
 if importlib.util.find_spec("torch") is not None:
     CASES["checkpoint"] = 80
 ADDRESS_SPACE_MB = 3072

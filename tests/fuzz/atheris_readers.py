@@ -1,7 +1,7 @@
 """Coverage-guided fuzzing of hbvpr's readers with atheris (``make fuzz``; not part of ``make test``).
 
 ``python tests/fuzz/atheris_readers.py TARGET [SECONDS]`` (TARGET: hbvpr, tflite, gt, image, checkpoint,
-or all):
+map, or all):
 libFuzzer mutates the seeds of ``harness.seeds`` (for ``gt``, the first input byte picks the format),
 every input (first byte: target, second: ground-truth format) runs through ``harness.run_case`` under the fuzz limits and a 2 GB address-space limit,
 and anything but a valid result or a one-line ``HbvprError`` naming the file is a crash (libFuzzer
@@ -35,6 +35,7 @@ with atheris.instrument_imports():
     import hbvpr.formats.hbvpr_file  # noqa: E402,F401
     import hbvpr.formats.tflite_read  # noqa: E402,F401
     import hbvpr.imageheader  # noqa: E402,F401
+    import hbvpr.maps.store  # noqa: E402,F401
     import hbvpr.train.checkpoint  # noqa: E402,F401
     import hbvpr.vpr.groundtruth  # noqa: E402,F401
     import hbvpr.vpr.images  # noqa: E402,F401
@@ -66,7 +67,7 @@ def main() -> None:
         if len(data) < 3:
             return
         t = targets[data[0] % len(targets)]
-        suffix = {"hbvpr": ".hbvpr", "tflite": ".tflite", "image": ".img", "checkpoint": ".pt"}.get(t) \
+        suffix = {"hbvpr": ".hbvpr", "tflite": ".tflite", "image": ".img", "checkpoint": ".pt", "map": ".hbmap"}.get(t) \
             or _GT_SUFFIXES[data[1] % 3]
         path = work / f"case{suffix}"
         path.write_bytes(data[2:])

@@ -2,8 +2,8 @@
 
 Targets: ``hbvpr`` (``.hbvpr`` model files; half the cases edit the graph JSON and recompute the
 checksum, so mutations reach graph validation), ``tflite`` (LCE flatbuffers), ``gt`` (ground truth:
-VPR-Bench object ``.npy``, dense ``.npy``, VPR_Tutorial ``.npz``, CSV), ``image`` (image files) and
-``checkpoint`` (training checkpoints; needs torch).
+VPR-Bench object ``.npy``, dense ``.npy``, VPR_Tutorial ``.npz``, CSV), ``image`` (image files),
+``checkpoint`` (training checkpoints; needs torch) and ``map`` (``.hbmap`` place maps).
 A case passes when the reader returns a valid result (models: an execution plan for one image is built,
 allocating every buffer) or raises ``HbvprError`` with a one-line message naming the file. Anything else
 (another exception, a MemoryError under the caller's ``setrlimit``, a hang) is a failure.
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-TARGETS = ("hbvpr", "tflite", "gt", "image", "checkpoint")
+TARGETS = ("hbvpr", "tflite", "gt", "image", "checkpoint", "map")
 N_QUERY, N_REF = 3, 4
 FUZZ_LIMITS = {"max_array_bytes": 64 << 20, "max_tensor_bytes": 32 << 20, "max_image_pixels": 4_000_000}
 
@@ -86,6 +86,16 @@ def seeds(target: str, folder: Path) -> list[Path]:
             path.write_bytes(buf.tobytes())
             out.append(path)
         return out
+    if target == "map":
+        from hbvpr.maps.map import Map
+
+        m = Map({"model": "fuzz", "weights_sha256": "0" * 64, "preprocess": "none", "descriptor": "bits",
+                 "name": "fuzz"}, 256)
+        rng = np.random.default_rng(2)
+        m.add_codes(rng.integers(0, 256, (12, m.code_bytes), dtype=np.uint8),
+                    meta=[{"path": f"p{i}.png", "x": float(i)} for i in range(12)])
+        m.save(folder / "seed.hbmap")
+        return [folder / "seed.hbmap"]
     if target == "checkpoint":
         import torch
 
@@ -215,6 +225,13 @@ def run_case(target: str, path: Path) -> str:
                 from hbvpr.formats.tflite_read import read_tflite as read
             graph = read(path)
             Plan(graph, 1, parallel=False, use_amx=False)  # allocates every buffer of one image
+        elif target == "map":
+            from hbvpr.maps.map import Map
+
+            m = Map.open(path, verify=True)
+            for i in range(m.n_places):
+                m.meta(i)
+            m.hamming_row(m.codes([0]) if m.n_places else np.zeros((1, m.code_bytes), np.uint8))
         elif target == "checkpoint":
             import warnings
 
