@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import lzma
 import math
+import os
 import pickle
 import re
 import struct
@@ -112,6 +113,16 @@ def _read_data(fh, shape, fortran, dtype, available: int, what: str, path, label
     return flat.reshape(shape, order="F" if fortran else "C")
 
 
+def _npy_header(fh, what: str, path):
+    """Check an open ``.npy`` file's magic, parse its header; return (shape, fortran, dtype, bytes after it)."""
+    size = os.fstat(fh.fileno()).st_size
+    if fh.read(6) != _NPY_MAGIC:
+        raise _fail(what, path, "not a .npy file (no NUMPY magic)")
+    fh.seek(0)
+    shape, fortran, dtype = _read_header(fh, what, path)
+    return shape, fortran, dtype, size - fh.tell()
+
+
 def read_npy(path, what: str, allow_object: bool = False) -> np.ndarray:
     """Read a ``.npy`` file with its declared size checked first; object arrays need ``allow_object``.
 
@@ -119,13 +130,8 @@ def read_npy(path, what: str, allow_object: bool = False) -> np.ndarray:
     """
     path = Path(path)
     try:
-        size = path.stat().st_size
         with open(path, "rb") as fh:
-            if fh.read(6) != _NPY_MAGIC:
-                raise _fail(what, path, "not a .npy file (no NUMPY magic)")
-            fh.seek(0)
-            shape, fortran, dtype = _read_header(fh, what, path)
-            available = size - fh.tell()
+            shape, fortran, dtype, available = _npy_header(fh, what, path)
             if not dtype.hasobject:
                 return _read_data(fh, shape, fortran, dtype, available, what, path, "")
             if not allow_object:
@@ -147,19 +153,14 @@ def memmap_npy(path, what: str) -> np.ndarray:
     """
     path = Path(path)
     try:
-        size = path.stat().st_size
         with open(path, "rb") as fh:
-            if fh.read(6) != _NPY_MAGIC:
-                raise _fail(what, path, "not a .npy file (no NUMPY magic)")
-            fh.seek(0)
-            shape, _fortran, dtype = _read_header(fh, what, path)
-            offset = fh.tell()
+            shape, _fortran, dtype, available = _npy_header(fh, what, path)
         if dtype.hasobject:
             raise _fail(what, path, "holds Python objects (pickled data), which this reader refuses")
         nbytes = _declared_bytes(shape, dtype)
-        if nbytes > size - offset:
+        if nbytes > available:
             raise _fail(what, path, f"truncated: the header declares {nbytes} bytes of data, "
-                                    f"{size - offset} are present")
+                                    f"{available} are present")
         return np.load(path, allow_pickle=False, mmap_mode="r")
     except OSError as exc:
         raise _fail(what, path, exc.strerror or _one_line(exc)) from None

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import HbvprError
 from ..fileio import save_figure, write_text
 from ..util import fmt
+from ..vpr.plots import pyplot
 from .machine import machine_summary
 from .published import PUBLISHED, PUBLISHED_HB12_FLOPPYNET_RATIO, PUBLISHED_SOURCE
 from .result import UNSTABLE_P90_OVER_MEDIAN
@@ -151,7 +151,7 @@ def roofline_lines(result) -> list[str]:
 
 def plot_roofline(result, path: Path) -> None:
     """Write achieved vs ceiling G MAC/s per step (log scale), one group of bars per model (1 thread, batch 1)."""
-    plt = _pyplot()
+    plt = pyplot("hbvpr study (its figures)")
     bars = [(f"{model}\n{st['name'].split('+')[0]}", st["gmacs"], st["ceiling_gmacs"])
             for model, steps in _roofline_rows(result) for st in steps if st["macs"] and st["gmacs"]]
     fig, ax = plt.subplots(figsize=(max(6.0, 0.9 * len(bars) + 2), 4.5), dpi=120)
@@ -251,20 +251,9 @@ def write_report(result, out_dir: Path) -> Path:
     return write_text(path, "\n".join(lines) + "\n", "study report")
 
 
-def _pyplot():
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=True)
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise HbvprError("hbvpr study needs matplotlib for its figures: pip install matplotlib") from None
-    return plt
-
-
 def plot_ep_vs_time(result, path: Path) -> None:
     """Write EP vs T_i total (1 thread), circle area proportional to E_i (paper Fig. 6)."""
-    plt = _pyplot()
+    plt = pyplot("hbvpr study (its figures)")
     rows = [r for r in result.rows if r["ep"] is not None and r["total_ms_1t"] is not None]
     energies = [r["energy_mj_1t"] for r in rows]
     have_energy = bool(rows) and all(e is not None for e in energies)
@@ -302,7 +291,7 @@ def plot_layer_time(result, path: Path) -> None:
     Bar height = median T_i total; the red part = first_stage_share x T_i (the share being the median
     over calls of first-stage / all-ops time), the blue part the rest.
     """
-    plt = _pyplot()
+    plt = pyplot("hbvpr study (its figures)")
     threads = [1] + [t for t in result.threads if t != 1][-1:]
     fig, axes = plt.subplots(1, len(threads), figsize=(6 * len(threads), 4.5), dpi=120, squeeze=False)
     for ax, t in zip(axes[0], threads):

@@ -99,3 +99,15 @@ def add_config_parser(sub, name: str, config_cls, *, help: str, description: str
 def log_to_stderr(line: str) -> None:
     """Print one progress line to stderr at once (the ``log`` callback of the long-running commands)."""
     print(line, file=sys.stderr, flush=True)
+
+
+def add_fetch_arguments(fetch, names_help: str, mirror_layout: str, upstream: str = "") -> None:
+    """Add the arguments every ``fetch`` subcommand takes: NAME..., ``--from DIR|URL``, ``--quiet``.
+
+    ``mirror_layout`` describes the mirror's folder layout; ``upstream`` (e.g. " (default: ...)") is appended
+    to the ``--from`` help.
+    """
+    fetch.add_argument("names", nargs="*", metavar="NAME", help=names_help)
+    fetch.add_argument("--from", dest="mirror", metavar="DIR|URL",
+                       help=f"a mirror laid out like {mirror_layout}: a folder or an http(s):// URL{upstream}")
+    fetch.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .. import downloads, paths
+from ._options import add_fetch_arguments
 
 
 def add_parser(sub):
@@ -17,11 +18,7 @@ def add_parser(sub):
                             description="Download nordland_sample (86 summer + 33 winter frames) from "
                                         "bferrarini/Half-Binary-Depthwise-Separable-Module into $HBVPR_DATA, "
                                         "verifying each file's sha256.")
-    fetch.add_argument("names", nargs="*", metavar="NAME", help="default: nordland_sample")
-    fetch.add_argument("--from", dest="mirror", metavar="DIR|URL",
-                       help="a mirror laid out like $HBVPR_DATA (nordland_sample/summer/...): a folder or an "
-                            "http(s):// URL")
-    fetch.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    add_fetch_arguments(fetch, "default: nordland_sample", "$HBVPR_DATA (nordland_sample/summer/...)")
     fetch.set_defaults(func=run_fetch)
     p.set_defaults(func=run_list)
     return p

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from .. import catalog, downloads, paths
 from ..fileio import sha256_file
+from ._options import add_fetch_arguments
 
 
 def add_parser(sub):
@@ -21,11 +22,8 @@ def add_parser(sub):
                                         "Separable-Module and bferrarini/FloppyNet_TRO (pinned commits) into "
                                         "$HBVPR_MODELS/lce/, verifying each sha256; files already present with "
                                         "the right sha256 are kept.")
-    fetch.add_argument("names", nargs="*", metavar="NAME", help="HB1-FN ... HB48-FN, FloppyNet (default: all)")
-    fetch.add_argument("--from", dest="mirror", metavar="DIR|URL",
-                       help="a mirror laid out like $HBVPR_MODELS (lce/<name>.tflite): a folder or an "
-                            "http(s):// URL (default: the upstream repositories)")
-    fetch.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    add_fetch_arguments(fetch, "HB1-FN ... HB48-FN, FloppyNet (default: all)", "$HBVPR_MODELS (lce/<name>.tflite)",
+                        " (default: the upstream repositories)")
     fetch.set_defaults(func=run_fetch)
     p.set_defaults(func=run_list)
     return p

@@ -50,15 +50,15 @@ def plot_pr_curves(curves: dict[str, list[tuple[str, PrCurve, float]]], out_dir)
     return written
 
 
-def pyplot():
-    """Return ``matplotlib.pyplot`` on the Agg backend; HbvprError naming the extra if missing."""
+def pyplot(needed_by: str = "--plot"):
+    """Return ``matplotlib.pyplot`` on the Agg backend; HbvprError naming ``needed_by`` and the extra if missing."""
     try:
         import matplotlib
 
         matplotlib.use("Agg", force=True)
         import matplotlib.pyplot as plt
     except ImportError:
-        raise HbvprError("--plot needs matplotlib: pip install matplotlib") from None
+        raise HbvprError(f"{needed_by} needs matplotlib: pip install matplotlib") from None
     return plt
 
 
