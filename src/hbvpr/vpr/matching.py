@@ -147,15 +147,42 @@ def topk_from_similarity(sim: np.ndarray, k: int, base: int = 0):
     return np.take_along_axis(idx, order, 1), np.take_along_axis(score, order, 1)
 
 
+class TileMatches:
+    """Best match and top-k of an [n_query, n_ref] similarity, gathered tile by tile (``add``, then ``matches``).
+
+    Ties go to the lower reference index: earlier (lower-index) column tiles win (strict ``>``) and the
+    top-k merge sorts by (score desc, index asc). Memory O(n_query * k).
+    """
+
+    def __init__(self, n_query: int, n_ref: int, k: int):
+        self.kk = min(k, n_ref)
+        self.best_index = np.zeros(n_query, np.int64)
+        self.best_score = np.full(n_query, -np.inf)
+        self.topk_index = np.full((n_query, self.kk), n_ref, np.int64)
+        self.topk_score = np.full((n_query, self.kk), -np.inf)
+
+    def add(self, tile: np.ndarray, qa: int, ra: int) -> None:
+        """Fold the scores of queries qa.. x references ra.. (float [rows, cols]) into the running result."""
+        qb = qa + tile.shape[0]
+        arg = np.argmax(tile, axis=1)
+        val = tile[np.arange(qb - qa), arg].astype(np.float64)
+        better = val > self.best_score[qa:qb]
+        self.best_score[qa:qb] = np.where(better, val, self.best_score[qa:qb])
+        self.best_index[qa:qb] = np.where(better, arg + ra, self.best_index[qa:qb])
+        bi, bs = topk_from_similarity(tile, self.kk, ra)
+        self.topk_index[qa:qb], self.topk_score[qa:qb] = _merge_topk(
+            self.topk_index[qa:qb], self.topk_score[qa:qb], bi, bs, self.kk)
+
+    def matches(self) -> Matches:
+        """Return the gathered ``Matches``."""
+        return Matches(self.best_index, self.best_score, self.topk_index, self.topk_score)
+
+
 def match_blocked(sim: _Similarity, *, k: int = DEFAULT_TOPK, block_rows: int = 1024,
                   block_cols: int = 4096) -> Matches:
     """Return best matches and top-k by tiles, memory O(block_rows * block_cols + n_query * k)."""
     n_q, n_r = sim.n_query, sim.n_ref
-    kk = min(k, n_r)
-    best_index = np.zeros(n_q, np.int64)
-    best_score = np.full(n_q, -np.inf)
-    topk_index = np.full((n_q, kk), n_r, np.int64)
-    topk_score = np.full((n_q, kk), -np.inf)
+    result = TileMatches(n_q, n_r, k)
     for ra in range(0, n_r, block_cols):
         rb = min(ra + block_cols, n_r)
         rblock = sim.ref_block(ra, rb)
@@ -163,14 +190,8 @@ def match_blocked(sim: _Similarity, *, k: int = DEFAULT_TOPK, block_rows: int = 
             qb = min(qa + block_rows, n_q)
             blk = sim.block(qa, qb, ra, rb, rblock)
             _check_finite(blk)
-            arg = np.argmax(blk, axis=1)
-            val = blk[np.arange(qb - qa), arg].astype(np.float64)
-            better = val > best_score[qa:qb]  # strict: earlier (lower-index) blocks win ties
-            best_score[qa:qb] = np.where(better, val, best_score[qa:qb])
-            best_index[qa:qb] = np.where(better, arg + ra, best_index[qa:qb])
-            bi, bs = topk_from_similarity(blk, kk, ra)
-            topk_index[qa:qb], topk_score[qa:qb] = _merge_topk(topk_index[qa:qb], topk_score[qa:qb], bi, bs, kk)
-    return Matches(best_index, best_score, topk_index, topk_score)
+            result.add(blk, qa, ra)
+    return result.matches()
 
 
 def _check_finite(block: np.ndarray) -> None:

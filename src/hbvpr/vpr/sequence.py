@@ -48,7 +48,7 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import HbvprError
-from .matching import Matches, _merge_topk, topk_from_similarity
+from .matching import Matches, TileMatches
 
 SEQUENCE_MODES = ("causal", "centred")
 _MODE_ALIASES = {"causal": "causal", "centred": "centred", "centered": "centred"}
@@ -342,11 +342,7 @@ def sequence_matches_blocked(block, n_query: int, n_ref: int, cfg: SequenceConfi
     a, L = cfg.anchor, cfg.length
     half = 0 if cfg.contrast is None else cfg.contrast // 2
     lo_shift, hi_shift = int(shifts.min()), int(shifts.max())
-    kk = min(k, n_ref)
-    best_index = np.zeros(n_query, np.int64)
-    best_score = np.full(n_query, -np.inf)
-    topk_index = np.full((n_query, kk), n_ref, np.int64)
-    topk_score = np.full((n_query, kk), -np.inf)
+    result = TileMatches(n_query, n_ref, k)
     for ra in range(0, n_ref, block_cols):
         rb = min(ra + block_cols, n_ref)
         ca, cb = max(0, ra + lo_shift), min(n_ref, rb + hi_shift)  # contrast columns visited
@@ -364,14 +360,8 @@ def sequence_matches_blocked(block, n_query: int, n_ref: int, cfg: SequenceConfi
                 _contrast_kernel(raw, sa, n_ref, half, ca, cb, c)
             tile = np.empty((qb - qa, rb - ra), np.float32)
             _sequence_kernel(c, ga, ca, n_query, n_ref, qa, qb, ra, rb, a, shifts, tile)
-            arg = np.argmax(tile, axis=1)
-            val = tile[np.arange(qb - qa), arg].astype(np.float64)
-            better = val > best_score[qa:qb]  # strict: earlier (lower-index) tiles win ties
-            best_score[qa:qb] = np.where(better, val, best_score[qa:qb])
-            best_index[qa:qb] = np.where(better, arg + ra, best_index[qa:qb])
-            bi, bs = topk_from_similarity(tile, kk, ra)
-            topk_index[qa:qb], topk_score[qa:qb] = _merge_topk(topk_index[qa:qb], topk_score[qa:qb], bi, bs, kk)
-    return Matches(best_index, best_score, topk_index, topk_score)
+            result.add(tile, qa, ra)
+    return result.matches()
 
 
 def check_route_order(gt, *, max_velocity: float = 1.0, what: str = "ground truth") -> None:
