@@ -52,4 +52,4 @@ fuzz: $(STAMP)
 	OPENCV_LOG_LEVEL=OFF $(BIN)/python tests/fuzz/atheris_readers.py $(FUZZ_TARGET) $(FUZZ_SECONDS)
 
 clean:
-	rm -rf $(VENV) .cache build *.egg-info src/*.egg-info
+	rm -rf $(VENV) .cache .import_linter_cache build *.egg-info src/*.egg-info
