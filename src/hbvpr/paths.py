@@ -1,7 +1,8 @@
 """Where hbvpr looks for models, datasets and caches (environment variables with defaults).
 
-- ``HBVPR_MODELS``: pretrained models, default ``~/.cache/hbvpr/models``. Registered names such as
-  ``HB12-FN`` resolve to ``$HBVPR_MODELS/lce/HB12-FN.tflite`` (or ``$HBVPR_MODELS/HB12-FN.tflite``).
+- ``HBVPR_MODELS``: pretrained models, default ``~/.cache/hbvpr/models``. Model names such as
+  ``HB12-FN`` resolve to files below it in the search order of ``hbvpr.catalog.resolve_model_file``
+  (first ``$HBVPR_MODELS/lce/HB12-FN.tflite``).
 - ``HBVPR_DATA``: datasets, default ``~/.cache/hbvpr/data``.
 - ``HBVPR_CACHE``: descriptor cache, default ``~/.cache/hbvpr/cache``.
 """

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from hbvpr.fileio import sha256_file
+from hbvpr.formats import load_model
 from hbvpr.formats.hbvpr_file import write_hbvpr
 from hbvpr.formats.tflite_read import read_tflite
 from hbvpr.vpr.describers import get_describer
@@ -35,3 +36,11 @@ def test_cache_key_has_sha256_of_model_under_models_hbvpr(models_dir, tmp_path, 
     second = get_describer("HB1-FN", threads=1).cache_key()
     assert second["weights_sha256"] == sha256_file(path)
     assert second != first
+
+
+def test_engine_model_cache_key_is_the_loaded_files_sha256(models_dir, tmp_path, monkeypatch):
+    # a .hbvpr exported from a .tflite stores the source's sha256 in its metadata; the loader replaces it
+    graph = read_tflite(models_dir / "lce" / "HB1-FN.tflite")
+    path = _export(graph, tmp_path / "HB1-FN.hbvpr", 0.5)
+    monkeypatch.setenv("HBVPR_MODELS", str(tmp_path))
+    assert load_model("HB1-FN").cache_key()["weights_sha256"] == sha256_file(path) != graph.metadata["sha256"]
