@@ -20,16 +20,31 @@ def test_padded_map_keeps_the_real_codes_first():
 
 @pytest.mark.slow
 def test_map_search_records(sample_dir, models_dir):
-    records = run_map_search([200, 5000], threads=(1, 2), repeats=3, dataset="nordland_sample")
+    records = run_map_search([200, 3000], threads=(1, 2), repeats=3, dataset="nordland_sample")
     timed = [r for r in records if r["backend"] in ("map-exact", "map-faiss-hnsw")]
     steps = [r for r in records if r["backend"] == "loop-step"]
-    assert {(r["map_size"], r["sequence"]) for r in steps} == {(200, 1), (200, 20), (5000, 1), (5000, 20)}
+    assert {(r["map_size"], r["sequence"]) for r in steps} == {(200, 1), (200, 20), (3000, 1), (3000, 20)}
     assert all(r["median_ms"] > 0 and r["threads"] == 1 for r in steps)
     assert {(r["backend"], r["map_size"], r["threads"]) for r in timed} == {
-        (b, n, t) for b in ("map-exact", "map-faiss-hnsw") for n in (200, 5000) for t in (1, 2)}
+        (b, n, t) for b in ("map-exact", "map-faiss-hnsw") for n in (200, 3000) for t in (1, 2)}
     for r in timed:
         assert r["median_ms"] > 0 and r["repeats"] == 3
         if r["backend"] == "map-faiss-hnsw":
             assert 0.95 <= r["recall_at_1"] <= 1.0
     (mem,) = [r for r in records if r["backend"] == "map-open"]
-    assert mem["map_size"] == 5000 and mem["opened_rss_mb"] - mem["rss_before_mb"] < mem["codes_mb"]
+    assert mem["map_size"] == 3000 and mem["after_query_rss_mb"] >= mem["opened_rss_mb"] > 0
+
+
+def test_opening_does_not_read_the_codes(tmp_path):
+    """A memory-mapped open (no checksum pass) adds far less resident memory than the codes' size."""
+    import numpy as np
+
+    from hbvpr.bench.map_search import opened_rss_mb
+
+    rng = np.random.default_rng(0)
+    m = padded_map(rng.integers(0, 256, (10, 1152), dtype=np.uint8), 60000)  # 66 MB of codes
+    m.save(tmp_path / "big.hbmap")
+    mem = opened_rss_mb(tmp_path / "big.hbmap", m.codes([5])[0], verify=False)
+    assert mem["opened_rss_mb"] - mem["rss_before_mb"] < 10, mem
+    verified = opened_rss_mb(tmp_path / "big.hbmap", m.codes([5])[0], verify=True)
+    assert verified["opened_rss_mb"] - verified["rss_before_mb"] > 50, verified  # the probe sees reads

@@ -121,18 +121,23 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
     return out
 
 
-def opened_rss_mb(path: Path, query: np.ndarray) -> dict:
-    """Return {"rss_before_mb", "opened_rss_mb", "after_query_rss_mb"} of a fresh process opening ``path``."""
+def opened_rss_mb(path: Path, query: np.ndarray, verify: bool | None = None) -> dict:
+    """Return {"rss_before_mb", "opened_rss_mb", "after_query_rss_mb"} of a fresh process opening ``path``.
+
+    ``verify`` as ``Map.open`` (None: codes checksummed only up to ``store.VERIFY_CODES_BYTES``, which
+    reads them and so counts them as resident).
+    """
     code = (
         "import sys, numpy as np\n"
         "def rss():\n"
         "    for line in open('/proc/self/status'):\n"
         "        if line.startswith('VmRSS:'): return int(line.split()[1]) / 1024\n"
-        "from hbvpr.maps.map import Map\nfrom hbvpr.maps import search\n"
+        "from hbvpr.maps.map import Map\nfrom hbvpr.maps import persist, search\n"
         "q = np.frombuffer(bytes.fromhex(sys.argv[2]), np.uint8)[None, :]\n"
-        "search.topk(q, q, 1)\nbefore = rss()\nm = Map.open(sys.argv[1])\nopened = rss()\n"
+        "search.topk(q, q, 1)\nbefore = rss()\nm = Map.open(sys.argv[1], verify=eval(sys.argv[3]))\nopened = rss()\n"
         "m.search_bits(q, 1, backend='exact')\nprint(before, opened, rss())\n")
-    out = subprocess.run([sys.executable, "-c", code, str(path), query.tobytes().hex()], capture_output=True,
+    out = subprocess.run([sys.executable, "-c", code, str(path), query.tobytes().hex(), repr(verify)],
+                         capture_output=True,
                          text=True, timeout=600, env=dict(os.environ))
     if out.returncode != 0:
         raise HbvprError(f"map-search memory probe failed: {out.stderr.strip()[-500:]}")

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import HbvprError
-from .sourceargs import add_source_arguments, frames_from_args, write_json
+from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
 
 
 def add_parser(sub):
@@ -96,10 +96,17 @@ def run_build(args) -> int:
     from ..maps.map import Map
 
     if args.executor == "ray":
-        from ..maps.distributed import build_with_ray
+        from ..maps.distributed import build_with_ray, source_paths
 
-        source, frames = frames_from_args(args.source, args, "describing", args.meta)
-        m = build_with_ray(args.model, list(frames), threads=args.threads, float_descriptors=args.float,
+        source = open_source_from_args(args.source, args)
+        paths = source_paths(source)
+        metas = [{"path": p} for p in paths]
+        if args.meta is not None:
+            from ..maps.meta import MetaTable
+
+            table = MetaTable(args.meta)
+            metas = [{**row, **table.row_for(row, i)} for i, row in enumerate(metas)]
+        m = build_with_ray(args.model, paths, metas, threads=args.threads, float_descriptors=args.float,
                            address=args.ray_address)
     else:
         m = Map.create(args.model, threads=args.threads, float_descriptors=args.float)

@@ -1,6 +1,6 @@
 """Distributed map building with Ray Data (``pip install 'hbvpr[distributed]'``).
 
-``build_with_ray`` turns the frames' image paths into a Ray dataset and runs ``map_batches`` with an
+``build_with_ray`` turns the image paths of a file source into a Ray dataset and runs ``map_batches`` with an
 actor class, :class:`DescribeActor`: each actor loads the model once (one single-threaded engine per
 actor) and describes batches of images read from the paths (the files must be readable from every node:
 a shared file system). The batches come back with their positions and are put in frame order, so the
@@ -53,19 +53,24 @@ def _ray():
     return ray
 
 
-def build_with_ray(model: str, frames: list, *, threads: int = 1, float_descriptors: bool = False,
-                   address: str | None = None, num_cpus: int | None = None, batch_size: int = 16):
-    """Return a Map of ``frames`` (source Frames with paths) described by Ray Data actors."""
-    from .describe import frame_meta
+def source_paths(source) -> list:
+    """Return the image paths of a file source (not decoded here); HbvprError for other sources."""
+    if not hasattr(source, "paths"):
+        raise HbvprError(f"--executor ray reads image files on the workers; {source.label} is not a list of "
+                         "image files (use the local executor for videos)")
+    return [str(p) for p in source.paths]
+
+
+def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = 1,
+                   float_descriptors: bool = False, address: str | None = None, num_cpus: int | None = None,
+                   batch_size: int = 16):
+    """Return a Map of the images at ``paths`` (metadata rows ``metas``, default ``{"path"}``) described by Ray."""
     from .map import Map
 
     ray = _ray()
-    if not frames:
-        raise HbvprError("no frames to build a map from")
-    missing = [f for f in frames if getattr(f, "path", None) is None]
-    if missing:
-        raise HbvprError(f"--executor ray reads image files on the workers; {missing[0].name} is not a file "
-                         "(use the local executor for videos)")
+    if not paths:
+        raise HbvprError("no images to build a map from")
+    metas = [{"path": str(p)} for p in paths] if metas is None else metas
     m = Map.create(model, threads=threads, float_descriptors=float_descriptors)
     started = not ray.is_initialized()
     if started:
@@ -78,7 +83,7 @@ def build_with_ray(model: str, frames: list, *, threads: int = 1, float_descript
     try:
         ctx = ray.data.DataContext.get_current()
         ctx.enable_progress_bars = False
-        items = [{"position": i, "path": f.path} for i, f in enumerate(frames)]
+        items = [{"position": i, "path": str(p)} for i, p in enumerate(paths)]
         actors = max(1, int(ray.available_resources().get("CPU", 1)))
         ds = ray.data.from_items(items).map_batches(
             DescribeActor, fn_constructor_kwargs={"model": model, "float_descriptors": float_descriptors},
@@ -90,12 +95,12 @@ def build_with_ray(model: str, frames: list, *, threads: int = 1, float_descript
             ray.shutdown()
     positions = np.concatenate([p["position"] for p in parts])
     order = np.argsort(positions, kind="stable")
-    if not np.array_equal(positions[order], np.arange(len(frames))):
+    if not np.array_equal(positions[order], np.arange(len(paths))):
         raise HbvprError("the Ray build lost or duplicated images")
     shas = set(np.concatenate([p["sha"] for p in parts]).tolist())
     if shas != {m.identity["weights_sha256"]}:
         raise HbvprError(f"Ray workers loaded other weights for {model}: {sorted(shas)}")
     codes = np.concatenate([p["codes"] for p in parts])[order]
     floats = np.concatenate([p["floats"] for p in parts])[order] if float_descriptors else None
-    m.add_codes(codes, floats, [frame_meta(f, i) for i, f in enumerate(frames)])
+    m.add_codes(codes, floats, metas)
     return m
