@@ -72,3 +72,13 @@ def test_version_flipped_to_1_is_still_verified(tmp_path):
     torch.save({**state, "format_version": 1, "epoch": 4}, path)  # checksum kept, content changed
     with pytest.raises(HbvprError, match="do not match the checksum"):
         ckpt.load_checkpoint(path)
+
+
+def test_truncated_legacy_pickle_is_a_clear_error(tmp_path):
+    path = tmp_path / "legacy.pt"
+    path.write_bytes(b"\x80\x02\x8a\x0a" + b"l\xfc\x9cF\xf9 j\xa8P\x19." [:3])  # a legacy torch file, cut short
+    with pytest.raises(HbvprError, match="legacy.pt is corrupt"):
+        ckpt.load_checkpoint(path)
+    path.write_bytes(b"MB")  # found by atheris: struct.error inside torch's legacy loader
+    with pytest.raises(HbvprError, match="legacy.pt is corrupt"):
+        ckpt.load_checkpoint(path)

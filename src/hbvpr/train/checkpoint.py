@@ -25,6 +25,7 @@ import hashlib
 import os
 import pickle
 import random
+import struct
 import warnings
 import zipfile
 from pathlib import Path
@@ -144,7 +145,8 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     try:
         state = torch.load(path, map_location=map_location, weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile,
-            AttributeError, KeyError, IndexError, TypeError, OverflowError, NotImplementedError) as exc:
+            AttributeError, KeyError, IndexError, TypeError, OverflowError, NotImplementedError,
+            struct.error, RecursionError) as exc:
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise HbvprError(f"checkpoint {path} is corrupt or not a checkpoint ({first})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT:
