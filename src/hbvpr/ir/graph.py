@@ -223,6 +223,18 @@ def _check_array(op_desc: str, op: Op, key: str, dtype, shape: tuple) -> None:
         raise HbvprError(f"{op_desc}: array {key!r} has shape {list(arr.shape)}, expected {list(shape)}")
 
 
+def _ohwi_kernel(desc: str, op: Op, name: str, dtype, inner: int, per_channel: tuple) -> tuple[int, int, int]:
+    """Check an [O, KH, KW, inner] kernel array and its float32 [O] per-channel arrays; return (O, KH, KW)."""
+    arr = op.arrays[name]
+    if arr.ndim != 4:
+        raise HbvprError(f"{desc}: {name} must be [O, KH, KW, {inner}], got shape {list(arr.shape)}")
+    out_c, kh, kw = arr.shape[:3]
+    _check_array(desc, op, name, dtype, (out_c, kh, kw, inner))
+    for key in per_channel:
+        _check_array(desc, op, key, np.float32, (out_c,))
+    return out_c, kh, kw
+
+
 def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
     """Check one op against the incoming tensor; return (out shape, out packed, out channels)."""
     if not isinstance(op, Op) or not isinstance(op.name, str) or not isinstance(op.kind, str):
@@ -271,12 +283,7 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
         _check_array(desc, op, "weights", np.float32, (kh, kw, out_c))
         _check_array(desc, op, "bias", np.float32, (out_c,))
     elif op.kind == "conv2d":
-        wts = op.arrays["weights"]
-        if wts.ndim != 4:
-            raise HbvprError(f"{desc}: weights must be [O, KH, KW, I], got shape {list(wts.shape)}")
-        out_c, kh, kw = wts.shape[:3]
-        _check_array(desc, op, "weights", np.float32, (out_c, kh, kw, c))
-        _check_array(desc, op, "bias", np.float32, (out_c,))
+        out_c, kh, kw = _ohwi_kernel(desc, op, "weights", np.float32, c, ("bias",))
     else:  # bconv2d
         cin = op.params["channels_in"]
         if not _is_int(cin) or cin != channels:
@@ -284,13 +291,7 @@ def _check_op(model: str, op: Op, shape: tuple, packed: bool, channels: int):
         if not isinstance(op.params["activation"], str) or op.params["activation"] not in ACTIVATIONS:
             raise HbvprError(f"{desc}: unsupported activation {op.params['activation']!r:.80}")
         _int(desc, op.params["pad_values"], "pad_values", 0, 1)
-        fb = op.arrays["filter_bits"]
-        if fb.ndim != 4:
-            raise HbvprError(f"{desc}: filter_bits must be [O, KH, KW, words], got shape {list(fb.shape)}")
-        out_c, kh, kw = fb.shape[:3]
-        _check_array(desc, op, "filter_bits", np.int32, (out_c, kh, kw, c))
-        _check_array(desc, op, "post_multiplier", np.float32, (out_c,))
-        _check_array(desc, op, "post_bias", np.float32, (out_c,))
+        out_c, kh, kw = _ohwi_kernel(desc, op, "filter_bits", np.int32, c, ("post_multiplier", "post_bias"))
     if kh < 1 or kw < 1 or out_c < 1:
         raise HbvprError(f"{desc}: empty kernel or no output channels")
     if kh > MAX_KERNEL or kw > MAX_KERNEL or out_c > MAX_CHANNELS:
