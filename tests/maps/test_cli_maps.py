@@ -94,6 +94,8 @@ def test_loop_on_the_sample_stream(summer_map, sample_dir, tmp_path):
     assert result["precision"] == 1.0 and result["recall"] > 0 and result["replay_false_loops"] == 0
     assert (result["sequence"], result["contrast"], result["exclude_recent"]) == (5, 10, 50)
     assert Map.open(cal_map).threshold == result["threshold"]  # stored in the map
+    proc = run_cli("loop", stream, "--map", cal_map, check=False)  # calibrated for --sequence 5, asked for 1
+    assert proc.returncode == 2 and "calibrated with --sequence 5" in proc.stderr, proc.stderr
     events_json = tmp_path / "events.json"
     run_cli("loop", stream, "--threshold", result["threshold"], "--sequence", "5", "--json", events_json, "-q")
     events = json.loads(events_json.read_text())["events"]

@@ -49,6 +49,14 @@ def run(args) -> int:
     threshold = args.threshold if args.threshold is not None else m.threshold
     if threshold is None:
         raise HbvprError("no threshold: give --threshold T or a --map calibrated with hbvpr map calibrate")
+    cal = m.calibration or {}
+    if args.threshold is None and cal:
+        wanted = {"sequence": args.sequence, "contrast": default_contrast(args.sequence, args.contrast),
+                  "exclude_recent": args.exclude_recent}
+        differ = [f"--{k.replace('_', '-')} {cal.get(k)}" for k, v in wanted.items() if cal.get(k, v) != v]
+        if differ:
+            raise HbvprError(f"the map's threshold was calibrated with {', '.join(differ)}: run with those "
+                             "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
                                contrast=args.contrast)

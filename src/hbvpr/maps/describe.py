@@ -84,10 +84,14 @@ def as_rgb(item) -> np.ndarray:
     return arr
 
 
-def describe_batch(describer, images: list) -> np.ndarray:
-    """Return float32 [N, D] descriptors of RGB uint8 images (the describer's own preprocessing)."""
+def describe_batch(describer, images: list, batch: np.ndarray | None = None) -> np.ndarray:
+    """Return float32 [N, D] descriptors of RGB uint8 images (the describer's own preprocessing).
+
+    ``batch``: a float32 [N, *input_shape] buffer to prepare into (reused by per-frame callers).
+    """
     shape = tuple(describer.model.input_shape)
-    batch = np.empty((len(images), *shape), np.float32)
+    if batch is None or batch.shape != (len(images), *shape):
+        batch = np.empty((len(images), *shape), np.float32)
     for i, img in enumerate(images):
         describer.prepare_into(img, batch[i])
     return np.asarray(describer.describe(batch), np.float32)

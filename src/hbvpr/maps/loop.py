@@ -92,6 +92,7 @@ class LoopCloser:
         self._dist = np.zeros(0, np.int32)
         self._seq = np.zeros(0, np.float32)
         self._seen = 0
+        self._batch = None
         self.last_scores, self.last_lo, self.last_stop = np.zeros(0, np.float32), 0, 0
 
     def _grow(self, n: int) -> None:
@@ -104,7 +105,10 @@ class LoopCloser:
     def step(self, frame, add: bool | None = None) -> Event:
         """Describe one frame (Frame, path or RGB uint8 array), decide, and add it; return the Event."""
         t0 = time.perf_counter()
-        desc = describe_batch(self.map.describer, [as_rgb(frame)])
+        describer = self.map.describer
+        if self._batch is None:
+            self._batch = np.empty((1, *describer.model.input_shape), np.float32)
+        desc = describe_batch(describer, [as_rgb(frame)], self._batch)
         codes = pack_codes(desc)
         return self.step_codes(codes[0], desc[0] if self.map.float_descriptors else None, frame_meta(frame, 0),
                                add=add, t0=t0)

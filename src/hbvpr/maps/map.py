@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
-from . import search, store
+from . import search
 from .describe import check_identity, identity_of, iter_described, load_describer
 
 INDEX_KINDS = ("exact", "faiss-hnsw", "faiss-flat")
@@ -100,7 +100,7 @@ class Map:
             self._describer = describer
         return self._describer
 
-    def describe(self, images, progress: bool = False):
+    def describe(self, images):
         """Yield (codes uint8 [b, W], floats float32 [b, D], meta rows) for images, in batches."""
         return iter_described(self.describer, images)
 
