@@ -12,6 +12,7 @@ Every file hbvpr writes goes through ``atomic_write`` or one of ``write_bytes``/
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import os
@@ -174,3 +175,22 @@ def bounded_lines(fh, what: str, max_chars: int = MAX_TEXT_LINE_CHARS) -> Iterat
         if len(line) > max_chars:
             raise HbvprError(f"{what} line {lineno} is longer than {max_chars} characters (not a CSV file?)")
         yield line
+
+
+def csv_records(path: str | os.PathLike, what: str) -> Iterator[tuple[int, list[str]]]:
+    """Yield (line number, cells) of each row of a CSV text file, skipping blank rows and ``#`` comments.
+
+    Lines are read through ``bounded_lines``; an OS, decoding or CSV error is an HbvprError naming ``what``
+    and ``path`` (errors raised by the caller while it handles a row pass through untouched).
+    """
+    try:
+        with open(path, newline="") as fh:
+            for lineno, row in enumerate(csv.reader(bounded_lines(fh, f"{what} {path}")), start=1):
+                if row and "".join(row).strip() and not row[0].strip().startswith("#"):
+                    yield lineno, row
+    except OSError as exc:
+        raise HbvprError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise HbvprError(f"{what} {path} is not a text CSV file") from None
+    except csv.Error as exc:
+        raise HbvprError(f"{what} {path} is not a readable CSV file: {exc}") from None

@@ -28,14 +28,13 @@ coerced with ``astype(bool)``. Every reader bounds its memory by what the file d
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 
 from .. import arrayio
 from ..errors import ConfigError, HbvprError
-from ..fileio import bounded_lines
+from ..fileio import csv_records
 
 # VPR-Bench's GT files list windows that are not clipped at the top of the reference range
 # (GardensPoint q=199 lists refs 200, 201). Indices up to this far past the end are dropped silently;
@@ -313,38 +312,28 @@ def load_csv(path: Path, query_names: list[str], ref_names: list[str]) -> Ground
     keys = np.zeros(0, np.int64)  # sorted unique q * n_ref + r: memory stays O(n_query * n_ref)
     pending: list[int] = []
     columns, by_index = (0, 1), (False, False)
-    try:
-        with open(path, newline="") as fh:
-            seen_row = False
-            for lineno, row in enumerate(csv.reader(bounded_lines(fh, f"ground truth {path}")), start=1):
-                if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
-                    continue
-                if not seen_row:
-                    seen_row = True
-                    header = _csv_header(row, path)
-                    if header is not None:
-                        columns, by_index = header[:2], header[2:]
-                        continue
-                if len(row) <= max(columns):
-                    raise HbvprError(f"ground truth {path} line {lineno}: expected {max(columns) + 1} "
-                                     "comma-separated columns (query and reference)")
-                pair = []
-                for col, lookup, only_index, n in zip(columns, lookups, by_index, (n_query, n_ref)):
-                    pos = lookup.find(row[col], indices_only=only_index)
-                    if pos is None:
-                        raise HbvprError(f"ground truth {path} line {lineno}: {row[col].strip()[:80]!r} is no "
-                                         f"{lookup.what} file name, stem or index 0..{n - 1}")
-                    pair.append(pos)
-                if pair[0] >= 0 and pair[1] >= 0:
-                    pending.append(pair[0] * n_ref + pair[1])
-                if len(pending) >= 1 << 20:
-                    keys, pending = np.union1d(keys, np.asarray(pending, np.int64)), []
-    except OSError as exc:
-        raise HbvprError(f"cannot read ground truth {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise HbvprError(f"ground truth {path} is not a text CSV file") from None
-    except csv.Error as exc:
-        raise HbvprError(f"ground truth {path} is not a readable CSV file: {exc}") from None
+    seen_row = False
+    for lineno, row in csv_records(path, "ground truth"):
+        if not seen_row:
+            seen_row = True
+            header = _csv_header(row, path)
+            if header is not None:
+                columns, by_index = header[:2], header[2:]
+                continue
+        if len(row) <= max(columns):
+            raise HbvprError(f"ground truth {path} line {lineno}: expected {max(columns) + 1} "
+                             "comma-separated columns (query and reference)")
+        pair = []
+        for col, lookup, only_index, n in zip(columns, lookups, by_index, (n_query, n_ref)):
+            pos = lookup.find(row[col], indices_only=only_index)
+            if pos is None:
+                raise HbvprError(f"ground truth {path} line {lineno}: {row[col].strip()[:80]!r} is no "
+                                 f"{lookup.what} file name, stem or index 0..{n - 1}")
+            pair.append(pos)
+        if pair[0] >= 0 and pair[1] >= 0:
+            pending.append(pair[0] * n_ref + pair[1])
+        if len(pending) >= 1 << 20:
+            keys, pending = np.union1d(keys, np.asarray(pending, np.int64)), []
     keys = np.union1d(keys, np.asarray(pending, np.int64))
     rows = keys // max(n_ref, 1)
     indptr = np.zeros(n_query + 1, np.int64)

@@ -14,13 +14,12 @@
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import HbvprError
-from ..fileio import bounded_lines
+from ..fileio import csv_records
 
 _NAME_COLUMNS = ("name", "image", "file", "filename", "path")
 _X_COLUMNS = ("x", "east", "utm_east", "easting", "e")
@@ -65,34 +64,24 @@ def read_positions_csv(path) -> dict[str, tuple[float, float]]:
         raise HbvprError(f"positions file not found: {path}")
     table: dict[str, tuple[float, float]] = {}
     cols = (0, 1, 2)
-    try:
-        with open(path, newline="") as fh:
-            first = True
-            for lineno, row in enumerate(csv.reader(bounded_lines(fh, f"positions {path}")), start=1):
-                if not row or not "".join(row).strip() or row[0].strip().startswith("#"):
-                    continue
-                if first:
-                    first = False
-                    header = _columns(row, path)
-                    if header is not None:
-                        cols = header
-                        continue
-                if len(row) <= max(cols):
-                    raise HbvprError(f"positions {path} line {lineno}: expected name,x,y")
-                try:
-                    xy = float(row[cols[1]]), float(row[cols[2]])
-                except ValueError:
-                    raise HbvprError(f"positions {path} line {lineno}: x and y must be numbers (metres), got "
-                                     f"{row[cols[1]].strip()[:40]!r}, {row[cols[2]].strip()[:40]!r}") from None
-                if not all(np.isfinite(xy)):
-                    raise HbvprError(f"positions {path} line {lineno}: position is not finite")
-                table[row[cols[0]].strip()] = xy
-    except OSError as exc:
-        raise HbvprError(f"cannot read positions {path}: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise HbvprError(f"positions {path} is not a text CSV file") from None
-    except csv.Error as exc:
-        raise HbvprError(f"positions {path} is not a readable CSV file: {exc}") from None
+    first = True
+    for lineno, row in csv_records(path, "positions"):
+        if first:
+            first = False
+            header = _columns(row, path)
+            if header is not None:
+                cols = header
+                continue
+        if len(row) <= max(cols):
+            raise HbvprError(f"positions {path} line {lineno}: expected name,x,y")
+        try:
+            xy = float(row[cols[1]]), float(row[cols[2]])
+        except ValueError:
+            raise HbvprError(f"positions {path} line {lineno}: x and y must be numbers (metres), got "
+                             f"{row[cols[1]].strip()[:40]!r}, {row[cols[2]].strip()[:40]!r}") from None
+        if not all(np.isfinite(xy)):
+            raise HbvprError(f"positions {path} line {lineno}: position is not finite")
+        table[row[cols[0]].strip()] = xy
     return table
 
 
