@@ -214,7 +214,7 @@ def test_bad_image_reported_or_skipped(tmp_path):
         assert main(["train", "--data", str(root), "--skip-bad-images", *common]) == 0
 
 
-def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_path):
+def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_path, capsys):
     """--init HB1-FN.tflite: the body starts from the authors' binary weights, the head is new."""
     import numpy as np
 
@@ -238,6 +238,9 @@ def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_pat
     assert main(["train", "--init", str(path), "--data", str(synthetic_dataset), "--out", str(out),
                  "--epochs", "1", "--max-train-batches", "1", "--num-workers", "0", "--no-progress",
                  "--lr", "1e-4"]) == 0
+    summary = capsys.readouterr().out.splitlines()[0]  # the start-up summary comes first
+    assert summary.startswith("training HB1-FN on cpu (1 process(es)): ") and " classes, " in summary
+    assert f"checkpoints in {out}" in summary
     state = load_checkpoint(out / "last.pt")
     assert state["model_name"] == "HB1-FN" and state["config"]["init"] == str(path)
     # one small step from the authors' weights: the binary conv signs are still nearly all theirs

@@ -345,6 +345,11 @@ def _train(config: TrainConfig, resume: str | None, device: torch.device, info: 
 
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
+        n_val = len(val_images) if val_images is not None else "no"
+        print(f"training {model_name} on {device} ({info.world_size} process(es)): {len(train_images)} training "
+              f"images, {num_classes} classes, {n_val} validation images; batch {config.batch_size}, epochs "
+              f"{start_epoch + 1}-{config.epochs}, lr {config.lr:g}; checkpoints in {out_dir}"
+              + (f" (resumed from {resume})" if state is not None else ""), flush=True)
     writer = _tensorboard(out_dir, config.tensorboard) if info.is_main else None
     last_path = best_path = None
     for epoch in range(start_epoch, config.epochs):
