@@ -20,7 +20,8 @@ def test_random_weights_are_marked_in_table_json_and_plot(small_folders, cache_e
     ref, query = small_folders
     out_json = tmp_path / "out" / "r.json"
     code = main(["evaluate", "--method", "AlexNet,HOG", "--allow-random-weights", "--ref", str(ref), "--query",
-                 str(query), "--tolerance", "1", "--json", str(out_json), "--plot", str(tmp_path / "plots"), "-q"])
+                 str(query), "--tolerance", "1", "--json", str(out_json), "--plot", str(tmp_path / "plots"), "-q",
+                 "--per-query", str(tmp_path / "pq.csv")])
     assert code == 0
     table = capsys.readouterr().out
     rows = [line for line in table.splitlines() if line.startswith(("AlexNet", "HOG"))]
@@ -30,6 +31,8 @@ def test_random_weights_are_marked_in_table_json_and_plot(small_folders, cache_e
     results = json.loads(out_json.read_text())["results"]
     assert [r["weights"] for r in results] == ["random", None]
     assert drawn == ["AlexNet (random weights)", "HOG"]
+    methods = {line.split(",")[0] for line in (tmp_path / "pq.csv").read_text().splitlines()[1:]}
+    assert methods == {"AlexNet (random weights)", "HOG"}
 
 
 def test_result_label_marks_random_weights_and_binary():

@@ -118,7 +118,7 @@ def _list() -> str:
 
 
 def run(args) -> int:
-    from ..vpr.evaluate import evaluate
+    from ..vpr.evaluate import evaluate, result_label
 
     if args.list:
         print(_list())
@@ -132,7 +132,7 @@ def run(args) -> int:
     if per_query_path is not None:
         config = dataclasses.replace(config, per_query=True)
     results = evaluate(config=config)
-    per_query = [(r["method"], r["dataset"], r.pop("per_query")) for r in results if "per_query" in r]
+    per_query = [(result_label(r), r["dataset"], r.pop("per_query")) for r in results if "per_query" in r]
     print(format_table(results))
     for r in results:
         if r.get("skipped_images"):
