@@ -136,7 +136,7 @@ def roofline_lines(result) -> list[str]:
     ceilings = result.benchmark.machine.get("ceilings_gmacs") or {}
     lines = ["Ceilings measured at start-up on one thread (G MAC/s): "
              + ", ".join(f"{k} {fmt(v, '.1f')}" for k, v in ceilings.items()) + ".", "",
-             "| model | step | MACs | ms | G MAC/s | ceiling | of ceiling |", "|---|---|---|---|---|---|---|"]
+             "| model | step | MACs (millions) | ms | G MAC/s | ceiling (G MAC/s) | of ceiling |", "|---|---|---|---|---|---|---|"]
     for model, steps in _roofline_rows(result):
         for st in steps:
             if not st["macs"]:
