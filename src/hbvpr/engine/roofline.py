@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import functools
 import time
+import types
 
 import numpy as np
 from numba import njit
@@ -34,10 +35,8 @@ from .kernels.jit import JIT, popcount
 __all__ = ["calibrate", "ceilings", "roofline_rows", "step_macs"]
 
 
-@njit(fastmath={"reassoc"}, **JIT)
-def _float_mul_add(x, reps):
-    """sum of x*x over four quarters of x at once, reassociated into vector accumulators, multiply and add
-    separate (no contraction)."""
+def _sum_squares(x, reps):
+    """sum of x*x over four quarters of x at once (enough vector accumulators to hide the latency)."""
     q = x.shape[0] // 4
     s0 = s1 = s2 = s3 = np.float32(0.0)
     for _ in range(reps):
@@ -49,18 +48,16 @@ def _float_mul_add(x, reps):
     return (s0 + s1) + (s2 + s3)
 
 
-@njit(fastmath={"reassoc", "contract"}, **JIT)
-def _float_fma(x, reps):
-    """sum of x*x as FMAs, over four quarters of x at once (enough vector accumulators to hide the latency)."""
-    q = x.shape[0] // 4
-    s0 = s1 = s2 = s3 = np.float32(0.0)
-    for _ in range(reps):
-        for i in range(q):
-            s0 += x[i] * x[i]
-            s1 += x[q + i] * x[q + i]
-            s2 += x[2 * q + i] * x[2 * q + i]
-            s3 += x[3 * q + i] * x[3 * q + i]
-    return (s0 + s1) + (s2 + s3)
+def _twin(func, suffix: str):
+    """A copy of func with its own qualname (so its own numba cache entry)."""
+    f = types.FunctionType(func.__code__, func.__globals__, func.__name__ + suffix)
+    f.__qualname__ = func.__qualname__ + suffix
+    return f
+
+
+# reassociated into vector accumulators; multiply and add separate (no contraction) / one FMA per MAC
+_float_mul_add = njit(fastmath={"reassoc"}, **JIT)(_twin(_sum_squares, "_mul_add"))
+_float_fma = njit(fastmath={"reassoc", "contract"}, **JIT)(_twin(_sum_squares, "_fma"))
 
 
 @njit(**JIT)
