@@ -20,6 +20,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "src"))
 
+os.environ["NUMBA_DISABLE_JIT"] = "1"  # plans only allocate buffers; binding them must not compile kernels
+
 import atheris  # noqa: E402
 
 try:  # imported before instrumentation: only hbvpr's readers are instrumented, not torch/numpy/cv2

@@ -8,7 +8,8 @@ A case passes when the reader returns a valid result (models: an execution plan 
 allocating every buffer) or raises ``HbvprError`` with a one-line message naming the file. Anything else
 (another exception, a MemoryError under the caller's ``setrlimit``, a hang) is a failure.
 
-Run as ``python tests/fuzz/harness.py TARGET CASES SEED [MEMORY_MB]``: prints one JSON object
+Models are planned with ``NUMBA_DISABLE_JIT=1`` (the plan allocates its buffers; no kernel is compiled
+or run). Run as ``python tests/fuzz/harness.py TARGET CASES SEED [MEMORY_MB]``: prints one JSON object
 ``{"target", "cases", "ok", "refused", "failures": [...], "seconds"}``. ``make fuzz`` drives the same
 runners with atheris (``tests/fuzz/atheris_readers.py``).
 """
@@ -16,6 +17,7 @@ runners with atheris (``tests/fuzz/atheris_readers.py``).
 from __future__ import annotations
 
 import json
+import os
 import random
 import sys
 import tempfile
@@ -287,6 +289,7 @@ def run_batch(target: str, n_cases: int, seed: int) -> dict:
 
 def main(argv: list[str]) -> int:
     target, n_cases, seed = argv[0], int(argv[1]), int(argv[2])
+    os.environ["NUMBA_DISABLE_JIT"] = "1"  # plans only allocate here; binding them must not compile kernels
     if len(argv) > 3:
         import resource
 
