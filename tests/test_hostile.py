@@ -24,8 +24,10 @@ from hbvpr.cli import main
 try:
     code = main(sys.argv[3:])
 finally:
+    # VmHWM: this process's own peak RSS (ru_maxrss would include the forking parent's, kept across exec)
+    hwm = [ln.split()[1] for ln in open("/proc/self/status") if ln.startswith("VmHWM:")]
     with open(sys.argv[2], "w") as fh:
-        fh.write(str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+        fh.write(hwm[0] if hwm else str(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
 sys.stdout.flush(); sys.stderr.flush()
 sys.exit(code)
 """
