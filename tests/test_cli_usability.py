@@ -114,3 +114,17 @@ def test_warnings_reach_the_user_as_one_line_hbvpr_messages(capsys, monkeypatch)
         assert main(["models", "list"]) == 0
     err = capsys.readouterr().err.splitlines()
     assert err == ["hbvpr: warning: something odd about the input", "hbvpr: warning: a library's own warning"]
+
+
+def test_demo_prints_one_table_ii_title(capsys):
+    assert main(["demo", "--complexity-only"]) == 0
+    out = capsys.readouterr().out
+    assert sum("Table II" in line for line in out.splitlines()) == 1
+
+
+def test_plot_file_names_are_readable():
+    from hbvpr.vpr.plots import _safe
+
+    assert _safe("live->map") == "live_to_map"
+    assert _safe("query dir->ref dir") == "query_dir_to_ref_dir"
+    assert _safe("nordland_sample") == "nordland_sample"
