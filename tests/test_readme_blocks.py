@@ -101,3 +101,39 @@ def test_outside_make_lines_run_hbvpr_demo(tmp_path):
     proc = _run(["bash", "-e", "-c", block["code"]], env, ROOT, block)
     row = next(line for line in proc.stdout.splitlines() if line.startswith("HB12-FN ") and "BNN" in line)
     assert row.split()[3:6] == ["0.633", "0.917", "90.9"]
+
+
+def _text_block_commands() -> list[tuple[int, list[str]]]:
+    """Return (README line, argv) of every complete `hbvpr ...` command in the text blocks.
+
+    Synopsis lines (with ``[optional]`` parts, ``a|b`` choices or ``...``) and lines with placeholders
+    in capitals (``SOURCE``, ``T``) are usage patterns, not commands, and are left out.
+    """
+    import shlex
+
+    commands = []
+    for block in (b for b in BLOCKS if b["lang"] == "text"):
+        for offset, line in enumerate(block["code"].splitlines(), start=1):
+            line = line.split("  #")[0].strip()
+            if not re.match(r"^([A-Z_]+=\S*\s+)*hbvpr\s", line) or "\\" in line:  # not a command, continued
+                continue
+            words = shlex.split(line, comments=True)
+            while words and re.fullmatch(r"[A-Z_]+=\S*", words[0]):
+                words = words[1:]  # VAR=value hbvpr ...
+            if not words or words[0] != "hbvpr" or any(c in line for c in "[]|") or "..." in line:
+                continue
+            if any(re.fullmatch(r"[A-Z][A-Z0-9_]*", w) for w in words[1:]):
+                continue
+            commands.append((block["line"] + offset, words[1:]))
+    return commands
+
+
+@pytest.mark.parametrize("line, argv", _text_block_commands(), ids=lambda v: str(v) if isinstance(v, int) else "")
+def test_text_block_commands_use_real_flags(line, argv):
+    """Commands shown but not run (long jobs) still use existing subcommands, flags and values."""
+    from hbvpr.cli import build_parser
+
+    try:
+        build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse's error exit
+        pytest.fail(f"README line {line}: `hbvpr {' '.join(argv)}` does not parse (exit {exc.code})")
