@@ -54,12 +54,19 @@ def test_benchmark_report_names_the_random_weight_rows():
     assert "Random weights (timing only" in text and "AlexNet (torch)" in text and "HB12-FN (engine)" not in text
 
 
-def test_exported_files_are_labelled_by_file_name_with_extension(tmp_path, lce_model_path):
-    from hbvpr.vpr.describers.registry import get_describer
+def test_exported_files_are_labelled_by_file_name_with_extension(tmp_path, lce_model_path, small_folders,
+                                                                 cache_env):
+    from hbvpr.formats.hbvpr_file import write_hbvpr
+    from hbvpr.formats.tflite_read import read_tflite
+    from hbvpr.vpr.evaluate import evaluate
 
     tfl = tmp_path / "hb12.tflite"
-    tfl.write_bytes(lce_model_path("HB12-FN").read_bytes())
-    assert get_describer(str(tfl)).name == "hb12.tflite"
+    tfl.write_bytes(lce_model_path("HB1-FN").read_bytes())
+    write_hbvpr(read_tflite(tfl), tmp_path / "hb12.hbvpr")
+    ref, query = small_folders
+    results = evaluate([str(tfl), str(tmp_path / "hb12.hbvpr")], ref=ref, query=query, tolerance=1, progress=False)
+    assert [r["method"] for r in results] == ["hb12.tflite", "hb12.hbvpr"]  # two results, never merged
+    assert results[0]["tp_pct"] == results[1]["tp_pct"]  # the same network in two files
 
 
 def test_outputs_are_validated_before_work_and_parent_folders_created(tmp_path, capsys, monkeypatch):
