@@ -23,8 +23,12 @@ def add_parser(sub):
     p.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
     p.add_argument("--contrast", type=int, default=None, metavar="R",
                    help="local contrast normalisation over R places (default 10 with --sequence > 1; 0 = none)")
-    p.add_argument("--tolerance", type=int, metavar="N",
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--tolerance", type=int, metavar="N",
                    help="also report precision/recall of the loop events (correct: frame numbers within N)")
+    g.add_argument("--gt-meters", type=float, metavar="D",
+                   help="also report precision/recall (correct: positions within D metres, e.g. a bag's "
+                        "--positions-topic)")
     p.add_argument("--save", type=Path, metavar="MAP", help="write the grown map here afterwards")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
@@ -66,8 +70,9 @@ def run(args) -> int:
     summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
                "contrast": default_contrast(args.sequence, args.contrast),
                "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
-    if args.tolerance is not None:
-        scored = score_run(m, PlaceTruth(tolerance=args.tolerance), records, args.exclude_recent)
+    if args.tolerance is not None or args.gt_meters is not None:
+        scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records,
+                           args.exclude_recent)
         summary["accuracy"] = precision_recall(scored, threshold)
     print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
     if "accuracy" in summary:

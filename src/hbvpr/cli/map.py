@@ -63,6 +63,8 @@ def add_parser(sub):
     g = c.add_mutually_exclusive_group(required=True)
     g.add_argument("--gt", type=Path, metavar="FILE", help="ground truth frames x map places (formats of evaluate --gt)")
     g.add_argument("--tolerance", type=int, metavar="N", help="correct when frame numbers differ by <= N")
+    g.add_argument("--gt-meters", type=float, metavar="D",
+                   help="correct when positions (x, y metadata or a bag's --positions-topic) are within D metres")
     c.add_argument("--precision", type=float, default=1.0, help="target precision (default 1.0)")
     c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
     c.add_argument("--contrast", type=int, default=None, metavar="R",
@@ -176,7 +178,7 @@ def run_calibrate(args) -> int:
 
     _, frames = frames_from_args(args.source, args, "calibrating")
     config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
-    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt)
+    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
           f"{result['frames']} frames)")

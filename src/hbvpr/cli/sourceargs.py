@@ -9,13 +9,17 @@ from ..errors import HbvprError
 
 
 def add_source_arguments(p) -> None:
-    """Add ``--every``, ``--start``, ``--stop`` and ``--quiet`` to a subcommand parser."""
-    g = p.add_argument_group("source (a folder, a glob, a .txt list of image paths, or a video file)")
+    """Add ``--every``, ``--start``, ``--stop``, ``--topic``, ``--positions-topic``, ``--quiet`` to a parser."""
+    g = p.add_argument_group("source (a folder, a glob, a .txt list of image paths, a video file, or a ROS bag)")
     g.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
     g.add_argument("--start", type=float, default=None, metavar="T",
-                   help="first frame: seconds for a video, 0-based position for image lists")
+                   help="first frame: seconds for a video or bag, 0-based position for image lists")
     g.add_argument("--stop", type=float, default=None, metavar="T",
-                   help="end (exclusive): seconds for a video, position for image lists")
+                   help="end (exclusive): seconds for a video or bag, position for image lists")
+    g.add_argument("--topic", metavar="TOPIC",
+                   help="ROS bag: the image topic (sensor_msgs/Image or CompressedImage; hbvpr bag info lists them)")
+    g.add_argument("--positions-topic", metavar="TOPIC",
+                   help="ROS bag: odometry/pose/NavSatFix topic; positions (metres) become each frame's x, y")
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
@@ -24,7 +28,8 @@ def open_source_from_args(spec, args):
     from ..vpr.sources import SourceOptions, open_source
 
     return open_source(spec, SourceOptions(every=args.every, start=args.start, stop=args.stop,
-                                           progress=not args.quiet))
+                                           progress=not args.quiet, topic=args.topic,
+                                           positions_topic=args.positions_topic))
 
 
 def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):

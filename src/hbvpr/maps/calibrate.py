@@ -3,7 +3,9 @@
 Ground truth (:class:`PlaceTruth`): a frame's candidate place is correct when their *place keys* are
 within ``tolerance`` (``|key_f - key_p| <= tolerance``); the key is the frame number: the last run of
 digits in the image file's stem (Nordland ``images-00010.png`` -> 10, ``1234.jpg`` -> 1234) or a video's
-frame index. Or a ground-truth file (``vpr.groundtruth.load_gt_file``) for frames x the map's places.
+frame index. Or by positions: correct when the frame's and the place's ``x``, ``y`` (metres: a ``--meta`` CSV, or
+a bag's ``--positions-topic``) are within ``meters`` (``vpr.groundtruth.gt_from_positions``, the rule of
+``evaluate --gt-meters``). Or a ground-truth file (``vpr.groundtruth.load_gt_file``) for frames x the map's places.
 
 Scoring: a frame is *positive* when its decision score >= threshold (a ``loop`` event); it is correct
 when its candidate is a correct place. ``precision = correct positives / positives``, ``recall =
@@ -44,21 +46,33 @@ def place_key(meta: dict) -> int | None:
 
 
 class PlaceTruth:
-    """Ground truth by place keys within a tolerance, or by a matrix [n_frames, n_places] (``matrix``)."""
+    """Ground truth by place keys within a tolerance, by positions within ``meters`` (the frame's and the
+    place's ``x``, ``y`` metadata, ``vpr.groundtruth.gt_from_positions``), or by a matrix [n_frames, n_places]."""
 
-    def __init__(self, tolerance: int | None = None, matrix=None):
-        if tolerance is None and matrix is None:
-            raise HbvprError("ground truth needs --tolerance N or --gt FILE")
+    def __init__(self, tolerance: int | None = None, matrix=None, meters: float | None = None):
+        if tolerance is None and matrix is None and meters is None:
+            raise HbvprError("ground truth needs --tolerance N, --gt-meters D or --gt FILE")
         if tolerance is not None and tolerance < 0:
             raise HbvprError(f"--tolerance must be >= 0, got {tolerance}")
-        self.tolerance, self.matrix = tolerance, matrix
+        if meters is not None and not (np.isfinite(meters) and meters >= 0):
+            raise HbvprError(f"--gt-meters must be a distance >= 0, got {meters}")
+        self.tolerance, self.matrix, self.meters = tolerance, matrix, meters
         self._place_keys: list = []
+        self._array: np.ndarray | None = None
 
     def _keys(self, m, n: int) -> np.ndarray:
+        """Return the first ``n`` places' keys: int64 [n] frame numbers, or float64 [n, 2] positions (NaN: none)."""
         while len(self._place_keys) < n:
-            k = place_key(m.meta(len(self._place_keys)))
-            self._place_keys.append(-(2**62) if k is None else k)
-        return np.asarray(self._place_keys[:n], np.int64)
+            meta = m.meta(len(self._place_keys))
+            if self.meters is not None:
+                k = _xy(meta)
+                self._place_keys.append((np.nan, np.nan) if k is None else k)
+            else:
+                k = place_key(meta)
+                self._place_keys.append(-(2**62) if k is None else k)
+        if self._array is None or len(self._array) < n:  # converted once per growth, not per frame
+            self._array = np.asarray(self._place_keys, np.float64 if self.meters is not None else np.int64)
+        return self._array[:n]
 
     def correct(self, m, frame_index: int, frame_meta: dict, place_ids: np.ndarray) -> np.ndarray:
         """Return bool [len(place_ids)]: each place is a correct match of the frame."""
@@ -68,15 +82,35 @@ class PlaceTruth:
             out = np.zeros(len(place_ids), bool)
             out[ok] = self.matrix.contains(np.full(ok.sum(), frame_index), place_ids[ok])
             return out
+        n = int(place_ids.max()) + 1 if len(place_ids) else 0
+        if self.meters is not None:
+            from ..vpr.groundtruth import gt_from_positions
+
+            xy = _xy(frame_meta)
+            places = self._keys(m, n)[place_ids] if n else np.zeros((0, 2))
+            known = np.isfinite(places).all(axis=1)
+            out = np.zeros(len(place_ids), bool)
+            if xy is not None and known.any():  # a frame or place without a position matches nothing
+                out[known] = gt_from_positions(np.asarray([xy]), places[known], self.meters)[0]
+            return out
         key = place_key(frame_meta)
         if key is None:
             raise HbvprError(f"no frame number in {frame_meta}: use --gt FILE")
-        keys = self._keys(m, int(place_ids.max()) + 1 if len(place_ids) else 0)
+        keys = self._keys(m, n)
         return np.abs(keys[place_ids] - key) <= self.tolerance
 
     def has_match(self, m, frame_index: int, frame_meta: dict, stop: int) -> bool:
         """Return True when some place with id < stop is correct for the frame."""
         return stop > 0 and bool(self.correct(m, frame_index, frame_meta, np.arange(stop)).any())
+
+
+def _xy(meta: dict) -> tuple[float, float] | None:
+    """Return the (x, y) metres of a metadata row (``x``/``y`` columns or bag positions), or None."""
+    try:
+        x, y = float(meta["x"]), float(meta["y"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (x, y) if np.isfinite(x) and np.isfinite(y) else None
 
 
 def run_stream(closer, frames, progress: bool = False):
@@ -198,10 +232,12 @@ def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
     return records
 
 
-def truth_for(m, records, tolerance: int | None, gt_file=None, n_places: int | None = None) -> PlaceTruth:
-    """Return the ground truth of a run: by tolerance, or a gt file for frames x the map's first places."""
+def truth_for(m, records, tolerance: int | None, gt_file=None, n_places: int | None = None,
+              meters: float | None = None) -> PlaceTruth:
+    """Return the ground truth of a run: by tolerance or positions (``meters``), or a gt file for frames x the
+    map's first places."""
     if gt_file is None:
-        return PlaceTruth(tolerance=tolerance)
+        return PlaceTruth(tolerance=tolerance, meters=meters)
     from ..vpr.groundtruth import load_gt_file
 
     n_places = len(m) if n_places is None else n_places
@@ -211,7 +247,8 @@ def truth_for(m, records, tolerance: int | None, gt_file=None, n_places: int | N
     return PlaceTruth(matrix=gt)
 
 
-def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | None = None, gt_file=None) -> dict:
+def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | None = None, gt_file=None,
+                  meters: float | None = None) -> dict:
     """Run a calibration traversal like ``hbvpr loop``, choose the threshold, store it in the map file.
 
     Returns the chosen PR point plus the run settings. The traversal's frames are not kept in the map.
@@ -221,14 +258,14 @@ def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | 
     m = Map.open(map_path, threads=config.threads)
     n_places = len(m)
     records = run_records(m, frames, float("inf"), config)
-    truth = truth_for(m, records, tolerance, gt_file, n_places)
+    truth = truth_for(m, records, tolerance, gt_file, n_places, meters)
     scored = score_run(m, truth, records, config.exclude_recent)
     result = choose_threshold(scored, config.precision)
     from .loop import default_contrast
 
     result.update({"target_precision": config.precision, "sequence": config.sequence,
                    "contrast": default_contrast(config.sequence, config.contrast),
-                   "exclude_recent": config.exclude_recent, "tolerance": tolerance,
+                   "exclude_recent": config.exclude_recent, "tolerance": tolerance, "gt_meters": meters,
                    "gt": str(gt_file) if gt_file else None})
     stored = Map.open(map_path, threads=config.threads)
     stored.set_threshold(result["threshold"], result)

@@ -1,7 +1,8 @@
 """Image sources: ``open_source(spec, options)`` -> a stream of :class:`Frame` (see ``base.py``).
 
 Types, tried in ``SOURCE_MODULES`` order (the first whose ``accepts(spec)`` is true opens it):
-``video`` (a video file, OpenCV), ``files`` (a folder, a glob pattern, a ``.txt`` list of paths).
+``rosbag`` (a ROS 1 ``.bag``, a ROS 2 ``.db3``/``.mcap`` recording; needs ``topic``), ``video`` (a video file,
+OpenCV), ``files`` (a folder, a glob pattern, a ``.txt`` list of paths).
 A new type (e.g. ROS bags) is one module here with ``accepts`` and ``open``, added to ``SOURCE_MODULES``.
 """
 
@@ -13,7 +14,7 @@ from pathlib import Path
 from ...errors import HbvprError
 from .base import Frame, Source, SourceOptions, expected_length
 
-SOURCE_MODULES = ["hbvpr.vpr.sources.video", "hbvpr.vpr.sources.files"]
+SOURCE_MODULES = ["hbvpr.vpr.sources.rosbag", "hbvpr.vpr.sources.video", "hbvpr.vpr.sources.files"]
 
 __all__ = ["Frame", "Source", "SourceOptions", "expected_length", "open_source", "iter_frames"]
 
@@ -25,10 +26,12 @@ def open_source(spec, options: SourceOptions | None = None) -> Source:
     for name in SOURCE_MODULES:
         module = import_module(name)
         if module.accepts(spec):
+            if name != "hbvpr.vpr.sources.rosbag" and (options.topic or options.positions_topic):
+                raise HbvprError(f"--topic/--positions-topic apply to ROS bags only, and {spec} is not one")
             return module.open(spec, options)
     if not Path(spec).exists():
         raise HbvprError(f"source not found: {spec}")
-    raise HbvprError(f"cannot read {spec} as a source (a folder, a glob, a .txt list of paths or a video)")
+    raise HbvprError(f"cannot read {spec} as a source (a folder, a glob, a .txt list of paths, a video or a ROS bag)")
 
 
 def iter_frames(source: Source, progress: bool = False, what: str = "frames"):

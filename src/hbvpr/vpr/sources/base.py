@@ -48,13 +48,17 @@ class SourceOptions:
 
     ``every``: keep every N-th frame (N >= 1) of the range; ``start``/``stop``: the range, in seconds of the
     source's time for timed sources (video, bag) and as 0-based positions (stop exclusive) for image lists;
-    None = from the beginning / to the end. ``progress``: show a progress bar on long work.
+    None = from the beginning / to the end. ``progress``: show a progress bar on long work. ROS bags only:
+    ``topic`` the image topic (required for a bag), ``positions_topic`` an odometry/pose/NavSatFix topic whose
+    positions (metres) are interpolated to each frame and stored as its ``x``, ``y`` metadata.
     """
 
     every: int = 1
     start: float | None = None
     stop: float | None = None
     progress: bool = False
+    topic: str | None = None
+    positions_topic: str | None = None
 
     def check(self) -> "SourceOptions":
         """Return self; HbvprError for a bad --every/--start/--stop."""
@@ -66,6 +70,10 @@ class SourceOptions:
                 raise HbvprError(f"--{name} must be a number >= 0, got {value!r}")
         if self.start is not None and self.stop is not None and self.stop <= self.start:
             raise HbvprError(f"--stop ({self.stop}) must be greater than --start ({self.start})")
+        for name in ("topic", "positions_topic"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value.strip()):
+                raise HbvprError(f"--{name.replace('_', '-')} must be a topic name, got {value!r}")
         return self
 
 

@@ -268,3 +268,54 @@ def interpolate_positions(stamps_ns, pos_stamps_ns, pos_xy, *, max_gap_s: float 
     outside = (t < tp[0] - gap_ns) | (t > tp[-1] + gap_ns)
     out[outside] = np.nan
     return out
+
+
+class BagSource:
+    """The frames of one image topic of a recording, as a source (``vpr.sources`` protocol).
+
+    Frame ``index`` counts the selected frames; ``video`` is the bag and ``frame_index`` the message's index
+    on its topic; ``timestamp_s`` is bag time (seconds from the recording's first message); ``meta`` holds
+    ``topic``, ``stamp_ns`` and, with ``positions_topic``, the interpolated ``x``, ``y`` in metres (left out where
+    no position sample lies within 1 s of the frame).
+    """
+
+    def __init__(self, path: Path, options):
+        if not options.topic:
+            raise HbvprError(f"{path} is a ROS bag: give the image topic with --topic (hbvpr bag info {path} "
+                             "lists them)")
+        self.path, self.options, self.label = path, options, f"{path} {options.topic}"
+        with _Bag(path) as bag:  # check the topics now, so a bad name fails before any work
+            self.start_ns = int(bag.reader.start_time)
+            self.count = sum(int(c.msgcount) for c in bag.connections(options.topic, IMAGE_TYPES, "image"))
+            if options.positions_topic:
+                bag.connections(options.positions_topic, POSITION_TYPES, "position")
+        self.positions = read_positions(path, options.positions_topic) if options.positions_topic else None
+
+    def __len__(self) -> int:
+        return -(-self.count // self.options.every)  # an upper bound when --start/--stop cut the range
+
+    def __iter__(self) -> Iterator:
+        from .base import Frame
+
+        o = self.options
+        for index, bf in enumerate(read_frames(self.path, o.topic, every=o.every, start_s=o.start, stop_s=o.stop)):
+            meta = {"topic": o.topic, "stamp_ns": bf.stamp_ns}
+            if self.positions is not None:
+                x, y = interpolate_positions([bf.stamp_ns], *self.positions)[0]
+                if math.isfinite(x) and math.isfinite(y):  # no position near the frame: no x, y (no ground truth)
+                    meta.update(x=float(x), y=float(y))
+            yield Frame(bf.rgb, index, video=str(self.path), frame_index=bf.index,
+                        timestamp_s=(bf.stamp_ns - self.start_ns) / 1e9, meta=meta)
+
+    def close(self) -> None:
+        """Nothing held between iterations."""
+
+
+def accepts(spec: str) -> bool:
+    """Return True for a ROS recording (source-module protocol)."""
+    return is_bag(spec)
+
+
+def open(spec: str, options) -> BagSource:  # noqa: A001 - the source-module protocol
+    """Open a ROS recording's image topic ``options.topic`` as a source."""
+    return BagSource(Path(spec), options)
