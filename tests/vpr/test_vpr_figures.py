@@ -37,6 +37,7 @@ def test_loop_and_trajectory_figures(tmp_path):
     t = np.linspace(0, 2 * np.pi, 300)
     xy = np.stack([np.cos(t) * 100, np.sin(t) * 40], axis=1)
     xy[5] = np.nan
-    loops = [(i, i - 150, bool(correct[i])) for i in range(150, 300, 10)] + [(5, 200, True)]
+    loops = [(tuple(xy[i]), tuple(xy[i - 150]), bool(correct[i])) for i in range(150, 300, 10)] + \
+        [(tuple(xy[6]), tuple(xy[200]), None)]
     w, h, n = _png_size(plots.plot_trajectory(xy, loops, tmp_path / "traj.png", title="t"))
     assert w > 500 and h > 500 and n > 10_000

@@ -26,7 +26,7 @@ from . import common
 
 __all__ = ["COMMANDS", "HbvprParser", "build_parser", "entry", "main"]
 
-COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data", "map", "loop"]
+COMMANDS = ["demo", "evaluate", "benchmark", "study", "complexity", "train", "export", "models", "data", "map", "loop", "bag"]
 
 
 DESCRIPTION = (

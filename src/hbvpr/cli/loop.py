@@ -30,6 +30,9 @@ def add_parser(sub):
                    help="also report precision/recall (correct: positions within D metres, e.g. a bag's "
                         "--positions-topic)")
     p.add_argument("--save", type=Path, metavar="MAP", help="write the grown map here afterwards")
+    p.add_argument("--plot", type=Path, metavar="DIR",
+                   help="write loop_events_*.png (score per frame, decisions, threshold) and, when frames carry "
+                        "positions, loop_trajectory_*.png (route with loop-closure lines)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
     add_source_arguments(p)
@@ -70,10 +73,17 @@ def run(args) -> int:
     summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
                "contrast": default_contrast(args.sequence, args.contrast),
                "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
+    scored = None
     if args.tolerance is not None or args.gt_meters is not None:
         scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records,
                            args.exclude_recent)
         summary["accuracy"] = precision_recall(scored, threshold)
+    if args.plot:
+        from ..maps.figures import loop_figures
+
+        for path in loop_figures(m, records, threshold, args.plot, Path(str(args.source)).name,
+                                 None if scored is None else scored.correct):
+            print(f"wrote {path}", file=sys.stderr)
     print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
     if "accuracy" in summary:
         a = summary["accuracy"]

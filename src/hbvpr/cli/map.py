@@ -53,6 +53,13 @@ def add_parser(sub):
     q.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
     q.add_argument("--model", help="must be the map's model (checked)")
     q.add_argument("--json", type=Path, metavar="FILE", help='write {"queries": [...]}')
+    q.add_argument("--plot", type=Path, metavar="DIR",
+                   help="write similarity_*.png: queries x places, best match marked (maps up to 50,000 places)")
+    qg = q.add_mutually_exclusive_group()
+    qg.add_argument("--tolerance", type=int, metavar="N",
+                    help="ground truth for the figure and a top-1 line: frame numbers within N")
+    qg.add_argument("--gt-meters", type=float, metavar="D",
+                    help="ground truth for the figure and a top-1 line: positions within D metres")
     _threads(q)
     add_source_arguments(q)
     q.set_defaults(func=run_query)
@@ -158,19 +165,72 @@ def run_query(args) -> int:
     if args.sequence < 1:
         raise HbvprError(f"--sequence must be >= 1, got {args.sequence}")
     m = _open(args.map, args)
-    _, frames = frames_from_args(args.source, args, "querying")
+    source, frames = frames_from_args(args.source, args, "querying")
+    figure = _QueryFigure(m, args) if (args.plot or args.tolerance is not None or args.gt_meters is not None) else None
     out = []
-    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, args.k, args.sequence):
+    k = figure.k if figure is not None else args.k
+    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
+        if figure is not None:
+            figure.add(row, scores, ids)
+            scores, ids = scores[: args.k], ids[: args.k]
         hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
         out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
         if not args.json:
             top = hits[0] if hits else {}
             print(f"{row.get('path') or row.get('frame')}\t{top.get('id')}\t{top.get('score', float('nan')):.4f}\t"
                   f"{top.get('path') or top.get('frame')}")
+    if figure is not None:
+        figure.finish(source.label)
     if args.json:
         write_json(args.json, {"map": str(args.map), "k": args.k, "sequence": args.sequence, "queries": out})
         print(f"{len(out)} queries -> {args.json}", file=sys.stderr)
     return 0
+
+
+class _QueryFigure:
+    """Collect whole score rows and ground truth of a map query for ``--plot`` and the top-1 line."""
+
+    def __init__(self, m, args):
+        from ..maps.calibrate import PlaceTruth
+        from ..maps.figures import MAX_FIGURE_PLACES
+
+        self.m, self.args = m, args
+        self.truth = None if args.tolerance is None and args.gt_meters is None else \
+            PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters)
+        self.whole = bool(args.plot) and len(m) <= MAX_FIGURE_PLACES
+        if args.plot and not self.whole:
+            print(f"hbvpr: warning: no similarity figure for a map of {len(m)} places (at most {MAX_FIGURE_PLACES})",
+                  file=sys.stderr)
+        self.k = len(m) if self.whole else args.k
+        self.rows, self.gt, self.top_ok = [], [], []
+
+    def add(self, meta: dict, scores, ids) -> None:
+        import numpy as np
+
+        if self.whole:
+            row = np.full(len(self.m), np.nan, np.float32)
+            row[np.asarray(ids, np.int64)] = scores
+            self.rows.append(row)
+        if self.truth is not None:
+            i = len(self.top_ok)
+            if self.whole:
+                self.gt.append(self.truth.correct(self.m, i, meta, np.arange(len(self.m))))
+            self.top_ok.append(bool(len(ids)) and bool(self.truth.correct(self.m, i, meta, np.asarray(ids[:1]))[0]))
+
+    def finish(self, label: str) -> None:
+        import numpy as np
+
+        if self.top_ok:
+            print(f"top-1 correct: {sum(self.top_ok)} of {len(self.top_ok)} queries "
+                  f"({100.0 * sum(self.top_ok) / len(self.top_ok):.1f}%)")
+        if self.whole and self.rows:
+            from ..maps.figures import query_figure
+
+            gt = np.stack(self.gt) if self.gt else None
+            name = f"{Path(str(self.args.map)).stem}_{Path(label.split()[0]).name}"
+            path = query_figure(np.stack(self.rows), gt, self.args.plot, name,
+                                f"{label} against map {self.args.map} ({self.m.identity.get('name')})")
+            print(f"wrote {path}", file=sys.stderr)
 
 
 def run_calibrate(args) -> int:

@@ -190,33 +190,30 @@ def plot_loop_events(scores: np.ndarray, statuses: list[str], threshold: float |
     return path
 
 
-def plot_trajectory(xy: np.ndarray, loops: list[tuple[int, int, bool | None]], path, *, title: str) -> Path:
+def plot_trajectory(xy: np.ndarray, segments: list, path, *, title: str) -> Path:
     """Draw the route ``xy`` float ``[n_frames, 2]`` (metres) with a line per loop closure.
 
-    ``loops``: ``(frame, matched_frame, correct)``; green where correct, red where wrong, blue where no
-    ground truth says. Frames without a position (NaN) are left out.
+    ``segments``: ``((x, y) of the frame, (x, y) of the matched place, correct)``; green where correct, red
+    where wrong, blue where no ground truth says (None). Frames without a position (NaN) leave gaps.
     """
     plt = pyplot()
     path = Path(path)
     p = np.asarray(xy, dtype=np.float64)
     fig, ax = plt.subplots(figsize=(6.5, 6.5), dpi=120)
     ax.plot(p[:, 0], p[:, 1], color="0.4", lw=1.0, label="trajectory")
-    ok = wrong = unknown = 0
-    for i, j, correct in loops:
-        if not (np.isfinite(p[i]).all() and np.isfinite(p[j]).all()):
-            continue
-        colour = "tab:blue" if correct is None else ("limegreen" if correct else "red")
-        ok, wrong, unknown = ok + (correct is True), wrong + (correct is False), unknown + (correct is None)
-        ax.plot([p[i, 0], p[j, 0]], [p[i, 1], p[j, 1]], color=colour, lw=0.8, alpha=0.8)
-    for colour, label, n in (("limegreen", "loop closure, correct", ok), ("red", "loop closure, wrong", wrong),
-                             ("tab:blue", "loop closure", unknown)):
-        if n:
-            ax.plot([], [], color=colour, lw=0.8, label=f"{label} ({n})")
+    counts = {True: 0, False: 0, None: 0}
+    colours = {True: "limegreen", False: "red", None: "tab:blue"}
+    for a, b, correct in segments:
+        counts[correct] += 1
+        ax.plot([a[0], b[0]], [a[1], b[1]], color=colours[correct], lw=0.8, alpha=0.8)
+    for key, label in ((True, "loop closure, correct"), (False, "loop closure, wrong"), (None, "loop closure")):
+        if counts[key]:
+            ax.plot([], [], color=colours[key], lw=0.8, label=f"{label} ({counts[key]})")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=7)
-    save_figure(fig, path)
+    save_figure(fig, path, plt)
     return path

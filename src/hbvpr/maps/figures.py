@@ -1,0 +1,49 @@
+"""Figures of map queries and loop-closure runs (``--plot DIR``), drawn by ``vpr.plots`` from plain arrays.
+
+- ``query_figure``: ``similarity_<label>.png``, queries x map places with the ground truth and each query's
+  best place marked correct/wrong (maps of at most ``MAX_FIGURE_PLACES`` places: the whole rows are needed).
+- ``loop_figures``: ``loop_events_<label>.png`` (decision score per frame, coloured by status, threshold
+  line, wrong loops crossed when ground truth is given) and, when the frames carry positions (``x``, ``y``:
+  a ``--meta`` CSV or a bag's ``--positions-topic``), ``loop_trajectory_<label>.png`` (the route in metres,
+  one line per loop closure from the frame to its matched place, green correct / red wrong / blue unknown).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..vpr import plots
+from .calibrate import _xy
+
+MAX_FIGURE_PLACES = 50_000
+
+
+def query_figure(rows: np.ndarray, gt: np.ndarray | None, out_dir, label: str, title: str) -> Path:
+    """Write the similarity figure of a map query: ``rows`` float [n_query, n_places], ``gt`` bool or None."""
+    path = plots.plot_dir(out_dir) / f"similarity_{plots.safe_name(label)}.png"
+    return plots.plot_similarity(rows, gt, path, title=title)
+
+
+def loop_figures(m, records, threshold: float, out_dir, label: str, correct: np.ndarray | None = None) -> list[Path]:
+    """Write the loop-event figure and, with positions, the trajectory figure of a ``run_records`` run."""
+    out = plots.plot_dir(out_dir)
+    events = [rec[1] for rec in records]
+    scores = np.array([np.nan if e.score is None else e.score for e in events], np.float64)
+    statuses = [e.status for e in events]
+    n_loops = sum(s == "loop" for s in statuses)
+    title = f"{label}: {len(events)} frames, {n_loops} loop events"
+    written = [plots.plot_loop_events(scores, statuses, threshold, out / f"loop_events_{plots.safe_name(label)}.png",
+                                      title=title, correct=correct)]
+    xy = np.array([_xy(rec[0]) or (np.nan, np.nan) for rec in records], np.float64)
+    if np.isfinite(xy).all(axis=1).sum() >= 2:
+        segments = []
+        for k, e in enumerate(events):
+            if e.status == "loop" and e.id is not None:
+                place = _xy(m.meta(int(e.id)))
+                if place is not None and np.isfinite(xy[k]).all():
+                    segments.append((tuple(xy[k]), place, None if correct is None else bool(correct[k])))
+        written.append(plots.plot_trajectory(xy, segments, out / f"loop_trajectory_{plots.safe_name(label)}.png",
+                                             title=f"{label}: route and loop closures"))
+    return written
