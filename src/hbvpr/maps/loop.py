@@ -122,7 +122,8 @@ class LoopCloser:
         self._grow(n)
         slot = self._seen % self.sequence
         single = search.similarity_from_distance(m.hamming_row(code_bits, n, self._dist), m.n_bits)
-        self._ring[slot, :n] = contrast_row(single, self.contrast)
+        with search.numba_threads(m.threads):
+            self._ring[slot, :n] = contrast_row(single, self.contrast)
         self._seen += 1
         window = min(self.sequence, self._seen)
         if self.sequence > 1:
