@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import arrayio
-from ..errors import ConfigError, HbvprError
+from ..errors import ConfigError, HbvprError, printable
 from ..fileio import csv_records
 
 # VPR-Bench's GT files list windows that are not clipped at the top of the reference range
@@ -294,7 +294,7 @@ def _csv_header(row: list[str], path: Path) -> tuple[int, int, bool, bool] | Non
         return None
     if q_col is None or r_col is None:
         raise HbvprError(f"ground truth {path} line 1: a header needs a query column ({', '.join(_QUERY_COLUMNS)}) "
-                         f"and a reference column ({', '.join(_REF_COLUMNS)}), got {', '.join(row)}")
+                         f"and a reference column ({', '.join(_REF_COLUMNS)}), got {printable(', '.join(row), 120)}")
     return q_col, r_col, cells[q_col].endswith("_index"), cells[r_col].endswith("_index")
 
 
