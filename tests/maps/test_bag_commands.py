@@ -146,3 +146,19 @@ def test_bag_errors_are_one_line(bags, tmp_path):
     assert proc.returncode == 2 and "cannot read ROS bag" in proc.stderr and "Traceback" not in proc.stderr
     proc = run_cli("loop", bags["stream_list"], "--topic", TOPIC, "--threshold", "0.5", check=False)
     assert proc.returncode == 2 and "apply to ROS bags only" in proc.stderr
+
+
+@pytest.mark.slow
+def test_evaluate_takes_bags_and_their_positions(bags, tmp_path):
+    """evaluate --ref BAG --query BAG --gt-meters 5 (positions x = frame number) equals nordland_sample's +-5."""
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    run_cli("evaluate", "--method", "HB12-FN", "--dataset", "nordland_sample", "--no-cache", "-q", "--json", a)
+    run_cli("evaluate", "--method", "HB12-FN", "--ref", bags["summer_mcap"], "--query", bags["winter_bag"],
+            "--topic", TOPIC, "--positions-topic", "/odom", "--gt-meters", "5", "--no-cache", "-q", "--json", b,
+            "--plot", tmp_path / "plots")
+    ra, rb = (json.loads(p.read_text())["results"][0] for p in (a, b))
+    for key in ("tp_pct", "ep", "auc", "recall_at"):
+        assert ra[key] == rb[key], key
+    assert rb["dataset"] == "winter.bag->summer_mcap" and "m (positions" in rb["gt_rule"]
+    figure = [p for p in (tmp_path / "plots").iterdir() if p.name.startswith("similarity_")]
+    assert len(figure) == 1 and figure[0].stat().st_size > 10_000

@@ -37,8 +37,10 @@ class EvaluateConfig:
     dataset: Any = option(
         (), "built-in dataset (nordland_sample, nordland_64x32, gardens_point, sped, robotcar_seasons, nordland, "
         "old_city, combined); repeatable", short="-d", action="append", metavar="NAME", group=_SOURCE)
-    ref: Path | None = option(None, "reference (map) image folder", type=Path, metavar="DIR", group=_SOURCE)
-    query: Path | None = option(None, "query image folder", type=Path, metavar="DIR", group=_SOURCE)
+    ref: Path | None = option(None, "reference (map) images: a folder, or a ROS bag or video (frames decoded once "
+                              "into $HBVPR_CACHE/frames)", type=Path, metavar="DIR", group=_SOURCE)
+    query: Path | None = option(None, "query images: a folder, a ROS bag or a video", type=Path, metavar="DIR",
+                                group=_SOURCE)
     tolerance: int | None = option(None, "with {ref}/{query}: correct when sorted positions differ by <= N",
                                    type=int, metavar="N", group=_SOURCE)
     gt: Path | None = option(None, "ground truth: VPR-Bench ground_truth_new.npy, VPR_Tutorial GT.npz, CSV "
@@ -50,6 +52,13 @@ class EvaluateConfig:
         type=float, metavar="M", group=_SOURCE)
     gt_positions: Path | None = option(None, "CSV name,x,y (metres, e.g. UTM east/north) for the images of both "
                                        "folders", type=Path, metavar="FILE.csv", group=_SOURCE)
+    topic: str | None = option(None, "with a ROS bag as {ref}/{query}: the image topic (hbvpr bag info lists them)",
+                               metavar="TOPIC", group=_SOURCE)
+    positions_topic: str | None = option(
+        None, "with ROS bags as {ref} and {query}: odometry/pose/NavSatFix topic; with {gt_meters}, the ground "
+        "truth from these positions", metavar="TOPIC", group=_SOURCE)
+    every: int = option(1, "with a ROS bag or video as {ref}/{query}: keep every N-th frame", metavar="N",
+                        group=_SOURCE)
     vprbench: Path | None = option(None, "VPR-Bench dataset folder (ref/, query/, ground_truth_new.npy)",
                                    type=Path, metavar="DIR", group=_SOURCE)
     similarity: Path | None = option(None, "precomputed scores [n_query, n_ref], higher = more similar (needs {gt})",

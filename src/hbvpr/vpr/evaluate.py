@@ -86,8 +86,11 @@ def _resolve_datasets(config: EvaluateConfig) -> list[dsmod.Dataset]:
         return [dsmod.vprbench_dataset(c.vprbench)]
     if c.ref is None or c.query is None:
         raise ConfigError("ref and query must be given together", "ref", "query")
-    return [dsmod.custom_dataset(c.ref, c.query, tolerance=c.tolerance, gt=c.gt, gt_meters=c.gt_meters,
-                                 gt_positions=c.gt_positions)]
+    from .sources.frames_folder import folders_of_sources
+
+    ref, query, gt_positions = folders_of_sources(c)
+    return [dsmod.custom_dataset(ref, query, tolerance=c.tolerance, gt=c.gt, gt_meters=c.gt_meters,
+                                 gt_positions=gt_positions, name=f"{Path(c.query).name}->{Path(c.ref).name}")]
 
 
 @dataclass
