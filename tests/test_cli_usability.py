@@ -97,23 +97,33 @@ def test_benchmark_prints_one_table_per_run(terminal, capsys, monkeypatch, data_
     assert captured.out.count(TABLE_HEADER) == (0 if terminal else 1)
 
 
-def test_warnings_reach_the_user_as_one_line_hbvpr_messages(capsys, monkeypatch):
-    import warnings
+def test_warnings_reach_the_user_as_one_line_hbvpr_messages(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
 
-    import hbvpr.cli.models as models_cli
+    script = """
+import warnings
+import hbvpr.cli.models as models_cli
+from hbvpr.cli import main
 
-    def warn_and_list(args):
-        warnings.warn("hbvpr: something odd\n  about the input", UserWarning, stacklevel=1)
-        warnings.warn("a library's own warning", DeprecationWarning, stacklevel=1)
-        return 0
+def warn_and_list(args):
+    warnings.warn("hbvpr: something odd\\n  about the input", UserWarning, stacklevel=1)
+    warnings.warn("a library's own warning", DeprecationWarning, stacklevel=1)
+    return 0
 
-    monkeypatch.setattr(models_cli, "run_list", warn_and_list)
-    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
-    with warnings.catch_warnings():
-        warnings.simplefilter("always")
-        assert main(["models", "list"]) == 0
-    err = capsys.readouterr().err.splitlines()
-    assert err == ["hbvpr: warning: something odd about the input", "hbvpr: warning: a library's own warning"]
+models_cli.run_list = warn_and_list
+code = main(["models", "list"])
+assert warnings.formatwarning.__module__ == "warnings", "main() restores Python's format"
+raise SystemExit(code)
+"""
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = dict(os.environ, PYTHONPATH=str(src), PYTHONWARNINGS="always")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.splitlines() == ["hbvpr: warning: something odd about the input",
+                                        "hbvpr: warning: a library's own warning"]
 
 
 def test_demo_prints_one_table_ii_title(capsys):

@@ -81,18 +81,27 @@ def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
     return args
 
 
-def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    """Print a warning as one line ``hbvpr: warning: ...`` (no source path; --debug keeps Python's format)."""
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """Format a warning as one line ``hbvpr: warning: ...`` (no source path; --debug keeps Python's format)."""
     text = " ".join(str(message).split())
     text = text[len("hbvpr: "):] if text.startswith("hbvpr: ") else text
-    print(f"hbvpr: warning: {text}", file=file or sys.stderr)
+    return f"hbvpr: warning: {text}\n"
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = _parse(parser, argv)
+    previous = warnings.formatwarning
     if not common.debug_requested(args):
-        warnings.showwarning = _show_warning
+        warnings.formatwarning = _format_warning  # restored below: main() may run inside a program
+    try:
+        return _run(args)
+    finally:
+        warnings.formatwarning = previous
+
+
+def _run(args: argparse.Namespace) -> int:
+    """Run the parsed subcommand; HbvprError/ConfigError/unexpected errors become one-line messages."""
     try:
         common.apply(args)
         return int(args.func(args) or 0)
