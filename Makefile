@@ -16,7 +16,7 @@ endif
 export HBVPR_CACHE ?= $(abspath .cache/hbvpr)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 
-.PHONY: demo test test-boundscheck install clean fuzz
+.PHONY: demo test test-boundscheck install clean fuzz lce-venv
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -31,10 +31,22 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/hbvpr demo
 
-test: $(STAMP)
+LCE_VENV := .venv-lce
+LCE_STAMP := $(LCE_VENV)/.installed
+export HBVPR_LCE_PYTHON ?= $(abspath $(LCE_VENV)/bin/python)
+
+test: $(STAMP) $(LCE_STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 	$(MAKE) test-boundscheck
+
+# LCE's own interpreter for the export test: its 0.16 wheels need numpy < 2, so it gets its own venv.
+$(LCE_STAMP):
+	$(PY) -m venv $(LCE_VENV)
+	$(LCE_VENV)/bin/pip install -q 'numpy<2' 'larq-compute-engine==0.16.0'
+	touch $(LCE_STAMP)
+
+lce-venv: $(LCE_STAMP)
 
 # Golden bit-exactness with numba's bounds checks on (both kernel paths, 1 and 2 threads), its own numba
 # cache (bounds-checked code must not mix with the normal cache). A subset of the models keeps it short:
@@ -52,4 +64,4 @@ fuzz: $(STAMP)
 	OPENCV_LOG_LEVEL=OFF $(BIN)/python tests/fuzz/atheris_readers.py $(FUZZ_TARGET) $(FUZZ_SECONDS)
 
 clean:
-	rm -rf $(VENV) .cache .import_linter_cache build *.egg-info src/*.egg-info
+	rm -rf $(VENV) $(LCE_VENV) .cache .import_linter_cache build *.egg-info src/*.egg-info
