@@ -60,17 +60,24 @@ def amx_bconv_pool(x_i8, conv, tr, pool, ep):
         m0 = r0 * wp
         tile_config(cfg)
         for pair in range(o_ch // 32):
-            for mb in range(0, blocks, 2):
-                tile_zero(0)
-                tile_zero(1)
-                tile_zero(2)
-                tile_zero(3)
-                for ky in range(kh):
+            for ky in range(kh):  # B tiles of (pair, ky) stay in L1 while every pixel block uses them
+                b_off = np.int64((pair * kh + ky) * n_chunks * 2048)
+                for mb in range(0, blocks, 2):
+                    c_off = np.int64((mb * 16 * o_ch + pair * 32) * 4)
+                    if ky == 0:
+                        tile_zero(0)
+                        tile_zero(1)
+                        tile_zero(2)
+                        tile_zero(3)
+                    else:
+                        tile_load(0, acc, c_off, c_stride)
+                        tile_load(1, acc, c_off + 64, c_stride)
+                        tile_load(2, acc, c_off + a_second * out_b, c_stride)
+                        tile_load(3, acc, c_off + a_second * out_b + 64, c_stride)
                     q0 = m0 + mb * 16 + ky * wp  # data pixel of the first tile's first row
                     q1 = q0 + a_second
                     off0 = np.int64(q0 * c - 32 * (q0 & 1) + (q0 & 1) * length) if split else np.int64(q0 * c)
                     off1 = np.int64(q1 * c - 32 * (q1 & 1) + (q1 & 1) * length) if split else np.int64(q1 * c)
-                    b_off = np.int64((pair * kh + ky) * n_chunks * 2048)
                     for j in range(n_chunks):
                         tile_load(4, img, off0 + j * 64, a_stride)
                         tile_load(6, b_flat, b_off + j * 2048, np.int64(64))
@@ -80,11 +87,10 @@ def amx_bconv_pool(x_i8, conv, tr, pool, ep):
                         tile_load(5, img, off1 + j * 64, a_stride)
                         tile_dpbssd(2, 5, 6)
                         tile_dpbssd(3, 5, 7)
-                c_off = np.int64((mb * 16 * o_ch + pair * 32) * 4)
-                tile_store(0, acc, c_off, c_stride)
-                tile_store(1, acc, c_off + 64, c_stride)
-                tile_store(2, acc, c_off + a_second * out_b, c_stride)
-                tile_store(3, acc, c_off + a_second * out_b + 64, c_stride)
+                    tile_store(0, acc, c_off, c_stride)
+                    tile_store(1, acc, c_off + 64, c_stride)
+                    tile_store(2, acc, c_off + a_second * out_b, c_stride)
+                    tile_store(3, acc, c_off + a_second * out_b + 64, c_stride)
         tile_release()
         pool_ints_row(acc, wp, r0, pool, py, mult, bias, take_min, qm, lohi, res_row)
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
