@@ -9,11 +9,14 @@ results are bit-identical with one instruction per MAC instead of two (``product
 
 Register blocking: per output row, kernel row ky is the outer loop, so its weights [KW*I, O] (12.7 KB
 for FloppyNet) stay in L1 while every pixel of the row uses them; ``PIX`` output pixels are computed
-together (each weight vector load serves PIX pixels, each input broadcast all O/16 vectors), four taps
-per statement (one accumulator load and store per four taps, the sum in order; 8 or 11 taps per
-statement measured no faster). A kernel row's taps of pixel ox are the KW*I contiguous floats
-of input row oy*sh + ky at ox*sw*I, whatever the stride. The per-pixel accumulators of the row
-(``acc`` [OW + PIX, O], the extra rows absorb a last partial block) carry the sum from one ky to the next.
+together (each weight vector load serves PIX pixels, each input broadcast all O/16 vectors), ``TAPS``
+= 3 taps per statement (one accumulator load and store per three taps, the sum in order). Three, not
+four: the 4 x 3 broadcast inputs, 3 weight vectors and the accumulator fit the 32 zmm registers (four
+taps spilled five broadcasts to the stack: one more load per FMA), and FloppyNet's 33 taps per kernel
+row leave no one-tap tail (one accumulator load and store per FMA); 8 or 11 taps were slower. A kernel
+row's taps of pixel ox are the KW*I contiguous floats of input row oy*sh + ky at ox*sw*I, whatever
+the stride. The per-pixel accumulators of the row (``acc`` [OW + PIX, O], the extra rows absorb a last
+partial block) carry the sum from one ky to the next.
 """
 
 from __future__ import annotations
@@ -24,26 +27,26 @@ from numba import njit, prange
 from .jit import JIT, pkernel
 
 PIX = 4  # output pixels per block
+TAPS = 3  # taps per statement (``_taps3``)
 
 
 @njit(inline="always", **JIT)
-def _taps4(row, b0, b1, b2, b3, wrow, j, a0, a1, a2, a3):
-    """Add taps j..j+3 of four pixels (inputs row[b_p + j ..]) to a0..a3 [O], in order."""
+def _taps3(row, b0, b1, b2, b3, wrow, j, a0, a1, a2, a3):
+    """Add taps j..j+2 of four pixels (inputs row[b_p + j ..]) to a0..a3 [O], in order."""
     o_ch = a0.shape[0]
-    u0, u1, u2, u3 = row[b0 + j], row[b0 + j + 1], row[b0 + j + 2], row[b0 + j + 3]
-    v0, v1, v2, v3 = row[b1 + j], row[b1 + j + 1], row[b1 + j + 2], row[b1 + j + 3]
-    s0, s1, s2, s3 = row[b2 + j], row[b2 + j + 1], row[b2 + j + 2], row[b2 + j + 3]
-    t0, t1, t2, t3 = row[b3 + j], row[b3 + j + 1], row[b3 + j + 2], row[b3 + j + 3]
+    u0, u1, u2 = row[b0 + j], row[b0 + j + 1], row[b0 + j + 2]
+    v0, v1, v2 = row[b1 + j], row[b1 + j + 1], row[b1 + j + 2]
+    s0, s1, s2 = row[b2 + j], row[b2 + j + 1], row[b2 + j + 2]
+    t0, t1, t2 = row[b3 + j], row[b3 + j + 1], row[b3 + j + 2]
     w0 = wrow[j]
     w1 = wrow[j + 1]
     w2 = wrow[j + 2]
-    w3 = wrow[j + 3]
     for o in range(o_ch):
-        f0, f1, f2, f3 = w0[o], w1[o], w2[o], w3[o]
-        a0[o] = (((a0[o] + u0 * f0) + u1 * f1) + u2 * f2) + u3 * f3
-        a1[o] = (((a1[o] + v0 * f0) + v1 * f1) + v2 * f2) + v3 * f3
-        a2[o] = (((a2[o] + s0 * f0) + s1 * f1) + s2 * f2) + s3 * f3
-        a3[o] = (((a3[o] + t0 * f0) + t1 * f1) + t2 * f2) + t3 * f3
+        f0, f1, f2 = w0[o], w1[o], w2[o]
+        a0[o] = ((a0[o] + u0 * f0) + u1 * f1) + u2 * f2
+        a1[o] = ((a1[o] + v0 * f0) + v1 * f1) + v2 * f2
+        a2[o] = ((a2[o] + s0 * f0) + s1 * f1) + s2 * f2
+        a3[o] = ((a3[o] + t0 * f0) + t1 * f1) + t2 * f2
 
 
 @njit(inline="always", **JIT)
@@ -92,9 +95,9 @@ def _conv2d(xpad, weights_t, bias, stride_h, stride_w, out):
                 a2 = acc[ox0 + 2]
                 a3 = acc[ox0 + 3]
                 j = 0
-                while j + 4 <= kk:
-                    _taps4(row, b0, b1, b2, b3, wrow, j, a0, a1, a2, a3)
-                    j += 4
+                while j + TAPS <= kk:
+                    _taps3(row, b0, b1, b2, b3, wrow, j, a0, a1, a2, a3)
+                    j += TAPS
                 while j < kk:
                     _tap1(row, b0, b1, b2, b3, wrow, j, a0, a1, a2, a3)
                     j += 1
