@@ -28,7 +28,8 @@ def amx_bconv_pool(x_i8, conv, tr, pool, ep):
     output tiles at a time: each loaded A or B tile serves two TDPBSSD; kernel row ky outside the pixel
     blocks, so the (channel pair, ky) slice of B tiles, 16 KB for HB12-FN's conv2, is read from L1 by
     every block, the C tiles reloaded from the row's int32 buffer per ky) and stored as int32 dots
-    [band pixels, O]; the pool then takes T(min) or T(max) of the window's dots (``OutTransform`` tr with q_scale -1, q_offset K: x = K - dot).
+    [band pixels, O]; the pool then takes T(min) or T(max) of the window's dots (``OutTransform`` tr
+    with q_scale -1, q_offset K: x = K - dot).
     x_i8 int8 [N, P, L] from ``unpack_pm1``.
     """
     n_img = x_i8.shape[0]
