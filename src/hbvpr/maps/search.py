@@ -94,16 +94,18 @@ def _topk_blocks(queries, codes, block, out_d, out_i):
 @njit(parallel=True, cache=True)
 def _sequence_scores(ring, newest, m, n, out):
     length = ring.shape[0]
-    for r in prange(n):
-        acc = 0.0
-        c = 0
+    n_chunks = max(1, min(64, n // 2048))
+    for ch in prange(n_chunks):
+        a = n * ch // n_chunks
+        e = n * (ch + 1) // n_chunks
+        acc = np.zeros(e - a, np.float64)
         for j in range(m):  # oldest frame first, as vpr.sequence sums j = 0 .. L-1
             i = m - 1 - j
-            if i > r:
-                continue
-            acc += np.float64(ring[(newest - i) % length, r - i])
-            c += 1
-        out[r] = np.float32(acc / c)
+            src = ring[(newest - i) % length]
+            for r in range(max(a, i), e):  # contiguous: place r of this frame's row is r - i
+                acc[r - a] += src[r - i]
+        for r in range(a, e):
+            out[r] = np.float32(acc[r - a] / min(m, r + 1))
 
 
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
