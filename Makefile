@@ -52,7 +52,7 @@ lce-venv: $(LCE_STAMP)
 # cache (bounds-checked code must not mix with the normal cache). A subset of the models keeps it short:
 # HB1-FN (one packed word), HB12-FN (two words) and FloppyNet (the float conv), all 11 golden inputs.
 test-boundscheck: $(STAMP)
-	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=$(abspath .cache/numba-boundscheck) $(BIN)/python -m pytest -q \
+	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=$(abspath .cache/numba-boundscheck) $(BIN)/python -m pytest \
 		tests/engine/test_engine_lce_golden.py -k "forward_is_bit_exact and (HB1-FN or HB12-FN or FloppyNet)"
 
 # Coverage-guided fuzzing of the readers (atheris) for FUZZ_SECONDS; prints cases/s. FUZZ_TARGET: hbvpr,
