@@ -48,12 +48,12 @@ $(LCE_STAMP):
 
 lce-venv: $(LCE_STAMP)
 
-# Golden bit-exactness with numba's bounds checks on (both kernel paths, 1 and 2 threads), its own numba
-# cache (bounds-checked code must not mix with the normal cache). A subset of the models keeps it short:
-# HB1-FN (one packed word), HB12-FN (two words) and FloppyNet (the float conv), all 11 golden inputs.
+# Golden bit-exactness with numba's bounds checks on: every golden test (all 7 models x 11 inputs, both
+# kernel paths, 1 and 2 threads, intermediates, describe), its own numba cache (bounds-checked code must
+# not mix with the normal cache). About 90 s on 2 cores with an empty cache.
 test-boundscheck: $(STAMP)
 	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=$(abspath .cache/numba-boundscheck) $(BIN)/python -m pytest \
-		tests/engine/test_engine_lce_golden.py -k "forward_is_bit_exact and (HB1-FN or HB12-FN or FloppyNet)"
+		tests/engine/test_engine_lce_golden.py
 
 # Coverage-guided fuzzing of the readers (atheris) for FUZZ_SECONDS; prints cases/s. FUZZ_TARGET: hbvpr,
 # tflite, gt, image or all. Crashing inputs are written as crash-* in the current folder.
