@@ -106,8 +106,18 @@ def hb_ints_wide():
     return EngineGraph("ints-wide", (39, 43, 3), ops)
 
 
+def hb_table():
+    """HB12-like: 36 depthwise channels (the last sign word's 4 bits go through the threshold table)."""
+    return hb_like(d=12, c2=48)
+
+
+def hb_pure_table():
+    """HB1-like: 3 depthwise channels (the one sign word is looked up whole)."""
+    return hb_like(d=1, c2=32)
+
+
 @pytest.mark.parametrize("make", [hb_like, floppy_like, odd_chain, dw_quant_then_conv, hb_ints_signed,
-                                  hb_ints_wide])
+                                  hb_ints_wide, hb_table, hb_pure_table])
 @pytest.mark.parametrize("threads,fuse_stages", [(1, False), (2, False), (1, True)])
 def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
     graph = make()
@@ -125,16 +135,19 @@ def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
         assert np.array_equal(got, want)
 
 
-def test_first_stage_stores_small_ints_when_a_pool_and_sign_follow():
-    # the 1x1 bconv's clamp(2*popc) crosses the stage boundary as uint8 (int16 when 2K > 255), not float
-    for make, dtype in ((hb_like, np.uint8), (hb_ints_wide, np.int16)):
+def test_first_stage_stores_pre_pool_signs_when_a_pool_and_sign_follow():
+    # one bit per 1x1-bconv channel crosses the stage boundary (int32 words), only for the conv pixels the
+    # pool reads: hb_like's 47x47 input -> 10x10 conv -> 5x5 VALID 2x2 pool reads all 10x10; hb_ints_wide's
+    # 39x43 -> 8x9 conv -> 4x4 pool reads 8x8; hb_ints_signed's 29x26 -> 15x13 conv, SAME 3x3/2 pool reads every cell
+    for make, shape in ((hb_like, (2, 10, 10, 2)), (hb_ints_wide, (2, 8, 8, 2)), (hb_ints_signed, (2, 15, 13, 2)),
+                        (hb_table, (2, 10, 10, 2))):
         for parallel in (True, False):
             plan = Plan(make(), 2, parallel=parallel)
             step = plan.steps[0]
             cells = [c.cell_contents for c in step.run.__closure__]
             cells += [a for c in cells if isinstance(c, tuple) for a in c]  # the bound kernel's arguments
-            ints = [c for c in cells if isinstance(c, np.ndarray) and c.ndim == 4]
-            assert [a.dtype for a in ints] == [dtype], make.__name__
+            signs = [c for c in cells if isinstance(c, np.ndarray) and c.ndim == 4]
+            assert [(a.dtype, a.shape) for a in signs] == [(np.int32, shape)], make.__name__
             assert step.stage == "first" and plan.steps[1].stage == "rest"
 
 

@@ -46,7 +46,7 @@ class EngineModel:
 
     ``fuse_stages=True`` lets kernel fusion cross the first/rest stage boundary (HB-DS's 1x1 binary
     conv is then timed together with pool1/bn2 as a "first" step). Since the default plan passes the
-    1x1 conv's small integers across the boundary (see runner.py) it is no faster for HB12-FN.
+    1x1 conv's pre-pool sign bits across the boundary (see runner.py) it is no faster for HB12-FN.
     ``use_amx``: run the binary convs on Intel AMX int8 tiles (``engine/kernels/amx/``) where the CPU and OS
     allow it (None, the default: whenever available; False: always the AVX-512/popcount kernels).
     Results are identical either way.

@@ -8,9 +8,9 @@ binary conv then runs inside the pool1 step, whose stage is reported as ``"first
 (all exact, see ``engine/kernels/``):
 
 - ``depthwise_conv2d -> quantize [-> bconv2d 1x1 stride 1]``  (the HB-DS first stage); when a
-  ``max_pool2d [-> mul] [-> add] -> quantize`` follows, the first stage stores the bconv's small
-  integers clamp(2*popc) and the pool step pools those and applies the bconv's float transform
-  (exact: the transform is monotone per channel; 4x fewer bytes cross the stage boundary)
+  ``max_pool2d [-> mul] [-> add] -> quantize`` follows, the first stage stores one sign bit per
+  channel, a popcount threshold that folds the bconv's transform, the batch norm and the sign, and the
+  pool step ORs those bits per window (exact: the chain is monotone per channel; ``first_stage``)
 - ``bconv2d -> max_pool2d [-> mul] [-> add] [-> quantize]``  (only the pooled pixels are computed)
 - ``max_pool2d [-> mul] [-> add] [-> quantize]``
 - ``mul [-> add]``
@@ -29,6 +29,7 @@ from ..ir.graph import EngineGraph
 from .kernels import amx
 from .kernels.conv2d import products_exact
 from .kernels.jit import entry_point
+from .kernels.first_stage import sign_thresholds
 from .kernels.params import AmxConv, BConvGeom, Depthwise, epilogue, out_transform
 from .ops import (bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry,
                   pool_params)
@@ -69,7 +70,7 @@ class _Tensor:
     def __init__(self, array, h, w, c, packed=False, top=0, left=0):
         self.array, self.h, self.w, self.c = array, h, w, c
         self.packed, self.top, self.left = packed, top, left
-        self.transform = None  # (mult', bias', use_min) when array holds a 1x1 bconv's clamp(2*popc) ints
+        self.signs_inv = None  # int32 [words] when array holds the first stage's pre-pool signs
 
 
 class Plan:
@@ -243,21 +244,29 @@ class Plan:
         return self._bn_tail(j)[3]
 
     def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, dw: Depthwise, pt: int, pl: int, oh: int, ow: int):
-        """Step for depthwise -> quantize -> 1x1 bconv storing clamp(2*popc) (pooled and transformed next)."""
+        """Step for depthwise -> quantize -> 1x1 bconv storing its pre-pool signs (pooled by an OR next).
+
+        The pool -> [mul] -> [add] -> quantize that follows (``_pools_to_bits``) is folded into per-channel
+        popcount thresholds (``first_stage.sign_thresholds``); the pool step ORs the stored signs.
+        """
         k = self.kernels
         op = self.ops[i]
-        fb = b.arrays["filter_bits"]
-        filt = bconv_filter_t(fb)
+        filt = bconv_filter_t(b.arrays["filter_bits"])
         m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
                                                 b.params["channels_in"], b.params["activation"])
-        dtype = np.uint8 if hi <= 255 else np.int16 if hi <= 32767 else np.int32
-        ints = np.zeros((self.batch, oh, ow, fb.shape[0]), dtype)
-        tr = out_transform(m2, b2, lo, hi, q_scale=1)  # q = the stored clamp(2*popc)
+        pop = self.ops[i + 3]
+        pp = pool_params(oh, ow, pop.params["filter"], pop.params["stride"], pop.params["padding"])
+        _, scale, shift, _ = self._bn_tail(i + 3)
+        filt2, thr, inv = sign_thresholds(filt, dw.weights.shape[2], m2, b2, lo, hi, scale, shift)
+        uh = min(oh, (pp.oh - 1) * pp.sh - pp.pad_top + pp.fh)  # the conv rows/columns the pool reads
+        uw = min(ow, (pp.ow - 1) * pp.sw - pp.pad_left + pp.fw)
+        signs = np.zeros((self.batch, uh, uw, inv.shape[0]), np.int32)
         src = self._source(cur)
 
-        self._add([op, *self.ops[i + 1:i + 3]], _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, ow, filt, tr, ints))
-        out = _Tensor(ints, oh, ow, fb.shape[0])
-        out.transform = tr  # y = T(x) of the ints, monotone per channel (see kernels/first_stage.py)
+        self._add([op, *self.ops[i + 1:i + 3]],
+                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, signs))
+        out = _Tensor(signs, oh, ow, filt.shape[1])
+        out.signs_inv = inv  # pre-pool signs (see kernels/first_stage.py): the pool ORs and XORs inv
         return i + 3, out
 
     def _conv2d(self, i: int, cur: _Tensor):
@@ -368,10 +377,9 @@ class Plan:
         pp = pool_params(cur.h, cur.w, op.params["filter"], op.params["stride"], op.params["padding"])
         tail, scale, shift, do_quant = self._bn_tail(i)
         src = self._source(cur)
-        if cur.transform is not None:  # pooled ints of a fused 1x1 bconv (do_quant: see _pools_to_bits)
-            out, ep = self._pool_output(i + len(tail), pp.oh, pp.ow, cur.c, scale, shift, True)
-            x, tr = cur.array, cur.transform
-            self._add([op, *tail], _bind(k.pool_ints, x, pp, tr, ep))
+        if cur.signs_inv is not None:  # pre-pool signs of the first stage (bn folded in: see _pools_to_bits)
+            out = self._bits_buffer(i + len(tail), pp.oh, pp.ow, cur.c)
+            self._add([op, *tail], _bind(k.pool_signs, cur.array, pp, cur.signs_inv, out.array, out.top, out.left))
             return i + 1 + len(tail), out
         if do_quant:
             out, ep = self._pool_output(i + len(tail), pp.oh, pp.ow, cur.c, scale, shift, True)

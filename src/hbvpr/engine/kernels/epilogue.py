@@ -1,10 +1,10 @@
 """The one epilogue of every fused kernel: pool -> [mul] -> [add] -> sign-pack or store.
 
 Pooled values arrive in two ways: as floats (``pool_pixel`` over a float tensor, or the popcount bconv's
-running max of its transformed cells) or as integers held per conv pixel (the first stage's stored
-clamp(2*popc), the AMX kernel's dot products), pooled by ``pool_ints_row`` through the monotone
+running max of its transformed cells) or as integers held per conv pixel (the AMX kernel's dot products), pooled by ``pool_ints_row`` through the monotone
 ``OutTransform`` (params.py). Either way ``finish_row`` applies the ``Epilogue`` to each pooled row. The kernels here are
-the unfused pool / batch-norm / sign-pack ops and the pooled-ints step of the HB-DS first stage.
+the unfused pool / batch-norm / sign-pack ops and the pool step of the HB-DS first stage's pre-pool
+signs (``pool_signs``: an OR per window, see ``first_stage``).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from numba import njit, prange
 
 from .jit import FLT_LOWEST, FLT_MIN, JIT, ftz, pkernel
-from .params import EpMode, QMap
+from .params import EpMode
 
 
 @njit(inline="always", **JIT)
@@ -209,20 +209,34 @@ def max_pool(x, pool, ep):
 
 
 @pkernel
-def pool_ints(xs, pool, tr, ep):
-    """Max-pool of T(q) over stored integers xs [N,H,W,O] (the first stage's clamp(2*popc)) -> ``Epilogue``.
+def pool_signs(cs, pool, inv, dst, dst_top, dst_left):
+    """Max-pool -> [mul] -> [add] -> sign-pack through the first stage's pre-pool signs (``first_stage``).
 
-    Per channel the pooled value is T(max q) or T(min q) (``OutTransform`` tr, q_scale 1, offset 0).
+    cs int32 [N, UH, UW, words] (packed c per conv pixel, covering every cell a window reads), ``Pool``,
+    inv int32 [words]: dst[n, py + dst_top, px + dst_left, w] = (OR over window cells of cs[..., w]) ^ inv[w].
     """
-    n_img, h, w, c = xs.shape
-    mult, bias, take_min, (x_lo, x_hi, q_scale, q_offset) = tr
-    scale, shift, out, dst, (do_mul, do_add, do_quant, dst_top, dst_left) = ep
+    n_img, uh, uw, words = cs.shape
     for t in prange(n_img * pool.oh):
         n = t // pool.oh
-        oy = t % pool.oh
-        qm = QMap(x_lo, x_hi, q_scale, q_offset)  # (numba's parfors: no nested tuple args)
-        mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)
-        lohi = np.empty((2, c), np.int32)
-        res_row = np.empty((pool.ow, c), np.float32)
-        pool_ints_row(xs[n].reshape(h * w, c), w, 0, pool, oy, mult, bias, take_min, qm, lohi, res_row)
-        finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, oy)
+        py = t % pool.oh
+        src = cs[n].reshape(uh * uw * words)
+        out = dst[n, py + dst_top].reshape(dst.shape[2] * words)
+        y0 = py * pool.sh - pool.pad_top
+        ya, yb = max(y0, 0), min(y0 + pool.fh, pool.in_h)
+        for px in range(pool.ow):
+            x0 = px * pool.sw - pool.pad_left
+            xa, xb = max(x0, 0), min(x0 + pool.fw, pool.in_w)
+            d = np.uint64((px + dst_left) * words)
+            if yb - ya == 2 and xb - xa == 2:  # the paper's 2x2 window, inside: four cells, no loops
+                a = np.uint64((ya * uw + xa) * words)
+                b = a + np.uint64(uw * words)
+                e = np.uint64(words)
+                for wd in range(np.uint64(words)):
+                    out[d + wd] = (src[a + wd] | src[a + e + wd] | src[b + wd] | src[b + e + wd]) ^ inv[wd]
+                continue
+            for wd in range(words):
+                acc = np.int32(0)
+                for y in range(ya, yb):
+                    for x in range(xa, xb):
+                        acc |= src[np.uint64((y * uw + x) * words + wd)]
+                out[d + np.uint64(wd)] = acc ^ inv[wd]

@@ -1,75 +1,191 @@
-"""The HB-DS first stage in one kernel: depthwise conv -> sign-pack -> 1x1 binary conv, per tile.
+"""The HB-DS first stage in one kernel: depthwise conv -> sign-pack -> 1x1 binary conv -> pre-pool signs.
 
-The stage stores the 1x1 binary conv's clamped popcount term x = clamp(2*popc, x_lo, x_hi) (small
-integers) instead of its float output y = T(x) = f32(f32(x)*mult' + bias'). T is monotone per channel
-(non-decreasing for mult' >= 0, non-increasing for mult' < 0; float rounding keeps order), so
-max-pooling y equals T(max x) or T(min x) exactly: the next step (``epilogue.pool_ints``) pools the
-integers, then applies T, batch norm and the sign. A quarter of the bytes of the float tensor cross
-the stage boundary.
+When the 1x1 binary conv feeds max-pool -> [mul] -> [add] -> quantize, the whole chain from its popcount
+p to the quantized bit is monotone per channel o: the conv's transform y = T(clamp(2p, x_lo, x_hi)) is
+monotone in p, and the sign s = [bn(y) <= -FLT_MIN] (bn = ftz, mul, ftz, add, ftz, float rounding
+keeps order) is monotone in y, non-decreasing (``inv[o] = 0``) or non-increasing (``inv[o] = 1``). So
+the bit of the pooled value is s(max_w y_w) = OR_w s(y_w) (inv 0) or AND_w s(y_w) (inv 1), and
+c(p) = s ^ inv is a threshold of p: c = [p >= t] or c = [W - p >= t'] (W = 32*words bits), the latter
+the same threshold on popcount(bits XOR ~filt). ``sign_thresholds`` tabulates the exact float chain
+(the pool step's own ``transform_q``/``scale_shift_pixel``) once per plan; the first stage stores the
+packed c per conv pixel and the pool step ORs c over each window and XORs inv
+(``epilogue.pool_signs``): one 32-bit word crosses the stage boundary per 32 channels and pixel.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
+from numba import njit, prange
 
 from .depthwise import DW_TILE, dw_any_tile, pack_tile
-from .jit import pkernel, popcount
+from .epilogue import transform_q
+from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import fill_band
+from .params import QMap
+from .simd import ge_mask16, popc_ge_mask16
+
+TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
+
+
+@njit(**JIT)
+def _signs_of_p(mult, bias, x_lo, x_hi, scale, shift, do_mul, do_add, n_p, out):
+    """out[o, p] = y[o, p] and the sign [bn(y) <= -FLT_MIN] for p = 0 .. n_p-1: the pool step's float chain.
+
+    y = transform_q(clamp(2p, x_lo, x_hi)) (q_scale 1), bn = ftz, [ftz(v*scale)], [ftz(v+shift)].
+    """
+    qm = QMap(np.float32(x_lo), np.float32(x_hi), np.float32(1), np.float32(0))
+    for o in range(mult.shape[0]):
+        for p in range(n_p):
+            y = transform_q(mult, bias, qm, o, 2 * p)
+            v = ftz(y)
+            if do_mul:
+                v = ftz(v * scale[o])
+            if do_add:
+                v = ftz(v + shift[o])
+            out[0, o, p] = y
+            out[1, o, p] = np.float32(1.0) if v <= -FLT_MIN else np.float32(0.0)
+
+
+def sign_thresholds(filt: np.ndarray, channels: int, mult, bias, x_lo: int, x_hi: int, scale, shift):
+    """Return (filt', thr int32 [R, O], inv int32 [words_out]) for ``depthwise_bconv1x1``/``pool_signs``.
+
+    filt int32 [words, O] (``bconv_filter_t`` of the 1x1 filter), ``channels`` the binary input channels,
+    mult/bias the conv's transform, x_lo/x_hi its clamp, scale/shift the following batch norm (None to
+    skip). The stored bit of output channel o is c = [sum_w popcount(b_w ^ filt'[w, o]) >= thr[0, o]];
+    when the last word holds nb <= TABLE_BITS channels, R = 2^nb and that word is looked up instead:
+    c = [sum_{w < words-1} popcount(b_w ^ filt'[w, o]) >= thr[b_last, o]]. Bit o of inv is inv[o].
+    """
+    words, o_ch = filt.shape
+    n_bits = 32 * words
+    f32 = np.float32
+    one = np.ones(1, f32)
+    ys = np.empty((2, o_ch, n_bits + 1), f32)
+    _signs_of_p(np.ascontiguousarray(mult, f32), np.ascontiguousarray(bias, f32), x_lo, x_hi,
+                one if scale is None else scale, one if shift is None else shift, scale is not None,
+                shift is not None, n_bits + 1, ys)
+    filt2 = filt.astype(np.int64) & 0xFFFFFFFF
+    t = np.empty(o_ch, np.int64)
+    inv_bits = np.zeros(o_ch, bool)
+    for o in range(o_ch):
+        y, s = ys[0, o], ys[1, o] > 0
+        on, off = np.flatnonzero(s), np.flatnonzero(~s)
+        inv = len(on) > 0 and len(off) > 0 and y[on[0]] < y[off[0]]  # s non-increasing in y: pool = AND
+        c = s ^ inv
+        p = np.arange(n_bits + 1)
+        if np.all(c[1:] >= c[:-1]):  # c = [p >= t]
+            nz = np.flatnonzero(c)
+            t[o] = nz[0] if len(nz) else n_bits + 1
+        elif np.all(c[1:] <= c[:-1]):  # c = [p <= t0] = [W - p >= W - t0]: complement the filter column
+            t[o] = n_bits - np.flatnonzero(c)[-1]
+            filt2[:, o] ^= 0xFFFFFFFF
+            p = n_bits - p
+        else:  # pragma: no cover - impossible (monotone chain); a guard for the plan
+            raise AssertionError(f"first stage: sign of channel {o} is not monotone in the popcount")
+        if not np.array_equal(c, p >= t[o]):  # pragma: no cover - the same guard
+            raise AssertionError(f"first stage: threshold of channel {o} does not reproduce its signs")
+        inv_bits[o] = inv
+    nb = channels - 32 * (words - 1)
+    if nb <= TABLE_BITS:
+        last = filt2[words - 1]
+        v = np.arange(1 << nb)[:, None]
+        thr = t[None, :] - _popcount64((v ^ last[None, :]) & 0xFFFFFFFF)
+    else:
+        thr = t[None, :]
+    wo = (o_ch + 31) // 32
+    inv = np.zeros(wo, np.int64)
+    for o in np.flatnonzero(inv_bits):
+        inv[o // 32] |= 1 << (o % 32)
+    to_i32 = lambda a: np.ascontiguousarray(a.astype(np.uint32).view(np.int32))  # noqa: E731
+    return to_i32(filt2), np.ascontiguousarray(thr, np.int32), to_i32(inv)
+
+
+def _popcount64(a: np.ndarray) -> np.ndarray:
+    a = a.astype(np.uint64)
+    return np.array([bin(int(v)).count("1") for v in a.ravel()], np.int64).reshape(a.shape)
+
+
+@njit(**JIT)
+def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
+    """dst[n, oy, ox, :] = packed c of each conv pixel of a tile (flat positions l0 + li, li < bits.shape[1]).
+
+    bit o = [sum_w popcount(bits[w, li] ^ filt[w, o]) >= thr] (``sign_thresholds``; the last word looked up
+    in thr's rows when it has more than one), 16 channels per ``simd`` mask; pixels outside dst skipped.
+    popc int32 [O] scratch (several summed words only). No array views in the pixel loop (no refcounts).
+    """
+    words, o_ch = filt.shape
+    uh, uw = dst.shape[1], dst.shape[2]
+    table = thr.shape[0] > 1
+    n_sum = words - 1 if table else words
+    n16 = o_ch // 16
+    last = words - 1
+    oy = l0 // row_len
+    ox = l0 % row_len - 1
+    for li in range(bits.shape[1]):
+        ox += 1
+        if ox == row_len:
+            ox = 0
+            oy += 1
+        if oy >= uh or ox >= uw:
+            continue
+        ri = bits[last, li] if table else 0  # the thresholds row
+        r0 = ri * o_ch  # its flat offset
+        if n16 % 2 == 0 and o_ch % 16:
+            dst[n, oy, ox, n16 // 2] = 0  # the remainder word is only ORed into below
+        if n_sum == 1:  # one popcount per channel (HB12's 36 channels: word 0, word 1 in the table)
+            b0 = bits[0, li]
+            for g in range(0, n16 - 1, 2):
+                m = popc_ge_mask16(filt, 16 * g, thr, r0 + 16 * g, b0)
+                m |= popc_ge_mask16(filt, 16 * g + 16, thr, r0 + 16 * g + 16, b0) << 16
+                dst[n, oy, ox, g // 2] = np.int32(m)
+            if n16 % 2:
+                dst[n, oy, ox, n16 // 2] = popc_ge_mask16(filt, 16 * n16 - 16, thr, r0 + 16 * n16 - 16, b0)
+            for o in range(16 * n16, o_ch):
+                if popcount(b0 ^ filt[0, o]) >= thr[ri, o]:
+                    dst[n, oy, ox, o // 32] |= np.int32(1) << np.int32(o % 32)
+            continue
+        for o in range(o_ch):
+            popc[o] = 0
+        for w in range(n_sum):
+            b = bits[w, li]
+            for o in range(o_ch):
+                popc[o] += popcount(b ^ filt[w, o])
+        for g in range(0, n16 - 1, 2):
+            m = ge_mask16(popc, 16 * g, thr, r0 + 16 * g) | (ge_mask16(popc, 16 * g + 16, thr, r0 + 16 * g + 16) << 16)
+            dst[n, oy, ox, g // 2] = np.int32(m)
+        if n16 % 2:
+            dst[n, oy, ox, n16 // 2] = ge_mask16(popc, 16 * n16 - 16, thr, r0 + 16 * n16 - 16)
+        for o in range(16 * n16, o_ch):
+            if popc[o] >= thr[ri, o]:
+                dst[n, oy, ox, o // 32] |= np.int32(1) << np.int32(o % 32)
 
 
 @pkernel
-def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, ow, filt, tr, dst):
-    """Depthwise conv -> sign-pack -> 1x1 binary conv: dst[n, oy, ox, o] = clamp(2*popc, tr.q.x_lo, tr.q.x_hi).
+def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, dst):
+    """Depthwise conv -> sign-pack -> 1x1 binary conv -> pre-pool signs c into dst int32 [N, UH, UW, ceil(O/32)].
 
-    x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw; each tile of DW_TILE
-    flat positions builds its own slice of the phase planes (``fill_band``, cache-resident: no
-    image-sized planes buffer) and runs ``dw_any_tile`` on it. filt int32 [words, O] (``bconv_filter_t``
-    of a 1x1 filter), dst integer [N, OH, OW, O] (uint8/int16: holds 0..x_hi);
-    popc = sum_w popcount(bits_w XOR filt[w, o]).
+    x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw (oh output rows); each
+    tile of DW_TILE flat positions builds its own slice of the phase planes (``fill_band``) and runs
+    ``dw_any_tile`` on it. Only the UH x UW conv pixels the pool reads are stored (dst's shape). filt', thr
+    from ``sign_thresholds`` (table form when thr has more than one row): bit o of dst[n, oy, ox] is
+    c = [sum_w popcount(bits_w XOR filt'[w, o]) >= thr] (see the module docstring).
     """
     n_img, c = x.shape[0], x.shape[3]
     kh, kw, cm = dw.weights.shape
-    words, o_ch = filt.shape
+    words = filt.shape[0]
+    uh = dst.shape[1]
     row_len = dw.row_len
     span = DW_TILE + (kh - 1) // dw.stride_h * row_len + (kw - 1) // dw.stride_w
-    n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE
-    q_lo, q_hi, _, _ = tr.q
-    x_lo, x_hi = np.int64(q_lo), np.int64(q_hi)  # exact: QMap holds small integers
-    f0 = filt[0]
-    f1 = filt[words - 1]  # filt[1] when words == 2 (not indexed otherwise: bounds-checked runs stay in range)
+    n_pos = min(oh, uh) * row_len
+    n_tiles = (n_pos + DW_TILE - 1) // DW_TILE
     for t in prange(n_img * n_tiles):
         n = t // n_tiles
         l0 = (t % n_tiles) * DW_TILE
-        tile = min(DW_TILE, (oh * row_len - l0 + 15) // 16 * 16)  # the last tile: only what is left
+        tile = min(DW_TILE, (n_pos - l0 + 15) // 16 * 16)  # the last tile: only what is left
         lp = np.empty((1, c, dw.stride_h, dw.stride_w, span), np.float32)
         acc = np.empty((cm, tile), np.float32)
         bits = np.empty((words, tile), np.int32)
-        popc = np.empty(o_ch, np.int32)
+        popc = np.empty(filt.shape[1], np.int32)
         fill_band(x, n, l0, pad_top, pad_left, row_len, lp)
         dw_any_tile(lp, 0, 0, dw, acc)
         pack_tile(acc, bits)
-        oy = l0 // row_len
-        ox = l0 % row_len
-        for li in range(tile):
-            if oy < oh and ox < ow and words == 2:  # one pass: both words, clamp, store
-                b0 = bits[0, li]
-                b1 = bits[1, li]
-                row = dst[n, oy, ox]
-                for o in range(o_ch):
-                    p = popcount(b0 ^ f0[o]) + popcount(b1 ^ f1[o])
-                    row[o] = min(max(2 * p, x_lo), x_hi)
-            elif oy < oh and ox < ow:
-                for o in range(o_ch):
-                    popc[o] = 0
-                for wd in range(words):
-                    b = bits[wd, li]
-                    for o in range(o_ch):
-                        popc[o] += popcount(b ^ filt[wd, o])
-                row = dst[n, oy, ox]
-                for o in range(o_ch):
-                    row[o] = min(max(2 * popc[o], x_lo), x_hi)
-            ox += 1
-            if ox == row_len:
-                ox = 0
-                oy += 1
+        tile_signs(bits, l0, row_len, filt, thr, popc, dst, n)

@@ -5,7 +5,7 @@ Every kernel of this package takes its parameters as these groups, documented he
 - ``BConvGeom(kh, kw, stride_h, stride_w)``: a binary conv's kernel size and strides; its input is
   already padded (zero words = +1), so output pixel (oy, ox) reads input rows oy*stride_h + ky.
 - ``OutTransform(mult, bias, take_min, q)``: LCE's float output transform of a binary conv, applied to
-  an integer q the kernel holds (popc, a stored clamp(2*popc), or an AMX dot product):
+  an integer q the kernel holds (popc, a clamp(2*popc), or an AMX dot product):
   x = clamp(q.scale*q + q.offset, q.x_lo, q.x_hi); y = f32(f32(x) * mult[o] + bias[o]) with
   mult' = f32(-m), bias' = f32(b + K*m) (``ops.bconv_output_transform``); ``q`` is a ``QMap(x_lo, x_hi,
   scale, offset)``. y is monotone in q per channel, so max-pooling y equals T(min q) where
