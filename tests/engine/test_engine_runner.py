@@ -97,7 +97,7 @@ def hb_ints_signed():
 
 
 def hb_ints_wide():
-    """HB-like first layer (11x11 stride 4) with 3*48 channels: clamp(2*popc) up to 288 needs int16 ints."""
+    """HB-like first layer (11x11 stride 4) with 3*48 channels: 5 sign words summed per 1x1-bconv channel."""
     ops = [Op("depthwise_conv2d", "dw", "first", {"stride": [4, 4], "padding": "VALID", "depth_multiplier": 48},
               {"weights": _f(11, 11, 144), "bias": _f(144)}),
            _q("dw_sign", "first"), _signed_1x1("pw", 50, 144, "NONE"),
