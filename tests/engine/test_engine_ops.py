@@ -24,6 +24,8 @@ def _bits(shape, channels):
     (15, 20, 4, 2, 5, 2, "SAME"),
     (9, 9, 5, 1, 2, 3, "VALID"),
     (12, 7, 1, 17, 4, (2, 1), "SAME"),
+    (20, 21, 2, 31, 3, 2, "SAME"),       # register blocks of 12 + 12 + 4 + 2 + 1 outputs
+    (19, 23, 3, 8, 5, 3, "VALID"),
 ])
 def test_depthwise_conv2d_is_bit_exact(h, w, c, m, k, stride, padding):
     x = RNG.random((2, h, w, c), dtype=np.float32)

@@ -36,3 +36,37 @@ def test_calibration_reports_positive_ceilings():
     c = calibrate(seconds_each=0.002)
     assert c["float_mul_add"] > 0 and c["float_fma"] > 0 and c["binary_popcount"] > c["float_mul_add"]
     assert c["binary_amx"] is None or c["binary_amx"] > c["binary_popcount"]
+
+
+def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat():
+    # the ceilings are register-only chains (kernels/simd.py); the conv's register block on L1-resident
+    # data is the fastest real float code in the engine, so it must stay below them (an old calibration,
+    # a latency-bound loop with loads, measured less than this kernel reaches: a fraction above 1 was possible)
+    import time
+
+    from numba import njit
+
+    from hbvpr.engine.kernels.simd import conv_taps
+
+    @njit(nogil=True)
+    def block(x, bases, w, acc, reps):
+        for _ in range(reps):
+            conv_taps(x, bases, 0, 1, w, 33, 0, acc, 0, 1, 8, 3)
+
+    x = np.linspace(0.5, 1.0, 4096, dtype=np.float32)
+    bases = np.arange(8, dtype=np.int64) * 12
+    w = np.ones((33, 48), np.float32)
+    acc = np.zeros((8, 48), np.float32)
+    block(x, bases, w, acc, 1)
+    reps = 4000
+    best = min(_thread_ns(lambda: block(x, bases, w, acc, reps), time) for _ in range(5))
+    kernel_gmacs = reps * 33 * 8 * 48 / best
+    c = calibrate(seconds_each=0.002)
+    assert kernel_gmacs < 1.3 * c["float_fma"], (kernel_gmacs, c)
+    assert c["float_fma"] > 1.3 * c["float_mul_add"]  # one instruction per MAC instead of two
+
+
+def _thread_ns(run, time):
+    t0 = time.thread_time_ns()
+    run()
+    return time.thread_time_ns() - t0

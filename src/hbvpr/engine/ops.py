@@ -127,15 +127,18 @@ def conv2d(x, weights, bias, stride, padding) -> np.ndarray:
     xpad = pad_input(x, pt, pb, pl, pr)
     out = np.empty((n, oh, ow, o), np.float32)
     sh, sw = _pair(stride)
-    kernel = K.conv2d.conv2d_exact_products if K.conv2d.products_exact(weights) else K.conv2d.conv2d
-    kernel(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw, out)
+    K.conv2d.conv2d(xpad, conv_weights_t(weights), np.ascontiguousarray(bias, np.float32), sh, sw,
+                    K.conv2d.products_exact(weights), out)
     return out
 
 
 def conv_weights_t(weights: np.ndarray) -> np.ndarray:
-    """Transpose float conv weights [O,KH,KW,I] -> [KH, KW*I, O] (taps of a row, then output channels)."""
+    """Transpose float conv weights [O,KH,KW,I] -> [KH, KW*I, O'] (taps of a row, then output channels),
+    zero-padded to O' = ``kernels.conv2d.padded_channels(O)`` (whole register blocks)."""
     o, kh, kw, ci = weights.shape
-    return np.ascontiguousarray(np.transpose(weights, (1, 2, 3, 0)).reshape(kh, kw * ci, o), np.float32)
+    out = np.zeros((kh, kw * ci, K.conv2d.padded_channels(o)), np.float32)
+    out[:, :, :o] = np.transpose(weights, (1, 2, 3, 0)).reshape(kh, kw * ci, o)
+    return out
 
 
 def bconv_filter_t(filter_bits: np.ndarray) -> np.ndarray:

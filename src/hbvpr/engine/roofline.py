@@ -7,22 +7,20 @@ binary multiply-accumulates per image:
 - ``bconv2d``: OH*OW*O*KH*KW*Cin binary MACs (one XNOR-popcount bit, or one +-1 int8 product on AMX);
 - pooling, batch norm and sign-packing: 0 (they are memory-bound epilogues).
 
-``calibrate()`` times tiny kernels once (~0.1 s) and returns the ceilings in G MAC/s on one thread:
-``float_mul_add`` (separate multiply and add, 16-lane vectors: the order-keeping float convs),
-``float_fma`` (one FMA per MAC: the exact-products float conv, see ``kernels/conv2d.py``),
-``binary_popcount`` (the popcount bconv's pattern: XOR + VPOPCNTD + adds over int32 words, four pixels
-sharing each filter load, 32 binary MACs per word) and
-``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). The float kernels
-are register-accumulated sums, the popcount one the popcount bconv's own pattern, all on L1-resident
-data: they estimate the arithmetic ceiling a step could reach, not a memory bound (a step can exceed
-a float estimate a little when the clock is higher than during the calibration).
+``calibrate()`` times tiny register-only kernels once (~50 ms) and returns the arithmetic ceilings in
+G MAC/s on one thread, each from enough independent chains to keep every port busy (``kernels/simd.py``):
+``float_mul_add`` (a multiply then an add per MAC, 16-lane vectors: the order-keeping float kernels,
+depthwise and conv), ``float_fma`` (one FMA per MAC: the exact-products float conv, see
+``kernels/conv2d.py``), ``binary_popcount`` (XOR + VPOPCNTD + add on 16 int32 lanes, 32 binary MACs
+per lane) and ``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). They
+are peaks: no memory traffic, so a step's fraction of them is how far its arithmetic is from this
+CPU's limit (a step can exceed one a little when the clock is higher than during the calibration).
 """
 
 from __future__ import annotations
 
 import functools
 import time
-import types
 
 import numpy as np
 from numba import njit
@@ -30,49 +28,25 @@ from numba import njit
 from .kernels import amx
 from .kernels.amx.intrinsics import tile_config, tile_dpbssd, tile_load, tile_release, tile_store, tile_zero
 from .kernels.conv2d import products_exact
-from .kernels.jit import JIT, popcount
+from .kernels.jit import JIT
+from .kernels.simd import CHAINS, LANES, peak_chains, peak_popcount
 
 __all__ = ["calibrate", "ceilings", "roofline_rows", "step_macs"]
 
 
-def _sum_squares(x, reps):
-    """sum of x*x over four quarters of x at once (enough vector accumulators to hide the latency)."""
-    q = x.shape[0] // 4
-    s0 = s1 = s2 = s3 = np.float32(0.0)
-    for _ in range(reps):
-        for i in range(q):
-            s0 += x[i] * x[i]
-            s1 += x[q + i] * x[q + i]
-            s2 += x[2 * q + i] * x[2 * q + i]
-            s3 += x[3 * q + i] * x[3 * q + i]
-    return (s0 + s1) + (s2 + s3)
-
-
-def _twin(func, suffix: str):
-    """A copy of func with its own qualname (so its own numba cache entry)."""
-    f = types.FunctionType(func.__code__, func.__globals__, func.__name__ + suffix)
-    f.__qualname__ = func.__qualname__ + suffix
-    return f
-
-
-# reassociated into vector accumulators; multiply and add separate (no contraction) / one FMA per MAC
-_float_mul_add = njit(fastmath={"reassoc"}, **JIT)(_twin(_sum_squares, "_mul_add"))
-_float_fma = njit(fastmath={"reassoc", "contract"}, **JIT)(_twin(_sum_squares, "_fma"))
+@njit(**JIT)
+def _fma_chains(reps):
+    return peak_chains(reps, 1)
 
 
 @njit(**JIT)
-def _popcount_sum(f, x, acc, reps):
-    """The popcount bconv's inner pattern for 4 pixels sharing each filter load: acc[k, o] += 4 popcounts
-    of (x_kt XOR f[t, o]); f int32 [4, O] in L1, x int32 [4, 4]."""
-    for r in range(reps):
-        f0, f1, f2, f3 = f[0], f[1], f[2], f[3]
-        a0, a1, a2, a3 = acc[0], acc[1], acc[2], acc[3]
-        for o in range(a0.shape[0]):
-            g0, g1, g2, g3 = f0[o] + r, f1[o], f2[o], f3[o]
-            a0[o] += (popcount(x[0, 0] ^ g0) + popcount(x[0, 1] ^ g1)) + (popcount(x[0, 2] ^ g2) + popcount(x[0, 3] ^ g3))
-            a1[o] += (popcount(x[1, 0] ^ g0) + popcount(x[1, 1] ^ g1)) + (popcount(x[1, 2] ^ g2) + popcount(x[1, 3] ^ g3))
-            a2[o] += (popcount(x[2, 0] ^ g0) + popcount(x[2, 1] ^ g1)) + (popcount(x[2, 2] ^ g2) + popcount(x[2, 3] ^ g3))
-            a3[o] += (popcount(x[3, 0] ^ g0) + popcount(x[3, 1] ^ g1)) + (popcount(x[3, 2] ^ g2) + popcount(x[3, 3] ^ g3))
+def _mul_add_chains(reps):
+    return peak_chains(reps, 0)
+
+
+@njit(**JIT)
+def _popcount_chains(reps):
+    return peak_popcount(reps)
 
 
 @njit(**JIT)
@@ -107,18 +81,16 @@ def _best_gmacs(run, macs: float, tries: int = 5) -> float:
     return macs / max(best, 1) if best else float("nan")
 
 
-def calibrate(seconds_each: float = 0.02) -> dict:
+def calibrate(seconds_each: float = 0.002) -> dict:
     """Return this CPU's single-thread ceilings in G MAC/s (see module docstring), measured now."""
-    x = np.linspace(0.5, 1.0, 4096, dtype=np.float32)
-    f = (np.arange(4 * 256, dtype=np.int64).reshape(4, 256) * 2654435761 % (1 << 31)).astype(np.int32)
-    words = (np.arange(16, dtype=np.int32) * np.int32(40503)).reshape(4, 4)
-    acc = np.zeros((4, 256), np.int32)
-    _float_mul_add(x, 1), _float_fma(x, 1), _popcount_sum(f, words, acc, 1)  # compile / load from cache
-    reps = max(1, int(seconds_each * 2e9 / x.size / 16))
+    _fma_chains(1), _mul_add_chains(1), _popcount_chains(1)  # compile / load from cache
+    per_step = float(CHAINS * LANES)  # MACs per loop step of the float chains
+    n_float = max(1, int(seconds_each * 1e11 / per_step))  # ~seconds_each at 100 G MAC/s
+    n_binary = max(1, int(seconds_each * 1e12 / (per_step * 32)))
     out = {
-        "float_mul_add": _best_gmacs(lambda: _float_mul_add(x, reps), float(x.size) * reps),
-        "float_fma": _best_gmacs(lambda: _float_fma(x, reps), float(x.size) * reps),
-        "binary_popcount": _best_gmacs(lambda: _popcount_sum(f, words, acc, reps // 2), 128.0 * f.size * (reps // 2)),
+        "float_mul_add": _best_gmacs(lambda: _mul_add_chains(n_float // 2), per_step * (n_float // 2)),
+        "float_fma": _best_gmacs(lambda: _fma_chains(n_float), per_step * n_float),
+        "binary_popcount": _best_gmacs(lambda: _popcount_chains(n_binary), per_step * 32 * n_binary),
         "binary_amx": None,
     }
     if amx.amx_available():

@@ -284,14 +284,15 @@ class Plan:
         out = self._float_buffer(oh, ow, o)
         d = out.array
 
-        conv = k.conv2d_exact_products if products_exact(wts) else k.conv2d  # same results (kernels/conv2d.py)
+        fused = products_exact(wts)  # one FMA per tap: the same bits for these weights (kernels/conv2d.py)
+        conv = k.conv2d
 
         def run():
             if padded:
                 k.pad_nhwc(src(), pt, pl, xpad)
-                conv(xpad, wt, bias, sh, sw, d)
+                conv(xpad, wt, bias, sh, sw, fused, d)
             else:
-                conv(src(), wt, bias, sh, sw, d)
+                conv(src(), wt, bias, sh, sw, fused, d)
         self._add([op], run)
         return i + 1, out
 

@@ -2,9 +2,10 @@
 
 Tiles of ``DW_TILE`` flat output positions L = oy*row_len + ox are computed at once, vectorized across
 L: for each output channel oc (reading input channel c = oc // M) acc = bias; for ky: for kx:
-acc = f32(acc + f32(x*w)) (separate multiply and add, no FMA), several kx per statement, in order.
-Planes come from ``layout.phase_planes`` (whole image) or ``layout.fill_band`` (one tile).
-Numba wraps negative indices, so inner-loop indices of unknown sign are cast to ``np.uint64``.
+acc = f32(acc + f32(x*w)) (separate multiply and add, no FMA), in order. ``dw_any_tile`` runs them as
+register blocks (``simd.dw_taps``: up to 12 outputs of one input channel x 32 positions, the sums in
+registers over all taps). Planes come from ``layout.phase_planes`` (whole image) or ``layout.fill_band``
+(one tile).
 """
 
 from __future__ import annotations
@@ -13,218 +14,76 @@ import numpy as np
 from numba import njit, prange
 
 from .jit import FLT_MIN, JIT, pkernel
+from .simd import dw_taps
 
 DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
 
 
 @njit(inline="always", **JIT)
-def _dw_taps(planes, n, c, ry, weights, ky, kx, k, oc, pair, base_y, acc):
-    """Add k (1..4) consecutive kx taps, in order, to acc[oc] (and acc[oc+1] when pair; same input c)."""
-    stride_w = planes.shape[3]
-    tile = acc.shape[1]
-    r0 = kx % stride_w
-    b0 = base_y + kx // stride_w
-    w0 = weights[ky, kx, oc]
-    v0 = weights[ky, kx, oc + 1] if pair else w0
-    if k == 1:
-        if pair:
-            for li in range(tile):
-                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-                a = acc[oc, li]
-                b = acc[oc + 1, li]
-                acc[oc, li] = a + x0 * w0
-                acc[oc + 1, li] = b + x0 * v0
+def _dw_block(flat, pos, tap_off, w, col0, acc, li0, n_out, two):
+    """``simd.dw_taps`` for n_out (12, 8, 4, 2 or 1) outputs x 2 (``two``) or 1 vectors (literal sizes)."""
+    if two:
+        if n_out == 12:
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 2)
+        elif n_out == 8:
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 2)
+        elif n_out == 4:
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 2)
+        elif n_out == 2:
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 2, 2)
         else:
-            for li in range(tile):
-                acc[oc, li] = acc[oc, li] + planes[n, c, ry, r0, np.uint64(b0 + li)] * w0
-        return
-    r1 = (kx + 1) % stride_w
-    b1 = base_y + (kx + 1) // stride_w
-    w1 = weights[ky, kx + 1, oc]
-    v1 = weights[ky, kx + 1, oc + 1] if pair else w1
-    if k == 2:
-        if pair:
-            for li in range(tile):
-                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-                a = acc[oc, li]
-                b = acc[oc + 1, li]
-                acc[oc, li] = (a + x0 * w0) + x1 * w1
-                acc[oc + 1, li] = (b + x0 * v0) + x1 * v1
-        else:
-            for li in range(tile):
-                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-                acc[oc, li] = (acc[oc, li] + x0 * w0) + x1 * w1
-        return
-    r2 = (kx + 2) % stride_w
-    b2 = base_y + (kx + 2) // stride_w
-    w2 = weights[ky, kx + 2, oc]
-    v2 = weights[ky, kx + 2, oc + 1] if pair else w2
-    if k == 3:
-        if pair:
-            for li in range(tile):
-                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-                x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
-                a = acc[oc, li]
-                b = acc[oc + 1, li]
-                acc[oc, li] = ((a + x0 * w0) + x1 * w1) + x2 * w2
-                acc[oc + 1, li] = ((b + x0 * v0) + x1 * v1) + x2 * v2
-        else:
-            for li in range(tile):
-                x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-                x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-                x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
-                acc[oc, li] = ((acc[oc, li] + x0 * w0) + x1 * w1) + x2 * w2
-        return
-    r3 = (kx + 3) % stride_w
-    b3 = base_y + (kx + 3) // stride_w
-    w3 = weights[ky, kx + 3, oc]
-    v3 = weights[ky, kx + 3, oc + 1] if pair else w3
-    if pair:
-        for li in range(tile):
-            x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-            x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-            x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
-            x3 = planes[n, c, ry, r3, np.uint64(b3 + li)]
-            a = acc[oc, li]
-            b = acc[oc + 1, li]
-            acc[oc, li] = (((a + x0 * w0) + x1 * w1) + x2 * w2) + x3 * w3
-            acc[oc + 1, li] = (((b + x0 * v0) + x1 * v1) + x2 * v2) + x3 * v3
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 1, 2)
+    elif n_out == 12:
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 1)
+    elif n_out == 8:
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 1)
+    elif n_out == 4:
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 1)
+    elif n_out == 2:
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 2, 1)
     else:
-        for li in range(tile):
-            x0 = planes[n, c, ry, r0, np.uint64(b0 + li)]
-            x1 = planes[n, c, ry, r1, np.uint64(b1 + li)]
-            x2 = planes[n, c, ry, r2, np.uint64(b2 + li)]
-            x3 = planes[n, c, ry, r3, np.uint64(b3 + li)]
-            acc[oc, li] = (((acc[oc, li] + x0 * w0) + x1 * w1) + x2 * w2) + x3 * w3
-
-
-@njit(**JIT)
-def _dw_tile(planes, n, l0, weights, bias, stride_h, stride_w, mult, row_len, acc):
-    """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T].
-
-    planes [N, C, sh, sw, P] from ``phase_planes``; flat position L = oy*row_len + ox. For each
-    output channel oc (reading c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)),
-    up to four consecutive kx per statement, in order; two output channels of the same input channel
-    share the loads. Vectorized across L; positions with ox >= OW are computed and ignored by the caller.
-    """
-    kh, kw, cm = weights.shape
-    tile = acc.shape[1]
-    oc = 0
-    while oc < cm:
-        c = oc // mult
-        pair = oc + 1 < cm and (oc + 1) // mult == c
-        for q in range(2 if pair else 1):
-            b = bias[oc + q]
-            for li in range(tile):
-                acc[oc + q, li] = b
-        for ky in range(kh):
-            ry = ky % stride_h
-            base_y = (ky // stride_h) * row_len + l0
-            kx = 0
-            while kx < kw:
-                k = min(4, kw - kx)
-                _dw_taps(planes, n, c, ry, weights, ky, kx, k, oc, pair, base_y, acc)
-                kx += k
-        oc += 2 if pair else 1
-
-
-@njit(**JIT)
-def _dw_tile_k11s4(planes, n, l0, weights, bias, stride_h, mult, row_len, acc):
-    """``_dw_tile`` specialized for 11-wide kernels with column stride 4 (the paper's first layer).
-
-    All 11 kx taps of a kernel row go into one statement (in order), two output channels of the
-    same input channel share the loads: planes rows r = kx % 4 at offsets kx // 4 = 0, 1, 2.
-    """
-    kh = weights.shape[0]
-    cm = weights.shape[2]
-    tile = acc.shape[1]
-    one = np.uint64(1)
-    two = np.uint64(2)
-    oc = 0
-    while oc < cm:
-        c = oc // mult
-        pair = oc + 1 < cm and (oc + 1) // mult == c
-        o2 = oc + 1 if pair else oc
-        for li in range(tile):
-            acc[oc, li] = bias[oc]
-            acc[o2, li] = bias[o2]
-        for ky in range(kh):
-            ry = ky % stride_h
-            by = (ky // stride_h) * row_len + l0
-            p0 = planes[n, c, ry, 0]
-            p1 = planes[n, c, ry, 1]
-            p2 = planes[n, c, ry, 2]
-            p3 = planes[n, c, ry, 3]
-            w = weights[ky]
-            if pair:
-                for li in range(tile):
-                    j = np.uint64(by + li)
-                    x0 = p0[j]
-                    x1 = p1[j]
-                    x2 = p2[j]
-                    x3 = p3[j]
-                    x4 = p0[j + one]
-                    x5 = p1[j + one]
-                    x6 = p2[j + one]
-                    x7 = p3[j + one]
-                    x8 = p0[j + two]
-                    x9 = p1[j + two]
-                    x10 = p2[j + two]
-                    a = acc[oc, li]
-                    b = acc[o2, li]
-                    a = a + x0 * w[0, oc]
-                    b = b + x0 * w[0, o2]
-                    a = a + x1 * w[1, oc]
-                    b = b + x1 * w[1, o2]
-                    a = a + x2 * w[2, oc]
-                    b = b + x2 * w[2, o2]
-                    a = a + x3 * w[3, oc]
-                    b = b + x3 * w[3, o2]
-                    a = a + x4 * w[4, oc]
-                    b = b + x4 * w[4, o2]
-                    a = a + x5 * w[5, oc]
-                    b = b + x5 * w[5, o2]
-                    a = a + x6 * w[6, oc]
-                    b = b + x6 * w[6, o2]
-                    a = a + x7 * w[7, oc]
-                    b = b + x7 * w[7, o2]
-                    a = a + x8 * w[8, oc]
-                    b = b + x8 * w[8, o2]
-                    a = a + x9 * w[9, oc]
-                    b = b + x9 * w[9, o2]
-                    acc[oc, li] = a + x10 * w[10, oc]
-                    acc[o2, li] = b + x10 * w[10, o2]
-            else:
-                for li in range(tile):
-                    j = np.uint64(by + li)
-                    a = acc[oc, li]
-                    a = a + p0[j] * w[0, oc]
-                    a = a + p1[j] * w[1, oc]
-                    a = a + p2[j] * w[2, oc]
-                    a = a + p3[j] * w[3, oc]
-                    a = a + p0[j + one] * w[4, oc]
-                    a = a + p1[j + one] * w[5, oc]
-                    a = a + p2[j + one] * w[6, oc]
-                    a = a + p3[j + one] * w[7, oc]
-                    a = a + p0[j + two] * w[8, oc]
-                    a = a + p1[j + two] * w[9, oc]
-                    acc[oc, li] = a + p2[j + two] * w[10, oc]
-        oc += 2 if pair else 1
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 1, 1)
 
 
 @njit(**JIT)
 def dw_any_tile(planes, n, l0, dw, acc):
-    """Depthwise conv of the tile at flat position l0 into acc [C*M, T] (``Depthwise`` dw; planes as above).
+    """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T] (``Depthwise`` dw).
 
-    Dispatches to the specialized 11x(stride 4) tile kernel or the generic one (same results).
+    planes [N, C, sh, sw, P] (``layout.phase_planes``, or one tile's band from ``layout.fill_band``);
+    flat position L = oy*row_len + ox, T a multiple of 16. For each output channel oc (reading
+    c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)). Register blocks of up to 12
+    outputs of one input channel x 32 positions (``simd.dw_taps``): each input vector load serves 12
+    outputs, the sums stay in registers over all KH*KW taps. Positions with ox >= OW are computed and
+    ignored by the caller.
     """
-    if dw.weights.shape[1] == 11 and dw.stride_w == 4:
-        _dw_tile_k11s4(planes, n, l0, dw.weights, dw.bias, dw.stride_h, dw.mult, dw.row_len, acc)
-    else:
-        _dw_tile(planes, n, l0, dw.weights, dw.bias, dw.stride_h, dw.stride_w, dw.mult, dw.row_len, acc)
+    kh, kw, cm = dw.weights.shape
+    c_in, sh, sw, plane = planes.shape[1], planes.shape[2], planes.shape[3], planes.shape[4]
+    w = dw.weights.reshape(kh * kw, cm)
+    tile = acc.shape[1]
+    if tile % 16 or l0 + tile + (kh - 1) // sh * dw.row_len + (kw - 1) // sw > plane:
+        raise ValueError("dw_any_tile: tile not a multiple of 16 or beyond the planes")  # simd reads unchecked
+    tap_off = np.empty(kh * kw, np.int64)  # tap (ky, kx) reads plane (ky % sh, kx % sw) shifted by rows/columns
+    for ky in range(kh):
+        for kx in range(kw):
+            tap_off[ky * kw + kx] = ((ky % sh) * sw + kx % sw) * plane + (ky // sh) * dw.row_len + kx // sw
+    for oc in range(cm):
+        b = dw.bias[oc]
+        for li in range(tile):
+            acc[oc, li] = b
+    for c in range(c_in):
+        flat = planes[n, c].reshape(sh * sw * plane)
+        m0 = 0
+        while m0 < dw.mult:
+            left = dw.mult - m0
+            n_out = 12 if left >= 12 else 8 if left >= 8 else 4 if left >= 4 else 2 if left >= 2 else 1
+            col0 = c * dw.mult + m0
+            li0 = 0
+            while li0 + 32 <= tile:
+                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, True)
+                li0 += 32
+            if li0 < tile:
+                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, False)
+            m0 += n_out
 
 
 @pkernel

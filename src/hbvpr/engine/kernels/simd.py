@@ -1,6 +1,30 @@
-"""Explicit 16-lane int32 vector helpers (LLVM IR) for what the loop vectorizer does not find by itself.
+"""Explicit 16-lane vector code for numba (LLVM IR) for what the loop vectorizer does not find by itself:
+the float conv's and the depthwise's register blocks, the calibration loops of the ceilings, and
+int32 compare masks.
 
-A comparison of 16 lanes returned as a 16-bit mask (one AVX-512 ``vpcmpd`` into a mask register and a
+LLVM's auto-vectorizer keeps a loop's accumulators in memory when the loop over output channels is
+the vectorized one, so a conv written in numba loads and stores them every few taps. These intrinsics
+build the loops in IR with the accumulators as SSA vector values (registers):
+
+- ``conv_taps(x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fused, pix, vecs)``: for ``pix``
+  pixels x ``vecs`` vectors (16*vecs output channels from ``c0``), acc[ox0 + p, c0:...] += the sum, in
+  tap order (kernel row r < n_rows, then j < kk), of x[bases[p] + r*row_stride + j] * w[r*kk + j, c0:...];
+  each step acc = f32(acc + f32(x*w)) (``fused`` = 0: a multiply and an add) or acc = fma(x, w, acc)
+  (``fused`` = 1: one rounding; equal bits only when every x*w is exact, ``conv2d.products_exact``).
+  The pix*vecs sums stay in registers over all taps; each tap loads ``vecs`` weight vectors (each
+  serves ``pix`` pixels) and broadcasts ``pix`` inputs (each serves ``vecs`` vectors).
+- ``dw_taps(...)``: the depthwise conv's block: up to 12 outputs of one input channel x 32 flat
+  positions summed in registers over all taps (its docstring).
+- ``peak_chains(reps, fused)``: ``CHAINS`` independent 16-lane chains of v = v*a + b for reps steps,
+  registers only (``fused``: one FMA per step, else a multiply then an add): the arithmetic ceiling
+  in multiply-accumulates per second, with enough chains to hide the latency on 2 ports.
+- ``peak_popcount(reps)``: ``CHAINS`` chains of s += popcount(s ^ k) on 16 int32 lanes (VPOPCNTD with
+  AVX512-VPOPCNTDQ), registers only: the binary XOR-popcount ceiling (32 binary MACs per lane and step).
+
+Arrays must be C-contiguous float32; the caller keeps every index in range (no bounds checks run here:
+``conv2d`` and ``depthwise.dw_any_tile`` check their buffers' sizes once before their blocks).
+
+Compare masks: A comparison of 16 lanes returned as a 16-bit mask (one AVX-512 ``vpcmpd`` into a mask register and a
 ``kmovw``) packs 16 sign bits at once; written as a scalar loop of shifts and ORs LLVM unrolls it into
 scalar code. Arrays are int32 C arrays of any rank, read at a flat element offset (no view, so no reference-count
 traffic in a pixel loop); the callers guarantee ``offset + 16 <= size`` (no bounds checks run inside).
@@ -15,8 +39,232 @@ from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
+LANES = 16  # float32 lanes per vector (AVX-512; LLVM splits them in two on AVX2)
+CHAINS = 16  # independent chains in ``peak_chains``
+
+_F32 = ir.FloatType()
+_I64 = ir.IntType(64)
+_VF = ir.VectorType(_F32, LANES)
 _I32 = ir.IntType(32)
-_V16 = ir.VectorType(_I32, 16)
+_VI = ir.VectorType(_I32, LANES)
+
+
+def _literal_flag(t):
+    if isinstance(t, (types.IntegerLiteral, types.BooleanLiteral)):
+        return bool(t.literal_value)
+    return None
+
+
+def _literal_int(t):
+    return t.literal_value if isinstance(t, types.IntegerLiteral) else None
+
+
+def _splat(builder, x):
+    """Broadcast float x to all lanes."""
+    undef = ir.Constant(_VF, ir.Undefined)
+    v = builder.insert_element(undef, x, ir.Constant(ir.IntType(32), 0))
+    return builder.shuffle_vector(v, undef, ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES))
+
+
+def _vec_ptr(builder, base, index):
+    return builder.bitcast(builder.gep(base, [index]), _VF.as_pointer())
+
+
+def _mac(builder, acc, x, w, fused: bool):
+    """acc + x*w with one rounding (fused) or two (a multiply, then an add; never contracted)."""
+    if fused:
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VF, [_VF] * 3), "llvm.fma.v16f32")
+        return builder.call(fn, [x, w, acc])
+    return builder.fadd(acc, builder.fmul(x, w))
+
+
+def _is_f32_array(t, ndim):
+    return isinstance(t, types.Array) and t.dtype == types.float32 and t.ndim == ndim and t.layout == "C"
+
+
+def _counted_loop(builder, n, carried, body, name):
+    """Emit ``for i in range(n): carried = body(i, carried)`` with the carried values as phis; return them."""
+    zero = ir.Constant(_I64, 0)
+    pre = builder.block
+    loop = builder.append_basic_block(name)
+    done = builder.append_basic_block(name + "_done")
+    builder.cbranch(builder.icmp_signed(">", n, zero), loop, done)
+    builder.position_at_end(loop)
+    i = builder.phi(_I64)
+    i.add_incoming(zero, pre)
+    cur = [builder.phi(v.type) for v in carried]
+    for c, v in zip(cur, carried):
+        c.add_incoming(v, pre)
+    new = body(i, cur)
+    i_next = builder.add(i, ir.Constant(_I64, 1))
+    body_end = builder.block
+    i.add_incoming(i_next, body_end)
+    for c, v in zip(cur, new):
+        c.add_incoming(v, body_end)
+    builder.cbranch(builder.icmp_signed("<", i_next, n), loop, done)
+    builder.position_at_end(done)
+    finals = [builder.phi(v.type) for v in carried]  # every phi first (LLVM wants them at the block's top)
+    for f, v0, v1 in zip(finals, carried, new):
+        f.add_incoming(v0, pre)
+        f.add_incoming(v1, body_end)
+    return finals
+
+
+@intrinsic
+def conv_taps(typingctx, x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fused, pix, vecs):
+    """Add n_rows x kk taps of ``pix`` pixels x ``vecs`` vectors to acc in registers (module docstring).
+
+    fused, pix, vecs: literal ints; bases int64 [pix] the pixels' patch starts in x.
+    """
+    flag, n_pix, n_vec = _literal_flag(fused), _literal_int(pix), _literal_int(vecs)
+    if None in (flag, n_pix, n_vec) or not (_is_f32_array(x, 1) and _is_f32_array(w, 2) and _is_f32_array(acc, 2)):
+        return None
+    if not (isinstance(bases, types.Array) and bases.dtype == types.int64 and bases.ndim == 1):
+        return None
+    i64 = types.int64
+    sig = types.none(x, bases, i64, i64, w, i64, i64, acc, i64, fused, pix, vecs)
+
+    def codegen(context, builder, signature, args):
+        x_a = context.make_array(signature.args[0])(context, builder, args[0])
+        b_a = context.make_array(signature.args[1])(context, builder, args[1])
+        w_a = context.make_array(signature.args[4])(context, builder, args[4])
+        acc_a = context.make_array(signature.args[7])(context, builder, args[7])
+        row_stride, n_rows, n_taps, ch0, px0 = args[2], args[3], args[5], args[6], args[8]
+        w_stride = cgutils.unpack_tuple(builder, w_a.shape, 2)[1]
+        acc_stride = cgutils.unpack_tuple(builder, acc_a.shape, 2)[1]
+        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
+        base = [builder.load(builder.gep(b_a.data, [const(p)])) for p in range(n_pix)]
+        acc_ptrs = [_vec_ptr(builder, acc_a.data, builder.add(builder.mul(builder.add(px0, const(p)), acc_stride),
+                                                             builder.add(ch0, const(LANES * v))))
+                    for p in range(n_pix) for v in range(n_vec)]
+        init = [builder.load(ptr, align=4) for ptr in acc_ptrs]
+
+        def row_body(r, accs):
+            x_row = builder.mul(r, row_stride)
+            w_row0 = builder.mul(r, n_taps)
+
+            def tap(j, accs):
+                w_off = builder.add(builder.mul(builder.add(w_row0, j), w_stride), ch0)
+                w_vecs = [builder.load(_vec_ptr(builder, w_a.data, builder.add(w_off, const(LANES * v))), align=4)
+                          for v in range(n_vec)]
+                out = []
+                for p in range(n_pix):
+                    at = builder.add(builder.add(base[p], x_row), j)
+                    xv = _splat(builder, builder.load(builder.gep(x_a.data, [at]), align=4))
+                    out += [_mac(builder, accs[p * n_vec + v], xv, w_vecs[v], flag) for v in range(n_vec)]
+                return out
+
+            return _counted_loop(builder, n_taps, accs, tap, "conv_taps")
+
+        finals = _counted_loop(builder, n_rows, init, row_body, "conv_rows")
+        for ptr, final in zip(acc_ptrs, finals):
+            builder.store(final, ptr, align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def dw_taps(typingctx, planes, pos, tap_off, w, col0, acc, row0, li0, outs, vecs):
+    """Depthwise taps in registers: acc[row0 + m, li0 + 16k + l] = f32 sum, in tap order, of
+    planes[pos + tap_off[t] + 16k + l] * w[t, col0 + m], starting from acc's current value.
+
+    For m < ``outs`` output channels (of one input channel) x k < ``vecs`` vectors of 16 consecutive
+    flat positions (literal ints); every step acc = f32(acc + f32(x*w)) (a multiply, then an add).
+    planes float32 [*] (one input channel's phase planes, flat), tap_off int64 [T], w float32 [T, CM],
+    acc float32 [CM, tile]. Each tap loads ``vecs`` input vectors (each serves ``outs`` outputs) and
+    broadcasts ``outs`` weights (each serves ``vecs`` vectors); the outs x vecs sums stay in registers.
+    """
+    n_out, n_vec = _literal_int(outs), _literal_int(vecs)
+    if None in (n_out, n_vec) or not (_is_f32_array(planes, 1) and _is_f32_array(w, 2) and _is_f32_array(acc, 2)):
+        return None
+    if not (isinstance(tap_off, types.Array) and tap_off.dtype == types.int64 and tap_off.ndim == 1):
+        return None
+    i64 = types.int64
+    sig = types.none(planes, i64, tap_off, w, i64, acc, i64, i64, outs, vecs)
+
+    def codegen(context, builder, signature, args):
+        p_a = context.make_array(signature.args[0])(context, builder, args[0])
+        t_a = context.make_array(signature.args[2])(context, builder, args[2])
+        w_a = context.make_array(signature.args[3])(context, builder, args[3])
+        acc_a = context.make_array(signature.args[5])(context, builder, args[5])
+        pos, col0, row0, li0 = args[1], args[4], args[6], args[7]
+        n_taps = cgutils.unpack_tuple(builder, t_a.shape, 1)[0]
+        w_stride = cgutils.unpack_tuple(builder, w_a.shape, 2)[1]
+        acc_stride = cgutils.unpack_tuple(builder, acc_a.shape, 2)[1]
+        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
+        acc_ptrs = [_vec_ptr(builder, acc_a.data, builder.add(builder.mul(builder.add(row0, const(m)), acc_stride),
+                                                             builder.add(li0, const(LANES * k))))
+                    for m in range(n_out) for k in range(n_vec)]
+        init = [builder.load(ptr, align=4) for ptr in acc_ptrs]
+
+        def tap(t, accs):
+            at = builder.add(pos, builder.load(builder.gep(t_a.data, [t])))
+            xs = [builder.load(_vec_ptr(builder, p_a.data, builder.add(at, const(LANES * k))), align=4)
+                  for k in range(n_vec)]
+            w_row = builder.add(builder.mul(t, w_stride), col0)
+            out = []
+            for m in range(n_out):
+                wv = _splat(builder, builder.load(builder.gep(w_a.data, [builder.add(w_row, const(m))]), align=4))
+                out += [_mac(builder, accs[m * n_vec + k], xs[k], wv, False) for k in range(n_vec)]
+            return out
+
+        finals = _counted_loop(builder, n_taps, init, tap, "dw_taps")
+        for ptr, final in zip(acc_ptrs, finals):
+            builder.store(final, ptr, align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def peak_chains(typingctx, reps, fused):
+    """Run ``CHAINS`` x 16-lane chains v = v*a + b for reps steps in registers; return a lane sum (float32)."""
+    flag = _literal_flag(fused)
+    if flag is None or not isinstance(reps, types.Integer):
+        return None
+    sig = types.float32(types.int64, fused)
+
+    def codegen(context, builder, signature, args):
+        a = _splat(builder, ir.Constant(_F32, 0.999))
+        b = _splat(builder, ir.Constant(_F32, 0.001))
+        init = [_splat(builder, ir.Constant(_F32, 1.0 + k / 64)) for k in range(CHAINS)]
+        finals = _counted_loop(builder, args[0], init, lambda i, cur: [_mac(builder, b, c, a, flag) for c in cur],
+                               "peak_chains")
+        total = finals[0]
+        for final in finals[1:]:
+            total = builder.fadd(total, final)
+        return builder.extract_element(total, ir.Constant(ir.IntType(32), 0))
+
+    return sig, codegen
+
+
+
+
+
+@intrinsic
+def peak_popcount(typingctx, reps):
+    """Run ``CHAINS`` x 16-lane chains s += popcount(s ^ k) (VPOPCNTD) for reps steps in registers; return
+    a lane sum (int64). Each step of a chain is 16 lanes x 32 binary MACs (XOR, popcount, add)."""
+    if not isinstance(reps, types.Integer):
+        return None
+    sig = types.int64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VI, [_VI]), "llvm.ctpop.v16i32")
+        key = ir.Constant(_VI, [0x5A5A5A5A ^ (k * 2654435761 & 0xFFFFFFF) for k in range(LANES)])
+        init = [ir.Constant(_VI, [(k * 40503 + q * 97) & 0x7FFFFFFF for q in range(LANES)]) for k in range(CHAINS)]
+
+        def step(i, cur):  # s += popcount(s ^ k): the XOR, popcount and add of a bconv, nothing to hoist
+            return [builder.add(c, builder.call(ctpop, [builder.xor(c, key)])) for c in cur]
+
+        finals = _counted_loop(builder, args[0], init, step, "peak_popcount")
+        total = finals[0]
+        for final in finals[1:]:
+            total = builder.add(total, final)
+        return builder.sext(builder.extract_element(total, ir.Constant(ir.IntType(32), 0)), _I64)
+
+    return sig, codegen
 
 
 def _is_i32_vector_source(a) -> bool:
@@ -27,7 +275,7 @@ def _load16(context, builder, aty, a, o):
     """Load the flat elements o .. o+15 of a (int32 C array) as a <16 x i32> vector."""
     arr = context.make_array(aty)(context, builder, a)
     ptr = builder.gep(arr.data, [o])
-    return builder.load(builder.bitcast(ptr, _V16.as_pointer()), align=4)
+    return builder.load(builder.bitcast(ptr, _VI.as_pointer()), align=4)
 
 
 def _to_i32(builder, v, ty):
@@ -58,9 +306,9 @@ def popc_ge_mask16(typingctx, f, fo, r, ro, b):
         fv = _load16(context, builder, signature.args[0], fa, _offset(builder, fo_))
         rv = _load16(context, builder, signature.args[2], ra, _offset(builder, ro_))
         b32 = _to_i32(builder, bb, signature.args[4])
-        bv = builder.insert_element(ir.Constant(_V16, ir.Undefined), b32, ir.Constant(_I32, 0))
-        bv = builder.shuffle_vector(bv, ir.Constant(_V16, ir.Undefined), ir.Constant(_V16, [0] * 16))
-        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_V16, [_V16]), "llvm.ctpop.v16i32")
+        bv = builder.insert_element(ir.Constant(_VI, ir.Undefined), b32, ir.Constant(_I32, 0))
+        bv = builder.shuffle_vector(bv, ir.Constant(_VI, ir.Undefined), ir.Constant(_VI, [0] * 16))
+        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VI, [_VI]), "llvm.ctpop.v16i32")
         pc = builder.call(ctpop, [builder.xor(fv, bv)])
         mask = builder.bitcast(builder.icmp_signed(">=", pc, rv), ir.IntType(16))
         return builder.zext(mask, _I32)
@@ -86,7 +334,45 @@ def ge_mask16(typingctx, a, ao, r, ro):
     return sig, codegen
 
 
-if numba_config.DISABLE_JIT:  # pure-Python fallbacks (coverage runs with NUMBA_DISABLE_JIT=1)
+if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISABLE_JIT=1), same order
+
+    def conv_taps(x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fused, pix, vecs):  # noqa: F811
+        """Python twin of the ``conv_taps`` intrinsic (fused: the product in float64, exact for float32
+        operands, then one rounding of the sum: an FMA's result)."""
+        ch = slice(c0, c0 + vecs * LANES)
+        for p in range(pix):
+            a = acc[ox0 + p, ch].copy()
+            for r in range(n_rows):
+                for j in range(kk):
+                    xv = x[bases[p] + r * row_stride + j]
+                    wv = w[r * kk + j, ch]
+                    if fused:
+                        a = (a.astype(np.float64) + np.float64(xv) * wv.astype(np.float64)).astype(np.float32)
+                    else:
+                        a = a + np.float32(xv) * wv
+            acc[ox0 + p, ch] = a
+
+    def dw_taps(planes, pos, tap_off, w, col0, acc, row0, li0, outs, vecs):  # noqa: F811
+        """Python twin of the ``dw_taps`` intrinsic."""
+        n = vecs * LANES
+        for m in range(outs):
+            a = acc[row0 + m, li0:li0 + n].copy()
+            for t in range(tap_off.shape[0]):
+                at = pos + tap_off[t]
+                a = a + planes[at:at + n] * w[t, col0 + m]
+            acc[row0 + m, li0:li0 + n] = a
+
+    def peak_popcount(reps):  # noqa: F811
+        """Python twin of ``peak_popcount`` (only for coverage, not a ceiling)."""
+        return sum(bin((i ^ 0x5A5A5A5A) & 0xFFFFFFFF).count("1") for i in range(reps))
+
+    def peak_chains(reps, fused):  # noqa: F811
+        """Python twin of ``peak_chains`` (one chain: only for coverage, not a ceiling)."""
+        v = np.float32(1.0)
+        for _ in range(reps):
+            v = v * np.float32(0.999) + np.float32(0.001)
+        return np.float32(v * CHAINS * LANES)
+
 
     def popc_ge_mask16(f, fo, r, ro, b):  # noqa: F811
         """Return the 16-bit mask of popcount32(b ^ f.flat[fo+i]) >= r.flat[ro+i]."""
@@ -97,3 +383,6 @@ if numba_config.DISABLE_JIT:  # pure-Python fallbacks (coverage runs with NUMBA_
     def ge_mask16(a, ao, r, ro):  # noqa: F811
         """Return the 16-bit mask of a.flat[ao+i] >= r.flat[ro+i]."""
         return np.int32(sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i]))
+
+
+__all__ = ["CHAINS", "LANES", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16"]
