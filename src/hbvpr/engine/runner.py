@@ -189,9 +189,9 @@ class Plan:
             pooled = self.fuse_stages and self._chain(i + 2, ("max_pool2d",))
             if fb.shape[1:3] != (1, 1) or list(b.params["stride"]) != [1, 1] or pooled:
                 tail = tail[:1]  # (with fuse_stages, a pooled 1x1 bconv fuses with its pool instead)
-        if len(tail) == 2 and self._pools_to_bits(i + 3):
-            return self._depthwise_bconv_ints(i, cur, tail[1], dw, pt, pl, oh, ow)
         planes = np.zeros((self.batch, cur.c, sh, sw, plane), np.float32)  # border cells stay 0
+        if len(tail) == 2 and self._pools_to_bits(i + 3):
+            return self._depthwise_bconv_ints(i, cur, tail[1], dw, pt, pl, oh, ow, planes)
 
         def split():
             k.phase_planes(src(), pt, pl, sh, sw, row_len, planes)
@@ -243,7 +243,8 @@ class Plan:
             return False
         return self._bn_tail(j)[3]
 
-    def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, dw: Depthwise, pt: int, pl: int, oh: int, ow: int):
+    def _depthwise_bconv_ints(self, i: int, cur: _Tensor, b, dw: Depthwise, pt: int, pl: int, oh: int, ow: int,
+                              planes: np.ndarray):
         """Step for depthwise -> quantize -> 1x1 bconv storing its pre-pool signs (pooled by an OR next).
 
         The pool -> [mul] -> [add] -> quantize that follows (``_pools_to_bits``) is folded into per-channel
@@ -264,7 +265,7 @@ class Plan:
         src = self._source(cur)
 
         self._add([op, *self.ops[i + 1:i + 3]],
-                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, signs))
+                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, planes, signs))
         out = _Tensor(signs, oh, ow, filt.shape[1])
         out.signs_inv = inv  # pre-pool signs (see kernels/first_stage.py): the pool ORs and XORs inv
         return i + 3, out

@@ -4,8 +4,8 @@ Tiles of ``DW_TILE`` flat output positions L = oy*row_len + ox are computed at o
 L: for each output channel oc (reading input channel c = oc // M) acc = bias; for ky: for kx:
 acc = f32(acc + f32(x*w)) (separate multiply and add, no FMA), in order. ``dw_any_tile`` runs them as
 register blocks (``simd.dw_taps``: up to 12 outputs of one input channel x 32 positions, the sums in
-registers over all taps). Planes come from ``layout.phase_planes`` (whole image) or ``layout.fill_band``
-(one tile).
+registers over all taps). Planes come from ``layout.phase_planes`` / ``layout.split_row`` (whole image,
+each input row split once).
 """
 
 from __future__ import annotations

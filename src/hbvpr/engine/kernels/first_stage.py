@@ -20,7 +20,7 @@ from numba import njit, prange
 from .depthwise import DW_TILE, dw_any_tile, pack_tile
 from .epilogue import transform_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
-from .layout import fill_band
+from .layout import split_row
 from .params import QMap
 from .simd import ge_mask16, popc_ge_mask16
 
@@ -160,32 +160,32 @@ def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
 
 
 @pkernel
-def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, dst):
+def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
     """Depthwise conv -> sign-pack -> 1x1 binary conv -> pre-pool signs c into dst int32 [N, UH, UW, ceil(O/32)].
 
-    x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw (oh output rows); each
-    tile of DW_TILE flat positions builds its own slice of the phase planes (``fill_band``) and runs
-    ``dw_any_tile`` on it. Only the UH x UW conv pixels the pool reads are stored (dst's shape). filt', thr
-    from ``sign_thresholds`` (table form when thr has more than one row): bit o of dst[n, oy, ox] is
+    x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw (oh output rows), planes
+    float32 [N, C, sh, sw, P] zero-initialised scratch (``layout.phase_planes``: each input row is split
+    once, only interior cells written); tiles of DW_TILE flat positions run ``dw_any_tile`` on it. Only
+    the UH x UW conv pixels the pool reads are stored (dst's shape). filt', thr from ``sign_thresholds``
+    (table form when thr has more than one row): bit o of dst[n, oy, ox] is
     c = [sum_w popcount(bits_w XOR filt'[w, o]) >= thr] (see the module docstring).
     """
-    n_img, c = x.shape[0], x.shape[3]
-    kh, kw, cm = dw.weights.shape
+    n_img, h = x.shape[0], x.shape[1]
+    cm = dw.weights.shape[2]
     words = filt.shape[0]
     uh = dst.shape[1]
     row_len = dw.row_len
-    span = DW_TILE + (kh - 1) // dw.stride_h * row_len + (kw - 1) // dw.stride_w
     n_pos = min(oh, uh) * row_len
     n_tiles = (n_pos + DW_TILE - 1) // DW_TILE
+    for t in prange(n_img * h):
+        split_row(x, t // h, t % h, pad_top, pad_left, row_len, planes)
     for t in prange(n_img * n_tiles):
         n = t // n_tiles
         l0 = (t % n_tiles) * DW_TILE
         tile = min(DW_TILE, (n_pos - l0 + 15) // 16 * 16)  # the last tile: only what is left
-        lp = np.empty((1, c, dw.stride_h, dw.stride_w, span), np.float32)
         acc = np.empty((cm, tile), np.float32)
         bits = np.empty((words, tile), np.int32)
         popc = np.empty(filt.shape[1], np.int32)
-        fill_band(x, n, l0, pad_top, pad_left, row_len, lp)
-        dw_any_tile(lp, 0, 0, dw, acc)
+        dw_any_tile(planes, n, l0, dw, acc)
         pack_tile(acc, bits)
         tile_signs(bits, l0, row_len, filt, thr, popc, dst, n)
