@@ -49,7 +49,7 @@ def _dw_block(flat, pos, tap_off, w, col0, acc, li0, n_out, two):
 def dw_any_tile(planes, n, l0, dw, acc):
     """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T] (``Depthwise`` dw).
 
-    planes [N, C, sh, sw, P] (``layout.phase_planes``, or one tile's band from ``layout.fill_band``);
+    planes [N, C, sh, sw, P] (``layout.phase_planes`` or ``layout.split_row``, the whole image);
     flat position L = oy*row_len + ox, T a multiple of 16. For each output channel oc (reading
     c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)). Register blocks of up to 12
     outputs of one input channel x 32 positions (``simd.dw_taps``): each input vector load serves 12
