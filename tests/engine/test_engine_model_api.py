@@ -73,6 +73,11 @@ def test_nan_and_inf_pixels_give_a_defined_finite_result(hb1):
     assert np.array_equal(a, hb1.forward(x))
     # a single image [227, 227, 3] is accepted as a batch of one
     assert np.array_equal(hb1.forward(x[0]), a[:1])
+    # the latency path's one-go check falls back to the full one: Fortran-ordered and subclassed inputs
+    assert np.array_equal(hb1.forward(np.asfortranarray(x[:1])), a[:1])
+    assert np.array_equal(hb1.forward(np.ma.masked_array(x[:1])), a[:1])
+    out = hb1.forward(x[1:])
+    assert out.flags.c_contiguous and out.dtype == np.float32 and not np.shares_memory(out, hb1.forward(x[1:]))
 
 
 def test_describe_inputs_and_errors(hb1, data_dir, tmp_path):

@@ -21,6 +21,8 @@ from ..ir.graph import EngineGraph
 from ..util import l2_normalize_rows
 from .threadpolicy import SPLIT, SplitPolicy
 
+_F32 = np.dtype(np.float32)  # numpy's float32 descriptor (forward's fast check compares by identity)
+
 _MAX_PLANS = 3  # plans (buffers) kept per model besides the per-thread ones
 # How a batch runs (results never depend on it):
 # - 1 thread: one image at a time through a serial plan, so a chunk's intermediates stay in the caches
@@ -64,6 +66,8 @@ class EngineModel:
         self.threads = threads
         self.input_shape = tuple(int(v) for v in graph.input_shape)
         self.output_shape = tuple(int(v) for v in self.shapes[-1])
+        self._one_in = (1, *self.input_shape)  # the latency path's shapes (forward's first check)
+        self._one_out = (1, *self.output_shape)
         self._plans: OrderedDict = OrderedDict()
         self._executor = None  # worker threads for batch parts 1..T-1 (part 0 runs on the caller's thread)
         self.split_policy = SplitPolicy()  # N < T: split each op over the threads, or run on one
@@ -141,6 +145,14 @@ class EngineModel:
         network each; with N < T each kernel's loops are split over the threads, unless one thread is
         currently faster (``split_policy``). Results do not depend on the split.
         """
+        if (self._threads == 1 and type(x) is np.ndarray and x.shape == self._one_in and x.dtype is _F32
+                and x.flags.c_contiguous):  # the latency path, checked in one go (no copies, no reshape)
+            out = np.empty(self._one_out, np.float32)
+            with self._lock:
+                plan = self._plan(1, parallel=False, worker=0)
+                plan.run_unchecked(x, out)
+                self._last = (plan.steps, list(plan.times_ms))
+            return out
         x = self._check_input(x)
         n = x.shape[0]
         out = np.empty((n, *self.output_shape), np.float32)

@@ -100,6 +100,7 @@ class Plan:
             i, cur = self._compile(i, cur)
         self.output = cur.array if cur.array is not None else self._input[0]
         self.times_ms = [0.0] * len(self.steps)
+        self._runs = tuple(step.run for step in self.steps)
 
     # ---- helpers --------------------------------------------------------------------------
     def _chain(self, i: int, kinds: tuple) -> list:
@@ -396,16 +397,22 @@ class Plan:
         """Run the plan on x float32 [batch, H, W, C]; return a fresh copy of the output (or fill ``out``)."""
         if x.shape != self._input[0].shape or x.dtype != np.float32 or not x.flags.c_contiguous:
             raise ValueError("plan input must be C-contiguous float32 of the planned shape")
+        if out is None:
+            out = np.empty(self.output.shape, np.float32)
+        return self.run_unchecked(x, out)
+
+    def run_unchecked(self, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``run`` into ``out`` for an x the caller has checked (C-contiguous float32 of the planned shape)."""
         self._input[0] = x
         clock = time.perf_counter
         times = self.times_ms
+        k = 0
         t0 = clock()
-        for k, step in enumerate(self.steps):
-            step.run()
+        for run in self._runs:
+            run()
             t1 = clock()
             times[k] = (t1 - t0) * 1e3
             t0 = t1
-        if out is None:
-            return self.output.copy()
+            k += 1
         out[...] = self.output
         return out
