@@ -89,3 +89,37 @@ def test_layer_times_cover_both_stages(lce_model_path, inputs):
     assert names == [op.name for op in model.graph.ops]
     assert model.first_stage_ms == pytest.approx(sum(t["ms"] for t in times if t["stage"] == "first"))
     assert times[0]["kind"].startswith("depthwise_conv2d")
+
+
+def test_avx2_build_is_avx2_and_bit_exact(lce_model_path, golden_dir, tmp_path):
+    # NUMBA_CPU_NAME=haswell (the portability row): the kernels must really be AVX2 code (numba takes the
+    # host's features unless told otherwise; kernels/jit.py) and still reproduce LCE; fresh cache: compiled here
+    import os
+    import subprocess
+    import sys
+
+    code = f"""
+import re, sys
+import numpy as np
+from hbvpr.formats import load_model
+from hbvpr.engine.kernels.jit import SERIAL
+from hbvpr.engine.kernels.amx import amx_available
+with np.load({str(golden_dir / "lce_outputs.npz")!r}) as z:
+    x = (z["inputs_uint8"][:2] / np.float32(255)).astype(np.float32)
+    ref = {{k: z[k][:2] for k in ("HB12-FN", "FloppyNet")}}
+assert not amx_available()
+for name in ref:
+    m = load_model({str(lce_model_path("HB12-FN").parent)!r} + "/" + name + ".tflite")
+    assert np.array_equal(m.forward(x), ref[name]), name
+for kernel in ("conv2d", "depthwise_bconv1x1"):
+    k = SERIAL[kernel]
+    if k.signatures:
+        asm = k.inspect_asm(k.signatures[0])
+        assert "zmm" not in asm and "ymm" in asm, kernel
+print("ok")
+"""
+    env = dict(os.environ, NUMBA_CPU_NAME="haswell", NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    env.pop("NUMBA_CPU_FEATURES", None)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert res.stdout.strip().endswith("ok")

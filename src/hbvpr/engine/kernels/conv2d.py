@@ -12,6 +12,7 @@ weight vectors (each serves 8 pixels) and broadcasts 8 inputs (each serves 3 vec
 taps of pixel ox are the KW*I contiguous floats of input row oy*sh + ky at ox*sw*I, whatever the
 stride. Measured on FloppyNet (1 thread): 8 x 3 beat 4 x 6, 6 x 4, 10 x 2 and 12 x 2, and summing all
 kernel rows in one block beat one block per kernel row (weights in L1, sums stored between rows).
+On AVX2 (16 ymm registers, a 16-lane value in two) the block is 6 pixels x 1 vector.
 Output channels are padded to whole blocks (``padded_channels``; zero weights, never stored).
 """
 
@@ -21,10 +22,10 @@ import numpy as np
 from numba import prange
 
 from .jit import pkernel
-from .simd import LANES, conv_taps
+from .simd import LANES, WIDE, conv_taps
 
-PIX = 8  # output pixels per register block (``simd.conv_taps``)
-VECS = 3  # 16-lane vectors of output channels per block
+PIX = 8 if WIDE else 6  # output pixels per register block (``simd.conv_taps``)
+VECS = 3 if WIDE else 1  # 16-lane vectors of output channels per block (AVX2: a vector is two ymm)
 BLOCK_CH = VECS * LANES  # output channels per block (48)
 
 
@@ -35,7 +36,7 @@ def products_exact(weights: np.ndarray) -> bool:
 
 
 def padded_channels(o: int) -> int:
-    """Output channels rounded up to whole register blocks (``BLOCK_CH`` = 48)."""
+    """Output channels rounded up to whole register blocks (``BLOCK_CH``: 48, or 16 on AVX2)."""
     return -(-o // BLOCK_CH) * BLOCK_CH
 
 

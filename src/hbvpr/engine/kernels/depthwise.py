@@ -3,8 +3,8 @@
 Tiles of ``DW_TILE`` flat output positions L = oy*row_len + ox are computed at once, vectorized across
 L: for each output channel oc (reading input channel c = oc // M) acc = bias; for ky: for kx:
 acc = f32(acc + f32(x*w)) (separate multiply and add, no FMA), in order. ``dw_any_tile`` runs them as
-register blocks (``simd.dw_taps``: up to 12 outputs of one input channel x 32 positions, the sums in
-registers over all taps). Planes come from ``layout.phase_planes`` / ``layout.split_row`` (whole image,
+register blocks (``simd.dw_taps``: up to ``DW_OUTS`` = 12 outputs of one input channel x 32
+positions with AVX-512, 6 x 16 on AVX2; the sums in registers over all taps). Planes come from ``layout.phase_planes`` / ``layout.split_row`` (whole image,
 each input row split once).
 """
 
@@ -14,19 +14,23 @@ import numpy as np
 from numba import njit, prange
 
 from .jit import FLT_MIN, JIT, pkernel
-from .simd import dw_taps
+from .simd import LANES, WIDE, dw_taps
 
 DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
+DW_OUTS = 12 if WIDE else 6  # outputs per register block (AVX-512: 12 x 2 vectors; AVX2: 6 x 1)
+DW_VECS = 2 if WIDE else 1  # 16-position vectors per register block
 
 
 @njit(inline="always", **JIT)
 def _dw_block(flat, pos, tap_off, w, col0, acc, li0, n_out, two):
-    """``simd.dw_taps`` for n_out (12, 8, 4, 2 or 1) outputs x 2 (``two``) or 1 vectors (literal sizes)."""
+    """``simd.dw_taps`` for n_out (12, 8, 6, 4, 2 or 1) outputs x 2 (``two``) or 1 vectors (literal sizes)."""
     if two:
         if n_out == 12:
             dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 2)
         elif n_out == 8:
             dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 2)
+        elif n_out == 6:
+            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 6, 2)
         elif n_out == 4:
             dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 2)
         elif n_out == 2:
@@ -37,6 +41,8 @@ def _dw_block(flat, pos, tap_off, w, col0, acc, li0, n_out, two):
         dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 1)
     elif n_out == 8:
         dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 1)
+    elif n_out == 6:
+        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 6, 1)
     elif n_out == 4:
         dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 1)
     elif n_out == 2:
@@ -75,12 +81,13 @@ def dw_any_tile(planes, n, l0, dw, acc):
         m0 = 0
         while m0 < dw.mult:
             left = dw.mult - m0
-            n_out = 12 if left >= 12 else 8 if left >= 8 else 4 if left >= 4 else 2 if left >= 2 else 1
+            n_out = (12 if left >= 12 and DW_OUTS >= 12 else 8 if left >= 8 and DW_OUTS >= 8 else 6 if left >= 6
+                     else 4 if left >= 4 else 2 if left >= 2 else 1)
             col0 = c * dw.mult + m0
             li0 = 0
-            while li0 + 32 <= tile:
-                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, True)
-                li0 += 32
+            while li0 + DW_VECS * LANES <= tile:
+                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, DW_VECS == 2)
+                li0 += DW_VECS * LANES
             if li0 < tile:
                 _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, False)
             m0 += n_out

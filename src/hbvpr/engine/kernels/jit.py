@@ -50,6 +50,18 @@ def _cache_dir_per_cpu() -> None:
             numba_config.CACHE_DIR = os.path.join(numba_config.CACHE_DIR, sub)
 
 
+def _named_cpu_features() -> None:
+    """Build for a named ``NUMBA_CPU_NAME`` (e.g. haswell) with that CPU's own instruction set.
+
+    numba takes the *host's* features unless NUMBA_CPU_FEATURES is set, so NUMBA_CPU_NAME=haswell alone
+    still emits AVX-512 on an AVX-512 host; an empty feature string makes LLVM use the named CPU's
+    defaults (haswell: AVX2 + FMA, no AVX-512). Only takes effect before the first compilation.
+    """
+    if numba_config.CPU_NAME not in (None, "host") and numba_config.CPU_FEATURES is None:
+        numba_config.CPU_FEATURES = ""
+
+
+_named_cpu_features()
 _prefer_512bit_vectors()
 _cache_dir_per_cpu()
 

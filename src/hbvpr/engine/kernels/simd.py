@@ -40,6 +40,25 @@ from numba.core import config as numba_config
 from numba.extending import intrinsic
 
 LANES = 16  # float32 lanes per vector (AVX-512; LLVM splits them in two on AVX2)
+
+
+def _wide_registers() -> bool:
+    """True when kernels compile for AVX-512 (32 registers of 16 floats), False for AVX2 (16 of 8).
+
+    Register blocks are sized by it: on AVX2 each 16-lane value takes two of the 16 ymm registers.
+    """
+    features = numba_config.CPU_FEATURES
+    if features is None:  # the host's own features (numba's default)
+        try:
+            import llvmlite.binding as llvm
+
+            return bool(llvm.get_host_cpu_features().get("avx512f"))
+        except (RuntimeError, ImportError):  # pragma: no cover
+            return False
+    return "+avx512f" in features.split(",")
+
+
+WIDE = _wide_registers()
 CHAINS = 16  # independent chains in ``peak_chains``
 
 _F32 = ir.FloatType()
@@ -385,4 +404,4 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
         return np.int32(sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i]))
 
 
-__all__ = ["CHAINS", "LANES", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16"]
+__all__ = ["CHAINS", "LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16"]
