@@ -104,59 +104,82 @@ def _popcount64(a: np.ndarray) -> np.ndarray:
     return np.array([bin(int(v)).count("1") for v in a.ravel()], np.int64).reshape(a.shape)
 
 
+@njit(inline="always", **JIT)
+def _pixel_signs_one(b0, filt, thr, ri, out, d):
+    """out[d + w] = packed c of a pixel with one summed word b0: bit o = [popcount(b0 ^ filt[0, o]) >= thr[ri, o]]."""
+    o_ch = filt.shape[1]
+    n16 = o_ch // 16
+    r0 = ri * o_ch  # the thresholds row's flat offset
+    for g in range(n16 // 2):
+        o = g * 32
+        m = popc_ge_mask16(filt, o, thr, r0 + o, b0)
+        m |= popc_ge_mask16(filt, o + 16, thr, r0 + o + 16, b0) << 16
+        out[d + g] = np.int32(m)
+    if n16 % 2:
+        out[d + n16 // 2] = popc_ge_mask16(filt, 16 * n16 - 16, thr, r0 + 16 * n16 - 16, b0)
+    elif o_ch % 16:
+        out[d + n16 // 2] = 0  # the remainder word is only ORed into below
+    for o in range(16 * n16, o_ch):
+        if popcount(b0 ^ filt[0, o]) >= thr[ri, o]:
+            out[d + o // 32] |= np.int32(1) << np.int32(o % 32)
+
+
+@njit(inline="always", **JIT)
+def _pixel_signs_sum(bits, li, n_sum, filt, thr, ri, popc, out, d):
+    """Like ``_pixel_signs_one`` with popc[o] = sum_{w < n_sum} popcount(bits[w, li] ^ filt[w, o]) (scratch)."""
+    o_ch = filt.shape[1]
+    n16 = o_ch // 16
+    r0 = ri * o_ch
+    for o in range(o_ch):
+        popc[o] = 0
+    for w in range(n_sum):
+        b = bits[w, li]
+        for o in range(o_ch):
+            popc[o] += popcount(b ^ filt[w, o])
+    for g in range(n16 // 2):
+        o = g * 32
+        out[d + g] = np.int32(ge_mask16(popc, o, thr, r0 + o) | (ge_mask16(popc, o + 16, thr, r0 + o + 16) << 16))
+    if n16 % 2:
+        out[d + n16 // 2] = ge_mask16(popc, 16 * n16 - 16, thr, r0 + 16 * n16 - 16)
+    elif o_ch % 16:
+        out[d + n16 // 2] = 0
+    for o in range(16 * n16, o_ch):
+        if popc[o] >= thr[ri, o]:
+            out[d + o // 32] |= np.int32(1) << np.int32(o % 32)
+
+
 @njit(**JIT)
 def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
     """dst[n, oy, ox, :] = packed c of each conv pixel of a tile (flat positions l0 + li, li < bits.shape[1]).
 
     bit o = [sum_w popcount(bits[w, li] ^ filt[w, o]) >= thr] (``sign_thresholds``; the last word looked up
     in thr's rows when it has more than one), 16 channels per ``simd`` mask; pixels outside dst skipped.
-    popc int32 [O] scratch (several summed words only). No array views in the pixel loop (no refcounts).
+    popc int32 [O] scratch (several summed words only). The pixels run row by row over their stored
+    columns (no per-pixel bounds tests); one pixel loop per case (LLVM merges the cases' code otherwise,
+    several times slower).
     """
-    words, o_ch = filt.shape
-    uh, uw = dst.shape[1], dst.shape[2]
+    words = filt.shape[0]
+    uh, uw, wo = dst.shape[1], dst.shape[2], dst.shape[3]
     table = thr.shape[0] > 1
     n_sum = words - 1 if table else words
-    n16 = o_ch // 16
-    last = words - 1
-    oy = l0 // row_len
-    ox = l0 % row_len - 1
-    for li in range(bits.shape[1]):
-        ox += 1
-        if ox == row_len:
-            ox = 0
-            oy += 1
-        if oy >= uh or ox >= uw:
-            continue
-        ri = bits[last, li] if table else 0  # the thresholds row
-        r0 = ri * o_ch  # its flat offset
-        if n16 % 2 == 0 and o_ch % 16:
-            dst[n, oy, ox, n16 // 2] = 0  # the remainder word is only ORed into below
-        if n_sum == 1:  # one popcount per channel (HB12's 36 channels: word 0, word 1 in the table)
-            b0 = bits[0, li]
-            for g in range(0, n16 - 1, 2):
-                m = popc_ge_mask16(filt, 16 * g, thr, r0 + 16 * g, b0)
-                m |= popc_ge_mask16(filt, 16 * g + 16, thr, r0 + 16 * g + 16, b0) << 16
-                dst[n, oy, ox, g // 2] = np.int32(m)
-            if n16 % 2:
-                dst[n, oy, ox, n16 // 2] = popc_ge_mask16(filt, 16 * n16 - 16, thr, r0 + 16 * n16 - 16, b0)
-            for o in range(16 * n16, o_ch):
-                if popcount(b0 ^ filt[0, o]) >= thr[ri, o]:
-                    dst[n, oy, ox, o // 32] |= np.int32(1) << np.int32(o % 32)
-            continue
-        for o in range(o_ch):
-            popc[o] = 0
-        for w in range(n_sum):
-            b = bits[w, li]
-            for o in range(o_ch):
-                popc[o] += popcount(b ^ filt[w, o])
-        for g in range(0, n16 - 1, 2):
-            m = ge_mask16(popc, 16 * g, thr, r0 + 16 * g) | (ge_mask16(popc, 16 * g + 16, thr, r0 + 16 * g + 16) << 16)
-            dst[n, oy, ox, g // 2] = np.int32(m)
-        if n16 % 2:
-            dst[n, oy, ox, n16 // 2] = ge_mask16(popc, 16 * n16 - 16, thr, r0 + 16 * n16 - 16)
-        for o in range(16 * n16, o_ch):
-            if popc[o] >= thr[ri, o]:
-                dst[n, oy, ox, o // 32] |= np.int32(1) << np.int32(o % 32)
+    out = dst[n].reshape(uh * uw * wo)
+    end = l0 + bits.shape[1]
+    for oy in range(l0 // row_len, min(uh, (end - 1) // row_len + 1)):
+        a = max(l0, oy * row_len)
+        b = min(end, oy * row_len + uw)
+        d = (oy * uw + a - oy * row_len) * wo
+        if n_sum == 1 and table:  # HB12's 36 channels: word 0 popcounts, word 1 through the table
+            for li in range(a - l0, b - l0):
+                _pixel_signs_one(bits[0, li], filt, thr, bits[words - 1, li], out, d)
+                d += wo
+        elif n_sum == 1:
+            for li in range(a - l0, b - l0):
+                _pixel_signs_one(bits[0, li], filt, thr, 0, out, d)
+                d += wo
+        else:
+            for li in range(a - l0, b - l0):
+                _pixel_signs_sum(bits, li, n_sum, filt, thr, bits[words - 1, li] if table else 0, popc, out, d)
+                d += wo
 
 
 @pkernel
