@@ -29,7 +29,7 @@ from ..ir.graph import EngineGraph
 from .kernels import amx
 from .kernels.conv2d import products_exact
 from .kernels.jit import entry_point
-from .kernels.first_stage import sign_thresholds
+from .kernels.first_stage import sign_thresholds, tile_split
 from .kernels.params import AmxConv, BConvGeom, Depthwise, epilogue, out_transform
 from .ops import (bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry,
                   pool_params)
@@ -263,6 +263,11 @@ class Plan:
         uh = min(oh, (pp.oh - 1) * pp.sh - pp.pad_top + pp.fh)  # the conv rows/columns the pool reads
         uw = min(ow, (pp.ow - 1) * pp.sw - pp.pad_left + pp.fw)
         signs = np.zeros((self.batch, uh, uw, inv.shape[0]), np.int32)
+        kh, kw, _ = dw.weights.shape
+        n_tiles, tile_len = tile_split(min(oh, uh) * dw.row_len)
+        need = n_tiles * tile_len + (kh - 1) // dw.stride_h * dw.row_len + (kw - 1) // dw.stride_w
+        if planes.shape[4] < need:  # the kernel's tiles may end past plane_geometry's DW_TILE multiple
+            planes = np.zeros((*planes.shape[:4], need), np.float32)
         src = self._source(cur)
 
         self._add([op, *self.ops[i + 1:i + 3]],

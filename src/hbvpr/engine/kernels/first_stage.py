@@ -182,13 +182,27 @@ def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
                 d += wo
 
 
+@njit(**JIT)
+def tile_split(n_pos):
+    """Return (n_tiles, tile_len) covering n_pos flat positions with tiles of a multiple of 16 positions.
+
+    About DW_TILE each (up to 9/8 of it), equal but the last, and an even count where one fewer tile
+    does it: two threads then get the same work (3078 positions: 6 x 528, not 6 x 512 + 16).
+    """
+    n_tiles = max(1, (n_pos + DW_TILE - 1) // DW_TILE)
+    if n_tiles % 2 and n_tiles > 1 and (n_tiles - 1) * (DW_TILE + DW_TILE // 8) >= n_pos:
+        n_tiles -= 1
+    return n_tiles, ((n_pos + n_tiles - 1) // n_tiles + 15) // 16 * 16
+
+
 @pkernel
 def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
     """Depthwise conv -> sign-pack -> 1x1 binary conv -> pre-pool signs c into dst int32 [N, UH, UW, ceil(O/32)].
 
     x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw (oh output rows), planes
     float32 [N, C, sh, sw, P] zero-initialised scratch (``layout.phase_planes``: each input row is split
-    once, only interior cells written); tiles of DW_TILE flat positions run ``dw_any_tile`` on it. Only
+    once, only interior cells written; P >= the ``tile_split`` tiles + the taps' reach); the tiles run
+    ``dw_any_tile`` on it. Only
     the UH x UW conv pixels the pool reads are stored (dst's shape). filt', thr from ``sign_thresholds``
     (table form when thr has more than one row): bit o of dst[n, oy, ox] is
     c = [sum_w popcount(bits_w XOR filt'[w, o]) >= thr] (see the module docstring).
@@ -199,13 +213,13 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
     uh = dst.shape[1]
     row_len = dw.row_len
     n_pos = min(oh, uh) * row_len
-    n_tiles = (n_pos + DW_TILE - 1) // DW_TILE
+    n_tiles, tile_len = tile_split(n_pos)
     for t in prange(n_img * h):
         split_row(x, t // h, t % h, pad_top, pad_left, row_len, planes)
     for t in prange(n_img * n_tiles):
         n = t // n_tiles
-        l0 = (t % n_tiles) * DW_TILE
-        tile = min(DW_TILE, (n_pos - l0 + 15) // 16 * 16)  # the last tile: only what is left
+        l0 = (t % n_tiles) * tile_len
+        tile = min(tile_len, (n_pos - l0 + 15) // 16 * 16)  # the last tile: only what is left
         acc = np.empty((cm, tile), np.float32)
         bits = np.empty((words, tile), np.int32)
         popc = np.empty(filt.shape[1], np.int32)
