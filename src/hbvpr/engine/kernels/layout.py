@@ -35,7 +35,9 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
     16 columns of the stride-4 phase split of an RGB row (64 pixels, 192 floats) in registers: 12 loads,
     a stride-3 then a stride-4 de-interleave by two-source shuffles (LLVM IR shufflevector), 12 stores.
     Only pixels p < n_px (<= 64) are read and only the cells they fill (4j + rx < n_px) are written
-    (masked loads and stores: the row's last block). float32 C arrays; the caller keeps every index in
+    (masked loads and stores: the row's last block). Each stream's next 16 cells are prefetched for
+    writing (the 12 scattered store streams wait on their cache lines: the stores, not the shuffles,
+    bound this split). float32 C arrays; the caller keeps every index in
     range (no bounds checks run inside).
     """
     ok = all(isinstance(a, types.Array) and a.layout == "C" and a.dtype == types.float32 for a in (src, dst))
@@ -54,6 +56,11 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
                                                 "llvm.masked.load.v16f32.p0v16f32")
         m_store = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [_VF16, vptr, ir.IntType(32), mty]),
                                                  "llvm.masked.store.v16f32.p0v16f32")
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        prefetch = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32]),
+                                                  "llvm.prefetch.p0i8")
+        one, three = ir.Constant(i32, 1), ir.Constant(i32, 3)
         n32 = builder.trunc(_i64(builder, npx), ir.IntType(32))
         splat = _shuffle(builder, builder.insert_element(ir.Constant(_MASK16, ir.Undefined), n32, ir.Constant(ir.IntType(32), 0)),
                          ir.Constant(_MASK16, ir.Undefined), [0] * 16)
@@ -80,6 +87,8 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
                 off = builder.add(builder.mul(_i64(builder, chs), ir.Constant(i64, ch)),
                                   builder.mul(_i64(builder, rxs), ir.Constant(i64, rx)))
                 mask = builder.icmp_signed("<", ir.Constant(_MASK16, [4 * j + rx for j in range(16)]), splat)
+                ahead = builder.bitcast(builder.gep(d_ptr, [builder.add(off, ir.Constant(i64, 16))]), i8p)
+                builder.call(prefetch, [ahead, one, three, one])  # for writing: the next block's cells
                 ptr = builder.bitcast(builder.gep(d_ptr, [off]), vptr)
                 builder.call(m_store, [row, ptr, ir.Constant(ir.IntType(32), 4), mask])
         return context.get_dummy_value()
