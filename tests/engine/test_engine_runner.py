@@ -111,13 +111,18 @@ def hb_table():
     return hb_like(d=12, c2=48)
 
 
+def hb12_like():
+    """HB12's channel counts (36 -> 96): the first stage's one-block pixel path (simd.popc_ge_words)."""
+    return hb_like(d=12, c2=96)
+
+
 def hb_pure_table():
     """HB1-like: 3 depthwise channels (the one sign word is looked up whole)."""
     return hb_like(d=1, c2=32)
 
 
 @pytest.mark.parametrize("make", [hb_like, floppy_like, odd_chain, dw_quant_then_conv, hb_ints_signed,
-                                  hb_ints_wide, hb_table, hb_pure_table])
+                                  hb_ints_wide, hb_table, hb12_like, hb_pure_table])
 @pytest.mark.parametrize("threads,fuse_stages", [(1, False), (2, False), (1, True)])
 def test_fused_plan_equals_naive_graph(make, threads, fuse_stages):
     graph = make()

@@ -4,7 +4,7 @@ import numpy as np
 from numba import njit
 
 from hbvpr.engine.kernels.first_stage import sign_thresholds
-from hbvpr.engine.kernels.simd import ge_mask16, popc_ge_mask16
+from hbvpr.engine.kernels.simd import ge_mask16, popc_ge_mask16, popc_ge_words
 
 RNG = np.random.default_rng(7)
 
@@ -12,6 +12,11 @@ RNG = np.random.default_rng(7)
 @njit(cache=False)
 def _masks(f, fo, r, ro, b, a, ao):
     return popc_ge_mask16(f, fo, r, ro, b), ge_mask16(a, ao, r, ro)
+
+
+@njit(cache=False)
+def _words3(f, r, ro, b, out, do):
+    popc_ge_words(f, r, ro, b, out, do, 3)
 
 
 def _popc32(v):
@@ -29,6 +34,17 @@ def test_mask16_helpers_match_numpy_at_flat_offsets_of_2d_arrays():
         want_p = sum(1 << i for i in range(16) if pc[i] >= r.ravel()[ro + i])
         want_a = sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i])
         assert (got_p, got_a) == (want_p, want_a)
+
+
+def test_popc_ge_words_packs_32_channels_per_word_at_flat_offsets():
+    f = RNG.integers(-2**31, 2**31, (2, 96), dtype=np.int64).astype(np.int32)
+    r = RNG.integers(-2, 35, (16, 96)).astype(np.int32)
+    out = np.zeros((5, 3), np.int32)
+    b = np.int32(RNG.integers(-2**31, 2**31))
+    _words3(f, r, 7 * 96, b, out, 6)  # row 7 of r, pixel 2 of out
+    pc = _popc32(f[0] ^ b)
+    want = [sum(1 << i for i in range(32) if pc[32 * w + i] >= r[7, 32 * w + i]) for w in range(3)]
+    assert out[2].view(np.uint32).tolist() == want and not out[[0, 1, 3, 4]].any()
 
 
 def _sign_after_pool_chain(p, mult, bias, lo, hi, scale, shift):

@@ -22,7 +22,7 @@ from .epilogue import transform_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import split_row
 from .params import QMap
-from .simd import ge_mask16, popc_ge_mask16
+from .simd import ge_mask16, popc_ge_mask16, popc_ge_words
 
 TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
 
@@ -168,7 +168,11 @@ def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
         a = max(l0, oy * row_len)
         b = min(end, oy * row_len + uw)
         d = (oy * uw + a - oy * row_len) * wo
-        if n_sum == 1 and table:  # HB12's 36 channels: word 0 popcounts, word 1 through the table
+        if n_sum == 1 and table and wo == 3 and filt.shape[1] == 96:  # HB12: 96 outputs of 36 channels
+            for li in range(a - l0, b - l0):  # (word 0 popcounts, word 1 through the table), one block
+                popc_ge_words(filt, thr, bits[words - 1, li] * 96, bits[0, li], out, d, 3)
+                d += wo
+        elif n_sum == 1 and table:
             for li in range(a - l0, b - l0):
                 _pixel_signs_one(bits[0, li], filt, thr, bits[words - 1, li], out, d)
                 d += wo

@@ -353,6 +353,42 @@ def ge_mask16(typingctx, a, ao, r, ro):
     return sig, codegen
 
 
+@intrinsic
+def popc_ge_words(typingctx, f, r, ro, b, out, do, words):
+    """out.flat[do + w] = the 32 bits [popcount32(b ^ f.flat[32w + i]) >= r.flat[ro + 32w + i]], w < words (literal).
+
+    ``popc_ge_mask16`` for a whole pixel of 32*words channels in one straight block (no loop, no index
+    checks): f, r, out int32 C arrays, ro/do integer flat offsets, b an integer (its low 32 bits).
+    """
+    n_words = _literal_int(words)
+    if not (n_words and all(_is_i32_vector_source(a) for a in (f, r, out))
+            and all(isinstance(v, types.Integer) for v in (ro, b, do))):
+        return None
+    sig = types.void(f, r, ro, b, out, do, words)
+
+    def codegen(context, builder, signature, args):
+        fa, ra, ro_, bb, oa, do_ = args[:6]
+        b32 = _to_i32(builder, bb, signature.args[3])
+        bv = builder.insert_element(ir.Constant(_VI, ir.Undefined), b32, ir.Constant(_I32, 0))
+        bv = builder.shuffle_vector(bv, ir.Constant(_VI, ir.Undefined), ir.Constant(_VI, [0] * 16))
+        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VI, [_VI]), "llvm.ctpop.v16i32")
+        r0, d0 = _offset(builder, ro_), _offset(builder, do_)
+        oarr = context.make_array(signature.args[4])(context, builder, oa)
+        for w in range(n_words):
+            halves = []
+            for h in (0, 16):
+                o = ir.Constant(_I64, 32 * w + h)
+                fv = _load16(context, builder, signature.args[0], fa, o)
+                rv = _load16(context, builder, signature.args[1], ra, builder.add(r0, o))
+                halves.append(builder.icmp_signed(">=", builder.call(ctpop, [builder.xor(fv, bv)]), rv))
+            both = builder.shuffle_vector(halves[0], halves[1], ir.Constant(ir.VectorType(_I32, 32), list(range(32))))
+            ptr = builder.gep(oarr.data, [builder.add(d0, ir.Constant(_I64, w))])
+            builder.store(builder.bitcast(both, _I32), ptr)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISABLE_JIT=1), same order
 
     def conv_taps(x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fused, pix, vecs):  # noqa: F811
@@ -399,9 +435,15 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
         pc = np.array([bin(int(v)).count("1") for v in x])
         return np.int32(sum(1 << i for i in range(16) if pc[i] >= r.ravel()[ro + i]))
 
+    def popc_ge_words(f, r, ro, b, out, do, words):  # noqa: F811
+        """out.flat[do + w] = packed [popcount32(b ^ f.flat[32w+i]) >= r.flat[ro+32w+i]]."""
+        for w in range(words):
+            m = int(popc_ge_mask16(f, 32 * w, r, ro + 32 * w, b)) | (int(popc_ge_mask16(f, 32 * w + 16, r, ro + 32 * w + 16, b)) << 16)
+            out.reshape(-1)[do + w] = np.uint32(m).view(np.int32)
+
     def ge_mask16(a, ao, r, ro):  # noqa: F811
         """Return the 16-bit mask of a.flat[ao+i] >= r.flat[ro+i]."""
         return np.int32(sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i]))
 
 
-__all__ = ["CHAINS", "LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16"]
+__all__ = ["CHAINS", "LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16", "popc_ge_words"]
