@@ -208,6 +208,55 @@ def max_pool(x, pool, ep):
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, oy)
 
 
+@njit(inline="always", **JIT)
+def _or_window(cs, n, ya, yb, xa, xb, inv, dst, oy, ox):
+    """dst[n, oy, ox, w] = (OR of cs[n, y, x, w], ya <= y < yb, xa <= x < xb) ^ inv[w]."""
+    for wd in range(cs.shape[3]):
+        acc = np.int32(0)
+        for y in range(ya, yb):
+            for x in range(xa, xb):
+                acc |= cs[n, y, x, wd]
+        dst[n, oy, ox, wd] = acc ^ inv[wd]
+
+
+@njit(inline="always", **JIT)
+def _or_2x2(cs, n, y0, x0, inv, dst, oy, ox, wd):
+    """dst[n, oy, ox, wd] = (OR of the 2x2 cells of cs[n] at (y0, x0), word wd) ^ inv[wd]."""
+    dst[n, oy, ox, wd] = (cs[n, y0, x0, wd] | cs[n, y0, x0 + 1, wd] | cs[n, y0 + 1, x0, wd]
+                          | cs[n, y0 + 1, x0 + 1, wd]) ^ inv[wd]
+
+
+@njit(**JIT)
+def _pool_signs_row(cs, n, py, pool, inv, dst, oy, dst_left):
+    """Pooled row py of ``pool_signs`` into dst[n, oy, dst_left:]; the 2x2 windows inside the input
+    (their pixel range found per row) take a loop of their own, the word loop unrolled for 3 words."""
+    words = cs.shape[3]
+    y0 = py * pool.sh - pool.pad_top
+    ya, yb = max(y0, 0), min(y0 + pool.fh, pool.in_h)
+    px_lo = pool.ow  # [px_lo, px_hi): 2x2 windows inside the input
+    px_hi = pool.ow
+    if pool.fh == 2 and pool.fw == 2 and yb - ya == 2:
+        px_lo = min(pool.ow, (pool.pad_left + pool.sw - 1) // pool.sw)
+        px_hi = max(px_lo, min(pool.ow, (pool.in_w - 2 + pool.pad_left) // pool.sw + 1))
+    for px in range(px_lo):
+        x0 = px * pool.sw - pool.pad_left
+        _or_window(cs, n, ya, yb, max(x0, 0), min(x0 + pool.fw, pool.in_w), inv, dst, oy, px + dst_left)
+    if words == 3:  # HB-DS's 96 channels (3x faster than a 3-trip word loop)
+        for px in range(px_lo, px_hi):
+            x0 = px * pool.sw - pool.pad_left
+            _or_2x2(cs, n, ya, x0, inv, dst, oy, px + dst_left, 0)
+            _or_2x2(cs, n, ya, x0, inv, dst, oy, px + dst_left, 1)
+            _or_2x2(cs, n, ya, x0, inv, dst, oy, px + dst_left, 2)
+    else:
+        for px in range(px_lo, px_hi):
+            x0 = px * pool.sw - pool.pad_left
+            for wd in range(words):
+                _or_2x2(cs, n, ya, x0, inv, dst, oy, px + dst_left, wd)
+    for px in range(px_hi, pool.ow):
+        x0 = px * pool.sw - pool.pad_left
+        _or_window(cs, n, ya, yb, max(x0, 0), min(x0 + pool.fw, pool.in_w), inv, dst, oy, px + dst_left)
+
+
 @pkernel
 def pool_signs(cs, pool, inv, dst, dst_top, dst_left):
     """Max-pool -> [mul] -> [add] -> sign-pack through the first stage's pre-pool signs (``first_stage``).
@@ -215,28 +264,5 @@ def pool_signs(cs, pool, inv, dst, dst_top, dst_left):
     cs int32 [N, UH, UW, words] (packed c per conv pixel, covering every cell a window reads), ``Pool``,
     inv int32 [words]: dst[n, py + dst_top, px + dst_left, w] = (OR over window cells of cs[..., w]) ^ inv[w].
     """
-    n_img, uh, uw, words = cs.shape
-    for t in prange(n_img * pool.oh):
-        n = t // pool.oh
-        py = t % pool.oh
-        src = cs[n].reshape(uh * uw * words)
-        out = dst[n, py + dst_top].reshape(dst.shape[2] * words)
-        y0 = py * pool.sh - pool.pad_top
-        ya, yb = max(y0, 0), min(y0 + pool.fh, pool.in_h)
-        for px in range(pool.ow):
-            x0 = px * pool.sw - pool.pad_left
-            xa, xb = max(x0, 0), min(x0 + pool.fw, pool.in_w)
-            d = np.uint64((px + dst_left) * words)
-            if yb - ya == 2 and xb - xa == 2:  # the paper's 2x2 window, inside: four cells, no loops
-                a = np.uint64((ya * uw + xa) * words)
-                b = a + np.uint64(uw * words)
-                e = np.uint64(words)
-                for wd in range(np.uint64(words)):
-                    out[d + wd] = (src[a + wd] | src[a + e + wd] | src[b + wd] | src[b + e + wd]) ^ inv[wd]
-                continue
-            for wd in range(words):
-                acc = np.int32(0)
-                for y in range(ya, yb):
-                    for x in range(xa, xb):
-                        acc |= src[np.uint64((y * uw + x) * words + wd)]
-                out[d + np.uint64(wd)] = acc ^ inv[wd]
+    for t in prange(cs.shape[0] * pool.oh):
+        _pool_signs_row(cs, t // pool.oh, t % pool.oh, pool, inv, dst, t % pool.oh + dst_top, dst_left)
