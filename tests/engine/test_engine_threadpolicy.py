@@ -46,6 +46,27 @@ def test_falls_back_to_one_thread_at_once_when_a_core_is_taken_and_returns_when_
     assert back < 200 + 256 - 40
 
 
+def test_a_cold_first_split_call_does_not_lock_in_one_thread():
+    # after a while on one thread the second core is idle: the first split call of a probe is slow (wake-up,
+    # cold caches), the next ones are fast; the burst drops that warm-up call and returns to splitting
+    p = SplitPolicy(window=5, probe_every=16, burst=4)
+    last = {"mode": SPLIT}
+
+    def ms(mode, i):
+        cold = mode == SPLIT and last["mode"] == SERIAL
+        last["mode"] = mode
+        if mode == SERIAL:
+            return 1.0
+        return 1.9 if cold or i == 0 else 0.65
+    modes = _run(p, ms, 200)
+    assert modes[:2] == [SPLIT, SERIAL] and p.current == SPLIT  # first split call (cold) lost, then won back
+    assert modes[-50:].count(SPLIT) >= 45
+    # a taken core: even the warm-up call is far slower, and the burst stops after it
+    p = SplitPolicy(window=5, probe_every=16, burst=4)
+    modes = _run(p, lambda m, i: 1.0 if m == SERIAL else 46.0, 600)
+    assert p.current == SERIAL and modes.count(SPLIT) <= 8  # the first timing plus probes at gaps 16, 32, ...
+
+
 def test_policy_rejects_bad_settings():
     with pytest.raises(ValueError):
         SplitPolicy(window=0)
@@ -53,6 +74,8 @@ def test_policy_rejects_bad_settings():
         SplitPolicy(slow_factor=1.0)
     with pytest.raises(ValueError):
         SplitPolicy(probe_every=16, max_gap=8)
+    with pytest.raises(ValueError):
+        SplitPolicy(burst=0)
 
 
 def test_both_ways_give_the_same_batch_1_result_and_threads_reset_the_policy():

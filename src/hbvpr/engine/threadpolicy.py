@@ -7,10 +7,14 @@ busy 2-core machine): each of the ~5 regions of a forward then waits for it, and
 processes beside it). A single-threaded run never waits for another thread.
 
 ``SplitPolicy`` keeps the recent latencies of both ways and runs the faster one; every ``probe_every``
-calls it runs the other way once, so it notices when a core frees up (or gets taken) again; each probe
+calls it runs the other way, so it notices when a core frees up (or gets taken) again; each probe
 that loses doubles the gap to the next one (up to ``max_gap`` calls: a split probe on a busy machine
-can take 100x a normal call), a probe that wins resets it. A split call slower than ``slow_factor`` x
-the single-thread estimate switches at once. So with a core taken the
+can take 100x a normal call), a probe that wins resets it. A probe of the split way is a short burst
+whose first call is not counted: after a spell on one thread the second core is idle and its first
+split call is slow (measured on this VM: ~1.9 ms, then ~0.65 ms, against 0.9 ms on one thread), so
+judging the split by one cold call kept the engine on one thread while two were faster. Two split
+calls in a row slower than ``slow_factor`` x the single-thread estimate (or one slower than twice
+that) switch at once; one such call alone is often the shared host's noise. So with a core taken the
 engine runs at one thread's speed except for the rare probe, and with both cores free it splits.
 """
 
@@ -24,16 +28,31 @@ SERIAL = "serial"
 
 
 class SplitPolicy:
-    """Pick ``SPLIT`` or ``SERIAL`` per call from the last ``window`` latencies (ms) of each."""
+    """Pick ``SPLIT`` or ``SERIAL`` per call from the last ``window`` latencies (ms) of each.
 
-    def __init__(self, window: int = 5, probe_every: int = 16, slow_factor: float = 2.0, max_gap: int = 256):
-        if window < 1 or probe_every < 2 or slow_factor <= 1 or max_gap < probe_every:
-            raise ValueError("SplitPolicy: window >= 1, probe_every >= 2, slow_factor > 1, max_gap >= probe_every")
+    A split call on an idle second core is slow (the core wakes up, its caches are cold), so a probe of
+    the split way from ``SERIAL`` is a burst of ``burst`` split calls: the first is a warm-up, not
+    recorded unless it is already ``2 * slow_factor`` x the one-thread estimate (a core is taken: the
+    burst stops there), and the split way wins back when the median of the rest is at most
+    ``return_factor`` x the one-thread estimate. Within ``SPLIT``, the serial way is probed with one
+    call (it runs on the caller's thread, never cold).
+    """
+
+    def __init__(self, window: int = 5, probe_every: int = 16, slow_factor: float = 2.0, max_gap: int = 256,
+                 burst: int = 4, return_factor: float = 1.1):
+        if window < 1 or probe_every < 2 or slow_factor <= 1 or max_gap < probe_every or burst < 1 \
+                or return_factor <= 0:
+            raise ValueError("SplitPolicy: window >= 1, probe_every >= 2, slow_factor > 1, max_gap >= probe_every, "
+                             "burst >= 1, return_factor > 0")
         self.window, self.probe_every, self.slow_factor, self.max_gap = window, probe_every, slow_factor, max_gap
+        self.burst, self.return_factor = burst, return_factor
         self._gap = probe_every
         self._ms = {SPLIT: deque(maxlen=window), SERIAL: deque(maxlen=window)}
         self._current = SPLIT
         self._since_probe = 0
+        self._burst_left = 0  # split calls left in the current probe burst (from SERIAL)
+        self._burst_ms: list[float] = []
+        self._slow_streak = 0  # consecutive split calls slower than slow_factor x the one-thread estimate
 
     def estimate(self, mode: str) -> float | None:
         """Median of the recent latencies of ``mode`` (ms), None before its first call."""
@@ -42,15 +61,52 @@ class SplitPolicy:
 
     def choose(self) -> str:
         """Return the way to run the next call."""
+        if self._burst_left:
+            return SPLIT
         other = SERIAL if self._current == SPLIT else SPLIT
         if not self._ms[self._current]:
             return self._current
         if not self._ms[other] or self._since_probe >= self._gap:
+            if other == SPLIT and self._ms[SPLIT]:  # a probe of the split way: a burst
+                self._burst_left, self._burst_ms = self.burst, []
             return other
         return self._current
 
+    def _lost_probe(self) -> None:
+        self._since_probe = 0
+        self._gap = min(2 * self._gap, self.max_gap)
+
+    def _record_burst(self, ms: float) -> None:
+        """One split call of a probe burst from SERIAL (see the class docstring)."""
+        serial = self.estimate(SERIAL)
+        first = self._burst_left == self.burst
+        self._burst_left -= 1
+        if first and self.burst > 1:
+            if ms > 2 * self.slow_factor * serial:  # slow even for a cold start: a core is taken
+                self._burst_left = 0
+                self._lost_probe()
+            return
+        if ms > self.slow_factor * serial:
+            self._burst_left = 0
+            self._lost_probe()
+            return
+        self._burst_ms.append(float(ms))
+        if self._burst_left:
+            return
+        if statistics.median(self._burst_ms) <= self.return_factor * serial:
+            self._ms[SPLIT].clear()
+            self._ms[SPLIT].extend(self._burst_ms)
+            self._current = SPLIT
+            self._since_probe = 0
+            self._gap = self.probe_every
+        else:
+            self._lost_probe()
+
     def record(self, mode: str, ms: float) -> None:
         """Record the latency of a call run as ``mode`` and update the preferred way."""
+        if mode == SPLIT and self._burst_left:
+            self._record_burst(ms)
+            return
         other = SERIAL if mode == SPLIT else SPLIT
         probe = mode != self._current and bool(self._ms[mode]) and bool(self._ms[other])
         if self._ms[mode] and ms * self.slow_factor < self.estimate(mode):
@@ -60,8 +116,12 @@ class SplitPolicy:
             self._since_probe = 0
         else:
             self._since_probe += 1
-        if mode == SPLIT and self._ms[SERIAL] and ms > self.slow_factor * self.estimate(SERIAL):
-            self._ms[SPLIT].clear()  # a core is taken now: older fast split times no longer hold
+        slow = mode == SPLIT and bool(self._ms[SERIAL]) and ms > self.slow_factor * self.estimate(SERIAL)
+        self._slow_streak = self._slow_streak + 1 if slow else 0
+        if slow and (self._slow_streak >= 2 or ms > 2 * self.slow_factor * self.estimate(SERIAL)):
+            # a core is taken now (two slow split calls in a row, or one far slower: one slow call alone is
+            # often the host's noise here): older fast split times no longer hold
+            self._ms[SPLIT].clear()
             self._ms[SPLIT].append(float(ms))
             self._current = SERIAL
         else:
