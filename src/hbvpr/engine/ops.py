@@ -136,7 +136,7 @@ def conv_weights_t(weights: np.ndarray) -> np.ndarray:
     """Transpose float conv weights [O,KH,KW,I] -> [KH, KW*I, O'] (taps of a row, then output channels),
     zero-padded to O' = ``kernels.conv2d.padded_channels(O)`` (whole register blocks)."""
     o, kh, kw, ci = weights.shape
-    out = np.zeros((kh, kw * ci, K.conv2d.padded_channels(o)), np.float32)
+    out = K.layout.aligned_zeros((kh, kw * ci, K.conv2d.padded_channels(o)), np.float32)  # whole-line vector loads
     out[:, :, :o] = np.transpose(weights, (1, 2, 3, 0)).reshape(kh, kw * ci, o)
     return out
 

@@ -20,6 +20,15 @@ _VF16 = ir.VectorType(_F32, 16)
 _MASK16 = ir.VectorType(ir.IntType(32), 16)
 
 
+def aligned_zeros(shape, dtype, align: int = 64) -> np.ndarray:
+    """Return a zeroed C-contiguous array whose data starts on an ``align``-byte boundary."""
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape))
+    raw = np.zeros(n * dtype.itemsize + align, np.uint8)
+    start = (-raw.ctypes.data) % align
+    return raw[start:start + n * dtype.itemsize].view(dtype).reshape(shape)
+
+
 def _shuffle(builder, a, b, idx):
     return builder.shuffle_vector(a, b, ir.Constant(_MASK16, [int(i) for i in idx]))
 

@@ -20,18 +20,8 @@ import numpy as np
 from numba import njit, prange
 
 from ..jit import JIT, pkernel
+from ..layout import aligned_zeros  # noqa: F401  (re-exported: amx.aligned_zeros)
 from .intrinsics import TILE_K, TILE_M, TILE_N
-
-
-def aligned_zeros(shape, dtype, align: int = 64) -> np.ndarray:
-    """Return a zeroed C-contiguous array whose data starts on an ``align``-byte boundary."""
-    dtype = np.dtype(dtype)
-    n = int(np.prod(shape))
-    raw = np.zeros(n * dtype.itemsize + align, np.uint8)
-    start = (-raw.ctypes.data) % align
-    return raw[start:start + n * dtype.itemsize].view(dtype).reshape(shape)
-
-
 
 
 def amx_supports(filter_bits: np.ndarray, channels_in: int, stride) -> bool:
