@@ -42,9 +42,9 @@ def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat()
     # the ceilings are register-only chains (kernels/simd.py); the conv's register block on L1-resident
     # data is the fastest real float code in the engine, so it must stay below them (an old calibration,
     # a latency-bound loop with loads, measured less than this kernel reaches: a fraction above 1 was possible)
-    import time
-
     from numba import njit
+
+    from hbvpr.engine.roofline import _best_gmacs
 
     from hbvpr.engine.kernels.simd import conv_taps
 
@@ -59,14 +59,7 @@ def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat()
     acc = np.zeros((8, 48), np.float32)
     block(x, bases, w, acc, 1)
     reps = 4000
-    best = min(_thread_ns(lambda: block(x, bases, w, acc, reps), time) for _ in range(5))
-    kernel_gmacs = reps * 33 * 8 * 48 / best
+    kernel_gmacs = _best_gmacs(lambda: block(x, bases, w, acc, reps), reps * 33 * 8 * 48)  # best of 5, thread time
     c = calibrate(seconds_each=0.002)
     assert kernel_gmacs < 1.3 * c["float_fma"], (kernel_gmacs, c)
     assert c["float_fma"] > 1.3 * c["float_mul_add"]  # one instruction per MAC instead of two
-
-
-def _thread_ns(run, time):
-    t0 = time.thread_time_ns()
-    run()
-    return time.thread_time_ns() - t0

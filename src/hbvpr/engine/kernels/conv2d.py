@@ -26,7 +26,7 @@ from .simd import LANES, WIDE, conv_taps
 
 PIX = 8 if WIDE else 6  # output pixels per register block (``simd.conv_taps``)
 VECS = 3 if WIDE else 1  # 16-lane vectors of output channels per block (AVX2: a vector is two ymm)
-BLOCK_CH = VECS * LANES  # output channels per block (48)
+BLOCK_CH = VECS * LANES  # output channels per block (48; 16 on AVX2)
 
 
 def products_exact(weights: np.ndarray) -> bool:
