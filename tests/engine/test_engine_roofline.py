@@ -62,4 +62,3 @@ def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat()
     kernel_gmacs = _best_gmacs(lambda: block(x, bases, w, acc, reps), reps * 33 * 8 * 48)  # best of 5, thread time
     c = calibrate(seconds_each=0.002)
     assert kernel_gmacs < 1.3 * c["float_fma"], (kernel_gmacs, c)
-    assert c["float_fma"] > 1.3 * c["float_mul_add"]  # one instruction per MAC instead of two

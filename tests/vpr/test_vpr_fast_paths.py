@@ -222,10 +222,15 @@ def test_banded_dense_matching_equals_one_gemm(metric):
     sim = _Similarity(q, r, metric, n_bits)
     one = sim.block(0, len(q), 0, len(r), sim.ref_block(0, len(r)))
     banded = dense_similarity(sim, threads=2)
-    assert banded.dtype == one.dtype and np.array_equal(banded, one)
-    assert np.array_equal(dense_similarity(sim, threads=1), one)
+    # the bands depend on n_q only, so every thread count makes the same BLAS calls: bit-identical
+    assert banded.dtype == one.dtype and np.array_equal(dense_similarity(sim, threads=1), banded)
+    assert np.array_equal(dense_similarity(sim, threads=5), banded)
+    if metric == "hamming":  # integer dot products below 2**24: exact whatever the blocking
+        assert np.array_equal(banded, one)
+    else:  # one GEMM of another height may be blocked differently by BLAS: equal to float32 rounding
+        np.testing.assert_allclose(banded, one, rtol=0, atol=96 * np.finfo(np.float32).eps)
     m = match(q, r, metric=metric, n_bits=n_bits, matcher="dense", threads=3)
-    assert np.array_equal(m.best_index, np.argmax(one, axis=1))
+    assert np.array_equal(m.best_index, np.argmax(banded, axis=1))
     if metric == "hamming":  # exact: S = 1 - 2 * hamming / D
         ham = np.array([[np.count_nonzero(np.unpackbits(a ^ b)) for b in r] for a in q[:5]])
         assert np.array_equal(banded[:5], (1 - 2 * ham / 96).astype(np.float32))

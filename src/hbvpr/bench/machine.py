@@ -86,8 +86,18 @@ def describe_machine() -> dict:
         "python": sys.version.split()[0],
         "numba_num_threads_env": os.environ.get("NUMBA_NUM_THREADS"),
         "engine_amx": engine_uses_amx(),
+        "isa": engine_isa(),
         "libraries": library_versions(),
     }
+
+
+def engine_isa() -> str | None:
+    """The engine build's vector ISA (``engine.kernels.isa.ISAS``), None if the engine cannot load."""
+    try:
+        from ..engine.kernels.isa import build_isa
+    except ImportError:
+        return None
+    return build_isa()
 
 
 def engine_uses_amx() -> bool | None:

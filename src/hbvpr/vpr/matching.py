@@ -33,7 +33,6 @@ from ..util import l2_normalize_rows, usable_cpus
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
 DEFAULT_TOPK = 20
 MATCHERS = ("auto", "dense", "blocked", "faiss-flat", "faiss-hnsw")
-BANDS_PER_THREAD = 4  # dense matching: row bands per thread, taken in turn
 PARALLEL_MIN_ROWS = 256  # dense matching splits the query rows over threads in bands of at least this
 
 
@@ -239,24 +238,25 @@ def _faiss_match(query, ref, *, binary: bool, n_bits: int | None, hnsw: bool, k:
 def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray:
     """Return the dense [n_q, n_r] similarity of a cosine/hamming ``_Similarity``, rows split over threads.
 
-    ``threads`` Python threads take bands of query rows in turn (``BANDS_PER_THREAD`` per thread, so a
-    thread slowed by other work just takes fewer) and compute each with single-threaded BLAS
-    (``S[a:b] = Q[a:b] @ R.T``, written in place). Each entry is the same dot product, in the same
-    order, as in one multi-threaded GEMM (OpenBLAS splits the output, not the sum), so the values are
-    identical; but no BLAS thread pool is left spinning afterwards (it would slow the engine's timed
-    calls) and a band never waits on another (no stall when another process holds a core).
+    The query rows are cut into ``n_q // PARALLEL_MIN_ROWS`` bands (at least ``PARALLEL_MIN_ROWS`` rows
+    each; one band below ``2 * PARALLEL_MIN_ROWS``) that depend on ``n_q`` only, and each band is one
+    single-threaded BLAS call ``S[a:b] = Q[a:b] @ R.T`` written in place; ``threads`` Python threads take
+    the bands in turn (a thread slowed by other work just takes fewer). So the result is bit-identical
+    for every thread count, since the same calls are made; against one GEMM over all rows it agrees to
+    float32 rounding only (BLAS may block a call of other height differently; hamming stays exact: its
+    dot products are integers below 2**24). No BLAS thread pool is left spinning afterwards (it would
+    slow the engine's timed calls) and a band never waits on another (no stall when another process
+    holds a core).
     """
     n_q, n_r = sim.n_query, sim.n_ref
     threads = usable_cpus() if threads is None else max(1, int(threads))
     ref_block = sim.ref_block(0, n_r)
-    if threads == 1 or n_q < 2 * PARALLEL_MIN_ROWS or callable(sim.metric):
+    bands = max(1, n_q // PARALLEL_MIN_ROWS)
+    if bands == 1 or callable(sim.metric):
         return sim.block(0, n_q, 0, n_r, ref_block)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl is a dependency
-        return sim.block(0, n_q, 0, n_r, ref_block)
-    workers_n = min(threads, n_q // PARALLEL_MIN_ROWS)
-    bands = min(BANDS_PER_THREAD * workers_n, n_q // PARALLEL_MIN_ROWS)
+    from threadpoolctl import threadpool_limits
+
+    workers_n = min(threads, bands)
     bounds = [n_q * i // bands for i in range(bands + 1)]
     out = np.empty((n_q, n_r), np.float32)
     errors: list[BaseException] = []
