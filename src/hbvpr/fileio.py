@@ -13,9 +13,11 @@ Every file hbvpr writes goes through ``atomic_write`` or one of ``write_bytes``/
 from __future__ import annotations
 
 import csv
+import fcntl
 import hashlib
 import json
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -36,10 +38,11 @@ def atomic_write(path: str | os.PathLike, what: str = "file") -> Iterator[Binary
     if not path.parent.is_dir():
         raise HbvprError(f"cannot write {what} {str(path)!r}: folder {str(path.parent)!r} does not exist")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:40]}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(prefix=_temp_prefix(path) + f"{os.getpid()}.", suffix=".tmp", dir=path.parent)
     except OSError as exc:
         raise HbvprError(f"cannot write {what} {str(path)!r}: {exc.strerror or exc}") from None
     try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held until closed: remove_stale_temps leaves a locked file alone
         os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, "wb") as fh:
             yield fh
@@ -52,6 +55,54 @@ def atomic_write(path: str | os.PathLike, what: str = "file") -> Iterator[Binary
     except BaseException:
         _unlink_quietly(tmp)
         raise
+
+
+def _temp_prefix(path: Path) -> str:
+    return f".{path.name[:40]}."
+
+
+def remove_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files that killed ``atomic_write`` calls for ``path`` left; return them.
+
+    A temporary file is ``.<name>.<pid>.<random>.tmp`` in the destination folder. It is certainly stale,
+    and removed, when no process holds its flock (the writer holds it from creation until the rename) and
+    no live process on this machine has that pid. Anything else (a live writer, names without a pid
+    written by older versions, files that vanish meanwhile, a read-only folder) is left alone, quietly.
+    """
+    path = Path(path)
+    pattern = re.compile(re.escape(_temp_prefix(path)) + r"(\d+)\.[A-Za-z0-9_]+\.tmp")
+    removed = []
+    try:
+        names = [e.name for e in os.scandir(path.parent) if pattern.fullmatch(e.name)]
+    except OSError:
+        return removed
+    for name in names:
+        tmp = path.parent / name
+        if _pid_alive(int(pattern.fullmatch(name).group(1))):
+            continue
+        try:
+            fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            os.unlink(tmp)
+            removed.append(tmp)
+        except OSError:
+            pass
+        finally:
+            os.close(fd)
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return pid > 0  # another user's live process (or a name we cannot judge): keep
+    return True
 
 
 _UMASK_LOCK = threading.Lock()

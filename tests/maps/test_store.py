@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from hbvpr.errors import HbvprError
-from hbvpr.maps import store
+from hbvpr.maps import commits, store
 from hbvpr.maps.map import Map
 
 from maps_helpers import synthetic_map
@@ -72,7 +72,7 @@ _CHILD = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from hbvpr.maps import store
+    from hbvpr.maps import commits, store
     from hbvpr.maps.map import Map
     path, n, ready = sys.argv[1], int(sys.argv[2]), sys.argv[3]
     original = store.BlobWriter.write
@@ -171,18 +171,21 @@ def test_truncated_bitflipped_foreign_files_are_errors(tmp_path):
         assert str(bad) in str(err.value), name
 
 
-def test_bitflip_in_metadata_is_found_when_read(tmp_path):
+def test_bitflip_in_metadata_is_found_on_open_and_when_read(tmp_path):
     path = tmp_path / "a.hbmap"
     synthetic_map(20).save(path)
-    o = Map.open(path)
     with open(path, "rb") as fh:
-        pub = store.read_published(fh, path)
+        pub = commits.read_published(fh, path)
     off = pub.manifest["segments"][0]["meta"]["offset"]
     raw = bytearray(path.read_bytes())
     raw[off + 5] ^= 0xFF
     path.write_bytes(bytes(raw))
-    with pytest.raises(HbvprError, match="metadata of segment 0 checksum"):
-        Map.open(path).meta(0)
+    needle = r"metadata of segment 0 \(place ids 0-19\) is damaged \(checksum mismatch\); no earlier append"
+    with pytest.raises(HbvprError, match=needle):
+        Map.open(path)  # small map: every blob is checked on open
+    lazy = Map.open(path, verify=False)
+    with pytest.raises(HbvprError, match=needle):
+        lazy.meta(0)
 
 
 def test_missing_map_and_folder(tmp_path):

@@ -1,4 +1,4 @@
-"""`hbvpr map build|add|info|query|calibrate`: persistent place maps (``.hbmap``) and their threshold."""
+"""`hbvpr map build|add|info|repair|query|calibrate`: persistent place maps (``.hbmap``) and their threshold."""
 
 from __future__ import annotations
 
@@ -42,9 +42,19 @@ def add_parser(sub):
 
     i = msub.add_parser("info", help="print a map's places, model, threshold and index")
     i.add_argument("map", type=Path, metavar="MAP")
-    i.add_argument("--verify", action="store_true", help="check every checksum, codes included")
+    i.add_argument("--verify", action="store_true",
+                   help="check every checksum (header, slots, manifest, codes, floats, metadata, index)")
     i.add_argument("--json", type=Path, metavar="FILE", help="write the summary as JSON")
     i.set_defaults(func=run_info)
+
+    r = msub.add_parser("repair", help="roll a damaged map back to its last intact append (a backup first)",
+                        description="Roll a damaged map back to its newest append whose every part is intact. "
+                                    "A backup copy <MAP>.bak-<UTC time> is written first; the dropped appends "
+                                    "are reported. An intact map is left as it is.")
+    r.add_argument("map", type=Path, metavar="MAP")
+    r.add_argument("--to-last-intact", action="store_true", required=True,
+                   help="roll back to the last intact append (required: the only repair there is)")
+    r.set_defaults(func=run_repair)
 
     q = msub.add_parser("query", help="top-k places for each frame of a source")
     q.add_argument("map", type=Path, metavar="MAP")
@@ -141,7 +151,12 @@ def run_add(args) -> int:
 def run_info(args) -> int:
     from ..maps.map import Map
 
-    m = Map.open(args.map, verify=True if args.verify else None)
+    report = None
+    if args.verify:
+        from ..maps.repair import verify_map
+
+        report = verify_map(args.map)
+    m = Map.open(args.map, verify=False if args.verify else None)
     info = m.info()
     info["file_bytes"] = args.map.stat().st_size
     if args.json:
@@ -154,6 +169,26 @@ def run_info(args) -> int:
     print(f"{'preprocess':18s} {ident.get('preprocess')}")
     if info["calibration"]:
         print(f"{'calibration':18s} {json.dumps(info['calibration'])}")
+    if report is not None:
+        print(f"{'verified':18s} generation {report['generation']}: {report['blobs']} blobs ({report['bytes']} bytes) "
+              f"intact; previous append: {report['previous']}")
+        for note in report["notes"]:
+            print(f"hbvpr: warning: map {args.map}: {note}", file=sys.stderr)
+    return 0
+
+
+def run_repair(args) -> int:
+    from ..maps.repair import repair
+
+    done = repair(args.map)
+    if not done["changed"]:
+        print(f"map {args.map}: intact (generation {done['generation']}, {done['places']} places): nothing to repair")
+        return 0
+    was = f"{done['from_places']} places" if done["from_places"] is not None else "places unknown"
+    dropped = (f"dropped place ids {done['places']}-{done['from_places'] - 1}"
+               if done["from_places"] is not None and done["from_places"] > done["places"] else "no places dropped")
+    print(f"map {args.map}: rolled back from generation {done['from_generation']} ({was}) to generation "
+          f"{done['generation']} ({done['places']} places): {dropped}; backup of the damaged file: {done['backup']}")
     return 0
 
 

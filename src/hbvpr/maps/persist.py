@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
-from . import store
+from ..fileio import remove_stale_temps
+from . import commits, store
 from .map import _Segment, now_iso
 
 FORMAT_NAME = "hbmap"
@@ -104,7 +105,7 @@ def append_map(m, path: Path | None) -> None:
     if not path.is_file():
         save_map(m, path)
         return
-    with store.LockedAppend(path) as la:
+    with commits.LockedAppend(path) as la:
         old = la.published.manifest
         if old.get("model") != m.identity:
             raise HbvprError(f"map {path} was built with another model than this map")
@@ -124,60 +125,79 @@ def append_map(m, path: Path | None) -> None:
 
 
 def open_map(cls, path: Path, threads: int, verify: bool | None):
-    """Open a ``.hbmap`` file as a map of class ``cls``; MapFileError/HbvprError naming the problem."""
+    """Open a ``.hbmap`` file as a map of class ``cls``; MapFileError/HbvprError naming the problem.
+
+    ``verify``: True checks every blob's crc32, False none (the index's when it is read), None every blob
+    when codes and floats total at most ``store.VERIFY_CODES_BYTES``, else the metadata only.
+    Stale temporary files of this map (killed builds) are removed first.
+    """
     if not path.is_file():
         raise HbvprError(f"map not found: {path}" if not path.exists() else f"map {path} is not a file")
+    remove_stale_temps(path)
     try:
         fh = open(path, "rb")  # noqa: SIM115
     except OSError as exc:
         raise HbvprError(f"cannot open map {path}: {exc.strerror or exc}") from None
     with fh:
-        pub = store.read_published(fh, path)
+        pub = commits.read_published(fh, path)
         man = pub.manifest
         if man.get("format") != FORMAT_NAME or "segments" not in man or "model" not in man:
             raise store.MapFileError(f"{path} is not an hbvpr map (manifest without format {FORMAT_NAME!r})")
-        m = cls(man["model"], int(man["n_bits"]), threads=threads, float_descriptors=man.get("float_dim") is not None,
-                path=path)
-        if m.code_bytes != int(man["code_bytes"]):
-            raise store.MapFileError(f"map {path}: code size {man['code_bytes']} does not fit {man['n_bits']} bits")
-        total = sum(int(s["codes"]["length"]) for s in man["segments"])
-        check = (total <= store.VERIFY_CODES_BYTES) if verify is None else bool(verify)
-        expected_first = 0
-        for k, seg in enumerate(man["segments"]):
-            first, n = int(seg["first_id"]), int(seg["n"])
-            if first != expected_first:
-                raise store.MapFileError(f"map {path}: segment {k} starts at place {first}, expected {expected_first}")
-            expected_first += n
-            codes = np.asarray(store.memmap_codes(path, store.Blob.from_json(seg["codes"]), (n, m.code_bytes),
-                                                  np.uint8, check, f"codes of segment {k}"))
-            floats = None
-            if seg.get("floats"):
-                floats = np.asarray(store.memmap_codes(path, store.Blob.from_json(seg["floats"]),
-                                                       (n, int(man["float_dim"])), np.float32, check,
-                                                       f"float descriptors of segment {k}"))
-            m._segments.append(_Segment(first, codes, floats, meta_loader=_meta_loader(path, seg["meta"], n, k)))
-        if expected_first != int(man.get("places", -1)):
-            raise store.MapFileError(f"map {path}: segments hold {expected_first} places, manifest says {man.get('places')}")
-        if man.get("index"):
-            from .index import FaissIndex
+        if verify is not False:
+            large = sum(b.length for kind, _, b in store.manifest_blobs(man) if kind in ("codes", "floats"))
+            kinds = ("codes", "floats", "meta") if verify or large <= store.VERIFY_CODES_BYTES else ("meta",)
+            commits.verify_blobs(fh, path, pub, kinds + (("index",) if verify else ()))
+        try:
+            m = _segments_of(cls, man, path, threads)
+            if man.get("index"):
+                from .index import FaissIndex
 
-            entry = man["index"]
-            data = store.read_blob(fh, store.Blob.from_json(entry["blob"]), path, "index")
-            m.index = FaissIndex.deserialize(entry["kind"], entry["params"], int(entry["n"]), data)
-        m.threshold = man.get("threshold")
-        m.calibration = man.get("calibration")
-        m._n_saved = len(m)
+                entry = man["index"]
+                data = store.read_blob(fh, store.Blob.from_json(entry["blob"]), path, "the search index")
+                m.index = FaissIndex.deserialize(entry["kind"], entry["params"], int(entry["n"]), data)
+        except store.BlobDamaged as exc:
+            raise commits.blob_damaged_error(path, exc.what) from None
+    m.threshold = man.get("threshold")
+    m.calibration = man.get("calibration")
+    m._n_saved = len(m)
     return m
 
 
-def _meta_loader(path: Path, blob_json: dict, n: int, k: int):
+def _segments_of(cls, man: dict, path: Path, threads: int):
+    m = cls(man["model"], int(man["n_bits"]), threads=threads, float_descriptors=man.get("float_dim") is not None,
+            path=path)
+    if m.code_bytes != int(man["code_bytes"]):
+        raise store.MapFileError(f"map {path}: code size {man['code_bytes']} does not fit {man['n_bits']} bits")
+    expected_first = 0
+    for k, seg in enumerate(man["segments"]):
+        first, n = int(seg["first_id"]), int(seg["n"])
+        if first != expected_first:
+            raise store.MapFileError(f"map {path}: segment {k} starts at place {first}, expected {expected_first}")
+        expected_first += n
+        span = f"segment {k} (place ids {first}-{first + n - 1})"
+        codes = np.asarray(store.memmap_codes(path, store.Blob.from_json(seg["codes"]), (n, m.code_bytes),
+                                              np.uint8, f"codes of {span}"))
+        floats = None
+        if seg.get("floats"):
+            floats = np.asarray(store.memmap_codes(path, store.Blob.from_json(seg["floats"]),
+                                                   (n, int(man["float_dim"])), np.float32,
+                                                   f"float descriptors of {span}"))
+        m._segments.append(_Segment(first, codes, floats, meta_loader=_meta_loader(path, seg["meta"], n,
+                                                                                    f"metadata of {span}")))
+    if expected_first != int(man.get("places", -1)):
+        raise store.MapFileError(f"map {path}: segments hold {expected_first} places, manifest says {man.get('places')}")
+    return m
+
+
+def _meta_loader(path: Path, blob_json: dict, n: int, what: str):
     def load() -> dict:
-        with open(path, "rb") as fh:
-            data = store.read_blob(fh, store.Blob.from_json(blob_json), path, f"metadata of segment {k}")
-        columns = store.decode_meta(data, path)
-        if not isinstance(columns, dict) or any(not isinstance(v, list) or len(v) != n for v in columns.values()):
-            raise store.MapFileError(f"map {path}: metadata of segment {k} does not have {n} rows")
-        return columns
+        try:
+            with open(path, "rb") as fh:
+                return store.load_meta(fh, store.Blob.from_json(blob_json), n, path, what)
+        except store.BlobDamaged as exc:
+            raise commits.blob_damaged_error(path, exc.what) from None
+        except OSError as exc:
+            raise HbvprError(f"cannot read map {path}: {exc.strerror or exc}") from None
 
     return load
 

@@ -1,48 +1,49 @@
-"""The ``.hbmap`` file: versioned, checksummed, appendable with an atomic publish; codes memory-mapped.
+"""The ``.hbmap`` file layout: header, commit record, publish slots, checksummed blobs; codes memory-mapped.
 
 Layout (little-endian; no pickle anywhere):
 
-- bytes 0..63: file header ``MAGIC`` (8 bytes) + format version uint32 + zeros;
+- bytes 0..63: file header ``MAGIC`` (8 bytes) + format version uint32 + 4 zero bytes + the commit record
+  at byte 16: ``COMMIT_TAG | generation u64 | places u64 | crc32 u32`` (crc32 of its first 24 bytes), the
+  generation and place count of the newest completed append; zeros in maps written before hbvpr kept one
+  (still format version 1: older readers ignore these bytes);
 - bytes 64..319: two publish slots of 128 bytes, each
   ``SLOT_TAG | seq u64 | manifest offset u64 | manifest length u64 | manifest sha256 (32) | crc32 u32``
-  (crc32 of the slot's preceding 64 bytes); the valid slot with the highest ``seq`` is the map;
+  (crc32 of the slot's preceding 64 bytes); ``seq`` is the append's generation (1 = the map as built),
+  generation g lives in slot ``g % 2``; a slot of zeros is empty;
 - from byte 4096: blobs, each aligned to 64 bytes: per segment the packed codes uint8 [n, code_bytes]
   (crc32), optionally float32 descriptors [n, dim] (crc32), the metadata (zlib-compressed JSON columns,
-  crc32); an optional faiss index (crc32); and the manifest (JSON, sha256) that lists them all.
+  crc32); an optional faiss index (crc32); and the manifest (JSON, sha256) that lists them all, with its
+  ``generation`` and a ``previous`` link (generation, offset, length, sha256) to the manifest it replaced.
 
-Append (``append``): new blobs and a new manifest are written past the published end, fsync'ed, then the
-*other* slot is written with ``seq + 1`` and fsync'ed. A process killed at any point before that slot is
-complete leaves the previous slot the newest valid one, i.e. the map exactly as before the append
-(bytes past the published end are ignored and overwritten by the next append). A new file is written
-whole to a temporary file and renamed (``fileio.atomic_write``). Appends take an exclusive ``flock``.
-
-Verification on open: header, slot crc, manifest sha256, every blob inside the file (truncation), the
-metadata crc32 when it is read; the codes' crc32 when the codes total at most ``VERIFY_CODES_BYTES``
-(``verify=True`` always, ``False`` never): a 1M-place map (1.15 GB) opens without reading its codes.
+Which generation is the map, what counts as damage, the append protocol and repair: ``commits``. A new
+file is written whole to a temporary file and renamed (``fileio.atomic_write``).
 """
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import struct
 import zlib
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from .. import limits
 from ..errors import HbvprError
-from ..fileio import atomic_write
+from ..fileio import atomic_write, remove_stale_temps
 
 MAGIC = b"HBVPRMAP"
 FORMAT_VERSION = 1
+COMMIT_TAG = b"HBMCOMIT"
+COMMIT_OFFSET = 16
+COMMIT_STRUCT = struct.Struct("<8sQQ")  # 24 bytes, then crc32
 SLOT_TAG = b"HBMSLOT1"
 SLOT_OFFSETS = (64, 192)
+SLOT_SIZE = 128
 SLOT_STRUCT = struct.Struct("<8sQQQ32s")  # 64 bytes, then crc32
+HEAD_BYTES = 320  # header + both slots
 DATA_START = 4096
 ALIGN = 64
 VERIFY_CODES_BYTES = 256 << 20
@@ -51,6 +52,14 @@ CRC_CHUNK = 64 << 20
 
 class MapFileError(HbvprError):
     """A ``.hbmap`` file that cannot be used (foreign, truncated, corrupt, newer format)."""
+
+
+class BlobDamaged(MapFileError):
+    """A blob whose bytes are missing or whose crc32 does not match; ``what`` names it."""
+
+    def __init__(self, message: str, what: str):
+        super().__init__(message)
+        self.what = what
 
 
 @dataclass
@@ -69,6 +78,49 @@ class Blob:
         return cls(int(d["offset"]), int(d["length"]), int(d["crc32"]))
 
 
+@dataclass(frozen=True)
+class ManifestRef:
+    """Where one generation's manifest lies: ``generation``, ``offset``, ``length``, ``sha256`` (32 bytes)."""
+
+    generation: int
+    offset: int
+    length: int
+    sha256: bytes
+
+    def to_json(self) -> dict:
+        return {"generation": self.generation, "offset": self.offset, "length": self.length,
+                "sha256": self.sha256.hex()}
+
+    @classmethod
+    def from_json(cls, d) -> "ManifestRef | None":
+        try:
+            return cls(int(d["generation"]), int(d["offset"]), int(d["length"]), bytes.fromhex(d["sha256"]))
+        except (TypeError, KeyError, ValueError):
+            return None
+
+
+@dataclass
+class Slot:
+    """One publish slot as read: ``status`` "valid" | "empty" | "damaged", ``index`` 0/1, ``ref`` if valid."""
+
+    index: int
+    status: str
+    ref: ManifestRef | None = None
+
+    @property
+    def name(self) -> str:
+        return "AB"[self.index]
+
+
+@dataclass
+class HeadState:
+    """The parsed head of a map file: ``size`` bytes, ``commit`` (generation, places) | None | "damaged", slots."""
+
+    size: int
+    commit: tuple | str | None
+    slots: list
+
+
 def crc32_of(data) -> int:
     """Return the crc32 of a bytes-like object or array, in chunks (no full copy)."""
     view = memoryview(np.ascontiguousarray(data)).cast("B") if isinstance(data, np.ndarray) else memoryview(data)
@@ -78,35 +130,143 @@ def crc32_of(data) -> int:
     return crc & 0xFFFFFFFF
 
 
-def _align(n: int) -> int:
+def align(n: int) -> int:
+    """Return ``n`` rounded up to the blob alignment (64 bytes)."""
     return (n + ALIGN - 1) // ALIGN * ALIGN
 
 
-def file_header() -> bytes:
-    """Return the 64-byte file header."""
-    return MAGIC + struct.pack("<I", FORMAT_VERSION) + bytes(52)
+def commit_bytes(generation: int, places: int) -> bytes:
+    """Return the 28-byte commit record for the header."""
+    body = COMMIT_STRUCT.pack(COMMIT_TAG, generation, places)
+    return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
+
+
+def file_header(generation: int, places: int) -> bytes:
+    """Return the 64-byte file header with its commit record."""
+    head = MAGIC + struct.pack("<I", FORMAT_VERSION) + bytes(4) + commit_bytes(generation, places)
+    return head.ljust(64, b"\0")
 
 
 def slot_bytes(seq: int, manifest_offset: int, manifest: bytes) -> bytes:
     """Return one 128-byte publish slot pointing at ``manifest``."""
     body = SLOT_STRUCT.pack(SLOT_TAG, seq, manifest_offset, len(manifest), hashlib.sha256(manifest).digest())
-    return (body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)).ljust(128, b"\0")
+    return (body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)).ljust(SLOT_SIZE, b"\0")
+
+
+def _parse_commit(raw: bytes):
+    if not any(raw):
+        return None
+    body, (crc,) = raw[:24], struct.unpack("<I", raw[24:28])
+    if body[:8] != COMMIT_TAG or zlib.crc32(body) & 0xFFFFFFFF != crc:
+        return "damaged"
+    _, generation, places = COMMIT_STRUCT.unpack(body)
+    return generation, places
+
+
+def _parse_slot(index: int, raw: bytes) -> Slot:
+    if not any(raw):
+        return Slot(index, "empty")
+    body, (crc,) = raw[:64], struct.unpack("<I", raw[64:68])
+    if body[:8] != SLOT_TAG or zlib.crc32(body) & 0xFFFFFFFF != crc:
+        return Slot(index, "damaged")
+    _, seq, offset, length, digest = SLOT_STRUCT.unpack(body)
+    return Slot(index, "valid", ManifestRef(seq, offset, length, digest))
+
+
+def read_head(fh, path) -> HeadState:
+    """Return the parsed header and slots of an open map file; MapFileError for a foreign or newer file."""
+    size = os_size(fh)
+    fh.seek(0)
+    head = fh.read(HEAD_BYTES)
+    if len(head) < 8 or head[:8] != MAGIC:
+        raise MapFileError(f"{path} is not an hbvpr map (.hbmap): wrong file signature")
+    if len(head) < HEAD_BYTES:
+        raise MapFileError(f"map {path} is truncated ({size} bytes): its header is incomplete")
+    (version,) = struct.unpack("<I", head[8:12])
+    if version != FORMAT_VERSION:
+        raise MapFileError(f"map {path} has format version {version}; this hbvpr reads version {FORMAT_VERSION}")
+    commit = _parse_commit(head[COMMIT_OFFSET : COMMIT_OFFSET + 28])
+    slots = [_parse_slot(i, head[o : o + SLOT_SIZE]) for i, o in enumerate(SLOT_OFFSETS)]
+    return HeadState(size, commit, slots)
+
+
+def os_size(fh) -> int:
+    """Return the size in bytes of an open file."""
+    return os.fstat(fh.fileno()).st_size
+
+
+def read_manifest(fh, ref: ManifestRef, size: int):
+    """Return (manifest dict, None) for a generation's manifest, or (None, the problem in words)."""
+    if ref.offset < DATA_START or ref.offset + ref.length > size:
+        return None, f"its manifest lies past the end of the file ({size} bytes): truncated"
+    fh.seek(ref.offset)
+    data = fh.read(ref.length)
+    if hashlib.sha256(data).digest() != ref.sha256:
+        return None, "checksum mismatch in its manifest"
+    try:
+        manifest = json.loads(data.decode())
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None, "its manifest does not parse"
+    if not isinstance(manifest, dict) or not isinstance(manifest.get("segments"), list):
+        return None, "its manifest lists no segments"
+    return manifest, None
+
+
+def manifest_blobs(manifest: dict):
+    """Yield (kind, what, Blob) for every blob a manifest uses; kind is codes|floats|meta|index.
+
+    ``what`` names it for messages, e.g. "metadata of segment 2 (place ids 89-91)".
+    """
+    first = 0
+    for k, seg in enumerate(manifest.get("segments", [])):
+        n = int(seg.get("n", 0))
+        span = f"segment {k} (place ids {first}-{first + n - 1})" if n else f"segment {k}"
+        for kind, what in (("codes", "codes"), ("floats", "float descriptors"), ("meta", "metadata")):
+            if seg.get(kind):
+                yield kind, f"{what} of {span}", Blob.from_json(seg[kind])
+        first += n
+    if manifest.get("index"):
+        yield "index", "the search index", Blob.from_json(manifest["index"]["blob"])
+
+
+def blob_problem(path, blob: Blob, size: int, check_crc: bool) -> str | None:
+    """Return why a blob is unusable ("missing: truncated", "checksum mismatch") or None when it is intact."""
+    if blob.offset < DATA_START or blob.offset + blob.length > size:
+        return f"missing: the file ends at byte {size} (truncated)"
+    if check_crc and blob.length and crc32_of(np.memmap(path, np.uint8, "r", blob.offset, (blob.length,))) != blob.crc32:
+        return "checksum mismatch"
+    return None
 
 
 class BlobWriter:
     """Write aligned blobs into an open binary file from ``pos`` on; ``end`` is the next free byte."""
 
     def __init__(self, fh, pos: int):
-        self.fh, self.end = fh, _align(pos)
+        self.fh, self.end = fh, align(pos)
 
     def write(self, data) -> Blob:
         """Write bytes or an array at the next aligned offset; return its Blob."""
         view = memoryview(np.ascontiguousarray(data)).cast("B") if isinstance(data, np.ndarray) else memoryview(data)
         offset = self.end
         self.fh.seek(offset)
-        self.fh.write(view)
-        self.end = _align(offset + len(view))
+        write_all(self.fh, view)
+        self.end = align(offset + len(view))
         return Blob(offset, len(view), crc32_of(view))
+
+
+def write_all(fh, data) -> None:
+    """Write all of ``data`` to ``fh`` (buffered or raw: a raw file may take fewer bytes per call)."""
+    view, done = memoryview(data).cast("B"), 0
+    while done < len(view):
+        n = fh.write(view[done:])
+        if not n:
+            raise OSError(f"write returned {n}")
+        done += n
+
+
+def manifest_bytes(manifest: dict) -> bytes:
+    """Return the manifest as compact JSON bytes."""
+    return json.dumps(manifest, separators=(",", ":")).encode()
 
 
 def encode_meta(columns: dict) -> bytes:
@@ -128,134 +288,45 @@ def decode_meta(data: bytes, path) -> dict:
         raise MapFileError(f"map {path}: metadata is corrupt ({type(exc).__name__})") from None
 
 
+def load_meta(fh, blob: Blob, n: int, path, what: str) -> dict:
+    """Return a segment's metadata columns ``{name: [n values]}`` (crc32-checked, decoded, row count checked)."""
+    columns = decode_meta(read_blob(fh, blob, path, what), path)
+    if not isinstance(columns, dict) or any(not isinstance(v, list) or len(v) != n for v in columns.values()):
+        raise MapFileError(f"map {path}: {what} does not have {n} rows")
+    return columns
+
+
 def write_new(path, build) -> None:
-    """Write a new map file atomically; ``build(writer) -> manifest dict`` writes the blobs first."""
+    """Write a new map file atomically; ``build(writer) -> manifest dict`` writes the blobs first.
+
+    Stale temporary files of earlier killed writes of this map are removed first (``fileio``).
+    """
+    remove_stale_temps(path)
     with atomic_write(path, "map") as fh:
-        fh.write(file_header().ljust(DATA_START, b"\0"))
+        fh.write(bytes(DATA_START))
         writer = BlobWriter(fh, DATA_START)
-        manifest = build(writer)
-        _publish(fh, writer, manifest, seq=1, slot=1)
-
-
-def _publish(fh, writer: BlobWriter, manifest: dict, seq: int, slot: int) -> None:
-    data = json.dumps(manifest, separators=(",", ":")).encode()
-    blob = writer.write(data)
-    fh.flush()
-    os.fsync(fh.fileno())
-    fh.seek(SLOT_OFFSETS[slot])
-    fh.write(slot_bytes(seq, blob.offset, data))
-    fh.flush()
-    os.fsync(fh.fileno())
-
-
-class Published:
-    """The newest published state of a map file: ``manifest`` dict, ``seq``, ``end`` (bytes in use)."""
-
-    def __init__(self, manifest: dict, seq: int, end: int):
-        self.manifest, self.seq, self.end = manifest, seq, end
-
-
-def _read_slot(raw: bytes):
-    body, (crc,) = raw[:64], struct.unpack("<I", raw[64:68])
-    if body[:8] != SLOT_TAG or zlib.crc32(body) & 0xFFFFFFFF != crc:
-        return None
-    _, seq, offset, length, digest = SLOT_STRUCT.unpack(body)
-    return seq, offset, length, digest
-
-
-def read_published(fh, path) -> Published:
-    """Return the newest valid published state of an open map file; MapFileError naming the problem."""
-    size = os.fstat(fh.fileno()).st_size
-    fh.seek(0)
-    head = fh.read(DATA_START)
-    if len(head) < 8 or head[:8] != MAGIC:
-        raise MapFileError(f"{path} is not an hbvpr map (.hbmap): wrong file signature")
-    if len(head) < 320:
-        raise MapFileError(f"map {path} is truncated ({size} bytes)")
-    (version,) = struct.unpack("<I", head[8:12])
-    if version != FORMAT_VERSION:
-        raise MapFileError(f"map {path} has format version {version}; this hbvpr reads version {FORMAT_VERSION}")
-    slots = [s for s in (_read_slot(head[o : o + 128]) for o in SLOT_OFFSETS) if s is not None]
-    problems = []
-    for seq, offset, length, digest in sorted(slots, reverse=True):
-        if offset + length > size:
-            problems.append(f"its manifest lies past the end of the file ({size} bytes): truncated")
-            continue
-        fh.seek(offset)
-        data = fh.read(length)
-        if hashlib.sha256(data).digest() != digest:
-            problems.append("its manifest checksum does not match (corrupt)")
-            continue
-        try:
-            manifest = json.loads(data.decode())
-        except (UnicodeDecodeError, ValueError, RecursionError):
-            problems.append("its manifest does not parse")
-            continue
-        _check_extent(manifest, size, path)
-        return Published(manifest, seq, _align(offset + length))
-    detail = "; ".join(dict.fromkeys(problems)) or "no valid publish slot (corrupt header)"
-    raise MapFileError(f"map {path} cannot be read: {detail}")
-
-
-def _blobs(manifest: dict):
-    for seg in manifest.get("segments", []):
-        for key in ("codes", "floats", "meta"):
-            if seg.get(key):
-                yield seg[key]
-    if manifest.get("index"):
-        yield manifest["index"]["blob"]
-
-
-def _check_extent(manifest: dict, size: int, path) -> None:
-    for b in _blobs(manifest):
-        if int(b["offset"]) + int(b["length"]) > size:
-            raise MapFileError(f"map {path} is truncated: data up to byte {int(b['offset']) + int(b['length'])} "
-                               f"is missing (file has {size} bytes)")
+        manifest = dict(build(writer), generation=1, previous=None)
+        data = manifest_bytes(manifest)
+        blob = writer.write(data)
+        fh.seek(0)
+        fh.write(file_header(1, int(manifest["places"])))
+        fh.seek(SLOT_OFFSETS[1])
+        fh.write(slot_bytes(1, blob.offset, data))
 
 
 def read_blob(fh, blob: Blob, path, what: str) -> bytes:
-    """Return a blob's bytes after checking its crc32; MapFileError if it differs."""
+    """Return a blob's bytes after checking its crc32; BlobDamaged if it is missing or differs."""
     fh.seek(blob.offset)
     data = fh.read(blob.length)
     if len(data) != blob.length or crc32_of(data) != blob.crc32:
-        raise MapFileError(f"map {path}: {what} checksum does not match (the file is corrupt)")
+        raise BlobDamaged(f"map {path}: {what} is damaged (checksum mismatch)", what)
     return data
 
 
-def memmap_codes(path, blob: Blob, shape: tuple, dtype, verify: bool, what: str) -> np.ndarray:
-    """Return a read-only memory map of a blob as an array of ``shape``; crc32-checked when ``verify``."""
+def memmap_codes(path, blob: Blob, shape: tuple, dtype, what: str) -> np.ndarray:
+    """Return a read-only memory map of a blob as an array of ``shape`` (checksums: ``commits``)."""
     if int(np.prod(shape)) * np.dtype(dtype).itemsize != blob.length:
         raise MapFileError(f"map {path}: {what} has {blob.length} bytes, expected shape {shape}")
     if blob.length == 0:
         return np.zeros(shape, dtype)
-    arr = np.memmap(path, dtype=dtype, mode="r", offset=blob.offset, shape=shape)
-    if verify and crc32_of(arr) != blob.crc32:
-        raise MapFileError(f"map {path}: {what} checksum does not match (the file is corrupt)")
-    return arr
-
-
-class LockedAppend:
-    """Context: the map file opened for append under an exclusive flock; ``published`` its current state."""
-
-    def __init__(self, path):
-        self.path = Path(path)
-
-    def __enter__(self):
-        try:
-            self.fh = open(self.path, "r+b")  # noqa: SIM115 - closed in __exit__
-        except OSError as exc:
-            raise HbvprError(f"cannot open map {self.path} for appending: {exc.strerror or exc}") from None
-        fcntl.flock(self.fh.fileno(), fcntl.LOCK_EX)
-        self.published = read_published(self.fh, self.path)
-        self.writer = BlobWriter(self.fh, self.published.end)
-        return self
-
-    def publish(self, manifest: dict) -> None:
-        """Write the manifest past the new blobs and publish it in the other slot (see module docstring)."""
-        seq = self.published.seq + 1
-        _publish(self.fh, self.writer, manifest, seq=seq, slot=seq % 2)
-
-    def __exit__(self, *exc):
-        fcntl.flock(self.fh.fileno(), fcntl.LOCK_UN)
-        self.fh.close()
-        return False
+    return np.memmap(path, dtype=dtype, mode="r", offset=blob.offset, shape=shape)
