@@ -172,8 +172,6 @@ def run_info(args) -> int:
     if report is not None:
         print(f"{'verified':18s} generation {report['generation']}: {report['blobs']} blobs ({report['bytes']} bytes) "
               f"intact; previous append: {report['previous']}")
-        for note in report["notes"]:
-            print(f"hbvpr: warning: map {args.map}: {note}", file=sys.stderr)
     return 0
 
 

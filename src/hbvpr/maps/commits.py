@@ -1,7 +1,7 @@
 """Which append of an ``.hbmap`` is the map: the commit rules, damage reports, and the locked append.
 
 Generations: the map as built is generation 1, each append publishes generation g + 1 in slot
-``(g + 1) % 2`` and then records (g + 1, places) in the header's commit record (layout: ``store``).
+``(g + 1) % 2`` and then records it (generation, places, manifest) in the commit record (layout: ``store``).
 
 Rules on open (``read_published``), SQLite's: a damaged or torn *completed* append is reported, never
 silently replaced by the older one in the other slot.
@@ -13,15 +13,16 @@ silently replaced by the older one in the other slot.
    file: else error, never a fall back to the other slot.
 3. A map without a commit record (written before hbvpr kept one) with a damaged slot: error, since that
    slot may have held the newest append.
-4. A damaged *older* slot (the rollback point) is not an error: the map is intact, the next append
-   overwrites that slot; ``verify_map`` reports it.
+4. A damaged *older* slot (the rollback point) is not an error here: the map is intact, the next append
+   overwrites that slot; ``repair.verify_map`` (``map info --verify``) reports it as damage.
 
 An append killed before its slot was written leaves the slots and commit record as they were: the map
 opens as before (that append never completed; its bytes past the published end are overwritten by the
 next append). ``LockedAppend`` writes on top of nothing damaged: it checks every blob's crc32 first.
 ``MapDamagedError`` names what is damaged and the last intact append (found along the manifests'
-``previous`` links, every blob crc32-checked) and points to ``hbvpr map repair M --to-last-intact``
-(``repair``).
+``previous`` links and the commit record, every blob crc32-checked) and points to ``hbvpr map repair M
+--to-last-intact`` (``repair``), which restores a newest append whose slot alone is damaged from the
+commit record, dropping nothing.
 """
 
 from __future__ import annotations
@@ -69,23 +70,29 @@ class Intact:
 
 def read_published(fh, path) -> Published:
     """Return the newest completed append of an open map file; MapDamagedError/MapFileError naming the problem."""
-    head = store.read_head(fh, path)
+    try:
+        head = store.read_head(fh, path)
+    except store.SignatureDamaged as exc:
+        raise damage_error(fh, path, store.read_head(fh, path, signature=False), str(exc).split(": ", 1)[1]) from None
     if head.commit == "damaged":
-        raise damage_error(fh, path, head, "the file header's commit record is damaged (checksum mismatch)")
-    committed = head.commit[0] if head.commit else None
+        raise damage_error(fh, path, head, "its commit record (bytes 320-447) is damaged (checksum mismatch)")
+    commit = head.commit
     valid = sorted((s for s in head.slots if s.status == "valid"), key=lambda s: s.ref.generation, reverse=True)
     damaged = [s for s in head.slots if s.status == "damaged"]
-    if not valid or (committed is not None and valid[0].ref.generation < committed):
-        if committed is None:
-            raise damage_error(fh, path, head, "no publish slot is intact")
-        slot = head.slots[committed % 2]
+    if commit is not None and (not valid or valid[0].ref.generation < commit.generation):
+        slot = head.slots[commit.generation % 2]
         problem = "its publish slot is empty" if slot.status == "empty" else "checksum mismatch in its publish slot"
-        raise _newest_damaged(fh, path, head, committed, slot.index, problem)
-    if committed is None and damaged:
+        raise _newest_damaged(fh, path, head, commit.generation, slot.index, problem)
+    if not valid:
+        raise damage_error(fh, path, head, "no publish slot is intact")
+    if commit is None and damaged:
         raise damage_error(fh, path, head, f"publish slot {damaged[0].name} is damaged and the map has no commit "
                                            "record (written before hbvpr kept one), so that slot may have held "
                                            "the newest append")
     top = valid[0]
+    if commit is not None and top.ref.generation == commit.generation and top.ref != commit.ref:
+        raise damage_error(fh, path, head, f"publish slot {top.name} and the commit record name different "
+                                           f"manifests for generation {commit.generation}")
     manifest, problem = store.read_manifest(fh, top.ref, head.size)
     if manifest is None:
         raise _newest_damaged(fh, path, head, top.ref.generation, top.index, problem)
@@ -96,9 +103,8 @@ def read_published(fh, path) -> Published:
                 raise _newest_damaged(fh, path, head, top.ref.generation, top.index, f"{what}: {problem}")
     except (KeyError, TypeError, ValueError, AttributeError):
         raise MapFileError(f"map {path}: its manifest (generation {top.ref.generation}) is malformed") from None
-    notes = [f"publish slot {s.name} (the previous append, the rollback point) is damaged; the next append "
-             "overwrites it" for s in damaged]
-    return Published(manifest, top.ref.generation, store.align(top.ref.offset + top.ref.length), top.ref, head, notes)
+    notes = [f"publish slot {s.name} (the previous append, the rollback point) is damaged" for s in damaged]
+    return Published(manifest, top.ref.generation, store.append_end(top.ref), top.ref, head, notes)
 
 
 def verify_blobs(fh, path, pub: Published, kinds=("codes", "floats", "meta", "index")) -> tuple[int, int]:
@@ -132,11 +138,19 @@ def _verb(what: str) -> str:
 
 
 def last_intact(fh, path, head: store.HeadState) -> Intact | None:
-    """Return the newest append whose manifest and every blob are intact, or None.
+    """Return the newest completed append whose manifest and every blob are intact, or None.
 
-    Candidates: the valid slots, then the ``previous`` links of every readable manifest, newest first.
+    Candidates, newest first: the valid slots, the commit record, the ``previous`` links of every
+    readable manifest, and the manifest trailers found in the file (``store.scan_trailers``); none newer
+    than the newest completed append (a killed append's leftovers past the published end are no candidate).
     """
     refs = {s.ref.generation: s.ref for s in head.slots if s.status == "valid"}
+    if isinstance(head.commit, store.Commit):
+        refs.setdefault(head.commit.generation, head.commit.ref)
+    newest = max(refs, default=None)
+    for ref in store.scan_trailers(path, head.size):
+        if newest is None or ref.generation <= newest:
+            refs.setdefault(ref.generation, ref)
     seen, checked = set(), {}
     while True:
         todo = [g for g in refs if g not in seen]
@@ -169,26 +183,36 @@ def _all_intact(path, manifest: dict, size: int, checked: dict) -> bool:
     return True
 
 
+def _newest(head: store.HeadState) -> int:
+    gens = [s.ref.generation for s in head.slots if s.status == "valid"]
+    return max(gens + ([head.commit.generation] if isinstance(head.commit, store.Commit) else []), default=0)
+
+
 def _newest_damaged(fh, path, head, generation: int, slot_index: int, problem: str) -> MapDamagedError:
     intact = last_intact(fh, path, head)
-    places = head.commit[1] if isinstance(head.commit, tuple) and head.commit[0] == generation else None
+    commit = head.commit if isinstance(head.commit, store.Commit) else None
+    places = commit.places if commit is not None and commit.generation == generation else None
     lo = intact.places if intact is not None else 0
     span = f", place ids {lo}-{places - 1}" if places is not None and places > lo else ""
     what = f"the newest append (generation {generation}{span}, publish slot {'AB'[slot_index]}) is damaged ({problem})"
-    return _error(path, what, intact)
+    return _error(path, what, intact, _newest(head))
 
 
 def damage_error(fh, path, head, what: str) -> MapDamagedError:
     """Return the MapDamagedError for ``what`` is damaged, naming the last intact append."""
-    return _error(path, what, last_intact(fh, path, head))
+    return _error(path, what, last_intact(fh, path, head), _newest(head))
 
 
-def _error(path, what: str, intact: Intact | None) -> MapDamagedError:
+def _error(path, what: str, intact: Intact | None, newest: int) -> MapDamagedError:
+    run = f"run `hbvpr map repair {path} --to-last-intact`"
     if intact is None:
         return MapDamagedError(f"map {path}: {what}; no earlier append is intact: rebuild the map or restore a backup")
+    if intact.ref.generation >= newest:
+        return MapDamagedError(f"map {path}: {what}; its data is intact (generation {intact.ref.generation}, "
+                               f"{intact.places} places): {run} to rewrite the damaged part (no places are "
+                               "dropped; a backup is written first)")
     return MapDamagedError(f"map {path}: {what}; the last intact append (generation {intact.ref.generation}) holds "
-                           f"{intact.places} places: run `hbvpr map repair {path} --to-last-intact` to roll back "
-                           "to it (a backup is written first)")
+                           f"{intact.places} places: {run} to roll back to it (a backup is written first)")
 
 
 def open_locked(path: Path, mode: str, buffering: int = -1):
@@ -237,6 +261,7 @@ class LockedAppend:
         pub, gen = self.published, self.published.seq + 1
         data = store.manifest_bytes(dict(manifest, generation=gen, previous=pub.ref.to_json()))
         blob = self.writer.write(data)
+        self.writer.write(store.slot_bytes(gen, blob.offset, data))  # the trailer
         self._sync()
         self.slot_written = True
         self.fh.seek(store.SLOT_OFFSETS[gen % 2])
@@ -244,7 +269,7 @@ class LockedAppend:
         self._sync()
         self.committed, self.places = True, int(manifest["places"])
         self.fh.seek(store.COMMIT_OFFSET)
-        store.write_all(self.fh, store.commit_bytes(gen, self.places))
+        store.write_all(self.fh, store.commit_bytes(gen, self.places, blob.offset, data))
         self._sync()
 
     def _sync(self) -> None:

@@ -2,9 +2,9 @@
 
 Repair, under the map's exclusive flock: find the newest append whose manifest and every blob are intact
 (``commits.last_intact``); write a backup copy of the file as it is (``<map>.bak-<UTC time>``); then
-write, through ``fileio.atomic_write``, the file's bytes up to the end of that append's manifest with a
-fresh header commit record, that append's slot, and its previous append's slot (the rollback point). The
-appends after it are dropped, and said so. Nothing is written when the map is intact.
+write, through ``fileio.atomic_write``, the file's bytes up to the end of that append's manifest and a fresh
+trailer, under a fresh commit record, that append's slot and its previous append's slot (the rollback
+point). The appends after it are dropped, and said so. Nothing is written when the map is intact.
 """
 
 from __future__ import annotations
@@ -21,33 +21,48 @@ COPY_CHUNK = 16 << 20
 
 
 def verify_map(path) -> dict:
-    """Check header, slots, manifest and every blob (codes, floats, metadata decoded, index) of a map.
+    """Check header, slots, commit record, manifests and every blob (metadata decoded too) of a map.
 
-    Returns ``{"generation", "places", "blobs", "bytes", "previous", "notes"}``; MapDamagedError otherwise.
+    The previous append's slot and manifest (the rollback point) count too. Returns ``{"generation",
+    "places", "blobs", "bytes", "previous"}``; MapDamagedError naming the first damage otherwise.
     """
     path = Path(path)
     with open(path, "rb") as fh:
-        pub = commits.read_published(fh, path)
-        n_blobs, n_bytes = commits.verify_blobs(fh, path, pub)
+        pub, n_blobs, n_bytes, previous = _check(fh, path)
         first = 0
         for k, seg in enumerate(pub.manifest["segments"]):
             n = int(seg["n"])
             store.load_meta(fh, store.Blob.from_json(seg["meta"]), n, path,
                             f"metadata of segment {k} (place ids {first}-{first + n - 1})")
             first += n
-        previous = _previous(fh, pub)
     return {"generation": pub.seq, "places": int(pub.manifest.get("places", 0)), "blobs": n_blobs,
-            "bytes": n_bytes, "previous": previous, "notes": list(pub.notes)}
+            "bytes": n_bytes, "previous": previous}
 
 
-def _previous(fh, pub: commits.Published) -> str:
+def _check(fh, path: Path):
+    """Return (published, blobs, bytes, previous in words) when nothing is damaged; MapDamagedError otherwise."""
+    pub = commits.read_published(fh, path)
+    n_blobs, n_bytes = commits.verify_blobs(fh, path, pub)
+    if pub.notes:
+        raise commits.damage_error(fh, path, pub.head, pub.notes[0])
+    commit = pub.head.commit
+    if isinstance(commit, store.Commit) and commit.generation == pub.seq:  # written with a trailer: check it
+        at = store.append_end(pub.ref) - store.SLOT_SIZE
+        fh.seek(at)
+        raw = fh.read(store.SLOT_SIZE)
+        trailer = store.parse_slot(0, raw) if len(raw) == store.SLOT_SIZE else store.Slot(0, "missing (truncated)")
+        if trailer.ref != pub.ref:
+            raise commits.damage_error(fh, path, pub.head, f"the trailer of the newest append's manifest (bytes "
+                                                           f"{at}-{at + store.SLOT_SIZE - 1}) is {trailer.status}")
     other = pub.head.slots[1 - pub.ref.generation % 2]
-    if other.status != "valid" or other.ref.generation >= pub.seq:
-        return f"publish slot {other.name} is {other.status}"
+    if other.status != "valid":
+        return pub, n_blobs, n_bytes, f"none (publish slot {other.name} is empty)"
     manifest, problem = store.read_manifest(fh, other.ref, pub.head.size)
+    what = f"generation {other.ref.generation} in publish slot {other.name}"
     if manifest is None:
-        return f"generation {other.ref.generation} in publish slot {other.name}: {problem}"
-    return f"generation {other.ref.generation} ({manifest.get('places')} places) in publish slot {other.name}"
+        raise commits.damage_error(fh, path, pub.head, f"the previous append ({what}, the rollback point) is "
+                                                       f"damaged ({problem})")
+    return pub, n_blobs, n_bytes, f"{what} ({manifest.get('places')} places)"
 
 
 def repair(path) -> dict:
@@ -61,14 +76,16 @@ def repair(path) -> dict:
     if not path.is_file():
         raise HbvprError(f"map not found: {path}" if not path.exists() else f"map {path} is not a file")
     with commits.open_locked(path, "rb") as fh:
-        head = store.read_head(fh, path)
+        try:
+            head = store.read_head(fh, path)
+        except store.SignatureDamaged:
+            head = store.read_head(fh, path, signature=False)
         reason = None
         try:
-            pub = commits.read_published(fh, path)
-            commits.verify_blobs(fh, path, pub)
+            pub = _check(fh, path)[0]
         except commits.MapDamagedError as exc:
             reason = str(exc)
-        if reason is None and not pub.notes:
+        if reason is None:
             return {"changed": False, "reason": None, "generation": pub.seq,
                     "places": int(pub.manifest.get("places", 0)), "backup": None}
         intact = commits.last_intact(fh, path, head)
@@ -78,12 +95,12 @@ def repair(path) -> dict:
         backup = _backup(fh, path)
         _rewrite(fh, path, head, intact)
     gens = [s.ref.generation for s in head.slots if s.status == "valid"]
-    gens += [head.commit[0]] if isinstance(head.commit, tuple) else []
-    from_gen = max(gens, default=intact.ref.generation)
-    from_places = head.commit[1] if isinstance(head.commit, tuple) and head.commit[0] == from_gen else None
+    commit = head.commit if isinstance(head.commit, store.Commit) else None
+    from_gen = max(gens + ([commit.generation] if commit else []), default=intact.ref.generation)
+    from_places = commit.places if commit is not None and commit.generation == from_gen else None
     if from_places is None and from_gen == intact.ref.generation:
         from_places = intact.places
-    return {"changed": True, "reason": reason or "; ".join(pub.notes),
+    return {"changed": True, "reason": reason,
             "from_generation": from_gen, "from_places": from_places, "generation": intact.ref.generation,
             "places": intact.places, "backup": str(backup)}
 
@@ -103,24 +120,17 @@ def _backup(fh, path: Path) -> Path:
 
 def _rewrite(fh, path: Path, head: store.HeadState, intact: commits.Intact) -> None:
     ref = intact.ref
-    end = ref.offset + ref.length
+    end = store.align(ref.offset + ref.length)
     fh.seek(ref.offset)
     manifest = fh.read(ref.length)
     slots = [bytes(store.SLOT_SIZE), bytes(store.SLOT_SIZE)]
     slots[ref.generation % 2] = store.slot_bytes(ref.generation, ref.offset, manifest)
-    prev = intact.manifest.get("previous")
-    prev = store.ManifestRef.from_json(prev) if isinstance(prev, dict) else None
-    if prev is not None and prev.generation == ref.generation - 1 and prev.offset + prev.length <= ref.offset:
-        if store.read_manifest(fh, prev, head.size)[0] is not None:  # keep a rollback point in the other slot
-            fh.seek(prev.offset)
-            slots[prev.generation % 2] = store.slot_bytes(prev.generation, prev.offset, fh.read(prev.length))
-    other = head.slots[1 - ref.generation % 2]
-    if not any(slots[other.index]) and other.status == "valid" and other.ref.generation < ref.generation:
-        fh.seek(store.SLOT_OFFSETS[other.index])  # a map without previous links: keep its older slot as it is
-        slots[other.index] = fh.read(store.SLOT_SIZE)
+    rollback = _rollback_slot(fh, head, intact)
+    if rollback is not None:
+        slots[rollback[0]] = rollback[1]
     with atomic_write(path, "map") as out:
-        out.write(store.file_header(ref.generation, intact.places))
-        out.write(slots[0] + slots[1])
+        out.write(store.file_header() + slots[0] + slots[1])
+        out.write(store.commit_bytes(ref.generation, intact.places, ref.offset, manifest))
         fh.seek(store.HEAD_BYTES)
         left = end - store.HEAD_BYTES
         while left > 0:
@@ -129,3 +139,21 @@ def _rewrite(fh, path: Path, head: store.HeadState, intact: commits.Intact) -> N
                 break
             out.write(chunk)
             left -= len(chunk)
+        out.write(bytes(max(0, left)) + store.slot_bytes(ref.generation, ref.offset, manifest))  # a fresh trailer
+
+
+def _rollback_slot(fh, head: store.HeadState, intact: commits.Intact):
+    """Return (slot index, slot bytes) for the append before ``intact`` when its manifest is intact, else None."""
+    ref, candidates = intact.ref, []
+    prev = intact.manifest.get("previous")
+    if isinstance(prev, dict) and store.ManifestRef.from_json(prev) is not None:
+        candidates.append(store.ManifestRef.from_json(prev))
+    other = head.slots[1 - ref.generation % 2]
+    if other.status == "valid":
+        candidates.append(other.ref)  # maps without previous links: their older slot
+    for cand in candidates:
+        if cand.generation < ref.generation and cand.generation % 2 != ref.generation % 2 \
+                and cand.offset + cand.length <= ref.offset and store.read_manifest(fh, cand, head.size)[0] is not None:
+            fh.seek(cand.offset)
+            return cand.generation % 2, store.slot_bytes(cand.generation, cand.offset, fh.read(cand.length))
+    return None

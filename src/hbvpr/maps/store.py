@@ -2,18 +2,21 @@
 
 Layout (little-endian; no pickle anywhere):
 
-- bytes 0..63: file header ``MAGIC`` (8 bytes) + format version uint32 + 4 zero bytes + the commit record
-  at byte 16: ``COMMIT_TAG | generation u64 | places u64 | crc32 u32`` (crc32 of its first 24 bytes), the
-  generation and place count of the newest completed append; zeros in maps written before hbvpr kept one
-  (still format version 1: older readers ignore these bytes);
+- bytes 0..63: file header ``MAGIC`` (8 bytes) + format version uint32 + zeros;
 - bytes 64..319: two publish slots of 128 bytes, each
   ``SLOT_TAG | seq u64 | manifest offset u64 | manifest length u64 | manifest sha256 (32) | crc32 u32``
   (crc32 of the slot's preceding 64 bytes); ``seq`` is the append's generation (1 = the map as built),
   generation g lives in slot ``g % 2``; a slot of zeros is empty;
+- bytes 320..447: the commit record, written after the slot of each completed append:
+  ``COMMIT_TAG | generation u64 | places u64 | manifest offset u64 | manifest length u64 | manifest sha256 |
+  crc32 u32`` (crc32 of the preceding 72 bytes). Zeros in maps written before hbvpr kept one; it lies in
+  bytes that format version 1 always left unused, so the version is still 1 and older readers ignore it;
 - from byte 4096: blobs, each aligned to 64 bytes: per segment the packed codes uint8 [n, code_bytes]
   (crc32), optionally float32 descriptors [n, dim] (crc32), the metadata (zlib-compressed JSON columns,
-  crc32); an optional faiss index (crc32); and the manifest (JSON, sha256) that lists them all, with its
-  ``generation`` and a ``previous`` link (generation, offset, length, sha256) to the manifest it replaced.
+  crc32); an optional faiss index (crc32); the manifest (JSON, sha256) that lists them all, with its
+  ``generation`` and a ``previous`` link (generation, offset, length, sha256) to the manifest it replaced;
+  and right after it (aligned) a 128-byte trailer in the slot format pointing at that manifest, so that
+  ``scan_trailers`` finds every generation's manifest even when the slots and links are lost.
 
 Which generation is the map, what counts as damage, the append protocol and repair: ``commits``. A new
 file is written whole to a temporary file and renamed (``fileio.atomic_write``).
@@ -36,14 +39,14 @@ from ..fileio import atomic_write, remove_stale_temps
 
 MAGIC = b"HBVPRMAP"
 FORMAT_VERSION = 1
-COMMIT_TAG = b"HBMCOMIT"
-COMMIT_OFFSET = 16
-COMMIT_STRUCT = struct.Struct("<8sQQ")  # 24 bytes, then crc32
 SLOT_TAG = b"HBMSLOT1"
 SLOT_OFFSETS = (64, 192)
 SLOT_SIZE = 128
 SLOT_STRUCT = struct.Struct("<8sQQQ32s")  # 64 bytes, then crc32
-HEAD_BYTES = 320  # header + both slots
+COMMIT_TAG = b"HBMCOMIT"
+COMMIT_OFFSET = 320
+COMMIT_STRUCT = struct.Struct("<8sQQQQ32s")  # 72 bytes, then crc32
+HEAD_BYTES = 448  # header + both slots + commit record
 DATA_START = 4096
 ALIGN = 64
 VERIFY_CODES_BYTES = 256 << 20
@@ -60,6 +63,10 @@ class BlobDamaged(MapFileError):
     def __init__(self, message: str, what: str):
         super().__init__(message)
         self.what = what
+
+
+class SignatureDamaged(MapFileError):
+    """A map file (valid slots or commit record) whose 8-byte signature is damaged."""
 
 
 @dataclass
@@ -113,11 +120,23 @@ class Slot:
 
 
 @dataclass
+class Commit:
+    """The commit record: the newest completed append's ``places`` and ``ref`` (generation, manifest)."""
+
+    places: int
+    ref: ManifestRef
+
+    @property
+    def generation(self) -> int:
+        return self.ref.generation
+
+
+@dataclass
 class HeadState:
-    """The parsed head of a map file: ``size`` bytes, ``commit`` (generation, places) | None | "damaged", slots."""
+    """The parsed head of a map file: ``size`` bytes, ``commit`` (Commit | None = absent | "damaged"), slots."""
 
     size: int
-    commit: tuple | str | None
+    commit: Commit | str | None
     slots: list
 
 
@@ -135,16 +154,21 @@ def align(n: int) -> int:
     return (n + ALIGN - 1) // ALIGN * ALIGN
 
 
-def commit_bytes(generation: int, places: int) -> bytes:
-    """Return the 28-byte commit record for the header."""
-    body = COMMIT_STRUCT.pack(COMMIT_TAG, generation, places)
-    return body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)
+def append_end(ref: ManifestRef) -> int:
+    """Return where the blobs of the append after ``ref``'s start: past its manifest and its trailer."""
+    return align(ref.offset + ref.length) + SLOT_SIZE
 
 
-def file_header(generation: int, places: int) -> bytes:
-    """Return the 64-byte file header with its commit record."""
-    head = MAGIC + struct.pack("<I", FORMAT_VERSION) + bytes(4) + commit_bytes(generation, places)
-    return head.ljust(64, b"\0")
+def commit_bytes(generation: int, places: int, manifest_offset: int, manifest: bytes) -> bytes:
+    """Return the 128-byte commit record naming ``manifest`` (of ``generation``, holding ``places``)."""
+    body = COMMIT_STRUCT.pack(COMMIT_TAG, generation, places, manifest_offset, len(manifest),
+                              hashlib.sha256(manifest).digest())
+    return (body + struct.pack("<I", zlib.crc32(body) & 0xFFFFFFFF)).ljust(128, b"\0")
+
+
+def file_header() -> bytes:
+    """Return the 64-byte file header."""
+    return MAGIC + struct.pack("<I", FORMAT_VERSION) + bytes(52)
 
 
 def slot_bytes(seq: int, manifest_offset: int, manifest: bytes) -> bytes:
@@ -156,14 +180,33 @@ def slot_bytes(seq: int, manifest_offset: int, manifest: bytes) -> bytes:
 def _parse_commit(raw: bytes):
     if not any(raw):
         return None
-    body, (crc,) = raw[:24], struct.unpack("<I", raw[24:28])
+    body, (crc,) = raw[:72], struct.unpack("<I", raw[72:76])
     if body[:8] != COMMIT_TAG or zlib.crc32(body) & 0xFFFFFFFF != crc:
         return "damaged"
-    _, generation, places = COMMIT_STRUCT.unpack(body)
-    return generation, places
+    _, generation, places, offset, length, digest = COMMIT_STRUCT.unpack(body)
+    return Commit(places, ManifestRef(generation, offset, length, digest))
 
 
-def _parse_slot(index: int, raw: bytes) -> Slot:
+def scan_trailers(path, size: int) -> list:
+    """Return the ManifestRef of every valid manifest trailer in the file (slot-format records past byte 4096)."""
+    import mmap
+
+    refs = []
+    if size <= DATA_START:
+        return refs
+    with open(path, "rb") as fh, mmap.mmap(fh.fileno(), size, access=mmap.ACCESS_READ) as mm:
+        pos = mm.find(SLOT_TAG, DATA_START)
+        while pos >= 0:
+            if pos % ALIGN == 0 and pos + SLOT_SIZE <= size:
+                slot = parse_slot(0, mm[pos : pos + SLOT_SIZE])
+                if slot.status == "valid" and slot.ref.offset + slot.ref.length <= pos:
+                    refs.append(slot.ref)
+            pos = mm.find(SLOT_TAG, pos + 1)
+    return refs
+
+
+def parse_slot(index: int, raw: bytes) -> Slot:
+    """Return a publish slot (or manifest trailer) parsed from its 128 bytes."""
     if not any(raw):
         return Slot(index, "empty")
     body, (crc,) = raw[:64], struct.unpack("<I", raw[64:68])
@@ -173,21 +216,28 @@ def _parse_slot(index: int, raw: bytes) -> Slot:
     return Slot(index, "valid", ManifestRef(seq, offset, length, digest))
 
 
-def read_head(fh, path) -> HeadState:
-    """Return the parsed header and slots of an open map file; MapFileError for a foreign or newer file."""
+def read_head(fh, path, signature: bool = True) -> HeadState:
+    """Return the parsed header, slots and commit record of an open map file.
+
+    MapFileError for a foreign, truncated or newer file; ``SignatureDamaged`` when the signature is wrong
+    but a valid slot or commit record shows the file is a map (``signature=False``: do not check it).
+    """
     size = os_size(fh)
     fh.seek(0)
     head = fh.read(HEAD_BYTES)
-    if len(head) < 8 or head[:8] != MAGIC:
+    if len(head) >= HEAD_BYTES:
+        state = HeadState(size, _parse_commit(head[COMMIT_OFFSET:HEAD_BYTES]),
+                          [parse_slot(i, head[o : o + SLOT_SIZE]) for i, o in enumerate(SLOT_OFFSETS)])
+    if signature and head[:8] != MAGIC:
+        if len(head) >= HEAD_BYTES and (isinstance(state.commit, Commit) or any(s.ref for s in state.slots)):
+            raise SignatureDamaged(f"map {path}: its file signature (bytes 0-7) is damaged")
         raise MapFileError(f"{path} is not an hbvpr map (.hbmap): wrong file signature")
     if len(head) < HEAD_BYTES:
         raise MapFileError(f"map {path} is truncated ({size} bytes): its header is incomplete")
     (version,) = struct.unpack("<I", head[8:12])
     if version != FORMAT_VERSION:
         raise MapFileError(f"map {path} has format version {version}; this hbvpr reads version {FORMAT_VERSION}")
-    commit = _parse_commit(head[COMMIT_OFFSET : COMMIT_OFFSET + 28])
-    slots = [_parse_slot(i, head[o : o + SLOT_SIZE]) for i, o in enumerate(SLOT_OFFSETS)]
-    return HeadState(size, commit, slots)
+    return state
 
 
 def os_size(fh) -> int:
@@ -308,10 +358,13 @@ def write_new(path, build) -> None:
         manifest = dict(build(writer), generation=1, previous=None)
         data = manifest_bytes(manifest)
         blob = writer.write(data)
+        writer.write(slot_bytes(1, blob.offset, data))  # the trailer
         fh.seek(0)
-        fh.write(file_header(1, int(manifest["places"])))
+        fh.write(file_header())
         fh.seek(SLOT_OFFSETS[1])
         fh.write(slot_bytes(1, blob.offset, data))
+        fh.seek(COMMIT_OFFSET)
+        fh.write(commit_bytes(1, int(manifest["places"]), blob.offset, data))
 
 
 def read_blob(fh, blob: Blob, path, what: str) -> bytes:
