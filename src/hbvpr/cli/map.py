@@ -182,11 +182,18 @@ def run_repair(args) -> int:
     if not done["changed"]:
         print(f"map {args.map}: intact (generation {done['generation']}, {done['places']} places): nothing to repair")
         return 0
-    was = f"{done['from_places']} places" if done["from_places"] is not None else "places unknown"
-    dropped = (f"dropped place ids {done['places']}-{done['from_places'] - 1}"
-               if done["from_places"] is not None and done["from_places"] > done["places"] else "no places dropped")
+    backup = f"backup of the damaged file: {done['backup']}"
+    if done["generation"] >= done["from_generation"]:
+        print(f"map {args.map}: repaired generation {done['generation']} ({done['places']} places): no places "
+              f"dropped; {backup}")
+        return 0
+    first, last = done["generation"] + 1, done["from_generation"]
+    dropped = f"dropped generation {first}" if first == last else f"dropped generations {first}-{last}"
+    if done["from_places"] is not None and done["from_places"] > done["places"]:
+        dropped += f" (place ids {done['places']}-{done['from_places'] - 1})"
+    was = f"{done['from_places']} places" if done["from_places"] is not None else "its place count damaged"
     print(f"map {args.map}: rolled back from generation {done['from_generation']} ({was}) to generation "
-          f"{done['generation']} ({done['places']} places): {dropped}; backup of the damaged file: {done['backup']}")
+          f"{done['generation']} ({done['places']} places): {dropped}; {backup}")
     return 0
 
 
