@@ -10,6 +10,7 @@ generation consists of (its manifest and trailer, every blob it lists), read onc
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -128,74 +129,97 @@ def _append_two(path, codes) -> int:
     return len(m)
 
 
-def test_mutant_campaign(tmp_path, capsys):
-    intact_path = tmp_path / "intact.hbmap"
-    places, thresholds = _build(intact_path)
-    data, ranges = intact_path.read_bytes(), _ranges(intact_path)
-    assert sorted(ranges) == [1, 2, 3, 4, 5] and places == [40, 45, 49, 49, 52]
-    intact = Map.open(intact_path)
-    queries = _queries(intact)
-    expected = {g: _answer(intact_path, queries, stop=places[g - 1]) for g in ranges}
-    for g in ranges:  # generation g as the commands would show it
-        expected[g] = (expected[g][0], thresholds[g - 1], *expected[g][2:])
-    extra = np.random.default_rng(99).integers(0, 256, (2, intact.code_bytes), dtype=np.uint8)
-    counts = dict.fromkeys(["mutants", "detected", "identical", "silent", "lost", "verify_missed",
-                            "repaired", "repair_refused", "repair_wrong"], 0)
-    mutant = tmp_path / "m.hbmap"
-    for k, (label, flip, cut) in enumerate(_mutants(data, ranges)):
-        bad = _mutate(data, flip, cut, k)
-        counts["mutants"] += 1
-        mutant.write_bytes(bad)
-        errors = []
+class _Campaign:
+    """The intact map's answers per generation, and the counts of what each mutant did."""
+
+    def __init__(self, tmp_path):
+        self.tmp, self.path = tmp_path, tmp_path / "m.hbmap"
+        intact_path = tmp_path / "intact.hbmap"
+        places, thresholds = _build(intact_path)
+        assert places == [40, 45, 49, 49, 52]
+        self.data, self.ranges = intact_path.read_bytes(), _ranges(intact_path)
+        assert sorted(self.ranges) == [1, 2, 3, 4, 5]
+        self.intact = Map.open(intact_path)
+        self.queries = _queries(self.intact)
+        self.expected = {}  # generation g as the commands would show it
+        for g in self.ranges:
+            answer = _answer(intact_path, self.queries, stop=places[g - 1])
+            self.expected[g] = (answer[0], thresholds[g - 1], *answer[2:])
+        self.extra = np.random.default_rng(99).integers(0, 256, (2, self.intact.code_bytes), dtype=np.uint8)
+        self.counts = dict.fromkeys(["mutants", "detected", "identical", "silent", "lost", "verify_missed",
+                                     "repaired", "repair_refused", "repair_wrong"], 0)
+
+    def run(self, label: str, flip, cut, k: int) -> None:
+        bad = _mutate(self.data, flip, cut, k)
+        self.counts["mutants"] += 1
+        errors = self._answers(bad, label)
+        assert all("\n" not in e and str(self.path) in e for e in errors), errors
+        self.counts["detected" if errors else "identical"] += 1
+        self._append(bad, label)
+        if errors:
+            self._repair(bad, label, _expected_generation(self.ranges, flip, cut))
+
+    def _answers(self, bad: bytes, label: str) -> list[str]:
+        """Open, query and verify the mutant: identical answers or HbvprErrors (returned)."""
+        self.path.write_bytes(bad)
+        errors, got = [], None
         try:
-            got = _answer(mutant, queries)
+            got = _answer(self.path, self.queries)
         except HbvprError as exc:
             errors.append(str(exc))
-            got = None
-        if got is not None and got != expected[5]:
-            counts["silent"] += 1
-            print("SILENT", label, flip, cut, got[0])
+        if got is not None and got != self.expected[5]:
+            self.counts["silent"] += 1
+            print("SILENT", label, got[0])
         try:
-            repair.verify_map(mutant)
-            if got is None:
-                counts["verify_missed"] += 1
+            repair.verify_map(self.path)
+            self.counts["verify_missed"] += got is None
         except HbvprError as exc:
             errors.append(str(exc))
-        assert all("\n" not in e and str(mutant) in e for e in errors), errors
-        counts["detected" if errors else "identical"] += 1
+        return errors
+
+    def _append(self, bad: bytes, label: str) -> None:
+        """Append two places: refused without a byte written, or all 52 old places kept."""
         try:
-            after = _append_two(mutant, extra)
-            kept = Map.open(mutant, verify=True)
-            if after != 54 or not np.array_equal(kept.codes(np.arange(52)), intact.codes(np.arange(52))) \
-                    or kept.meta(51) != intact.meta(51) or kept.threshold != 0.125:
-                counts["lost"] += 1
-                print("LOST", label, flip, cut, after)
+            after = _append_two(self.path, self.extra)
         except HbvprError:
-            assert mutant.read_bytes() == bad, (label, flip, cut)  # refused: not a byte written
-        if not errors:
-            continue
-        mutant.write_bytes(bad)
-        want = _expected_generation(ranges, flip, cut)
+            assert self.path.read_bytes() == bad, label
+            return
+        kept = Map.open(self.path, verify=True)
+        if after != 54 or not np.array_equal(kept.codes(np.arange(52)), self.intact.codes(np.arange(52))) \
+                or kept.meta(51) != self.intact.meta(51) or kept.threshold != 0.125:
+            self.counts["lost"] += 1
+            print("LOST", label, after)
+
+    def _repair(self, bad: bytes, label: str, want: int | None) -> None:
+        """Repair: exactly generation ``want`` (its answers, verified, the backup = the mutant), or refused."""
+        self.path.write_bytes(bad)
         try:
-            done = repair.repair(mutant)
+            done = repair.repair(self.path)
         except HbvprError:
-            counts["repair_refused"] += 1
-            if want is not None:
-                counts["repair_wrong"] += 1
-                print("REFUSED", label, flip, cut, want)
-            continue
-        counts["repaired"] += 1
-        ok = done["generation"] == want and _answer(mutant, queries) == expected[want]
-        ok = ok and repair.verify_map(mutant)["generation"] == want
-        ok = ok and (not done["changed"] or (tmp_path / done["backup"]).read_bytes() == bad)
+            self.counts["repair_refused" if want is None else "repair_wrong"] += 1
+            return
+        self.counts["repaired"] += 1
+        try:
+            ok = done["changed"] and done["generation"] == want and Path(done["backup"]).read_bytes() == bad
+            ok = ok and _answer(self.path, self.queries) == self.expected[want]
+            ok = ok and repair.verify_map(self.path)["generation"] == want
+        except HbvprError:
+            ok = False
         if not ok:
-            counts["repair_wrong"] += 1
-            print("REPAIR", label, flip, cut, want, done)
-        if done["changed"]:
-            (tmp_path / done["backup"]).unlink()
+            self.counts["repair_wrong"] += 1
+            print("REPAIR", label, want, done)
+        if done["backup"]:
+            Path(done["backup"]).unlink()
+
+
+def test_mutant_campaign(tmp_path, capsys):
+    campaign = _Campaign(tmp_path)
+    for k, (label, flip, cut) in enumerate(_mutants(campaign.data, campaign.ranges)):
+        campaign.run(f"{label} flip={flip} cut={cut}", flip, cut, k)
+    counts = campaign.counts
     with capsys.disabled():
         print(f"\nmap mutants: {counts}")
     assert counts["mutants"] >= 200
     assert counts["silent"] == 0 and counts["lost"] == 0 and counts["verify_missed"] == 0
-    assert counts["repair_wrong"] == 0
+    assert counts["repair_wrong"] == 0 and counts["repaired"] + counts["repair_refused"] == counts["detected"]
     assert counts["detected"] >= 150 and counts["identical"] >= 10  # both kinds occur: the campaign bites

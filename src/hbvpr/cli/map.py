@@ -47,15 +47,7 @@ def add_parser(sub):
     i.add_argument("--json", type=Path, metavar="FILE", help="write the summary as JSON")
     i.set_defaults(func=run_info)
 
-    r = msub.add_parser("repair", help="roll a damaged map back to its last intact append (a backup first)",
-                        description="Roll a damaged map back to its newest append whose every part is intact. "
-                                    "A backup copy <MAP>.bak-<UTC time> is written first; the dropped appends "
-                                    "are reported. An intact map is left as it is.")
-    r.add_argument("map", type=Path, metavar="MAP")
-    r.add_argument("--to-last-intact", action="store_true", required=True,
-                   help="roll back to the last intact append (required: the only repair there is)")
-    r.set_defaults(func=run_repair)
-
+    _add_repair(msub)
     q = msub.add_parser("query", help="top-k places for each frame of a source")
     q.add_argument("map", type=Path, metavar="MAP")
     q.add_argument("source", metavar="SOURCE")
@@ -93,6 +85,18 @@ def add_parser(sub):
     c.set_defaults(func=run_calibrate)
     p.set_defaults(func=lambda args: p.error("choose an action"))
     return p
+
+
+def _add_repair(msub) -> None:
+    r = msub.add_parser("repair", help="roll a damaged map back to its last intact append (a backup first)",
+                        description="Roll a damaged map back to its newest append whose every part is intact "
+                                    "(docs/maps.md, Integrity and repair). A backup copy <MAP>.bak-<UTC time> is "
+                                    "written first; the dropped appends are reported. An intact map is left as "
+                                    "it is.")
+    r.add_argument("map", type=Path, metavar="MAP")
+    r.add_argument("--to-last-intact", action="store_true", required=True,
+                   help="roll back to the last intact append (required: the only repair there is)")
+    r.set_defaults(func=run_repair)
 
 
 def _threads(p) -> None:
