@@ -1,13 +1,15 @@
 """File helpers: atomic writes (bytes, text, JSON, figures; every writer), file hashing, bounded text lines
 (CSV readers).
 
-An atomic write goes to a temporary file in the destination folder, is flushed and fsync'ed, and is
-then moved over the destination with ``os.replace``; on any failure (including KeyboardInterrupt)
+An atomic write goes to a temporary file ``.<name>.<pid>.<random>.tmp`` in the destination folder,
+flock'ed while it is written, is flushed and fsync'ed, and is then moved over the destination with
+``os.replace``; on any failure (including KeyboardInterrupt)
 the temporary file is removed and the previous destination file, if any, is untouched. Readers
 therefore see either the old complete file or the new complete file, never a torn one. The file gets
 the permissions a plain ``open(path, "w")`` would give it (``0o666 & ~umask``), not ``mkstemp``'s 0600.
 Every file hbvpr writes goes through ``atomic_write`` or one of ``write_bytes``/``write_text``/
-``write_json``/``save_figure`` built on it.
+``write_json``/``save_figure`` built on it. A process killed meanwhile leaves its temporary file behind:
+``remove_stale_temps`` removes those that are certainly stale (the map store calls it on open and build).
 """
 
 from __future__ import annotations
