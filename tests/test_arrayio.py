@@ -163,3 +163,21 @@ def test_unpickler_refuses_bytearray8_length_bomb(tmp_path):
         fh.write(b"\x80\x05\x96" + (1 << 40).to_bytes(8, "little") + b".")  # BYTEARRAY8 of 1 TiB
     with pytest.raises(HbvprError, match="refused.*bytearray"):
         arrayio.read_npy(path, "test", allow_object=True)
+
+
+def test_python2_str_typecode_and_data_are_read(tmp_path):
+    """A Python 2 pickle holds ``str`` where Python 3 has ``bytes`` (typecode ``'b'``, raw array data);
+    latin1 decoding makes them one char a byte, and the reader turns them back into bytes."""
+    inner = np.array([5, -1, 7], dtype="<i8")
+    arr_state = (1, (3,), np.dtype("<i8"), False, inner.tobytes().decode("latin1"))
+    obj_state = (1, (1, 2), np.dtype("O"), False, [0, _Reduce(_reconstruct, (np.ndarray, (0,), "b"), arr_state)])
+    path = _object_npy(tmp_path / "gt.npy", _Reduce(_reconstruct, (np.ndarray, (0,), "b"), obj_state))
+    back = arrayio.read_npy(path, "test", allow_object=True)
+    assert back.shape == (1, 2) and back[0, 0] == 0 and back[0, 1].tolist() == [5, -1, 7]
+    bad = _object_npy(tmp_path / "bad.npy", _Reduce(_reconstruct, (np.ndarray, (0,), "B"), obj_state))
+    with pytest.raises(HbvprError, match="malformed array typecode 'B'"):
+        arrayio.read_npy(bad, "test", allow_object=True)
+    short = (1, (3,), np.dtype("<i8"), False, "\x00" * 5)  # 5 bytes for 3 int64: refused, not read past
+    path = _object_npy(tmp_path / "s.npy", _Reduce(_reconstruct, (np.ndarray, (0,), "b"), short), shape=(3,))
+    with pytest.raises(HbvprError, match="wrong size"):
+        arrayio.read_npy(path, "test", allow_object=True)

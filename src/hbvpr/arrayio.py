@@ -9,7 +9,8 @@ inflates zip members without a bound. These readers instead
   zipfile never inflates past that size;
 - read object arrays (VPR-Bench ground truth) with :class:`RestrictedUnpickler`, which builds only plain
   numpy arrays, simple dtypes, numeric scalars and lists; shapes are bounded and dtype ``__setstate__``
-  tricks are refused.
+  tricks are refused. Python 2 pickles (VPR-Bench's published ``ground_truth_new.npy``: a ``str``
+  typecode ``'b'`` and ``str`` array data) are read with ``encoding="latin1"``, as ``numpy.load`` does.
 
 Every failure is an ``HbvprError`` naming the file (``what`` says what the file is for, e.g.
 ``"ground truth"``) and the reason.
@@ -233,7 +234,7 @@ _SIMPLE_DTYPE = re.compile(r"^[|<>=]?(b1|[iu][1248]|f[248]|O8?|\?)$")
 def _safe_reconstruct(subtype, shape, typecode):
     if subtype is not np.ndarray:
         raise pickle.UnpicklingError(f"refusing to reconstruct {subtype!r}")
-    if typecode != b"b":
+    if typecode not in (b"b", "b"):  # "b": a Python 2 str, as VPR-Bench's published files hold (latin1)
         raise pickle.UnpicklingError(f"malformed array typecode {typecode!r}")
     _check_shape(shape, 1)
     return np.ndarray.__new__(np.ndarray, shape, np.int8)
@@ -294,6 +295,9 @@ class RestrictedUnpickler(pickle._Unpickler):  # the Python implementation: its 
         if isinstance(inst, np.dtype):
             _check_dtype_state(inst, state)  # the dtype is already what its state says: nothing to set
         elif type(inst) is np.ndarray:
+            if isinstance(state, tuple) and state and isinstance(state[-1], str):
+                # a Python 2 pickle's raw data is a str, which encoding="latin1" turns into one char a byte
+                state = (*state[:-1], state[-1].encode("latin1"))
             _check_array_state(state)
             inst.__setstate__(state)
         else:
