@@ -11,16 +11,22 @@ from .sourceargs import add_source_arguments, frames_from_args, write_json
 
 
 def add_parser(sub):
+    from ..maps.loop_settings import EXCLUDE_RECENT, STATUS_HELP
+
+    statuses = "; ".join(f"{k}: {v}" for k, v in STATUS_HELP.items())
     p = sub.add_parser("loop", help="loop-closure decisions (loop / new_place / ...) for each frame of a source",
                        description="Run a LoopCloser over a traversal: each frame is queried against the map "
-                                   "(a prior map and/or the frames before it), decided, and added.")
+                                   "(a prior map and/or the frames before it), decided, and added as a new "
+                                   f"place whatever its status. Statuses: {statuses}.")
     p.add_argument("source", metavar="SOURCE")
     p.add_argument("--map", type=Path, metavar="MAP", help="prior map to start from (default: an empty map)")
     p.add_argument("--model", default=None, help="network for a new map (default HB12-FN; with --map: checked)")
     p.add_argument("--threshold", type=float, metavar="T", help="decision threshold (default: the map's calibrated one)")
-    p.add_argument("--exclude-recent", type=int, default=50, metavar="N",
-                   help="the newest N places are never loop candidates (default 50)")
-    p.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
+    p.add_argument("--exclude-recent", type=int, default=EXCLUDE_RECENT, metavar="N",
+                   help=f"the newest N places this run added are never loop candidates (a prior --map's places "
+                        f"always are; default {EXCLUDE_RECENT})")
+    p.add_argument("--sequence", type=int, default=1, metavar="L",
+                   help="causal sequence score of the last L frames (default 1: single images)")
     p.add_argument("--contrast", type=int, default=None, metavar="R",
                    help="local contrast normalisation over R places (default 10 with --sequence > 1; 0 = none)")
     g = p.add_mutually_exclusive_group()
@@ -41,7 +47,8 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ..maps.calibrate import CalibrationConfig, PlaceTruth, precision_recall, run_records, score_run
+    from ..maps.calibrate import CalibrationConfig, run_records
+    from ..maps.truth import PlaceTruth, precision_recall, score_run
     from ..maps.loop import default_contrast
     from ..maps.map import Map
 
@@ -75,8 +82,7 @@ def run(args) -> int:
                "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
     scored = None
     if args.tolerance is not None or args.gt_meters is not None:
-        scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records,
-                           args.exclude_recent)
+        scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records)
         summary["accuracy"] = precision_recall(scored, threshold)
     if args.plot:
         from ..maps.figures import loop_figures
@@ -84,7 +90,7 @@ def run(args) -> int:
         for path in loop_figures(m, records, threshold, args.plot, Path(str(args.source)).name,
                                  None if scored is None else scored.correct):
             print(f"wrote {path}", file=sys.stderr)
-    print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
+    print(format_summary(counts, len(events), threshold))
     if "accuracy" in summary:
         a = summary["accuracy"]
         print(f"precision {a['precision']:.4f}, recall {a['recall']:.4f} ({a['correct']} correct of {a['loops']} "
@@ -95,3 +101,15 @@ def run(args) -> int:
         write_json(args.json, {"summary": summary, "events": events})
         print(f"{len(events)} events -> {args.json}", file=sys.stderr)
     return 0
+
+
+_STATUS_WORDS = {"loop": "loop", "inconsistent": "inconsistent", "too_recent": "too recent",
+                 "low_score": "low score", "new_place": "no candidate (new_place)"}
+
+
+def format_summary(counts, n_frames: int, threshold: float) -> str:
+    """Return the one-line status count of a run, e.g. ``42 frames: loop 30, low score 2, no candidate
+    (new_place) 10; every frame was added as a place (threshold 0.5)``."""
+    parts = [f"{_STATUS_WORDS.get(k, k)} {counts[k]}" for k in _STATUS_WORDS if counts.get(k)]
+    return (f"{n_frames} frames: {', '.join(parts) or 'none'}; every frame was added as a place "
+            f"(threshold {threshold:.6f})")

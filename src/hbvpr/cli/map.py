@@ -11,6 +11,8 @@ from .sourceargs import add_source_arguments, frames_from_args, open_source_from
 
 
 def add_parser(sub):
+    from ..maps.loop_settings import EXCLUDE_RECENT
+
     p = sub.add_parser("map", help="build, grow, inspect, query and calibrate a place map (.hbmap)",
                        description="Persistent maps of places: binary descriptors + metadata + model identity.")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION")
@@ -76,7 +78,8 @@ def add_parser(sub):
     c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
     c.add_argument("--contrast", type=int, default=None, metavar="R",
                    help="as hbvpr loop (default 10 with --sequence > 1; 0 = none)")
-    c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
+    c.add_argument("--exclude-recent", type=int, default=EXCLUDE_RECENT, metavar="N",
+                   help=f"as hbvpr loop: counts only the traversal's own newest places (default {EXCLUDE_RECENT})")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
     add_source_arguments(c)
@@ -191,7 +194,7 @@ class _QueryFigure:
     """Collect whole score rows and ground truth of a map query for ``--plot`` and the top-1 line."""
 
     def __init__(self, m, args):
-        from ..maps.calibrate import PlaceTruth
+        from ..maps.truth import PlaceTruth
         from ..maps.figures import MAX_FIGURE_PLACES
 
         self.m, self.args = m, args

@@ -4,7 +4,9 @@
 - ``store`` / ``persist``: the ``.hbmap`` file (versioned, checksummed, atomic appends, memory-mapped);
 - ``search``: exact Hamming top-k and causal sequence scores in numba; ``index``: faiss binary indexes;
 - ``loop.LoopCloser``: one call per frame -> Event(status, id, score, latency_ms);
-- ``calibrate``: scoring runs against ground truth and choosing the threshold; ``query``: stream queries;
+- ``truth``: ground truth of queries and loop runs (frame numbers, positions, files) and run scoring;
+- ``calibrate``: replaying a traversal and storing the chosen threshold; ``query``: stream queries;
+- ``loop_settings``: the loop statuses and the ``exclude_recent`` default;
 - ``meta``: pose/GPS columns from CSV; ``distributed``: Ray Data map building.
 
 Submodules are imported on use (``import hbvpr.maps`` loads neither numba nor faiss nor Ray).

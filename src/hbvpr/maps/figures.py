@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..vpr import plots
-from .calibrate import _xy
+from .truth import xy_of
 
 MAX_FIGURE_PLACES = 50_000
 
@@ -36,12 +36,12 @@ def loop_figures(m, records, threshold: float, out_dir, label: str, correct: np.
     title = f"{label}: {len(events)} frames, {n_loops} loop events"
     written = [plots.plot_loop_events(scores, statuses, threshold, out / f"loop_events_{plots.safe_name(label)}.png",
                                       title=title, correct=correct)]
-    xy = np.array([_xy(rec[0]) or (np.nan, np.nan) for rec in records], np.float64)
+    xy = np.array([xy_of(rec[0]) or (np.nan, np.nan) for rec in records], np.float64)
     if np.isfinite(xy).all(axis=1).sum() >= 2:
         segments = []
         for k, e in enumerate(events):
             if e.status == "loop" and e.id is not None:
-                place = _xy(m.meta(int(e.id)))
+                place = xy_of(m.meta(int(e.id)))
                 if place is not None and np.isfinite(xy[k]).all():
                     segments.append((tuple(xy[k]), place, None if correct is None else bool(correct[k])))
         written.append(plots.plot_trajectory(xy, segments, out / f"loop_trajectory_{plots.safe_name(label)}.png",

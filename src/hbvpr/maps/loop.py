@@ -10,13 +10,17 @@ Per step (frame t; the map holds n places before it is added):
    ``D_t[r] = mean_{i < m, i <= r} C_{t-i}[r-i]``, m = min(L, t+1) (= row t of
    ``vpr.sequence.sequence_similarity(S, L, mode="causal", contrast=R)`` for a map that does not grow;
    for a growing map, of the rows as they were at each step); rows are kept in a ring of L rows;
-4. candidates are the places ``m - 1 <= id < n - exclude_recent`` (every candidate's score averages the
-   same m frames: places near the map's start would otherwise be scored on fewer, noisier frames);
+4. candidates are the places ``m - 1 <= id < stop`` (every candidate's score averages the same m frames:
+   places near the map's start would otherwise be scored on fewer, noisier frames), where
+   ``stop = max(n_prior, n - exclude_recent)`` (:func:`candidate_stop`): only the newest ``exclude_recent``
+   places *this stream added* are too recent; the ``n_prior`` places the map held when the LoopCloser was
+   made (a prior map) are old whatever their number;
    ``best`` = argmax of D over them (ties: lowest id); status, in this order:
 
-   - ``new_place``: no place can be a candidate: none is old enough (start of a stream / empty map), or
-     fewer than L frames have been seen (a sequence decision needs the whole window: scores over
-     fewer frames are noisier and would pass a threshold calibrated on full windows);
+   - ``new_place`` ("no candidate"): no place can be a candidate: none is old enough (start of a stream /
+     empty map), or fewer than L frames have been seen (a sequence decision needs the whole window:
+     scores over fewer frames are noisier and would pass a threshold calibrated on full windows). Every
+     frame is added as a place whatever its status: ``new_place`` does not count stored places;
    - ``loop``: ``D_t[best] >= threshold``;
    - ``inconsistent``: (sequence > 1) some candidate's single-image score reaches the threshold but no
      candidate's sequence score does: the frames before do not confirm it;
@@ -38,8 +42,12 @@ import numpy as np
 from ..errors import HbvprError
 from .describe import frame_meta, pack_codes, as_rgb, describe_batch
 from . import search
+from .loop_settings import EXCLUDE_RECENT
 
-STATUSES = ("loop", "new_place", "too_recent", "low_score", "inconsistent")
+
+def candidate_stop(n: int, n_prior: int, exclude_recent: int) -> int:
+    """Return the end (exclusive) of the candidates in a map of ``n`` places: ``max(min(n_prior, n), n - exclude_recent)``."""
+    return max(min(n_prior, n), n - exclude_recent)
 
 
 @dataclass
@@ -71,10 +79,11 @@ class LoopCloser:
     """Online loop-closure decisions against a map (see the module docstring).
 
     ``threshold``: the decision threshold (None: the map's stored, calibrated value); ``exclude_recent``:
-    the newest places that are never candidates; ``sequence``: length L of the causal sequence score.
+    the newest places added by this LoopCloser that are never candidates (``candidate_stop``);
+    ``sequence``: length L of the causal sequence score.
     """
 
-    def __init__(self, m, threshold: float | None = None, exclude_recent: int = 50, sequence: int = 1,
+    def __init__(self, m, threshold: float | None = None, exclude_recent: int = EXCLUDE_RECENT, sequence: int = 1,
                  add: bool = True, contrast: int | None = None):
         if threshold is None:
             threshold = m.threshold
@@ -88,6 +97,7 @@ class LoopCloser:
         self.map, self.threshold = m, float(threshold)
         self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)
         self.contrast = default_contrast(self.sequence, contrast)
+        self.n_prior = len(m)  # places of a prior map: never "recent"
         self._ring = np.zeros((self.sequence, 0), np.float64)
         self._dist = np.zeros(0, np.int32)
         self._seq = np.zeros(0, np.float32)
@@ -141,7 +151,7 @@ class LoopCloser:
 
     def _decide(self, scores: np.ndarray, single: np.ndarray, n: int, lo: int, filling: bool) -> Event:
         thr = self.threshold
-        stop = lo if filling else n - self.exclude_recent
+        stop = lo if filling else candidate_stop(n, self.n_prior, self.exclude_recent)
         self.last_scores, self.last_lo, self.last_stop = scores, lo, max(lo, stop)
         if stop <= lo:
             return Event("new_place", None, None, 0.0, None)
