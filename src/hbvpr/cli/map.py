@@ -118,6 +118,7 @@ def run_build(args) -> int:
 
             table = MetaTable(args.meta)
             metas = [{**row, **table.row_for(row, i)} for i, row in enumerate(metas)]
+            table.finish(len(metas))
         m = build_with_ray(args.model, paths, metas, threads=args.threads, float_descriptors=args.float,
                            address=args.ray_address)
     else:
@@ -173,11 +174,14 @@ def run_query(args) -> int:
     out = []
     k = figure.k if figure is not None else args.k
     for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
+        correct = None
         if figure is not None:
-            figure.add(row, scores, ids)
+            correct = figure.add(row, scores, ids)
             scores, ids = scores[: args.k], ids[: args.k]
         hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
         out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
+        if correct is not None:
+            out[-1]["correct"] = correct  # the top-1 hit is a correct place (--tolerance / --gt-meters)
         if not args.json:
             top = hits[0] if hits else {}
             print(f"{row.get('path') or row.get('frame')}\t{top.get('id')}\t{top.get('score', float('nan')):.4f}\t"
@@ -207,7 +211,8 @@ class _QueryFigure:
         self.k = len(m) if self.whole else args.k
         self.rows, self.gt, self.top_ok = [], [], []
 
-    def add(self, meta: dict, scores, ids) -> None:
+    def add(self, meta: dict, scores, ids) -> bool | None:
+        """Keep one query's row; return whether its top-1 is correct (None without ground truth)."""
         import numpy as np
 
         if self.whole:
@@ -219,6 +224,8 @@ class _QueryFigure:
             if self.whole:
                 self.gt.append(self.truth.correct(self.m, i, meta, np.arange(len(self.m))))
             self.top_ok.append(bool(len(ids)) and bool(self.truth.correct(self.m, i, meta, np.asarray(ids[:1]))[0]))
+            return self.top_ok[-1]
+        return None
 
     def finish(self, label: str) -> None:
         import numpy as np
@@ -243,8 +250,10 @@ def run_calibrate(args) -> int:
     config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
-          f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
-          f"{result['frames']} frames)")
+          f"({result['correct']} correct of {result['loops']} loops + {result['replay_false_loops']} replayed false "
+          f"loops, {result['with_match']} frames with a match, {result['frames']} frames)")
+    print(f"wrote threshold {result['threshold']:.6f} and its calibration into {args.map} "
+          "(hbvpr loop --map uses it; map info shows it)")
     if args.json:
         write_json(args.json, result)
     return 0

@@ -46,9 +46,12 @@ def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):
     table = MetaTable(meta_csv)
 
     def joined():
+        n = 0
         for frame in frames:
             frame.meta.update(table.row_for(frame_meta(frame, frame.index), frame.index))
+            n += 1
             yield frame
+        table.finish(n)  # by row order the counts must agree: checked before anything is written
 
     return source, joined()
 

@@ -17,15 +17,22 @@ from .describe import iter_described
 
 
 def query_stream(m, frames, k: int = 5, sequence: int = 1):
-    """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order."""
+    """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order.
+
+    ``search_ms`` excludes the one-off warm-up (kernel compile/load), which runs before the first frame's search.
+    """
     online = None
     if sequence > 1:
         from ..vpr.sequence import OnlineSequence
 
         online = OnlineSequence(len(m), sequence)
     t0 = time.perf_counter()
+    warm = False
     for codes, _desc, rows in iter_described(m.describer, frames):
         describe_ms = (time.perf_counter() - t0) * 1e3 / len(rows)
+        if not warm:  # compiling/loading the numba kernels is not the first query's search time
+            _warm_up(m, codes[:1], k, sequence)
+            warm = True
         for i, row in enumerate(rows):
             t1 = time.perf_counter()
             if sequence <= 1:
@@ -39,6 +46,20 @@ def query_stream(m, frames, k: int = 5, sequence: int = 1):
                 scores = seq[ids]
             yield row, scores, ids, describe_ms, (time.perf_counter() - t1) * 1e3
         t0 = time.perf_counter()
+
+
+def _warm_up(m, code_bits: np.ndarray, k: int, sequence: int) -> None:
+    """Run the search path once on ``code_bits`` uint8 [1, W] and throw the result away."""
+    if len(m) == 0:
+        return
+    if sequence <= 1:
+        m.search_bits(code_bits, k)
+        return
+    from ..vpr.sequence import OnlineSequence
+
+    row_s = search.similarity_from_distance(m.hamming_row(code_bits[0]), m.n_bits)
+    with search.numba_threads(m.threads):
+        OnlineSequence(len(m), sequence).push(row_s)
 
 
 def topk_indices(values: np.ndarray, k: int) -> np.ndarray:
