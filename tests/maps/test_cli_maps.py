@@ -77,8 +77,11 @@ def test_loop_on_the_sample_stream(summer_map, sample_dir, tmp_path):
     """Summer then winter as one list: calibrate on the first 10 winter frames, loop over the stream.
 
     --sequence 5 (contrast 10): the winter sample is 33 scattered frames, too few for longer windows.
-    Measured (HB12-FN): no loop in the summer pass; 9 loops on the other 23 winter frames, 7 correct
-    (+-5). The sample is too short for the 64x32 criteria (precision 0.99, recall 0.7; README).
+    Every place of the prior summer map is a candidate (``--exclude-recent`` counts only the traversal's own
+    places), so on 10 frames no threshold reaches precision 1.0 once the replayed false loops count: the
+    best is 0.6 (3 correct of 4 loops + 1 replayed false loop, recall 0.3, threshold 1.169). Measured
+    (HB12-FN) with that threshold: no loop in the summer pass; 7 loops on the other 23 winter frames, all
+    correct (+-5). The sample is too short for the 64x32 criteria (precision 0.99, recall 0.7; README).
     """
     summer = sorted((sample_dir / "summer").iterdir(), key=lambda p: p.name)
     winter = sorted((sample_dir / "winter").iterdir(), key=lambda p: p.name)
@@ -89,9 +92,12 @@ def test_loop_on_the_sample_stream(summer_map, sample_dir, tmp_path):
     cal_map = tmp_path / "cal.hbmap"
     cal_map.write_bytes(summer_map.read_bytes())
     cal = tmp_path / "cal.json"
-    run_cli("map", "calibrate", cal_map, calib, "--tolerance", "5", "--sequence", "5", "--json", cal, "-q")
+    proc = run_cli("map", "calibrate", cal_map, calib, "--tolerance", "5", "--sequence", "5", "--precision", "0.6",
+                   "--json", cal, "-q")
     result = json.loads(cal.read_text())
-    assert result["precision"] == 1.0 and result["recall"] > 0 and result["replay_false_loops"] == 0
+    assert result["precision"] >= 0.6 and result["recall"] > 0 and result["with_match"] == 10
+    assert f"+ {result['replay_false_loops']} replayed false loops" in proc.stdout
+    assert f"wrote threshold {result['threshold']:.6f} and its calibration into {cal_map}" in proc.stdout
     assert (result["sequence"], result["contrast"], result["exclude_recent"]) == (5, 10, 50)
     assert Map.open(cal_map).threshold == result["threshold"]  # stored in the map
     proc = run_cli("loop", stream, "--map", cal_map, check=False)  # calibrated for --sequence 5, asked for 1

@@ -8,7 +8,8 @@ and ``run(args) -> int``. ``run`` parses nothing itself: it calls one library fu
 ``HbvprError`` is reported as ``hbvpr: error: ...`` (one line) with exit status 2, never a traceback; a
 ``ConfigError`` (a bad setting, named by its config field) is shown with the command-line flags. Any
 other exception is a bug: one line ``hbvpr: internal error: ...`` with exit status 1 (``--debug`` or
-``HBVPR_DEBUG=1`` shows the traceback). Every subcommand takes the options of :mod:`hbvpr.cli.common`.
+``HBVPR_DEBUG=1`` shows the traceback). Output into a closed pipe (``hbvpr map info M | head -1``) ends the
+command quietly with status 141 (128 + SIGPIPE), like other Unix tools. Every subcommand takes the options of :mod:`hbvpr.cli.common`.
 """
 
 from __future__ import annotations
@@ -116,11 +117,52 @@ def _run(args: argparse.Namespace) -> int:
         print("hbvpr: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last resort: one line instead of a traceback
+        if isinstance(exc, BrokenPipeError) and _stdout_closed():
+            return EXIT_CLOSED_PIPE  # ``hbvpr ... | head``: quiet; another pipe's error is a bug (below)
         if common.debug_requested(args):
             raise
         print(f"hbvpr: internal error: {type(exc).__name__}: {_one_line(exc)} (a bug; run with --debug "
               "for the traceback)", file=sys.stderr)
         return 1
+
+
+EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, as ``yes | head -1`` reports for ``yes``
+
+
+def _stdout_closed() -> bool:
+    """Return True when stdout's reader has gone (``hbvpr ... | head``); then point stdout at /dev/null.
+
+    Python ignores SIGPIPE, so a write to a closed pipe raises BrokenPipeError; pointing the descriptor at
+    /dev/null keeps the interpreter's own final flush from printing "Exception ignored ... BrokenPipeError".
+    """
+    try:
+        fd = sys.stdout.fileno()
+    except (OSError, ValueError, AttributeError):  # no real descriptor (a program's stream): not a pipe of ours
+        return False
+    try:
+        sys.stdout.flush()
+        if not _pipe_reader_gone(fd):
+            return False
+    except BrokenPipeError:
+        pass
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except OSError:
+        pass
+    return True
+
+
+def _pipe_reader_gone(fd: int) -> bool:
+    """Return True when ``fd`` is a pipe's write end whose reader has closed it (poll reports POLLERR)."""
+    import select
+
+    if not hasattr(select, "poll"):
+        return True  # no poll (Windows): a BrokenPipeError while printing is taken as stdout's
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT)
+    return any(ev & select.POLLERR for _fd, ev in poller.poll(0))
 
 
 def _one_line(exc: BaseException) -> str:
@@ -136,11 +178,17 @@ def entry() -> None:  # pragma: no cover - the console script; exercised by the 
     stdout/stderr; ``HBVPR_FAST_EXIT=0`` restores the normal exit.
     """
     code = main()
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:  # the last lines met a closed pipe (``hbvpr ... | head``): end quietly
+        code = EXIT_CLOSED_PIPE if _stdout_closed() else code
+    except (OSError, ValueError):
+        pass
     if "numba" in sys.modules and os.environ.get("HBVPR_FAST_EXIT", "1") != "0":
         for stream in (sys.stdout, sys.stderr):
             try:
                 stream.flush()
-            except (OSError, ValueError):  # a closed pipe (``hbvpr ... | head``): nothing left to write
+            except (OSError, ValueError):  # a closed pipe: nothing left to write
                 pass
         os._exit(code)
     sys.exit(code)
