@@ -84,3 +84,19 @@ def test_meta_csv_bom_counts_and_nan(sample_dir, tmp_path):
         proc = run_cli("map", "build", frames, "-o", target, "--meta", bad, "-q", check=False)
         assert proc.returncode == 2 and needle in proc.stderr, (text, proc.stderr)
         assert len(proc.stderr.strip().splitlines()) == 1 and not target.exists()
+
+
+def test_video_start_stop_out_of_range_is_one_line(summer_video, tmp_path):
+    from hbvpr.errors import HbvprError
+    from hbvpr.vpr.sources import SourceOptions, open_source
+
+    for flag in ("--stop", "--start"):
+        target = tmp_path / "x.hbmap"
+        proc = run_cli("map", "build", summer_video, "-o", target, flag, "1e308", "-q", check=False)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+        assert lines[0].startswith(f"hbvpr: error: {flag} 1e+308 s is out of range for video") and not target.exists()
+    src = open_source(str(summer_video), SourceOptions(start=1.0, stop=3600.0))  # a stop past the end: to the end
+    assert [f.frame_index for f in src] == list(range(5, 12))
+    with pytest.raises(HbvprError, match="out of range"):
+        open_source(str(summer_video), SourceOptions(stop=float(1 << 60)))
