@@ -108,22 +108,38 @@ def _run(args: argparse.Namespace) -> int:
         return int(args.func(args) or 0)
     except ConfigError as exc:  # settings named by their command-line flags
         message = exc.render(getattr(args, "config_flags", None) or {})
+        _close_progress_bars()
         print(f"hbvpr: error: {_one_line(message)}", file=sys.stderr)
         return 2
     except HbvprError as exc:
+        _close_progress_bars()
         print(f"hbvpr: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _close_progress_bars()
         print("hbvpr: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last resort: one line instead of a traceback
         if isinstance(exc, BrokenPipeError) and _stdout_closed():
             return EXIT_CLOSED_PIPE  # ``hbvpr ... | head``: quiet; another pipe's error is a bug (below)
+        _close_progress_bars()
         if common.debug_requested(args):
             raise
         print(f"hbvpr: internal error: {type(exc).__name__}: {_one_line(exc)} (a bug; run with --debug "
               "for the traceback)", file=sys.stderr)
         return 1
+
+
+def _close_progress_bars() -> None:
+    """Clear every open tqdm bar (``leave=False``), so the error line that follows starts a line of its own."""
+    tqdm_module = sys.modules.get("tqdm")
+    if tqdm_module is None:
+        return
+    for bar in list(getattr(tqdm_module.tqdm, "_instances", ())):
+        try:
+            bar.close()
+        except Exception:  # noqa: BLE001 - a bar that cannot close must not hide the error
+            pass
 
 
 EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, as ``yes | head -1`` reports for ``yes``

@@ -9,7 +9,8 @@ from ..errors import HbvprError
 
 
 def add_source_arguments(p) -> None:
-    """Add ``--every``, ``--start``, ``--stop``, ``--topic``, ``--positions-topic``, ``--quiet`` to a parser."""
+    """Add ``--every``, ``--start``, ``--stop``, ``--topic``, ``--positions-topic``, ``--skip-bad-images``,
+    ``--quiet`` to a parser."""
     g = p.add_argument_group("source (a folder, a glob, a .txt list of image paths, a video file, or a ROS bag)")
     g.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
     g.add_argument("--start", type=float, default=None, metavar="T",
@@ -20,6 +21,8 @@ def add_source_arguments(p) -> None:
                    help="ROS bag: the image topic (sensor_msgs/Image or CompressedImage; hbvpr bag info lists them)")
     g.add_argument("--positions-topic", metavar="TOPIC",
                    help="ROS bag: odometry/pose/NavSatFix topic; positions (metres) become each frame's x, y")
+    g.add_argument("--skip-bad-images", action="store_true",
+                   help="skip image files and video frames that do not decode (a warning each) instead of failing")
     g.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
@@ -29,7 +32,8 @@ def open_source_from_args(spec, args):
 
     return open_source(spec, SourceOptions(every=args.every, start=args.start, stop=args.stop,
                                            progress=not args.quiet, topic=args.topic,
-                                           positions_topic=args.positions_topic))
+                                           positions_topic=args.positions_topic,
+                                           skip_bad_images=args.skip_bad_images))
 
 
 def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):
@@ -49,7 +53,7 @@ def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):
         n = 0
         for frame in frames:
             frame.meta.update(table.row_for(frame_meta(frame, frame.index), frame.index))
-            n += 1
+            n = frame.index + 1  # frames skipped as unreadable keep their rows
             yield frame
         table.finish(n)  # by row order the counts must agree: checked before anything is written
 

@@ -8,6 +8,8 @@ A new type (e.g. ROS bags) is one module here with ``accepts`` and ``open``, add
 
 from __future__ import annotations
 
+import sys
+import warnings
 from importlib import import_module
 from pathlib import Path
 
@@ -35,13 +37,32 @@ def open_source(spec, options: SourceOptions | None = None) -> Source:
 
 
 def iter_frames(source: Source, progress: bool = False, what: str = "frames"):
-    """Yield the source's frames, with a tqdm progress bar when ``progress``; HbvprError if it yields none."""
-    n = 0
-    iterator = iter(source)
-    if progress:
-        from tqdm import tqdm
+    """Yield the source's frames, with a tqdm progress bar when ``progress``; HbvprError if it yields none.
 
-        iterator = tqdm(iterator, total=expected_length(source), desc=what, unit="frame", leave=False)
+    While the bar is shown, warnings are written above it (``tqdm.write``), and the bar is cleared before an
+    error leaves the loop, so a warning or ``hbvpr: error:`` line never runs into the bar's line.
+    """
+    if not progress:
+        yield from _counted(source, iter(source))
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(iter(source), total=expected_length(source), desc=what, unit="frame", leave=False)
+    shown = warnings.showwarning
+
+    def above_bar(message, category, filename, lineno, file=None, line=None):
+        bar.write(warnings.formatwarning(message, category, filename, lineno, line).rstrip("\n"), file=sys.stderr)
+
+    warnings.showwarning = above_bar
+    try:
+        yield from _counted(source, bar)
+    finally:
+        warnings.showwarning = shown
+        bar.close()  # leave=False: the bar's line is cleared
+
+
+def _counted(source: Source, iterator):
+    n = 0
     for frame in iterator:
         n += 1
         yield frame

@@ -51,6 +51,8 @@ class SourceOptions:
     None = from the beginning / to the end. ``progress``: show a progress bar on long work. ROS bags only:
     ``topic`` the image topic (required for a bag), ``positions_topic`` an odometry/pose/NavSatFix topic whose
     positions (metres) are interpolated to each frame and stored as its ``x``, ``y`` metadata.
+    ``skip_bad_images``: an image file or video frame that does not decode is skipped with a warning
+    instead of ending the stream with an error.
     """
 
     every: int = 1
@@ -59,6 +61,7 @@ class SourceOptions:
     progress: bool = False
     topic: str | None = None
     positions_topic: str | None = None
+    skip_bad_images: bool = False
 
     def check(self) -> "SourceOptions":
         """Return self; HbvprError for a bad --every/--start/--stop."""

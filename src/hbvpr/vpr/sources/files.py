@@ -6,17 +6,20 @@
   blank lines and lines starting with ``#`` skipped, order kept.
 
 Decoding is ``images.read_rgb`` (content decides the format). ``--start/--stop`` select positions.
+With ``skip_bad_images`` an unreadable image is skipped with a warning (its frame ``index`` is left out,
+so the others keep their positions) and listed in ``skipped``.
 """
 
 from __future__ import annotations
 
 import glob as globmod
 import os
+import warnings
 from pathlib import Path
 from typing import Iterator
 
 from ...errors import HbvprError
-from ..images import IMAGE_EXTENSIONS, list_images, natural_key, read_rgb
+from ..images import IMAGE_EXTENSIONS, BadImageError, list_images, natural_key, read_rgb
 from .base import Frame, SourceOptions, select_positions
 
 LIST_SUFFIXES = (".txt", ".lst", ".list")
@@ -34,6 +37,7 @@ class FileSource:
         if len(self.positions) == 0:
             raise HbvprError(f"source {label}: --start/--stop/--every select no frames of {len(paths)}")
         self.label = label
+        self.skip_bad_images, self.skipped = options.skip_bad_images, []
 
     @property
     def paths(self) -> list[Path]:
@@ -46,7 +50,15 @@ class FileSource:
     def __iter__(self) -> Iterator[Frame]:
         for index, pos in enumerate(self.positions):
             path = self.all_paths[pos]
-            yield Frame(read_rgb(path), index, path=str(path))
+            try:
+                image = read_rgb(path)
+            except BadImageError as exc:
+                if not self.skip_bad_images:
+                    raise
+                self.skipped.append(str(path))
+                warnings.warn(f"hbvpr: skipping unreadable image {path}: {exc.reason}", stacklevel=2)
+                continue
+            yield Frame(image, index, path=str(path))
 
     def close(self) -> None:
         """Nothing to release."""

@@ -4,11 +4,16 @@ Frame ``i`` has ``timestamp_s = i / fps`` (fps from the container; 0 or unknown 
 ``--start/--stop`` are then refused). ``--start/--stop`` are seconds of video time; ``--every N`` keeps
 every N-th frame from the first one at or after ``--start``. Skipped frames are only grabbed, not decoded.
 Any size is accepted: the model's own preprocessing resizes (e.g. 640x480 to 227x227).
+OpenCV's and FFmpeg's own log lines ("moov atom not found", ...) are silenced (``OPENCV_FFMPEG_LOGLEVEL``
+set to quiet unless the user set it): a broken video is reported by one ``hbvpr: error:`` line. With
+``skip_bad_images`` a frame that does not decode is skipped with a warning instead of ending the stream.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from pathlib import Path
 from typing import Iterator
 
@@ -27,7 +32,7 @@ class VideoSource:
     """Frames of one video file (see the module docstring)."""
 
     def __init__(self, path: Path, options: SourceOptions):
-        import cv2
+        cv2 = _quiet_cv2()
 
         self.path, self.options, self.label = path, options, str(path)
         if not path.is_file():
@@ -50,7 +55,7 @@ class VideoSource:
         return max(0, -(-(end - self.first) // self.options.every))
 
     def __iter__(self) -> Iterator[Frame]:
-        import cv2
+        cv2 = _quiet_cv2()
 
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
@@ -63,11 +68,16 @@ class VideoSource:
                     break
                 if keep:
                     ok, bgr = cap.retrieve()
-                    if not ok or bgr is None:
-                        raise HbvprError(f"cannot decode frame {i} of video {self.path}")
-                    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                    ts = i / self.fps if self.fps > 0 else None
-                    yield Frame(rgb, index, video=str(self.path), frame_index=i, timestamp_s=ts)
+                    if ok and bgr is not None:
+                        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                        ts = i / self.fps if self.fps > 0 else None
+                        yield Frame(rgb, index, video=str(self.path), frame_index=i, timestamp_s=ts)
+                    elif not self.options.skip_bad_images:
+                        raise HbvprError(f"cannot decode frame {i} of video {self.path} (use --skip-bad-images "
+                                         "to skip such frames)")
+                    else:
+                        warnings.warn(f"hbvpr: skipping frame {i} of video {self.path}: it does not decode",
+                                      stacklevel=2)
                     index += 1
                 i += 1
         finally:
@@ -75,6 +85,14 @@ class VideoSource:
 
     def close(self) -> None:
         """Nothing held between iterations."""
+
+
+def _quiet_cv2():
+    """Return cv2 with OpenCV's and FFmpeg's log lines silenced (errors are reported as HbvprError)."""
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")  # AV_LOG_QUIET, read when a capture opens
+    from ...imagefile import _quiet_cv2 as quiet
+
+    return quiet()
 
 
 _MAX_FRAME = 1 << 53  # frame indices are exact in float64 up to here (at 25 fps: 11 million years)
