@@ -78,8 +78,11 @@ def test_checksums_are_those_of_the_reference_files(models_dir, data_dir):
         assert hashlib.sha256((data_dir / d.rel_path).read_bytes()).hexdigest() == d.sha256, d.rel_path
 
 
-def test_models_fetch_from_local_http_server_installs_verified_files(empty_env, serve, models_dir, capsys):
-    url = serve(models_dir)
+def test_models_fetch_from_local_http_server_installs_verified_files(empty_env, serve, models_dir, tmp_path, capsys):
+    site = tmp_path / "site"  # --from takes the mirror root, as $HBVPR_MIRROR does: models/lce/<name>.tflite
+    site.mkdir()
+    (site / "models").symlink_to(models_dir)
+    url = serve(site)
     assert main(["models", "fetch", "--from", url, "--quiet"]) == 0
     assert "7 fetched" in capsys.readouterr().out
     for d in downloads.model_downloads():
@@ -96,20 +99,20 @@ def test_models_fetch_from_local_http_server_installs_verified_files(empty_env, 
 
 def test_models_fetch_refuses_a_bad_checksum(empty_env, serve, models_dir, tmp_path, capsys):
     mirror = tmp_path / "mirror"
-    (mirror / "lce").mkdir(parents=True)
+    (mirror / "models" / "lce").mkdir(parents=True)
     data = bytearray((models_dir / "lce" / "HB12-FN.tflite").read_bytes())
     data[1000] ^= 0x01  # one flipped bit
-    (mirror / "lce" / "HB12-FN.tflite").write_bytes(bytes(data))
+    (mirror / "models" / "lce" / "HB12-FN.tflite").write_bytes(bytes(data))
     url = serve(mirror)
     assert main(["models", "fetch", "--from", url, "HB12-FN"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("hbvpr: error: sha256 mismatch for lce/HB12-FN.tflite from " + url)
+    assert err.startswith("hbvpr: error: sha256 mismatch for lce/HB12-FN.tflite from " + url + "models/lce/")
     assert "expected 5740991520d9a4957a353b5f3f8c3a8025b491d4cf7f68377aca3908de6e0f50" in err
     assert not (empty_env["models"] / "lce" / "HB12-FN.tflite").exists()
     assert not list(empty_env["models"].rglob("*.tmp")) and "Traceback" not in err
     # a file missing on the mirror and an unknown model name are clear errors too
-    with pytest.raises(HbvprError, match="HTTP 404"):
-        downloads.fetch_models(["FloppyNet"], mirror=url, progress=False)
+    with pytest.raises(HbvprError, match=r"HTTP 404 .*a mirror holds models/lce/<name>.tflite and data/"):
+        downloads.fetch_models(["FloppyNet"], mirror=url + "models", progress=False)
     with pytest.raises(HbvprError, match="did you mean 'HB12-FN'"):
         downloads.fetch_models(["HB12FN"], mirror=url)
 
@@ -139,3 +142,42 @@ def test_demo_without_shared_fetches_models_and_sample_from_the_mirror(empty_env
     assert (empty_env["models"] / "lce" / "HB12-FN.tflite").is_file()
     assert len(list((empty_env["data"] / "nordland_sample" / "summer").iterdir())) == 86
     shutil.rmtree(empty_env["cache"])
+
+
+def test_from_and_hbvpr_mirror_take_the_same_root(empty_env, models_dir, data_dir, tmp_path, monkeypatch, capsys):
+    site = tmp_path / "site"  # the layout of ../shared
+    site.mkdir()
+    (site / "models").symlink_to(models_dir)
+    (site / "data").symlink_to(data_dir)
+    assert main(["models", "fetch", "--from", str(site), "HB12-FN", "-q"]) == 0
+    assert main(["data", "fetch", "--from", str(site), "-q"]) == 0
+    assert "1 fetched from " + str(site / "models") in capsys.readouterr().out
+    assert (empty_env["models"] / "lce" / "HB12-FN.tflite").is_file()
+    assert len(list((empty_env["data"] / "nordland_sample" / "winter").iterdir())) == 33
+    monkeypatch.setenv(downloads.MIRROR_ENV, str(site))
+    assert downloads.mirror_from_env("models") == downloads.mirror_folder(str(site), "models") == str(site / "models")
+    assert downloads.mirror_folder(str(models_dir), "models") == str(models_dir)  # the models folder itself
+    assert downloads.mirror_folder("https://example.org/m/", "data") == "https://example.org/m/data"
+
+
+def test_offline_error_names_the_mirror_and_its_layout(empty_env, tmp_path, capsys, monkeypatch):
+    item = downloads.Download("lce/HB12-FN.tflite", (tmp_path / "absent.tflite").as_uri(), "0" * 64)
+    with pytest.raises(HbvprError) as exc:  # the upstream URL itself fails: as offline
+        downloads.install([item], tmp_path / "models", progress=False)
+    msg = str(exc.value)
+    assert "offline? set HBVPR_MIRROR=ROOT or pass --from ROOT" in msg
+    assert "models/lce/<name>.tflite and data/nordland_sample/{summer,winter}/*.jpg" in msg
+
+
+def test_known_model_not_installed_says_how_to_fetch(empty_env):
+    with pytest.raises(HbvprError, match=r"model 'HB4-FN' is not installed .*run `hbvpr models fetch HB4-FN`"):
+        catalog.resolve_model_file("HB4-FN")
+    with pytest.raises(HbvprError, match=r"unknown model 'HB5-FN'"):
+        catalog.resolve_model_file("HB5-FN")
+
+
+def test_data_fetch_of_a_dataset_hbvpr_cannot_fetch_says_where_it_comes_from(empty_env, capsys):
+    assert main(["data", "fetch", "nordland_64x32"]) == 2
+    err = capsys.readouterr().err
+    assert "dataset 'nordland_64x32' is not fetched by hbvpr: get it from TimQuelch/seqslam" in err
+    assert str(empty_env["data"] / "nordland_64x32" / "summer") in err

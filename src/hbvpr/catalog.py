@@ -144,6 +144,9 @@ def resolve_model_file(source) -> Path:
         return found
     if isinstance(source, os.PathLike) or _is_path(source):
         raise HbvprError(f"model file not found: {Path(source).expanduser()}")
-    raise HbvprError(f"unknown model {source!r}: looked for "
-                     + ", ".join(str(c) for c in model_candidates(str(source)))
-                     + " (set HBVPR_MODELS to the directory holding the models)")
+    looked = ", ".join(str(c) for c in model_candidates(str(source)))
+    if catalog_model(str(source)) is not None:  # one of the authors' files, not installed yet
+        raise HbvprError(f"model {source!r} is not installed (looked for {looked}): run `hbvpr models fetch "
+                         f"{source}`, or set HBVPR_MODELS to the directory holding it")
+    raise HbvprError(f"unknown model {source!r}: looked for {looked} (set HBVPR_MODELS to the directory holding "
+                     "the models)")

@@ -9,9 +9,11 @@ under its checksum; files come from ``https://raw.githubusercontent.com/<repo>/<
   (86 + 33 files, sha256 in ``hbvpr/checksums/nordland_sample.sha256``), installed under
   ``$HBVPR_DATA/nordland_sample/``.
 
-A **mirror** (``--from DIR|URL``) has the layout of the install folder (``lce/HB12-FN.tflite`` for models,
-``nordland_sample/summer/17901.jpg`` for data); ``$HBVPR_MIRROR`` names a mirror with both below it as
-``models/`` and ``data/`` (the layout of ``../shared``). Every file is streamed to a temporary file beside
+A **mirror** is one root, named by ``$HBVPR_MIRROR`` or by ``--from DIR|URL`` of ``models fetch`` and ``data
+fetch`` alike, holding ``models/lce/<name>.tflite`` and ``data/nordland_sample/{summer,winter}/*.jpg`` (the
+layout of ``../shared``: ``MIRROR_LAYOUT``). A local folder that is itself the models folder (``lce/`` directly
+below it) or the data folder (``nordland_sample/`` below it) is taken as such. Fetching from upstream
+without a network names the mirror and its layout in the error. Every file is streamed to a temporary file beside
 its destination, hashed, and moved into place only when its sha256 is the catalog's (at most
 ``MAX_FILE_BYTES``); a file already present with the right sha256 is kept, one with another sha256 is
 replaced. A checksum mismatch is an ``HbvprError`` naming the file, the source and both hashes.
@@ -43,6 +45,9 @@ FETCHABLE_DATASETS = ("nordland_sample",)
 MAX_FILE_BYTES = 64 << 20  # the largest upstream file is 0.3 MB
 TIMEOUT_S = 60.0
 MIRROR_ENV = "HBVPR_MIRROR"
+MIRROR_LAYOUT = "models/lce/<name>.tflite and data/nordland_sample/{summer,winter}/*.jpg"
+OFFLINE_HINT = (f"offline? set {MIRROR_ENV}=ROOT or pass --from ROOT, a folder or URL holding {MIRROR_LAYOUT} "
+                "(the layout of ../shared)")
 
 
 @dataclass(frozen=True)
@@ -89,11 +94,23 @@ def dataset_downloads(name: str) -> list[Download]:
 
 
 def mirror_from_env(kind: str) -> str | None:
-    """Return ``$HBVPR_MIRROR/<kind>`` (kind ``models`` or ``data``), or None when unset."""
+    """Return the ``kind`` folder (``models`` or ``data``) of the mirror ``$HBVPR_MIRROR``, or None when unset."""
     base = os.environ.get(MIRROR_ENV)
-    if not base:
-        return None
-    return base.rstrip("/") + "/" + kind
+    return mirror_folder(base, kind) if base else None
+
+
+def mirror_folder(root: str, kind: str) -> str:
+    """Return the ``kind`` folder (``models`` or ``data``) of a mirror ``root`` (module docstring).
+
+    A URL or a folder with ``<kind>/`` gives ``root/<kind>``; a local folder that is already the models folder
+    (holds ``lce/``) or the data folder (holds ``nordland_sample/``) is returned as it is.
+    """
+    if "://" in root:
+        return root.rstrip("/") + "/" + kind
+    path = Path(root).expanduser()
+    if not (path / kind).is_dir() and (path / ("lce" if kind == "models" else "nordland_sample")).is_dir():
+        return str(path)
+    return str(path / kind)
 
 
 def _source_of(item: Download, mirror: str | None) -> str:
@@ -115,11 +132,13 @@ def _copy_verified(item: Download, source: str, dest: Path) -> int:
             handle = urllib.request.urlopen(source, timeout=TIMEOUT_S)  # noqa: S310 - scheme checked above
         else:
             handle = open(source, "rb")
-    except urllib.error.HTTPError as exc:
-        raise HbvprError(f"cannot fetch {item.rel_path} from {source}: HTTP {exc.code} {exc.reason}") from None
     except (urllib.error.URLError, OSError, ValueError) as exc:
-        reason = getattr(exc, "reason", None) or getattr(exc, "strerror", None) or exc
-        raise HbvprError(f"cannot fetch {item.rel_path} from {source}: {reason}") from None
+        if isinstance(exc, urllib.error.HTTPError):
+            reason = f"HTTP {exc.code} {exc.reason}"
+        else:
+            reason = getattr(exc, "reason", None) or getattr(exc, "strerror", None) or exc
+        hint = OFFLINE_HINT if source == item.url else f"a mirror holds {MIRROR_LAYOUT} below its root"
+        raise HbvprError(f"cannot fetch {item.rel_path} from {source}: {reason} ({hint})") from None
     dest.parent.mkdir(parents=True, exist_ok=True)
     with handle, atomic_write(dest, "downloaded file") as out:
         try:

@@ -101,13 +101,15 @@ def log_to_stderr(line: str) -> None:
     print(line, file=sys.stderr, flush=True)
 
 
-def add_fetch_arguments(fetch, names_help: str, mirror_layout: str, upstream: str = "") -> None:
+def add_fetch_arguments(fetch, names_help: str, upstream: str = "") -> None:
     """Add the arguments every ``fetch`` subcommand takes: NAME..., ``--from DIR|URL``, ``--quiet``.
 
-    ``mirror_layout`` describes the mirror's folder layout; ``upstream`` (e.g. " (default: ...)") is appended
-    to the ``--from`` help.
+    ``upstream`` (e.g. " (default: ...)") is appended to the ``--from`` help.
     """
+    from ..downloads import MIRROR_ENV, MIRROR_LAYOUT
+
     fetch.add_argument("names", nargs="*", metavar="NAME", help=names_help)
     fetch.add_argument("--from", dest="mirror", metavar="DIR|URL",
-                       help=f"a mirror laid out like {mirror_layout}: a folder or an http(s):// URL{upstream}")
+                       help=f"a mirror root (the same as ${MIRROR_ENV}), a folder or an http(s):// URL holding "
+                            f"{MIRROR_LAYOUT}{upstream}")
     fetch.add_argument("--quiet", "-q", action="store_true", help="no progress bar")

@@ -18,7 +18,7 @@ def add_parser(sub):
                             description="Download nordland_sample (86 summer + 33 winter frames) from "
                                         "bferrarini/Half-Binary-Depthwise-Separable-Module into $HBVPR_DATA, "
                                         "verifying each file's sha256.")
-    add_fetch_arguments(fetch, "default: nordland_sample", "$HBVPR_DATA (nordland_sample/summer/...)")
+    add_fetch_arguments(fetch, "default: nordland_sample")
     fetch.set_defaults(func=run_fetch)
     p.set_defaults(func=run_list)
     return p
@@ -42,8 +42,17 @@ def run_list(args) -> int:
 
 
 def run_fetch(args) -> int:
-    mirror = args.mirror or downloads.mirror_from_env("data")
-    for name in args.names or list(downloads.FETCHABLE_DATASETS):
+    from ..errors import HbvprError
+    from ..vpr.datasets import DATASETS
+
+    mirror = downloads.mirror_folder(args.mirror, "data") if args.mirror else downloads.mirror_from_env("data")
+    names = args.names or list(downloads.FETCHABLE_DATASETS)
+    for name in names:
+        spec = DATASETS.get(name)
+        if spec is not None and name not in downloads.FETCHABLE_DATASETS:  # a built-in dataset hbvpr cannot fetch
+            raise HbvprError(f"dataset {name!r} is not fetched by hbvpr: get it from {spec.source} and put it at "
+                             f"{paths.data_dir() / spec.ref} and {paths.data_dir() / spec.query}")
+    for name in names:
         counts = downloads.fetch_dataset(name, mirror=mirror, progress=not args.quiet)
         print(f"{name}: {counts['fetched']} files fetched from {mirror or 'the HB-DS repository'} and verified, "
               f"{counts['present']} already present (sha256 ok) in {paths.data_dir() / name}")

@@ -22,8 +22,7 @@ def add_parser(sub):
                                         "Separable-Module and bferrarini/FloppyNet_TRO (pinned commits) into "
                                         "$HBVPR_MODELS/lce/, verifying each sha256; files already present with "
                                         "the right sha256 are kept.")
-    add_fetch_arguments(fetch, "HB1-FN ... HB48-FN, FloppyNet (default: all)", "$HBVPR_MODELS (lce/<name>.tflite)",
-                        " (default: the upstream repositories)")
+    add_fetch_arguments(fetch, "HB1-FN ... HB48-FN, FloppyNet (default: all)", " (default: the upstream repositories)")
     fetch.set_defaults(func=run_fetch)
     p.set_defaults(func=run_list)
     return p
@@ -62,7 +61,7 @@ def run_list(args) -> int:
 
 
 def run_fetch(args) -> int:
-    mirror = args.mirror or downloads.mirror_from_env("models")
+    mirror = downloads.mirror_folder(args.mirror, "models") if args.mirror else downloads.mirror_from_env("models")
     counts = downloads.fetch_models(args.names or None, mirror=mirror, progress=not args.quiet)
     where = mirror or "the authors' repositories"
     print(f"models: {counts['fetched']} fetched from {where} and verified, {counts['present']} already present "
