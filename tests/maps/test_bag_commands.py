@@ -132,8 +132,8 @@ def test_bag_info_lists_topics(bags, tmp_path):
 def test_bag_errors_are_one_line(bags, tmp_path):
     proc = run_cli("bag", "info", tmp_path / "missing.mcap", check=False)
     assert proc.returncode == 2 and "ROS bag not found" in proc.stderr
-    proc = run_cli("loop", bags["winter_bag"], "--threshold", "0.5", check=False)
-    assert proc.returncode == 2 and "give the image topic with --topic" in proc.stderr
+    proc = run_cli("loop", bags["winter_bag"], "--threshold", "0.5", "--stop", "0.25", "-q")  # its one image topic
+    assert proc.stdout.startswith("3 frames: ") and proc.stderr == "", (proc.stdout, proc.stderr)
     proc = run_cli("loop", bags["winter_bag"], "--topic", "/nope", "--threshold", "0.5", check=False)
     assert proc.returncode == 2 and "no topic '/nope'" in proc.stderr and "Traceback" not in proc.stderr
     weird = write_bag(tmp_path / "weird", [np.zeros((8, 8, 3), np.uint8)] * 2, image="16UC1")

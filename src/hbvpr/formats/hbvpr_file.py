@@ -7,7 +7,8 @@ A ``.hbvpr`` file is a zip written by ``numpy.savez`` (readable with
 - ``graph_json``: uint8 array, the UTF-8 JSON document
   ``{"format": "hbvpr", "format_version": 1, "graph": EngineGraph.to_spec()[0],
   "arrays": [{"key": "<op index>/<array name>", "member": "a<i>", "dtype": "<f4", "shape": [...]}],
-  "payload_sha256": "<hex>"}``.
+  "payload_sha256": "<hex>"}``. The graph's ``metadata.source`` is stored as the source file's name only,
+  with its sha256 as ``metadata.source_sha256`` (:func:`portable_metadata`), never an absolute path.
 
 ``payload_sha256`` is the SHA-256 over the arrays in the listed order, each contributing
 ``key + NUL + dtype + NUL + shape (JSON) + NUL`` followed by its raw little-endian bytes. Reading
@@ -61,6 +62,7 @@ def write_hbvpr(graph: EngineGraph, path: str | os.PathLike) -> Path:
     path = Path(path)
     graph.validate()
     spec, arrays = graph.to_spec()
+    spec["metadata"] = portable_metadata(spec.get("metadata") or {})
     entries = [(key, _canonical(arr)) for key, arr in arrays.items()]
     members = {f"a{i}": arr for i, (_, arr) in enumerate(entries)}
     document = {
@@ -77,6 +79,21 @@ def write_hbvpr(graph: EngineGraph, path: str | os.PathLike) -> Path:
     with atomic_write(path, "model file") as fh:
         np.savez(fh, **members)
     return path
+
+
+def portable_metadata(metadata: dict) -> dict:
+    """Return graph metadata to store: ``source`` cut to its file name, with ``source_sha256`` beside it.
+
+    The exporting machine's absolute path (its user's home, its folders) is not the model's business; the
+    file name and the source file's sha256 (``sha256`` of a graph read from a ``.tflite``) identify it.
+    """
+    out = dict(metadata)
+    source = out.get("source")
+    if isinstance(source, str) and source:
+        out["source"] = Path(source.replace("\\", "/")).name
+        if "sha256" in out and "source_sha256" not in out:
+            out["source_sha256"] = out["sha256"]
+    return out
 
 
 def _fail(path: Path, why: str) -> HbvprError:

@@ -115,3 +115,31 @@ def test_truncated_bag_is_a_clear_error(tmp_path, kind):
     store.write_bytes(data[: len(data) // 2])
     with pytest.raises(HbvprError, match="cannot read ROS bag"):
         list(rb.read_frames(path, "/camera/image_raw"))
+
+
+def test_one_image_topic_needs_no_topic_option(tmp_path):
+    from hbvpr.vpr.sources import SourceOptions, open_source
+
+    path = write_bag(tmp_path / "one", _frames(3), positions=np.zeros((3, 2)))  # images + /odom
+    src = open_source(str(path), SourceOptions())
+    assert src.options.topic == "/camera/image_raw" and len(list(src)) == 3
+    two = _two_image_topics(tmp_path / "two")
+    with pytest.raises(HbvprError, match=r"give the image topic with --topic \(its image topics: /left, /right;"):
+        open_source(str(two), SourceOptions())
+    assert len(list(open_source(str(two), SourceOptions(topic="/right")))) == 2
+
+
+def _two_image_topics(path):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from .bags import image_msg
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conns = [w.add_connection(t, "sensor_msgs/msg/Image", typestore=ts) for t in ("/left", "/right")]
+        for i, rgb in enumerate(_frames(2)):
+            ns = T0_NS + i * FRAME_PERIOD_NS
+            for conn in conns:
+                w.write(conn, ns, ts.serialize_cdr(image_msg(ts, False, ns, i, rgb, "rgb8"), "sensor_msgs/msg/Image"))
+    return path

@@ -21,6 +21,7 @@ coordinates are dropped.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -280,9 +281,8 @@ class BagSource:
     """
 
     def __init__(self, path: Path, options):
-        if not options.topic:
-            raise HbvprError(f"{path} is a ROS bag: give the image topic with --topic (hbvpr bag info {path} "
-                             "lists them)")
+        if not options.topic:  # a recording with one image topic needs no --topic
+            options = dataclasses.replace(options, topic=_only_image_topic(path))
         self.path, self.options, self.label = path, options, f"{path} {options.topic}"
         with _Bag(path) as bag:  # check the topics now, so a bad name fails before any work
             self.start_ns = int(bag.reader.start_time)
@@ -309,6 +309,17 @@ class BagSource:
 
     def close(self) -> None:
         """Nothing held between iterations."""
+
+
+def _only_image_topic(path: Path) -> str:
+    """Return the recording's one image topic; HbvprError naming them when there are none or several."""
+    with _Bag(path) as bag:
+        topics = sorted({c.topic for c in bag.reader.connections if c.msgtype in IMAGE_TYPES})
+    if len(topics) == 1:
+        return topics[0]
+    found = f"its image topics: {', '.join(topics)}" if topics else "it has no image topic"
+    raise HbvprError(f"{path} is a ROS bag: give the image topic with --topic ({found}; hbvpr bag info {path} "
+                     "lists every topic)")
 
 
 def accepts(spec: str) -> bool:
