@@ -41,3 +41,69 @@ def test_loop_and_trajectory_figures(tmp_path):
         [(tuple(xy[6]), tuple(xy[200]), None)]
     w, h, n = _png_size(plots.plot_trajectory(xy, loops, tmp_path / "traj.png", title="t"))
     assert w > 500 and h > 500 and n > 10_000
+
+
+def _legend_texts(fig):
+    return [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+
+
+def _legend_outside_axes(fig) -> bool:
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    leg = ax.get_legend().get_window_extent()
+    box = ax.get_window_extent()
+    return leg.y1 <= box.y0 + 1 or leg.x0 >= box.x1 - 1 or leg.x1 <= box.x0 + 1 or leg.y0 >= box.y1 - 1
+
+
+def test_similarity_legend_below_the_data_and_traversal_lines():
+    s = np.eye(40, 60, dtype=np.float32)
+    s[0, 59] = 2.0  # a best match in the top-right corner, where the legend used to sit
+    gt = np.eye(40, 60, dtype=bool)
+    fig = plots._similarity_figure(s, gt, "t", 800, ref_starts=[30], query_starts=[20])
+    try:
+        assert _legend_outside_axes(fig)
+        texts = _legend_texts(fig)
+        assert "best match correct (39/40)" in texts and "best match wrong (1/40)" in texts
+        assert "next traversal starts" in texts and "next query traversal starts" in texts
+    finally:
+        plots.pyplot().close(fig)
+
+
+def test_loop_events_legend_counts_correct_and_wrong_loops():
+    statuses = ["new_place"] * 5 + ["loop"] * 42 + ["low_score"] * 3
+    scores = np.r_[np.full(5, np.nan), np.linspace(0.6, 0.9, 42), [0.1, 0.2, 0.3]]
+    correct = np.r_[np.zeros(5, bool), np.arange(42) < 8, np.zeros(3, bool)]  # 8 of 42 loops correct
+    fig = plots._loop_events_figure(scores, statuses, 0.5, "t", correct, traversal_starts=[25])
+    try:
+        texts = _legend_texts(fig)
+        assert "loop, correct (8)" in texts and "loop, wrong (34)" in texts and "low score (3)" in texts
+        assert "next traversal starts" in texts and not any(t.startswith("loop (") for t in texts)
+        assert _legend_outside_axes(fig)
+    finally:
+        plots.pyplot().close(fig)
+
+
+def test_empty_figures_say_so(tmp_path):
+    fig = plots._loop_events_figure(np.full(4, np.nan), ["new_place"] * 4, 0.5, "t")
+    try:
+        notes = [t.get_text() for t in fig.axes[0].texts]
+        assert notes == ["no frame had a candidate place (4 frames): nothing to score"]
+    finally:
+        plots.pyplot().close(fig)
+    fig = plots._similarity_figure(np.full((3, 5), np.nan, np.float32), None, "t", 800)
+    try:
+        assert [t.get_text() for t in fig.axes[0].texts] == ["no scores to show (3 queries x 5 references)"]
+    finally:
+        plots.pyplot().close(fig)
+    w, h, n = _png_size(plots.plot_loop_events(np.full(4, np.nan), ["new_place"] * 4, None, tmp_path / "e.png",
+                                               title="t"))
+    assert w > 300 and n > 1000
+
+
+def test_traversal_starts_from_folders_and_streams():
+    from hbvpr.maps.figures import traversal_starts
+
+    metas = [{"path": "/d/summer/1.jpg"}, {"path": "/d/summer/2.jpg"}, {"path": "/d/winter/1.jpg"},
+             {"video": "a.mp4", "frame": 0}, {"video": "a.mp4", "frame": 1}, {"video": "b.bag", "frame": 0}]
+    assert traversal_starts(metas) == [2, 3, 5]
+    assert traversal_starts([]) == []

@@ -209,13 +209,14 @@ class _QueryFigure:
             print(f"hbvpr: warning: no similarity figure for a map of {len(m)} places (at most {MAX_FIGURE_PLACES})",
                   file=sys.stderr)
         self.k = len(m) if self.whole else args.k
-        self.rows, self.gt, self.top_ok = [], [], []
+        self.rows, self.gt, self.top_ok, self.metas = [], [], [], []
 
     def add(self, meta: dict, scores, ids) -> bool | None:
         """Keep one query's row; return whether its top-1 is correct (None without ground truth)."""
         import numpy as np
 
         if self.whole:
+            self.metas.append(meta)
             row = np.full(len(self.m), np.nan, np.float32)
             row[np.asarray(ids, np.int64)] = scores
             self.rows.append(row)
@@ -239,7 +240,8 @@ class _QueryFigure:
             gt = np.stack(self.gt) if self.gt else None
             name = f"{Path(str(self.args.map)).stem}_{Path(label.split()[0]).name}"
             path = query_figure(np.stack(self.rows), gt, self.args.plot, name,
-                                f"{label} against map {self.args.map} ({self.m.identity.get('name')})")
+                                f"{label} against map {self.args.map} ({self.m.identity.get('name')})",
+                                self.m, self.metas)
             print(f"wrote {path}", file=sys.stderr)
 
 

@@ -101,53 +101,87 @@ def similarity_figure(similarity: np.ndarray, gt, out_dir, dataset: str, method:
 
 
 def plot_similarity(similarity: np.ndarray, gt: np.ndarray | None, path, *, title: str,
-                    max_side: int = 800) -> Path:
+                    max_side: int = 800, ref_starts=(), query_starts=()) -> Path:
     """Draw a similarity matrix ``[n_query, n_ref]`` (higher = more similar) as an image.
 
     The ground truth (bool ``[n_query, n_ref]``) is outlined in white; each query's best reference
     (argmax, ties to the lowest index) is a dot: green where ``gt`` says correct, red where wrong,
     white without ground truth. Large matrices are shown by the maximum over blocks (``max_side`` pixels
-    per axis at most), so a bright match is never averaged away.
+    per axis at most), so a bright match is never averaged away. ``ref_starts`` / ``query_starts``: indices
+    where another traversal starts (dashed lines). The legend sits below the axes, never over the data;
+    an empty matrix is drawn with a note saying so.
     """
-    plt = pyplot()
     path = Path(path)
+    save_figure(_similarity_figure(similarity, gt, title, max_side, ref_starts, query_starts), path)
+    return path
+
+
+def _similarity_figure(similarity, gt, title: str, max_side: int, ref_starts=(), query_starts=()):
+    """Return the matplotlib figure of :func:`plot_similarity`."""
+    plt = pyplot()
     s = np.asarray(similarity, dtype=np.float32)
+    s = s if s.ndim == 2 else np.zeros((0, 0), np.float32)
     nq, nr = s.shape
+    fig, ax = plt.subplots(figsize=(7, 7 * min(2.0, max(0.3, nq / max(nr, 1)))), dpi=120)
+    ax.set_title(title, fontsize=9)
+    if nq == 0 or nr == 0 or not np.isfinite(s).any():
+        _empty_note(ax, f"no scores to show ({nq} queries x {nr} references)")
+        return fig
     shown, fy, fx = _block_max(s, max_side)
     finite = shown[np.isfinite(shown)]
-    lo, hi = (float(np.percentile(finite, 1)), float(np.percentile(finite, 99.5))) if finite.size else (0.0, 1.0)
-    fig, ax = plt.subplots(figsize=(7, 7 * min(2.0, max(0.3, nq / max(nr, 1)))), dpi=120)
-    extent = (-0.5, nr - 0.5, nq - 0.5, -0.5)
+    lo, hi = float(np.percentile(finite, 1)), float(np.percentile(finite, 99.5))
     im = ax.imshow(shown, cmap="viridis", vmin=lo, vmax=hi if hi > lo else lo + 1e-6, aspect="auto",
-                   interpolation="nearest", extent=extent)
+                   interpolation="nearest", extent=(-0.5, nr - 0.5, nq - 0.5, -0.5))
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="similarity (higher = more similar)")
-    best = np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1)
-    q = np.arange(nq)
     size = 14 if nq <= 100 else (6 if nq <= 1000 else 2)
-    if gt is not None:
-        g = np.asarray(gt, dtype=bool)
-        gshown, _, _ = _block_max(g.astype(np.uint8), max_side)
-        ax.contour(np.linspace(0, nr - 1, gshown.shape[1]), np.linspace(0, nq - 1, gshown.shape[0]), gshown,
-                   levels=[0.5], colors="white", linewidths=0.8)
-        ok = g[q, best]
-        ax.scatter(best[ok], q[ok], s=size, c="limegreen", marker="o", linewidths=0,
-                   label=f"best match correct ({int(ok.sum())}/{nq})")
-        ax.scatter(best[~ok], q[~ok], s=size, c="red", marker="o", linewidths=0,
-                   label=f"best match wrong ({int((~ok).sum())}/{nq})")
-        ax.plot([], [], color="white", lw=0.8, label="ground truth")
-    else:
-        ax.scatter(best, q, s=size, c="white", marker="o", linewidths=0, label="best match")
+    _best_matches(ax, s, gt, size, max_side)
+    _traversal_lines(ax, ref_starts, query_starts)
     ax.set_xlim(-0.5, nr - 0.5)
     ax.set_ylim(nq - 0.5, -0.5)
     ax.set_xlabel(f"reference index (0..{nr - 1})")
     ax.set_ylabel(f"query index (0..{nq - 1})")
-    note = f" (block max {fy}x{fx})" if fy > 1 or fx > 1 else ""
-    ax.set_title(f"{title}{note}", fontsize=9)
+    if fy > 1 or fx > 1:
+        ax.set_title(f"{title} (block max {fy}x{fx})", fontsize=9)
     ax.set_facecolor("black")
-    leg = ax.legend(loc="upper right", fontsize=7, framealpha=0.6, markerscale=max(1.0, 20.0 / size))
-    leg.get_frame().set_facecolor("gray")
-    save_figure(fig, path)
-    return path
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=7,
+              markerscale=max(1.0, 20.0 / size))  # below the axes: no match is hidden
+    return fig
+
+
+def _best_matches(ax, s: np.ndarray, gt, size: float, max_side: int) -> None:
+    """Mark each query's best reference (green correct / red wrong, white without ``gt``), outline ``gt``."""
+    nq, nr = s.shape
+    best = np.argmax(np.where(np.isnan(s), -np.inf, s), axis=1)
+    q = np.arange(nq)
+    if gt is None:
+        ax.scatter(best, q, s=size, c="white", marker="o", linewidths=0, label="best match")
+        return
+    g = np.asarray(gt, dtype=bool)
+    gshown, _, _ = _block_max(g.astype(np.uint8), max_side)
+    if gshown.shape[0] > 1 and gshown.shape[1] > 1 and gshown.any():
+        ax.contour(np.linspace(0, nr - 1, gshown.shape[1]), np.linspace(0, nq - 1, gshown.shape[0]), gshown,
+                   levels=[0.5], colors="white", linewidths=0.8)
+    ok = g[q, best]
+    ax.scatter(best[ok], q[ok], s=size, c="limegreen", marker="o", linewidths=0,
+               label=f"best match correct ({int(ok.sum())}/{nq})")
+    ax.scatter(best[~ok], q[~ok], s=size, c="red", marker="o", linewidths=0,
+               label=f"best match wrong ({int((~ok).sum())}/{nq})")
+    ax.plot([], [], color="white", lw=0.8, label="ground truth")
+
+
+def _traversal_lines(ax, ref_starts=(), query_starts=()) -> None:
+    """Draw a dashed line where each further traversal starts (references: vertical, queries: horizontal)."""
+    for i, x in enumerate(ref_starts):
+        ax.axvline(x - 0.5, color="white", ls="--", lw=0.9, label="next traversal starts" if i == 0 else None)
+    for i, y in enumerate(query_starts):
+        ax.axhline(y - 0.5, color="white", ls=":", lw=0.9,
+                   label="next query traversal starts" if i == 0 else None)
+
+
+def _empty_note(ax, text: str) -> None:
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=10, color="0.3")
+    ax.set_xticks([])
+    ax.set_yticks([])
 
 
 STATUS_COLOURS = {"loop": "tab:green", "new_place": "tab:blue", "too_recent": "lightgray",
@@ -155,39 +189,51 @@ STATUS_COLOURS = {"loop": "tab:green", "new_place": "tab:blue", "too_recent": "l
 
 
 def plot_loop_events(scores: np.ndarray, statuses: list[str], threshold: float | None, path, *,
-                     title: str, correct: np.ndarray | None = None) -> Path:
+                     title: str, correct: np.ndarray | None = None, traversal_starts=()) -> Path:
     """Draw a loop-closure run: the best-candidate score of every frame over the frame index.
 
     ``scores`` float ``[n_frames]`` (NaN where a frame had no candidate), ``statuses`` one decision per frame
     (``loop``, ``new_place``, ``too_recent``, ``low_score``, ``inconsistent``), the decision ``threshold`` as a
-    line; ``correct`` bool ``[n_frames]`` (for loop events, from the ground truth) marks wrong loops with a
-    red cross.
+    line; ``correct`` bool ``[n_frames]`` (for loop events, from the ground truth): loops are then counted
+    and drawn as correct (green) and wrong (red cross). ``traversal_starts``: frame indices where another
+    traversal starts (dashed lines). A run without any score says so on the figure.
     """
-    plt = pyplot()
     path = Path(path)
+    save_figure(_loop_events_figure(scores, statuses, threshold, title, correct, traversal_starts), path)
+    return path
+
+
+def _loop_events_figure(scores, statuses, threshold, title: str, correct=None, traversal_starts=()):
+    """Return the matplotlib figure of :func:`plot_loop_events`."""
+    plt = pyplot()
     sc = np.asarray(scores, dtype=np.float64)
     st = np.asarray(statuses)
     idx = np.arange(sc.size)
     fig, ax = plt.subplots(figsize=(10, 3.6), dpi=120)
+    ok = np.ones(sc.size, bool) if correct is None else np.asarray(correct, dtype=bool)
     for status, colour in STATUS_COLOURS.items():
-        m = (st == status) & np.isfinite(sc)
+        m = (st == status) & np.isfinite(sc) & (ok if status == "loop" else True)
+        name = "loop, correct" if status == "loop" and correct is not None else status.replace("_", " ")
         if m.any():
             ax.scatter(idx[m], sc[m], s=4 if status != "loop" else 7, c=colour, linewidths=0,
-                       label=f"{status.replace('_', ' ')} ({int((st == status).sum())})")
-    if correct is not None:
-        wrong = (st == "loop") & ~np.asarray(correct, dtype=bool)
-        if wrong.any():
-            ax.scatter(idx[wrong], sc[wrong], s=30, c="red", marker="x", linewidths=1.0,
-                       label=f"wrong loop ({int(wrong.sum())})")
+                       label=f"{name} ({int(m.sum())})")
+    wrong = (st == "loop") & ~ok & np.isfinite(sc)
+    if wrong.any():
+        ax.scatter(idx[wrong], sc[wrong], s=30, c="red", marker="x", linewidths=1.0,
+                   label=f"loop, wrong ({int(wrong.sum())})")
+    if not np.isfinite(sc).any():
+        _empty_note(ax, f"no frame had a candidate place ({sc.size} frames): nothing to score")
     if threshold is not None and np.isfinite(threshold):
         ax.axhline(threshold, color="black", lw=0.8, ls="--", label=f"threshold {threshold:.4g}")
+    for i, x in enumerate(traversal_starts):
+        ax.axvline(x - 0.5, color="0.3", ls=":", lw=1.0, label="next traversal starts" if i == 0 else None)
     ax.set_xlabel("frame index")
     ax.set_ylabel("score of the best candidate")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)
-    save_figure(fig, path)
-    return path
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5), fontsize=7)  # outside: no score hidden
+    return fig
 
 
 def plot_trajectory(xy: np.ndarray, segments: list, path, *, title: str) -> Path:
@@ -214,6 +260,8 @@ def plot_trajectory(xy: np.ndarray, segments: list, path, *, title: str) -> Path
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=7)
-    save_figure(fig, path, plt)
+    if not np.isfinite(p).all(axis=1).any():
+        _empty_note(ax, "no frame has a position")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=7)  # outside: the route stays visible
+    save_figure(fig, path)
     return path
