@@ -11,6 +11,8 @@ from .sourceargs import add_source_arguments, frames_from_args, open_source_from
 
 
 def add_parser(sub):
+    from ..maps.loop_settings import EXCLUDE_RECENT
+
     p = sub.add_parser("map", help="build, grow, inspect, query and calibrate a place map (.hbmap)",
                        description="Persistent maps of places: binary descriptors + metadata + model identity.")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION")
@@ -78,7 +80,8 @@ def add_parser(sub):
     c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
     c.add_argument("--contrast", type=int, default=None, metavar="R",
                    help="as hbvpr loop (default 10 with --sequence > 1; 0 = none)")
-    c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
+    c.add_argument("--exclude-recent", type=int, default=EXCLUDE_RECENT, metavar="N",
+                   help=f"as hbvpr loop: counts only the traversal's own newest places (default {EXCLUDE_RECENT})")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
     add_source_arguments(c)
@@ -129,6 +132,7 @@ def run_build(args) -> int:
 
             table = MetaTable(args.meta)
             metas = [{**row, **table.row_for(row, i)} for i, row in enumerate(metas)]
+            table.finish(len(metas))
         m = build_with_ray(args.model, paths, metas, threads=args.threads, float_descriptors=args.float,
                            address=args.ray_address)
     else:
@@ -214,11 +218,14 @@ def run_query(args) -> int:
     out = []
     k = figure.k if figure is not None else args.k
     for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
+        correct = None
         if figure is not None:
-            figure.add(row, scores, ids)
+            correct = figure.add(row, scores, ids)
             scores, ids = scores[: args.k], ids[: args.k]
         hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
         out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
+        if correct is not None:
+            out[-1]["correct"] = correct  # the top-1 hit is a correct place (--tolerance / --gt-meters)
         if not args.json:
             top = hits[0] if hits else {}
             print(f"{row.get('path') or row.get('frame')}\t{top.get('id')}\t{top.get('score', float('nan')):.4f}\t"
@@ -235,7 +242,7 @@ class _QueryFigure:
     """Collect whole score rows and ground truth of a map query for ``--plot`` and the top-1 line."""
 
     def __init__(self, m, args):
-        from ..maps.calibrate import PlaceTruth
+        from ..maps.truth import PlaceTruth
         from ..maps.figures import MAX_FIGURE_PLACES
 
         self.m, self.args = m, args
@@ -246,12 +253,14 @@ class _QueryFigure:
             print(f"hbvpr: warning: no similarity figure for a map of {len(m)} places (at most {MAX_FIGURE_PLACES})",
                   file=sys.stderr)
         self.k = len(m) if self.whole else args.k
-        self.rows, self.gt, self.top_ok = [], [], []
+        self.rows, self.gt, self.top_ok, self.metas = [], [], [], []
 
-    def add(self, meta: dict, scores, ids) -> None:
+    def add(self, meta: dict, scores, ids) -> bool | None:
+        """Keep one query's row; return whether its top-1 is correct (None without ground truth)."""
         import numpy as np
 
         if self.whole:
+            self.metas.append(meta)
             row = np.full(len(self.m), np.nan, np.float32)
             row[np.asarray(ids, np.int64)] = scores
             self.rows.append(row)
@@ -260,6 +269,8 @@ class _QueryFigure:
             if self.whole:
                 self.gt.append(self.truth.correct(self.m, i, meta, np.arange(len(self.m))))
             self.top_ok.append(bool(len(ids)) and bool(self.truth.correct(self.m, i, meta, np.asarray(ids[:1]))[0]))
+            return self.top_ok[-1]
+        return None
 
     def finish(self, label: str) -> None:
         import numpy as np
@@ -273,7 +284,8 @@ class _QueryFigure:
             gt = np.stack(self.gt) if self.gt else None
             name = f"{Path(str(self.args.map)).stem}_{Path(label.split()[0]).name}"
             path = query_figure(np.stack(self.rows), gt, self.args.plot, name,
-                                f"{label} against map {self.args.map} ({self.m.identity.get('name')})")
+                                f"{label} against map {self.args.map} ({self.m.identity.get('name')})",
+                                self.m, self.metas)
             print(f"wrote {path}", file=sys.stderr)
 
 
@@ -284,8 +296,10 @@ def run_calibrate(args) -> int:
     config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
-          f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
-          f"{result['frames']} frames)")
+          f"({result['correct']} correct of {result['loops']} loops + {result['replay_false_loops']} replayed false "
+          f"loops, {result['with_match']} frames with a match, {result['frames']} frames)")
+    print(f"wrote threshold {result['threshold']:.6f} and its calibration into {args.map} "
+          "(hbvpr loop --map uses it; map info shows it)")
     if args.json:
         write_json(args.json, result)
     return 0
