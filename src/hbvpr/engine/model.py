@@ -51,14 +51,20 @@ class EngineModel:
     1x1 conv's pre-pool sign bits across the boundary (see runner.py) it is no faster for HB12-FN.
     ``use_amx``: run the binary convs on Intel AMX int8 tiles (``engine/kernels/amx/``) where the CPU and OS
     allow it (None, the default: whenever available; False: always the AVX-512/popcount kernels).
+    ``kernels``: force kernel variants per op, {op: name} or "op:name,..." (default: ``HBVPR_KERNELS``, else
+    the best variant per step for this build; ``engine/kernels/variants.py``); an unknown name, or one
+    that cannot run a step of this graph here, is an ``HbvprError`` at construction.
     Results are identical either way.
     """
 
     kind = "BNN"
 
     def __init__(self, graph: EngineGraph, threads: int = 1, name: str | None = None,
-                 fuse_stages: bool = False, use_amx: bool | None = None):
+                 fuse_stages: bool = False, use_amx: bool | None = None, kernels: dict | str | None = None):
+        from .kernels import variants
+
         self.shapes = graph.validate()
+        self.kernels = variants.forced_from_env() if kernels is None else variants.parse_forced(kernels)
         self.fuse_stages = bool(fuse_stages)
         self.use_amx = use_amx
         self.graph = graph
@@ -73,6 +79,8 @@ class EngineModel:
         self.split_policy = SplitPolicy()  # N < T: split each op over the threads, or run on one
         self._last = None
         self._lock = threading.Lock()  # plans own their buffers: one forward at a time per model
+        if self.kernels:  # build one plan now: a forced variant that cannot run a step fails here
+            self._plan(1, parallel=False)
 
     # ---- configuration ---------------------------------------------------------------------
     @property
@@ -117,7 +125,8 @@ class EngineModel:
         from .runner import Plan
 
         if plan is None:
-            plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel, use_amx=self.use_amx)
+            plan = Plan(self.graph, batch, self.fuse_stages, parallel=parallel, use_amx=self.use_amx,
+                        kernels=self.kernels)
             self._plans[key] = plan
             while len(self._plans) > _MAX_PLANS + self._threads:
                 self._plans.popitem(last=False)
@@ -300,18 +309,20 @@ class EngineModel:
 
     # ---- timing -------------------------------------------------------------------------------
     def layer_times(self) -> list:
-        """Per-step times of the last ``forward`` (whole batch): [{name, kind, stage ("first"/"rest"), ms}].
+        """Per-step times of the last ``forward`` (whole batch): [{name, kind, stage, variant, ms}].
 
         ``ms`` is the step's wall time summed over the batch's images (or chunks); with several
         threads running images concurrently the sum is per-thread time and can exceed the call's wall time.
 
         A step is one kernel call; fused ops appear as one step named ``"conv2+pool2+bn3_mul+..."``
-        (kind likewise joined by '+'). Fusion never crosses the first/rest stage boundary.
+        (kind likewise joined by '+'). Fusion never crosses the first/rest stage boundary. ``stage`` is
+        "first" or "rest"; ``variant`` the kernel variant that ran the step (``kernels/variants.py``).
         """
         if self._last is None:
             return []
         steps, times = self._last
-        return [{"name": s.name, "kind": s.kind, "stage": s.stage, "ms": float(t)} for s, t in zip(steps, times)]
+        return [{"name": s.name, "kind": s.kind, "stage": s.stage, "variant": s.variant, "ms": float(t)}
+                for s, t in zip(steps, times)]
 
     @property
     def first_stage_ms(self) -> float:

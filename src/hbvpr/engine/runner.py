@@ -26,11 +26,12 @@ import numpy as np
 
 from . import kernels as K
 from ..ir.graph import EngineGraph
-from .kernels import amx
+from .kernels import amx, variants
 from .kernels.conv2d import products_exact
-from .kernels.jit import entry_point
 from .kernels.first_stage import sign_thresholds, tile_split
-from .kernels.params import AmxConv, BConvGeom, Depthwise, epilogue, out_transform
+from .kernels.jit import bind as _bind, bind_src as _bind_src
+from .kernels.params import BConvGeom, Depthwise, epilogue
+from .kernels.variants import BConvJob
 from .ops import (bconv_filter_t, bconv_output_transform, conv_weights_t, ftz_array, pad_amounts, plane_geometry,
                   pool_params)
 from .packing import packed_words
@@ -38,22 +39,11 @@ from .packing import packed_words
 _DUMMY_F = np.zeros(1, np.float32)
 
 
-def _bind(kernel, *args):
-    """Return a zero-argument call of ``kernel(*args)`` through its compiled entry point (no type dispatch)."""
-    fn = entry_point(kernel, *args)
-    return lambda: fn(*args)
-
-
-def _bind_src(kernel, src, *args):
-    """Like ``_bind`` for a kernel whose first argument is ``src()`` (the graph input is bound at run time)."""
-    fn = entry_point(kernel, src(), *args)
-    return lambda: fn(src(), *args)
-
-
 @dataclass
 class Step:
     """One executed kernel call: ``name`` (op names joined by '+'), ``kind``, ``stage``, ``run()``.
 
+    ``variant``: the kernel variant that runs it (``kernels/variants.py``), e.g. ``"avx2-nibble"``;
     ``amx``: the step runs on AMX tiles (see ``engine/kernels/amx/``).
     """
 
@@ -61,7 +51,11 @@ class Step:
     kind: str
     stage: str
     run: object
-    amx: bool = False
+    variant: str = "generic"
+
+    @property
+    def amx(self) -> bool:
+        return self.variant == "amx"
 
 
 class _Tensor:
@@ -79,12 +73,15 @@ class Plan:
     ``parallel=False`` runs the serial twins of the kernels (one thread, the caller's; nogil, so several
     plans can run at once on different Python threads). ``use_amx`` (default: when available) runs
     the stride-1 binary convs that feed a max-pool on AMX int8 tiles (``engine/kernels/amx/``; same results).
+    ``kernels``: {op: variant name} forced choices (``variants.parse_forced``); other steps get the best
+    variant their op has on this build.
     """
 
     def __init__(self, graph: EngineGraph, batch: int, fuse_stages: bool = False, parallel: bool = True,
-                 use_amx: bool | None = None):
+                 use_amx: bool | None = None, kernels: dict | None = None):
         self.graph = graph
         self.use_amx = amx.amx_available() if use_amx is None else (use_amx and amx.amx_available())
+        self.forced = dict(kernels or {})
         self.batch = batch
         self.fuse_stages = fuse_stages
         self.parallel = parallel
@@ -138,9 +135,23 @@ class Plan:
     def _float_buffer(self, h: int, w: int, c: int) -> _Tensor:
         return _Tensor(np.empty((self.batch, h, w, c), np.float32), h, w, c)
 
-    def _add(self, ops: list, run, on_amx: bool = False) -> None:
+    def _add(self, ops: list, run, op: str = "elementwise", job=None) -> None:
+        """Append the step of ``ops`` (run: its call, or None: the ``op`` variant's build(job))."""
+        name = "+".join(o.name for o in ops)
+        variant = variants.choose(op, job, self.forced, name)
+        if run is None:
+            run = variant.build(self.kernels, job)
         stage = "first" if any(o.stage == "first" for o in ops) else "rest"
-        self.steps.append(Step("+".join(o.name for o in ops), "+".join(o.kind for o in ops), stage, run, on_amx))
+        self.steps.append(Step(name, "+".join(o.kind for o in ops), stage, run, variant.name))
+
+    def _bconv_job(self, b, x, geom, pool=None, ep=None, out=None) -> BConvJob:
+        """Return the ``BConvJob`` of bconv2d op b on packed input x (pooled by pool/ep, or into out)."""
+        fb = b.arrays["filter_bits"]
+        kh, kw = fb.shape[1:3]
+        c_in = b.params["channels_in"]
+        transform = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"], kh * kw * c_in,
+                                           b.params["activation"])
+        return BConvJob(x, fb, bconv_filter_t(fb), c_in, geom, transform, pool, ep, out, self.use_amx)
 
     # ---- compilation ------------------------------------------------------------------------
     def _compile(self, i: int, cur: _Tensor):
@@ -198,23 +209,17 @@ class Plan:
             k.phase_planes(src(), pt, pl, sh, sw, row_len, planes)
         if len(tail) == 2:  # depthwise -> quantize (packed buffer) -> 1x1 bconv, one step
             b = tail[1]
-            fb = b.arrays["filter_bits"]
-            filt = bconv_filter_t(fb)
-            tr = out_transform(*bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
-                                                       b.params["channels_in"], b.params["activation"]))
             bits = np.zeros((self.batch, oh, ow, packed_words(cm)), np.int32)
-            out = self._float_buffer(oh, ow, fb.shape[0])
-            d = out.array
-            geom = BConvGeom(1, 1, 1, 1)
-
+            out = self._float_buffer(oh, ow, b.arrays["filter_bits"].shape[0])
+            job = self._bconv_job(b, bits, BConvGeom(1, 1, 1, 1), out=out.array)
+            conv = variants.choose("bconv2d", job, self.forced, b.name).build(k, job)
             quant = _bind(k.depthwise_quantize, planes, dw, oh, ow, bits, 0, 0)
-            conv = _bind(k.bconv, bits, geom, filt, tr, d)
 
             def run():
                 split()
                 quant()
                 conv()
-            self._add([op, *tail], run)
+            self._add([op, *tail], run, "depthwise")
             return i + 3, out
         if len(tail) == 1:
             out = self._bits_buffer(i + 1, oh, ow, cm)
@@ -225,7 +230,7 @@ class Plan:
             def run():
                 split()
                 quant()
-            self._add([op, tail[0]], run)
+            self._add([op, tail[0]], run, "depthwise")
             return i + 2, out
         out = self._float_buffer(oh, ow, cm)
         d = out.array
@@ -235,7 +240,7 @@ class Plan:
         def run():
             split()
             conv()
-        self._add([op], run)
+        self._add([op], run, "depthwise")
         return i + 1, out
 
     def _pools_to_bits(self, j: int) -> bool:
@@ -271,7 +276,7 @@ class Plan:
         src = self._source(cur)
 
         self._add([op, *self.ops[i + 1:i + 3]],
-                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, planes, signs))
+                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, planes, signs), "first_stage")
         out = _Tensor(signs, oh, ow, filt.shape[1])
         out.signs_inv = inv  # pre-pool signs (see kernels/first_stage.py): the pool ORs and XORs inv
         return i + 3, out
@@ -300,7 +305,7 @@ class Plan:
                 conv(xpad, wt, bias, sh, sw, fused, d)
             else:
                 conv(src(), wt, bias, sh, sw, fused, d)
-        self._add([op], run)
+        self._add([op], run, "conv2d")
         return i + 1, out
 
     def _bn_tail(self, i: int):
@@ -332,51 +337,24 @@ class Plan:
         return out, epilogue(scale, shift, out=out.array)
 
     def _bconv(self, i: int, cur: _Tensor):
-        k = self.kernels
         op = self.ops[i]
         p = op.params
-        fb = op.arrays["filter_bits"]
-        o, kh, kw, _ = fb.shape
+        o, kh, kw, _ = op.arrays["filter_bits"].shape
         oh, ow, pt, _, pl, _ = pad_amounts(cur.h, cur.w, kh, kw, p["stride"], p["padding"])
         if not (cur.packed and cur.top == pt and cur.left == pl):  # pragma: no cover - plan invariant
             raise AssertionError("bconv input buffer is not padded for it")
-        filt = bconv_filter_t(fb)
-        k_total = kh * kw * p["channels_in"]
-        m2, b2, lo, hi = bconv_output_transform(op.arrays["post_multiplier"], op.arrays["post_bias"], k_total,
-                                                p["activation"])
         geom = BConvGeom(kh, kw, *p["stride"])
         x = cur.array  # packed tensors are always plan buffers, never the graph input
         pool = self._chain(i, ("max_pool2d",))
         if not pool:
             out = self._float_buffer(oh, ow, o)
-            d, tr = out.array, out_transform(m2, b2, lo, hi)
-            self._add([op], _bind(k.bconv, x, geom, filt, tr, d))
+            self._add([op], None, "bconv2d", self._bconv_job(op, x, geom, out=out.array))
             return i + 1, out
         pop = pool[0]
         pp = pool_params(oh, ow, pop.params["filter"], pop.params["stride"], pop.params["padding"])
         tail, scale, shift, do_quant = self._bn_tail(i + 1)
         out, ep = self._pool_output(i + 1 + len(tail), pp.oh, pp.ow, o, scale, shift, do_quant)
-        if self.use_amx and amx.amx_supports(fb, p["channels_in"], p["stride"]):
-            c_in = p["channels_in"]
-            tiles = amx.amx_filter(fb, c_in)
-            b_tiles = amx.aligned_zeros(tiles.shape, np.int8)  # tile loads want 64-byte-aligned rows
-            b_tiles[...] = tiles
-            _, hp, wp, _ = x.shape
-            length = -(-amx.unpacked_length(hp, wp, c_in, kh, kw, oh, pp.fh, pp.sh, pp.pad_top, pp.oh) // 64) * 64
-            x_i8 = amx.aligned_zeros((self.batch, 2 if amx.parity_split(c_in) else 1, length), np.int8)
-            conv = AmxConv(b_tiles, amx.TILE_CONFIG, wp, c_in, kh)
-            tr = out_transform(m2, b2, lo, hi, q_scale=-1, q_offset=k_total)  # q = dot = K - 2*popc
-
-            unpack = _bind(k.unpack_pm1, x, c_in, amx.BYTE_TABLE, x_i8)
-            fused = _bind(k.amx_bconv_pool, x_i8, conv, tr, pp, ep)
-
-            def run_amx():
-                unpack()
-                fused()
-            self._add([op, pop, *tail], run_amx, on_amx=True)
-            return i + 2 + len(tail), out
-        tr = out_transform(m2, b2, lo, hi)
-        self._add([op, pop, *tail], _bind(k.bconv_pool, x, geom, filt, tr, pp, ep))
+        self._add([op, pop, *tail], None, "bconv2d", self._bconv_job(op, x, geom, pp, ep))
         return i + 2 + len(tail), out
 
     def _pool(self, i: int, cur: _Tensor):
@@ -387,14 +365,15 @@ class Plan:
         src = self._source(cur)
         if cur.signs_inv is not None:  # pre-pool signs of the first stage (bn folded in: see _pools_to_bits)
             out = self._bits_buffer(i + len(tail), pp.oh, pp.ow, cur.c)
-            self._add([op, *tail], _bind(k.pool_signs, cur.array, pp, cur.signs_inv, out.array, out.top, out.left))
+            self._add([op, *tail], _bind(k.pool_signs, cur.array, pp, cur.signs_inv, out.array, out.top, out.left),
+                      "pool")
             return i + 1 + len(tail), out
         if do_quant:
             out, ep = self._pool_output(i + len(tail), pp.oh, pp.ow, cur.c, scale, shift, True)
-            self._add([op, *tail], _bind_src(k.max_pool, src, pp, ep))
+            self._add([op, *tail], _bind_src(k.max_pool, src, pp, ep), "pool")
             return i + 1 + len(tail), out
         out, ep = self._pool_output(i, pp.oh, pp.ow, cur.c, None, None, False)
-        self._add([op], _bind_src(k.max_pool, src, pp, ep))
+        self._add([op], _bind_src(k.max_pool, src, pp, ep), "pool")
         return i + 1, out
 
     # ---- execution --------------------------------------------------------------------------

@@ -43,18 +43,20 @@ def read_model_graph(path: str | os.PathLike) -> EngineGraph:
     raise HbvprError(f"unsupported model file type {path.suffix!r} ({path}); expected a .tflite or .hbvpr file")
 
 
-def load_model(source, threads: int = 1, fuse_stages: bool = False, use_amx: bool | None = None) -> EngineModel:
+def load_model(source, threads: int = 1, fuse_stages: bool = False, use_amx: bool | None = None,
+               kernels=None) -> EngineModel:
     """Load an engine model from a ``.tflite`` path, a ``.hbvpr`` path, a model name or an ``EngineGraph``.
 
-    ``fuse_stages``, ``use_amx``: see ``EngineModel`` (with fused stages per-stage times are no longer
+    ``fuse_stages``, ``use_amx``, ``kernels``: see ``EngineModel`` (with fused stages per-stage times are no longer
     separable; AMX tiles are used by default where available). A ``.tflite`` model is named after its
     file's stem, a ``.hbvpr`` model after the name stored in it.
     """
     if isinstance(source, EngineGraph):
-        return EngineModel(source, threads=threads, fuse_stages=fuse_stages, use_amx=use_amx)
+        return EngineModel(source, threads=threads, fuse_stages=fuse_stages, use_amx=use_amx, kernels=kernels)
     if not isinstance(source, (str, os.PathLike)):
         raise HbvprError(f"load_model expects a path or a model name, got {type(source).__name__}")
     path = resolve_model_file(source)
     graph = read_model_graph(path)
     name = path.stem if path.suffix.lower() == ".tflite" else (graph.name or path.stem)
-    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages, use_amx=use_amx)
+    return EngineModel(graph, threads=threads, name=name, fuse_stages=fuse_stages, use_amx=use_amx,
+                       kernels=kernels)

@@ -12,8 +12,8 @@ import numpy as np
 from numba import njit, prange
 
 from .epilogue import finish_row
-from .jit import FLT_LOWEST, JIT, pkernel, popcount
-from .params import EpMode, QMap
+from .jit import FLT_LOWEST, JIT, bind, pkernel, popcount
+from .params import EpMode, QMap, out_transform
 
 
 @njit(**JIT)
@@ -234,3 +234,11 @@ def bconv_pool(xpad, geom, filt, tr, pool, ep):
                         v = val[o]
                         res[o] = v if res[o] < v else res[o]
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
+
+
+def build(k, job):
+    """Return the run() of a ``variants.BConvJob`` on these kernels (kernel set k): plain or fused with its pool."""
+    tr = out_transform(*job.transform)
+    if job.pool is None:
+        return bind(k.bconv, job.x, job.geom, job.filt, tr, job.out)
+    return bind(k.bconv_pool, job.x, job.geom, job.filt, tr, job.pool, job.ep)

@@ -156,3 +156,15 @@ def entry_point(kernel, *args):
     from numba import typeof
 
     return kernel.compile(tuple(typeof(a) for a in args))
+
+
+def bind(kernel, *args):
+    """Return a zero-argument call of ``kernel(*args)`` through its compiled entry point (no type dispatch)."""
+    fn = entry_point(kernel, *args)
+    return lambda: fn(*args)
+
+
+def bind_src(kernel, src, *args):
+    """Like ``bind`` for a kernel whose first argument is ``src()`` (the graph input is bound at run time)."""
+    fn = entry_point(kernel, src(), *args)
+    return lambda: fn(src(), *args)
