@@ -20,7 +20,7 @@ contraction) and each output's sum keeps TFLite's order; loops are vectorized AC
 output pixels, never inside one sum. Bit contract: ``engine/packing.py``.
 """
 
-from . import amx, bconv, bconv_avx2, conv2d, depthwise, epilogue, first_stage, layout, simd
+from . import amx, bconv, bconv_avx2, bconv_table, conv2d, depthwise, epilogue, first_stage, layout, simd
 from .depthwise import DW_TILE
 from .jit import FLT_LOWEST, FLT_MIN, PARALLEL, SERIAL, kernel_set
 from .params import AmxConv, BConvGeom, Depthwise, Epilogue, OutTransform, Pool, epilogue as make_epilogue, out_transform

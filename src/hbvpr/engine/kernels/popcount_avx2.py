@@ -57,6 +57,16 @@ def split_filter(filt: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(split_nibbles(np.ascontiguousarray(filt.T)).T)
 
 
+TABLES = np.array([[bin(x ^ (i & 15)).count("1") for i in range(32)] for x in range(16)], np.uint8)
+
+
+def nibble_bytes(filt: np.ndarray) -> np.ndarray:
+    """Return uint8 [8T, O] of a tap-major filter int32 [T, O]: row 8t + b holds nibble b ((w >> 4b) & 15) of tap t."""
+    u = np.ascontiguousarray(filt).view(np.uint32)
+    shifts = (4 * np.arange(8, dtype=np.uint32))[None, :, None]
+    return np.ascontiguousarray(((u[:, None, :] >> shifts) & 15).astype(np.uint8).reshape(8 * u.shape[0], u.shape[1]))
+
+
 def _is_i32_2d(t) -> bool:
     return isinstance(t, types.Array) and t.dtype == types.int32 and t.ndim == 2 and t.layout == "C"
 
@@ -136,6 +146,75 @@ def nibble_popc(typingctx, patch, prow0, filt, c0, acc, arow0, pix, vecs):
     return sig, codegen
 
 
+
+def _is_2d(t, dtype) -> bool:
+    return isinstance(t, types.Array) and t.dtype == dtype and t.ndim == 2 and t.layout == "C"
+
+
+@intrinsic
+def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
+    """Set acc[arow0 + p, c0 + 32v + l] to the sum over nibble steps j of popcount(x_j ^ filt_b[j, c0 + 32v + l]).
+
+    x_j, a pixel's j-th input nibble, arrives as offs[prow0 + p, j] = 32 * x_j: the byte offset of row x_j
+    of tables uint8 [16, 32] (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that
+    row by 32 filter nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in
+    the choice of table). offs int32 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
+    p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
+    acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
+    """
+    n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
+    if None in (n_pix, n_vec) or not (_is_2d(offs, types.int32) and _is_2d(tables, types.uint8)
+                                      and _is_2d(filt_b, types.uint8) and _is_2d(acc, types.uint16)):
+        return None
+    i64 = types.int64
+    sig = types.none(offs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
+    v16 = ir.VectorType(ir.IntType(16), 32)
+
+    def codegen(context, builder, signature, args):
+        o_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 2, 3, 5))
+        prow0, ch0, arow0 = args[1], args[4], args[6]
+        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
+        n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+        o_stride = cgutils.unpack_tuple(builder, o_a.shape, 2)[1]
+        a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
+        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
+                                                "llvm.x86.avx2.pshuf.b")
+        rows = [builder.mul(builder.add(prow0, const(p)), o_stride) for p in range(n_pix)]
+        acc_ptrs = [builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(builder.add(arow0, const(p)), a_stride),
+                                                                       builder.add(ch0, const(32 * v)))]),
+                                    v16.as_pointer()) for p in range(n_pix) for v in range(n_vec)]
+        for ptr in acc_ptrs:
+            builder.store(ir.Constant(v16, [0] * 32), ptr, align=2)
+        n_chunks = builder.sdiv(builder.add(n_steps, const(CHUNK - 1)), const(CHUNK))
+        zero_b = ir.Constant(_VB, [0] * 32)
+
+        def chunk(ci, _):
+            j0 = builder.mul(ci, const(CHUNK))
+            left = builder.sub(n_steps, j0)
+            n = builder.select(builder.icmp_signed("<", left, const(CHUNK)), left, const(CHUNK))
+
+            def step(jj, accs):
+                j = builder.add(j0, jj)
+                f_row = builder.add(builder.mul(j, f_stride), ch0)
+                fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
+                                                   _VB.as_pointer()), align=1) for v in range(n_vec)]
+                out = []
+                for p in range(n_pix):
+                    off = builder.sext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
+                    tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
+                    out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]])) for v in range(n_vec)]
+                return out
+
+            sums = _counted_loop(builder, n, [zero_b] * (n_pix * n_vec), step, "table_steps")
+            for ptr, s in zip(acc_ptrs, sums):
+                builder.store(builder.add(builder.load(ptr, align=2), builder.zext(s, v16)), ptr, align=2)
+            return []
+
+        _counted_loop(builder, n_chunks, [], chunk, "table_chunks")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
 if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISABLE_JIT=1)
 
     def nibble_popc(patch, prow0, filt, c0, acc, arow0, pix, vecs):  # noqa: F811
@@ -145,5 +224,12 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = patch[prow0 + p].view(np.uint32)[:, None] ^ filt[:, ch].view(np.uint32)
             acc[arow0 + p, ch] = [sum(bin(int(v)).count("1") for v in col) for col in x.T]
 
+    def table_popc(offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
+        """Python twin of the ``table_popc`` intrinsic."""
+        ch = slice(c0, c0 + 32 * vecs)
+        for p in range(pix):
+            x = (offs[prow0 + p] // 32)[:, None]  # [J, 1] the input nibbles
+            acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "nibble_popc", "split_filter", "split_nibbles"]
+__all__ = ["CHUNK", "LO_MASK", "TABLES", "nibble_popc", "nibble_bytes", "split_filter",
+           "split_nibbles", "table_popc"]

@@ -16,6 +16,10 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
   VPOPCNTDQ, where LLVM's ctpop is one instruction per 16 lanes;
 - ``avx2-nibble`` (10): nibble-table lookups into byte accumulators (``bconv_avx2.py``,
   ``popcount_avx2.py``); x86 builds with AVX2 (avx2 and the avx512 ones), O a multiple of 16;
+- ``avx2-table`` (5): the XOR folded into the choice of table, one ``vpshufb`` + one add per 32
+  channels of a nibble (``bconv_table.py``); O a multiple of 32, 32*T < 65536. Fewer instructions than
+  avx2-nibble but the same number of ``vpshufb`` and a 4x larger patch gather: slower on the Zen 3
+  it was measured on, so below it;
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
 Ops with one implementation: first_stage ``popc-ge16``, depthwise and conv2d ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
@@ -29,7 +33,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ...errors import HbvprError
-from . import bconv, bconv_avx2
+from . import bconv, bconv_avx2, bconv_table
 from .amx import amx_supports
 from .amx import step as amx_step
 from .isa import build_isa, has_vpopcntdq
@@ -145,9 +149,15 @@ def _nibble_ok(job, isa: str) -> bool:
     return isa in _X86_AVX2 and job.filt.shape[1] % bconv_avx2.BLOCK_CH == 0
 
 
+def _table_ok(job, isa: str) -> bool:
+    n_taps, o_ch = job.filt.shape
+    return isa in _X86_AVX2 and o_ch % 32 == 0 and 32 * n_taps < 65536
+
+
 register(Variant("bconv2d", "amx", 30, _amx_ok, amx_step.build))
 register(Variant("bconv2d", "vpopcntd", 20, lambda job, isa: has_vpopcntdq(), bconv.build))
 register(Variant("bconv2d", "avx2-nibble", 10, _nibble_ok, bconv_avx2.build))
+register(Variant("bconv2d", "avx2-table", 5, _table_ok, bconv_table.build))
 register(Variant("bconv2d", "popcount32", 0, _always, bconv.build))
 register(Variant("first_stage", "popc-ge16", 0, _always, None))
 register(Variant("depthwise", "simd-regs", 0, _always, None))
