@@ -5,7 +5,9 @@ import json
 import numpy as np
 import pytest
 
+from hbvpr.engine.kernels import variants
 from hbvpr.engine.kernels.amx import amx_available
+from hbvpr.errors import HbvprError
 from hbvpr.formats import load_model
 
 MODELS = ["HB1-FN", "HB4-FN", "HB8-FN", "HB12-FN", "HB24-FN", "HB48-FN", "FloppyNet"]
@@ -39,6 +41,19 @@ def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, use_amx, 
     assert np.array_equal(singles, ref[[0, 8, 10]])
     # values are exact even integers in [-2304, 2304] (conv3: K - 2 popc with K = 2304)
     assert np.all(out % 2 == 0) and np.abs(out).max() <= 2304
+
+
+@pytest.mark.parametrize("variant", [v.name for v in variants.variants("bconv2d")])
+@pytest.mark.parametrize("name", MODELS)
+def test_every_bconv_variant_the_host_supports_is_bit_exact(name, variant, lce_model_path, golden, inputs):
+    try:
+        model = load_model(lce_model_path(name), kernels={"bconv2d": variant})
+    except HbvprError as err:
+        pytest.skip(f"{variant} does not run on this build: {err}")
+    assert np.array_equal(model.forward(inputs), golden[name])
+    assert np.array_equal(model.forward(inputs[3:4]), golden[name][3:4])
+    used = {t["variant"] for t in model.layer_times() if t["kind"].startswith("bconv2d")}
+    assert used == {variant}
 
 
 @pytest.mark.parametrize("name", ["HB1-FN", "HB12-FN", "HB48-FN"])
@@ -84,7 +99,10 @@ def test_layer_times_cover_both_stages(lce_model_path, inputs):
     model.forward(inputs[:2])
     times = model.layer_times()
     assert {t["stage"] for t in times} == {"first", "rest"}
-    assert all(set(t) == {"name", "kind", "stage", "ms"} and t["ms"] >= 0 for t in times)
+    assert all(set(t) == {"name", "kind", "stage", "variant", "ms"} and t["ms"] >= 0 for t in times)
+    registered = {v.name for op in variants.OPS for v in variants.variants(op)}
+    assert all(t["variant"] in registered for t in times)
+    assert times[0]["variant"] == "popc-ge16" and times[1]["variant"] == "generic"
     names = "+".join(t["name"] for t in times).split("+")
     assert names == [op.name for op in model.graph.ops]
     assert model.first_stage_ms == pytest.approx(sum(t["ms"] for t in times if t["stage"] == "first"))

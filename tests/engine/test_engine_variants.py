@@ -1,0 +1,135 @@
+"""The kernel-variant registry (engine/kernels/variants.py): every variant this build supports equals the
+naive reference (tests/naive.py) on synthetic graphs, forcing works and fails clearly, steps name their variant.
+(The golden LCE files are checked per variant in test_engine_lce_golden.py.)"""
+
+import numpy as np
+import pytest
+
+import naive
+from hbvpr.engine import EngineModel
+from hbvpr.engine.kernels import variants
+from hbvpr.engine.kernels.isa import build_isa
+from hbvpr.engine.kernels.popcount_avx2 import TABLES, nibble_bytes, split_filter, split_nibbles
+from hbvpr.engine.runner import Plan
+from hbvpr.errors import HbvprError
+from hbvpr.ir import EngineGraph, Op
+from test_engine_runner import _bconv, _bn, _f, _pool, _q, hb_like
+
+RNG = np.random.default_rng(11)
+
+
+def _host_bconv_variants(graph):
+    """Names of the bconv2d variants that can run every binary conv step of graph on this build."""
+    names = []
+    for v in variants.variants("bconv2d"):
+        try:
+            EngineModel(graph, kernels={"bconv2d": v.name})
+        except HbvprError:
+            continue
+        names.append(v.name)
+    return names
+
+
+def wide_graph():
+    """bconv widths the AVX2 variants block differently: 160 = 128 + 32 channels, 64, 32; partial SAME
+    3x3 windows (1-9 cells: groups of 4 padded), a plain stride-2 conv, Cin not a multiple of 32."""
+    ops = [Op("conv2d", "conv1", "first", {"stride": [2, 2], "padding": "VALID"},
+              {"weights": np.sign(_f(40, 3, 3, 3)).astype(np.float32), "bias": _f(40)}),
+           _pool("pool1"), *_bn("bn2", 40, 0.05), _q("conv2_sign"), _bconv("conv2", 160, 3, 40),
+           _pool("pool2", 3, 2, "SAME"), *_bn("bn3", 160, 0.02), _q("conv3_sign"),
+           _bconv("conv3", 64, 3, 160, stride=2, random_mb=True, act="RELU"), *_bn("bn4", 64, 0.05), _q("conv4_sign"),
+           _bconv("conv4", 32, 1, 64, "VALID", random_mb=True)]
+    return EngineGraph("wide", (37, 41, 3), ops)
+
+
+def hb_wide():
+    """HB12's first stage (36 -> 96) with AVX2-sized binary convs (96 -> 128 -> 64 channels)."""
+    graph = hb_like(d=12, c2=96, c3=128)
+    k = next(i for i, op in enumerate(graph.ops) if op.name == "conv3")
+    graph.ops[k] = _bconv("conv3", 64, 3, 128, random_mb=True, act="RELU")
+    return graph
+
+
+@pytest.mark.parametrize("make", [wide_graph, hb_wide])
+def test_every_supported_bconv_variant_equals_naive(make):
+    graph = make()
+    h, w, c = graph.input_shape
+    x = RNG.random((2, h, w, c), dtype=np.float32)
+    ref = naive.run_graph(graph, x)[-1]
+    names = _host_bconv_variants(graph)
+    assert "popcount32" in names  # the reference every build has
+    if build_isa() in ("avx2", "avx512", "avx512-amx"):
+        assert {"avx2-nibble", "avx2-table"} <= set(names)
+    for name in names:
+        for threads in (1, 2):
+            model = EngineModel(graph, threads=threads, kernels={"bconv2d": name})
+            assert np.array_equal(model.forward(x), ref), (name, threads)
+            steps = [t for t in model.layer_times() if t["kind"].startswith("bconv2d")]
+            assert steps and all(t["variant"] == name for t in steps)
+
+
+def test_nibble_words_and_bytes_keep_every_popcount():
+    words = RNG.integers(-2**31, 2**31, (5, 7), dtype=np.int64).astype(np.int32)
+    other = RNG.integers(-2**31, 2**31, (5, 7), dtype=np.int64).astype(np.int32)
+    want = np.bitwise_count(words.view(np.uint32) ^ other.view(np.uint32)).sum(axis=1)
+    a, b = split_nibbles(words).view(np.uint32), split_nibbles(other).view(np.uint32)
+    assert np.all(a.view(np.uint8) < 16)
+    assert np.array_equal(np.bitwise_count(a ^ b).sum(axis=1), want)
+    filt = RNG.integers(-2**31, 2**31, (3, 32), dtype=np.int64).astype(np.int32)
+    assert split_filter(filt).shape == (6, 32) and np.array_equal(split_filter(filt)[1::2].T, split_nibbles(filt.T)[:, 1::2])
+    fb = nibble_bytes(filt)  # [8T, O]: popcount(x ^ w) = sum over nibbles of TABLES[x nibble, w nibble]
+    x = np.uint32(0x9E3779B9)
+    x_nib = (x >> (4 * np.arange(8, dtype=np.uint32))) & 15
+    got = TABLES[np.tile(x_nib, 3)[:, None], fb].sum(axis=0)
+    assert np.array_equal(got, np.bitwise_count(filt.view(np.uint32) ^ x).sum(axis=0))
+
+
+def test_default_pick_is_the_best_supported_variant_per_step():
+    plan = Plan(hb_wide(), 1)
+    kinds = {s.name.split("+")[0]: s.variant for s in plan.steps}
+    best = variants.supported("bconv2d", _job_of(plan, "conv2"))[0].name
+    assert kinds["conv2"] == best
+    assert kinds["conv1_dw"] == "popc-ge16" and kinds["pool1"] == "generic"
+    if build_isa() == "avx2":
+        assert best == "avx2-nibble"
+    elif build_isa() in ("neon", "generic"):
+        assert best == "popcount32"
+
+
+def _job_of(plan, name):
+    op = next(o for o in plan.ops if o.name == name)
+    x = np.zeros((1, 4, 4, 4), np.int32)
+    return plan._bconv_job(op, x, variants.BConvGeom(5, 5, 1, 1))
+
+
+def test_forcing_unknown_or_unsupported_variants_is_a_clear_error(monkeypatch):
+    graph = hb_like()  # conv widths 40, 70, 33: the AVX2 variants do not take them
+    with pytest.raises(HbvprError, match="unknown bconv2d kernel variant 'avx2-hs'"):
+        EngineModel(graph, kernels={"bconv2d": "avx2-hs"})
+    with pytest.raises(HbvprError, match="unknown kernel op 'bconv3d'"):
+        EngineModel(graph, kernels="bconv3d:popcount32")
+    with pytest.raises(HbvprError, match="op:variant"):
+        EngineModel(graph, kernels="bconv2d=popcount32")
+    with pytest.raises(HbvprError, match="avx2-nibble.*does not support step conv2"):
+        EngineModel(graph, kernels={"bconv2d": "avx2-nibble"})
+    if build_isa() != "avx512-amx":
+        with pytest.raises(HbvprError, match="'amx' does not support"):
+            EngineModel(hb_wide(), kernels={"bconv2d": "amx"})
+    monkeypatch.setenv(variants.ENV, "bconv2d:nope")
+    with pytest.raises(HbvprError, match="unknown bconv2d kernel variant 'nope'"):
+        EngineModel(graph)
+    monkeypatch.setenv(variants.ENV, " bconv2d:popcount32 , first_stage:popc-ge16")
+    model = EngineModel(graph)
+    assert model.kernels == {"bconv2d": "popcount32", "first_stage": "popc-ge16"}
+    x = RNG.random((1, *graph.input_shape), dtype=np.float32)
+    model.forward(x)
+    assert {t["variant"] for t in model.layer_times() if t["kind"].startswith("bconv2d")} == {"popcount32"}
+
+
+def test_registry_rejects_duplicates_and_lists_every_op():
+    assert set(variants.OPS) == {"bconv2d", "first_stage", "depthwise", "conv2d", "pool", "elementwise"}
+    assert all(variants.variants(op) for op in variants.OPS)
+    with pytest.raises(ValueError):
+        variants.register(variants.Variant("bconv2d", "popcount32", 1, lambda job, isa: True, None))
+    prios = [v.priority for v in variants.variants("bconv2d")]
+    assert prios == sorted(prios, reverse=True)
