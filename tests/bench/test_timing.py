@@ -86,12 +86,16 @@ def test_interleaved_energy_uses_only_timed_calls():
 
 def test_median_layers_by_hand():
     samples = [
-        [{"name": "dw", "kind": "k", "stage": "first", "ms": 1.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 5.0}],
-        [{"name": "dw", "kind": "k", "stage": "first", "ms": 3.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 1.0}],
-        [{"name": "dw", "kind": "k", "stage": "first", "ms": 2.0}, {"name": "b", "kind": "k", "stage": "rest", "ms": 9.0}],
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 1.0},
+         {"name": "b", "kind": "k", "stage": "rest", "variant": "avx2-nibble", "ms": 5.0}],
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 3.0},
+         {"name": "b", "kind": "k", "stage": "rest", "variant": "avx2-nibble", "ms": 1.0}],
+        [{"name": "dw", "kind": "k", "stage": "first", "ms": 2.0},
+         {"name": "b", "kind": "k", "stage": "rest", "variant": "avx2-nibble", "ms": 9.0}],
     ]
     per_layer, stages = result.median_layers(samples)
     assert [(p["name"], p["stage"], p["ms"]) for p in per_layer] == [("dw", "first", 2.0), ("b", "rest", 5.0)]
+    assert "variant" not in per_layer[0] and per_layer[1]["variant"] == "avx2-nibble"
     # per call: first 1, 3, 2; rest 5, 1, 9; all 6, 4, 11; share 1/6, 3/4, 2/11
     assert stages == {"first_stage_ms": 2.0, "rest_ms": 5.0, "layers_ms": 6.0,
                       "first_stage_share": pytest.approx(2 / 11)}
@@ -173,6 +177,8 @@ def test_tiny_run_rows_are_consistent(tiny_run):
         assert 0 < r["first_stage_share"] < 1 and 0 < r["rest_ms"] <= r["median_ms"]
         assert r["per_layer_ms"] and all(p["ms"] >= 0 for p in r["per_layer_ms"])
         assert {p["stage"] for p in r["per_layer_ms"]} == {"first", "rest"}
+        if r["backend"] == "engine":  # every engine step names its kernel variant (engine/kernels/variants.py)
+            assert all(p["variant"] for p in r["per_layer_ms"])
         assert r["energy_mj_per_image"] is None or r["energy_mj_per_image"] > 0
     torch_rows = [r for r in data["results"] if r["backend"] == "torch_fp32"]
     assert all("random" in r["weights"] for r in torch_rows)

@@ -9,7 +9,8 @@ Reported per row (:func:`summarize`):
   the step's MACs for the batch (counted from the graph), its median time, the achieved G MAC/s and the
   fraction of this CPU's single-thread ceiling for that arithmetic (``engine/roofline.py``; with several
   threads running whole images, ms is summed over the threads, so G MAC/s is per thread).
-- ``per_layer_ms``: per op ``{name, kind, stage, ms}``, the median over the repeats of that op's time
+- ``per_layer_ms``: per op ``{name, kind, stage, [variant], ms}``, the median over the repeats of that op's
+  time; ``variant`` (engine only) the kernel variant that ran the step (``engine/kernels/variants.py``)
   (engine ``layer_times()``; torch_fp32 forward hooks in separate, untimed-for-latency passes).
 - ``first_stage_ms`` / ``rest_ms`` / ``layers_ms``: medians over the repeats of the summed first-stage
   ops (HB-DS depthwise + quantize + 1x1 binary conv, or FloppyNet's float conv), of the other ops, and
@@ -67,7 +68,8 @@ def median_layers(layer_samples: list[list[dict]]) -> tuple[list[dict], dict]:
     ms = np.array([[float(op["ms"]) for op in sample] for sample in layer_samples])
     medians = np.median(ms, axis=0)
     per_layer = [
-        {"name": op["name"], "kind": op.get("kind"), "stage": op.get("stage"), "ms": float(m)}
+        {"name": op["name"], "kind": op.get("kind"), "stage": op.get("stage"),
+         **({"variant": op["variant"]} if "variant" in op else {}), "ms": float(m)}
         for op, m in zip(first, medians)
     ]
     is_first = np.array([op.get("stage") == "first" for op in first])
