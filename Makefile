@@ -16,7 +16,7 @@ endif
 export HBVPR_CACHE ?= $(abspath .cache/hbvpr)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 
-.PHONY: demo test test-boundscheck install clean fuzz lce-venv
+.PHONY: demo test test-boundscheck test-aarch64 install clean fuzz lce-venv
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -54,6 +54,12 @@ lce-venv: $(LCE_STAMP)
 test-boundscheck: $(STAMP)
 	NUMBA_BOUNDSCHECK=1 NUMBA_CACHE_DIR=$(abspath .cache/numba-boundscheck) $(BIN)/python -m pytest \
 		tests/engine/test_engine_lce_golden.py
+
+# The golden bit-exactness suite on emulated aarch64 (Debian arm64 root under qemu-user, built once under
+# .cache/aarch64/), once with NUMBA_CPU_NAME=cortex-a72 and once with the default generic build. Needs root.
+# Not part of `make test`: it takes far longer than 15 minutes (docs/engine.md, "aarch64 (emulated)").
+test-aarch64:
+	bash tools/aarch64/run.sh
 
 # Coverage-guided fuzzing of the readers (atheris) for FUZZ_SECONDS; prints cases/s. FUZZ_TARGET: hbvpr,
 # tflite, gt, image or all. Crashing inputs are written as crash-* in the current folder.

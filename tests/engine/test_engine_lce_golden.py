@@ -1,6 +1,7 @@
 """The engine reproduces LCE 0.16 bit for bit on the authors' seven models (golden files in ../shared)."""
 
 import json
+import platform
 
 import numpy as np
 import pytest
@@ -91,6 +92,8 @@ def test_layer_times_cover_both_stages(lce_model_path, inputs):
     assert times[0]["kind"].startswith("depthwise_conv2d")
 
 
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"),
+                    reason="NUMBA_CPU_NAME=haswell is an x86 CPU (LLVM aborts on other machines)")
 def test_avx2_build_is_avx2_and_bit_exact(lce_model_path, golden_dir, tmp_path):
     # NUMBA_CPU_NAME=haswell (the portability row): the kernels must really be AVX2 code (numba takes the
     # host's features unless told otherwise; kernels/jit.py) and still reproduce LCE; fresh cache: compiled here
