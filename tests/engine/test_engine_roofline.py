@@ -1,9 +1,14 @@
 """Roofline (engine/roofline.py): MACs per step counted from the graph, calibration ceilings, the join."""
 
+import platform
+
 import numpy as np
+import pytest
 
 from hbvpr.engine import EngineModel
-from hbvpr.engine.roofline import calibrate, roofline_rows, step_macs
+from hbvpr.engine.kernels.isa import build_isa, register_file
+from hbvpr.engine.kernels.peaks import byte_chains, float_chains, int32_chains
+from hbvpr.engine.roofline import POPCOUNT_METHODS, calibrate, ceiling_warnings, roofline_rows, step_macs
 from hbvpr.formats import load_model
 from test_engine_runner import floppy_like
 
@@ -32,33 +37,73 @@ def test_roofline_rows_join_times_and_ceilings():
     assert rows[1]["macs"] == 0 and rows[1]["fraction"] is None
 
 
-def test_calibration_reports_positive_ceilings():
+def test_calibration_reports_every_ceiling_and_the_best_popcount_method():
     c = calibrate(seconds_each=0.002)
-    assert c["float_mul_add"] > 0 and c["float_fma"] > 0 and c["binary_popcount"] > c["float_mul_add"]
-    assert c["binary_amx"] is None or c["binary_amx"] > c["binary_popcount"]
+    assert c["float_mul_add"] > 0 and c["float_fma"] > 0
+    assert all(c[k] > 0 for k in POPCOUNT_METHODS)
+    assert c["binary_popcount"] == max(c[k] for k in POPCOUNT_METHODS)  # the best method, not the kernel's own
+    assert c["binary_amx"] is None or c["binary_amx"] > 0
+
+
+def test_calibration_chains_fit_the_register_file():
+    rf = register_file()
+    assert (rf.count, rf.bits) == {"avx512": (32, 512), "avx512-amx": (32, 512), "avx2": (16, 256),
+                                   "neon": (32, 128)}.get(build_isa(), (rf.count, rf.bits))
+    assert float_chains() + 2 <= rf.count  # the chains plus the constants a and b
+    assert byte_chains() <= rf.count // 2 and int32_chains() <= rf.count // 2
+    assert float_chains() >= 8  # FMA latency 4 on 2 pipes (Zen 3, Intel): 8 chains in flight
+
+
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="x86 assembly")
+def test_float_calibration_loops_keep_every_chain_in_registers():
+    # 16 chains of 16-lane values need 32 ymm on AVX2 (16 exist): the old loop spilled and measured float_fma
+    # below float_mul_add; the loops now use native vectors, so nothing between the first and last vector
+    # instruction of the loop moves a vector to or from the stack
+    from numba import njit
+
+    from hbvpr.engine.kernels.peaks import peak_chains
+
+    for fused, op in ((1, "vfmadd"), (0, "vmulps")):
+        f = njit(lambda reps: peak_chains(reps, fused))  # not cached: its assembly can be inspected
+        f(1)
+        lines = f.inspect_asm(f.signatures[0]).splitlines()
+        at = [i for i, line in enumerate(lines) if op in line]
+        assert len(at) >= float_chains(), (fused, len(at))
+        assert not any("(%rsp)" in line and "mm" in line for line in lines[at[0]:at[-1]]), fused  # no vector spill
+
+
+def test_implausible_ceilings_are_warnings():
+    c = {"float_fma": 22.7, "float_mul_add": 44.1, "binary_popcount": 300.0}
+    rows = [("FloppyNet", 1, [{"name": "conv1", "fraction": 1.829, "ceiling": "float_fma", "ceiling_gmacs": 22.7},
+                              {"name": "conv3", "fraction": 1.03, "ceiling": "binary_popcount", "ceiling_gmacs": 300.0}]),
+            ("FloppyNet", 2, [{"name": "conv1", "fraction": 1.6, "ceiling": "float_fma", "ceiling_gmacs": 22.7}])]
+    w = ceiling_warnings(c, rows, "avx2")
+    assert len(w) == 2 and "float_fma 22.7" in w[0] and "conv1 at 182.9%" in w[1]  # conv3 within noise; 2 threads not judged
+    assert ceiling_warnings(c, [], "neon") == []  # no claim about FMA vs mul+add off x86
+    assert ceiling_warnings({"float_fma": 48.0, "float_mul_add": 44.0}, rows[1:], "avx2") == []
 
 
 def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat():
-    # the ceilings are register-only chains (kernels/simd.py); the conv's register block on L1-resident
-    # data is the fastest real float code in the engine, so it must stay below them (an old calibration,
-    # a latency-bound loop with loads, measured less than this kernel reaches: a fraction above 1 was possible)
+    # the ceilings are register-only chains (kernels/peaks.py); the conv's register block (this ISA's PIX x VECS)
+    # on L1-resident data is the fastest real float code in the engine (FMA, loads, broadcasts), so it must not
+    # beat the FMA ceiling by more than timer noise
     from numba import njit
 
+    from hbvpr.engine.kernels.conv2d import PIX, VECS
+    from hbvpr.engine.kernels.simd import LANES, conv_taps
     from hbvpr.engine.roofline import _best_gmacs
-
-    from hbvpr.engine.kernels.simd import conv_taps
 
     @njit(nogil=True)
     def block(x, bases, w, acc, reps):
         for _ in range(reps):
-            conv_taps(x, bases, 0, 1, w, 33, 0, acc, 0, 1, 8, 3)
+            conv_taps(x, bases, 0, 1, w, 33, 0, acc, 0, 1, PIX, VECS)
 
     x = np.linspace(0.5, 1.0, 4096, dtype=np.float32)
-    bases = np.arange(8, dtype=np.int64) * 12
-    w = np.ones((33, 48), np.float32)
-    acc = np.zeros((8, 48), np.float32)
+    bases = np.arange(PIX, dtype=np.int64) * 12
+    w = np.ones((33, VECS * LANES), np.float32)
+    acc = np.zeros((PIX, VECS * LANES), np.float32)
     block(x, bases, w, acc, 1)
     reps = 4000
-    kernel_gmacs = _best_gmacs(lambda: block(x, bases, w, acc, reps), reps * 33 * 8 * 48)  # best of 5, thread time
+    kernel_gmacs = _best_gmacs(lambda: block(x, bases, w, acc, reps), reps * 33 * PIX * VECS * LANES)
     c = calibrate(seconds_each=0.002)
-    assert kernel_gmacs < 1.3 * c["float_fma"], (kernel_gmacs, c)
+    assert kernel_gmacs < 1.15 * c["float_fma"], (kernel_gmacs, c)  # best of 5 each, thread time; shared machine

@@ -73,6 +73,11 @@ def run_benchmark(models=None, config: BenchmarkConfig | None = None, *, log: Lo
     for group, together in _rounds(runners, [(t, b) for t in threads for b in batches]):
         _time_round(group, together, config, energy, result, log)
     _finish(result, runners, config.cold_start)
+    if "ceilings_gmacs" in result.machine:  # implausible ceilings: warnings in notes (JSON and report)
+        from ..engine.roofline import ceiling_warnings
+
+        rows = [(r["model"], r["threads"], r["roofline"]) for r in result.results if r.get("roofline")]
+        result.notes.extend(ceiling_warnings(result.machine["ceilings_gmacs"], rows, result.machine.get("isa")))
     return result
 
 

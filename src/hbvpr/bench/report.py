@@ -67,6 +67,10 @@ def format_report(result: BenchmarkResult, table: bool = True) -> str:
             lines.append(f"  {r['description']}, threads {n['threads']}, batch {n['batch']}: {r['ratio']:.3f}"
                          + ("  (UNSTABLE samples: not a steady figure)" if r.get("unstable") else ""))
     lines += ["", f"Energy: {result.energy['note']}"]
-    if result.notes:
-        lines += ["", "Notes:"] + [f"  - {n}" for n in result.notes]
+    warnings = [n for n in result.notes if n.startswith("WARNING")]
+    if warnings:  # implausible ceilings (engine/roofline.py ceiling_warnings)
+        lines += [""] + warnings
+    notes = [n for n in result.notes if not n.startswith("WARNING")]
+    if notes:
+        lines += ["", "Notes:"] + [f"  - {n}" for n in notes]
     return "\n".join(lines)

@@ -146,7 +146,8 @@ def roofline_lines(result) -> list[str]:
                          f"{fmt_pct(st['fraction'])} |")
     if len(lines) == 4:
         lines.append("| -- | no engine rows at 1 thread, batch 1 | | | | | |")
-    return lines
+    warnings = [n for n in result.benchmark.notes if n.startswith("WARNING")]  # roofline.ceiling_warnings
+    return lines + ([""] + [f"**{w}**" for w in warnings] if warnings else [])
 
 
 def plot_roofline(result, path: Path) -> None:

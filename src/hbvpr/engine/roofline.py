@@ -7,14 +7,19 @@ binary multiply-accumulates per image:
 - ``bconv2d``: OH*OW*O*KH*KW*Cin binary MACs (one XNOR-popcount bit, or one +-1 int8 product on AMX);
 - pooling, batch norm and sign-packing: 0 (they are memory-bound epilogues).
 
-``calibrate()`` times tiny register-only kernels once (~50 ms) and returns the arithmetic ceilings in
-G MAC/s on one thread, each from enough independent chains to keep every port busy (``kernels/simd.py``):
-``float_mul_add`` (a multiply then an add per MAC, 16-lane vectors: the order-keeping float kernels,
-depthwise and conv), ``float_fma`` (one FMA per MAC: the exact-products float conv, see
-``kernels/conv2d.py``), ``binary_popcount`` (XOR + VPOPCNTD + add on 16 int32 lanes, 32 binary MACs
-per lane) and ``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per instruction; None without AMX). They
-are peaks: no memory traffic, so a step's fraction of them is how far its arithmetic is from this
-CPU's limit (a step can exceed one a little when the clock is higher than during the calibration).
+``calibrate()`` times tiny register-only loops once (~50 ms, ``kernels/peaks.py``) and returns the arithmetic
+ceilings in G MAC/s on one thread, each loop sized for the build's register file (``isa.register_file``: as
+many native-width chains as fit without spilling, enough to keep every port busy):
+``float_mul_add`` (a multiply then an add per MAC: the order-keeping float kernels, depthwise and conv),
+``float_fma`` (one FMA per MAC: the exact-products float conv, ``kernels/conv2d.py``), ``binary_popcount``
+(XOR + popcount + add, the best of three methods, each also reported: ``binary_popcount_lanes`` a popcount
+per int32 lane, VPOPCNTD on AVX-512 VPOPCNTDQ; ``binary_popcount_bytes`` per-byte counts summed once per 31
+steps, Mula's vpshufb nibble table + vpsadbw on AVX2, ``cnt`` on NEON; ``binary_popcount_hs`` Harley-Seal
+carry-save adders over L1-resident vectors) and ``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per
+instruction; None without AMX). They are peaks: no memory traffic (Harley-Seal: L1 loads only), so a step's
+fraction of them is how far its arithmetic is from this CPU's limit. ``ceiling_warnings`` names the
+implausible ones (a step above 100% + ``NOISE``; an FMA slower than a multiply plus an add where the
+hardware issues both at the same rate): the benchmark and the study print them as warnings.
 """
 
 from __future__ import annotations
@@ -29,9 +34,17 @@ from .kernels import amx
 from .kernels.amx.intrinsics import tile_config, tile_dpbssd, tile_load, tile_release, tile_store, tile_zero
 from .kernels.conv2d import products_exact
 from .kernels.jit import JIT
-from .kernels.simd import CHAINS, LANES, peak_chains, peak_popcount
+from .kernels.isa import register_file
+from .kernels.layout import aligned_zeros
+from .kernels.peaks import (BYTE_STEPS, HS_VECTORS, byte_chains, float_chains, int32_chains, peak_chains,
+                            peak_popcount, peak_popcount_bytes, peak_popcount_hs)
 
-__all__ = ["calibrate", "ceilings", "roofline_rows", "step_macs"]
+POPCOUNT_METHODS = ("binary_popcount_lanes", "binary_popcount_bytes", "binary_popcount_hs")
+
+NOISE = 0.05  # a step may exceed its ceiling by this much (clock and timer noise) before it is a warning
+FMA_ISAS = ("avx512-amx", "avx512", "avx2")  # FMA issues at the rate of a multiply plus an add (2 per cycle)
+
+__all__ = ["FMA_ISAS", "NOISE", "POPCOUNT_METHODS", "calibrate", "ceiling_warnings", "ceilings", "roofline_rows", "step_macs"]
 
 
 @njit(**JIT)
@@ -47,6 +60,16 @@ def _mul_add_chains(reps):
 @njit(**JIT)
 def _popcount_chains(reps):
     return peak_popcount(reps)
+
+
+@njit(**JIT)
+def _popcount_bytes(blocks):
+    return peak_popcount_bytes(blocks)
+
+
+@njit(**JIT)
+def _popcount_hs(words, blocks):
+    return peak_popcount_hs(words, blocks)
 
 
 @njit(**JIT)
@@ -83,16 +106,26 @@ def _best_gmacs(run, macs: float, tries: int = 5) -> float:
 
 def calibrate(seconds_each: float = 0.002) -> dict:
     """Return this CPU's single-thread ceilings in G MAC/s (see module docstring), measured now."""
-    _fma_chains(1), _mul_add_chains(1), _popcount_chains(1)  # compile / load from cache
-    per_step = float(CHAINS * LANES)  # MACs per loop step of the float chains
-    n_float = max(1, int(seconds_each * 1e11 / per_step))  # ~seconds_each at 100 G MAC/s
-    n_binary = max(1, int(seconds_each * 1e12 / (per_step * 32)))
+    rf = register_file()
+    words = aligned_zeros((HS_VECTORS * rf.bits // 8,), np.uint8)
+    words[:] = np.random.default_rng(0).integers(0, 256, words.size, dtype=np.uint8)
+    _fma_chains(1), _mul_add_chains(1), _popcount_chains(1), _popcount_bytes(1), _popcount_hs(words, 1)  # compile
+    per_float = float(float_chains() * rf.f32_lanes)  # MACs per loop step of the float chains
+    per_lanes = float(int32_chains() * rf.bits)  # binary MACs per step of the int32-lane popcount
+    per_block = float(byte_chains() * rf.bits * BYTE_STEPS)  # binary MACs per block of the byte method
+    n_float = max(1, int(seconds_each * 1e11 / per_float))  # ~seconds_each at 100 G MAC/s
+    n_lanes = max(1, int(seconds_each * 1e12 / per_lanes))  # ... at 1 T binary MAC/s
+    n_block = max(1, int(seconds_each * 1e12 / per_block))
+    n_hs = max(1, int(seconds_each * 1e12 / (16 * rf.bits)))
     out = {
-        "float_mul_add": _best_gmacs(lambda: _mul_add_chains(n_float // 2), per_step * (n_float // 2)),
-        "float_fma": _best_gmacs(lambda: _fma_chains(n_float), per_step * n_float),
-        "binary_popcount": _best_gmacs(lambda: _popcount_chains(n_binary), per_step * 32 * n_binary),
+        "float_mul_add": _best_gmacs(lambda: _mul_add_chains(max(1, n_float // 2)), per_float * max(1, n_float // 2)),
+        "float_fma": _best_gmacs(lambda: _fma_chains(n_float), per_float * n_float),
+        "binary_popcount_lanes": _best_gmacs(lambda: _popcount_chains(n_lanes), per_lanes * n_lanes),
+        "binary_popcount_bytes": _best_gmacs(lambda: _popcount_bytes(n_block), per_block * n_block),
+        "binary_popcount_hs": _best_gmacs(lambda: _popcount_hs(words, n_hs), 16.0 * rf.bits * n_hs),
         "binary_amx": None,
     }
+    out["binary_popcount"] = max(out[k] for k in POPCOUNT_METHODS)
     if amx.amx_available():
         a = amx.aligned_zeros((2048,), np.int8)
         b = amx.aligned_zeros((2048,), np.int8)
@@ -177,4 +210,27 @@ def roofline_rows(macs: list[dict], per_layer_ms: list[dict], ceilings: dict, ba
         out.append({"name": step["name"], "macs": total, "kind": kind, "other_macs": other, "ms": ms, "gmacs": gmacs,
                     "ceiling": step["ceiling"], "ceiling_gmacs": ceil,
                     "fraction": gmacs / ceil if gmacs and ceil else None})
+    return out
+
+
+def ceiling_warnings(ceilings: dict, rows: list[tuple[str, int, list[dict]]], isa: str) -> list[str]:
+    """Return the implausible ceilings as warning lines (empty: all plausible).
+
+    ceilings: ``calibrate()``; rows: (model, threads, roofline_rows(...)) per engine setting; isa:
+    ``isa.build_isa()``. Implausible: on an FMA ISA float_fma < 0.9 x float_mul_add (an FMA issues at
+    least as fast as a multiply plus an add there, so the FMA loop spilled or ran at a lower clock), and a
+    1-thread step above (1 + NOISE) x its ceiling (the ceiling is under-measured, or the clock was higher
+    during the step than during the calibration).
+    """
+    out = []
+    fma, mul_add = ceilings.get("float_fma"), ceilings.get("float_mul_add")
+    if isa in FMA_ISAS and fma and mul_add and fma < 0.9 * mul_add:
+        out.append(f"WARNING: ceiling float_fma {fma:.1f} G MAC/s < 0.9 x float_mul_add {mul_add:.1f}: on {isa} an "
+                   "FMA issues as fast as a multiply plus an add, so the FMA calibration is under-measured")
+    for model, threads, steps in rows:
+        for st in steps:
+            if threads == 1 and st.get("fraction") and st["fraction"] > 1 + NOISE:
+                out.append(f"WARNING: {model} step {st['name']} at {100 * st['fraction']:.1f}% of its ceiling "
+                           f"{st['ceiling']} ({st['ceiling_gmacs']:.1f} G MAC/s): above 100% + {NOISE:.0%} noise, "
+                           "so that ceiling is under-measured (or the clock was higher than during the calibration)")
     return out

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import platform
+from typing import NamedTuple
 
 from numba.core import config as numba_config
 
@@ -42,8 +43,8 @@ def _feature_set() -> set[str] | None:
 
 
 @functools.lru_cache(maxsize=1)
-def build_isa() -> str:
-    """Return the vector ISA of this process's engine build (one of ``ISAS``)."""
+def _vector_isa() -> str:
+    """``build_isa()`` without the AMX check (no import of the AMX kernels: ``simd`` sizes blocks by it)."""
     machine = platform.machine().lower()
     if machine in ("aarch64", "arm64"):
         return "neon"
@@ -56,12 +57,46 @@ def build_isa() -> str:
             return "avx512"
         return "avx2" if name in _NAMED_AVX2 else "generic"
     if "avx512f" in features and "avx512bw" in features:
-        from .amx import amx_available
-
-        return "avx512-amx" if amx_available() else "avx512"
+        return "avx512"
     if "avx2" in features and "fma" in features:
         return "avx2"
     return "generic"
+
+
+@functools.lru_cache(maxsize=1)
+def build_isa() -> str:
+    """Return the vector ISA of this process's engine build (one of ``ISAS``)."""
+    isa = _vector_isa()
+    if isa == "avx512":
+        from .amx import amx_available
+
+        return "avx512-amx" if amx_available() else "avx512"
+    return isa
+
+
+class RegisterFile(NamedTuple):
+    """``count`` vector registers of ``bits`` bits each (what register blocks and calibration chains fit in)."""
+
+    count: int
+    bits: int
+
+    @property
+    def f32_lanes(self) -> int:
+        """float32 lanes of one register."""
+        return self.bits // 32
+
+
+def register_file() -> RegisterFile:
+    """Return the vector register file of this build: AVX-512 32 x 512 bit (zmm), AVX2 16 x 256 (ymm),
+    NEON 32 x 128 (q), other x86 (SSE2) 16 x 128, anything else 32 x 128."""
+    isa = _vector_isa()
+    if isa == "avx512":
+        return RegisterFile(32, 512)
+    if isa == "avx2":
+        return RegisterFile(16, 256)
+    if isa == "neon":
+        return RegisterFile(32, 128)
+    return RegisterFile(16, 128) if platform.machine().lower() in ("x86_64", "amd64") else RegisterFile(32, 128)
 
 
 def has_vpopcntdq() -> bool:

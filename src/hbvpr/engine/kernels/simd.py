@@ -1,6 +1,6 @@
 """Explicit 16-lane vector code for numba (LLVM IR) for what the loop vectorizer does not find by itself:
-the float conv's and the depthwise's register blocks, the calibration loops of the ceilings, and
-int32 compare masks.
+the float conv's and the depthwise's register blocks and int32 compare masks (the calibration loops of
+the ceilings are in ``peaks.py``).
 
 LLVM's auto-vectorizer keeps a loop's accumulators in memory when the loop over output channels is
 the vectorized one, so a conv written in numba loads and stores them every few taps. These intrinsics
@@ -15,11 +15,6 @@ build the loops in IR with the accumulators as SSA vector values (registers):
   serves ``pix`` pixels) and broadcasts ``pix`` inputs (each serves ``vecs`` vectors).
 - ``dw_taps(...)``: the depthwise conv's block: up to 12 outputs of one input channel x 32 flat
   positions summed in registers over all taps (its docstring).
-- ``peak_chains(reps, fused)``: ``CHAINS`` independent 16-lane chains of v = v*a + b for reps steps,
-  registers only (``fused``: one FMA per step, else a multiply then an add): the arithmetic ceiling
-  in multiply-accumulates per second, with enough chains to hide the latency on 2 ports.
-- ``peak_popcount(reps)``: ``CHAINS`` chains of s += popcount(s ^ k) on 16 int32 lanes (VPOPCNTD with
-  AVX512-VPOPCNTDQ), registers only: the binary XOR-popcount ceiling (32 binary MACs per lane and step).
 
 Arrays must be C-contiguous float32; the caller keeps every index in range (no bounds checks run here:
 ``conv2d`` and ``depthwise.dw_any_tile`` check their buffers' sizes once before their blocks).
@@ -39,27 +34,15 @@ from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
+from .isa import register_file
+
 LANES = 16  # float32 lanes per vector (AVX-512; LLVM splits them in two on AVX2)
 
 
-def _wide_registers() -> bool:
-    """True when kernels compile for AVX-512 (32 registers of 16 floats), False for AVX2 (16 of 8).
-
-    Register blocks are sized by it: on AVX2 each 16-lane value takes two of the 16 ymm registers.
-    """
-    features = numba_config.CPU_FEATURES
-    if features is None:  # the host's own features (numba's default)
-        try:
-            import llvmlite.binding as llvm
-
-            return bool(llvm.get_host_cpu_features().get("avx512f"))
-        except (RuntimeError, ImportError):  # pragma: no cover
-            return False
-    return "+avx512f" in features.split(",")
-
-
-WIDE = _wide_registers()
-CHAINS = 16  # independent chains in ``peak_chains``
+# Register blocks are sized by the build's register file (``isa.register_file``): WIDE when one register holds
+# a 16-lane value (AVX-512: 32 zmm); otherwise a value takes 16 / lanes registers (AVX2: 2 of 16 ymm; NEON: 4 of
+# 32 q, the same 128 floats in all), and conv2d.py / depthwise.py use their smaller blocks.
+WIDE = register_file().f32_lanes >= LANES
 
 _F32 = ir.FloatType()
 _I64 = ir.IntType(64)
@@ -236,56 +219,6 @@ def dw_taps(typingctx, planes, pos, tap_off, w, col0, acc, row0, li0, outs, vecs
     return sig, codegen
 
 
-@intrinsic
-def peak_chains(typingctx, reps, fused):
-    """Run ``CHAINS`` x 16-lane chains v = v*a + b for reps steps in registers; return a lane sum (float32)."""
-    flag = _literal_flag(fused)
-    if flag is None or not isinstance(reps, types.Integer):
-        return None
-    sig = types.float32(types.int64, fused)
-
-    def codegen(context, builder, signature, args):
-        a = _splat(builder, ir.Constant(_F32, 0.999))
-        b = _splat(builder, ir.Constant(_F32, 0.001))
-        init = [_splat(builder, ir.Constant(_F32, 1.0 + k / 64)) for k in range(CHAINS)]
-        finals = _counted_loop(builder, args[0], init, lambda i, cur: [_mac(builder, b, c, a, flag) for c in cur],
-                               "peak_chains")
-        total = finals[0]
-        for final in finals[1:]:
-            total = builder.fadd(total, final)
-        return builder.extract_element(total, ir.Constant(ir.IntType(32), 0))
-
-    return sig, codegen
-
-
-
-
-
-@intrinsic
-def peak_popcount(typingctx, reps):
-    """Run ``CHAINS`` x 16-lane chains s += popcount(s ^ k) (VPOPCNTD) for reps steps in registers; return
-    a lane sum (int64). Each step of a chain is 16 lanes x 32 binary MACs (XOR, popcount, add)."""
-    if not isinstance(reps, types.Integer):
-        return None
-    sig = types.int64(types.int64)
-
-    def codegen(context, builder, signature, args):
-        ctpop = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VI, [_VI]), "llvm.ctpop.v16i32")
-        key = ir.Constant(_VI, [0x5A5A5A5A ^ (k * 2654435761 & 0xFFFFFFF) for k in range(LANES)])
-        init = [ir.Constant(_VI, [(k * 40503 + q * 97) & 0x7FFFFFFF for q in range(LANES)]) for k in range(CHAINS)]
-
-        def step(i, cur):  # s += popcount(s ^ k): the XOR, popcount and add of a bconv, nothing to hoist
-            return [builder.add(c, builder.call(ctpop, [builder.xor(c, key)])) for c in cur]
-
-        finals = _counted_loop(builder, args[0], init, step, "peak_popcount")
-        total = finals[0]
-        for final in finals[1:]:
-            total = builder.add(total, final)
-        return builder.sext(builder.extract_element(total, ir.Constant(ir.IntType(32), 0)), _I64)
-
-    return sig, codegen
-
-
 def _is_i32_vector_source(a) -> bool:
     return isinstance(a, types.Array) and a.layout == "C" and a.dtype == types.int32
 
@@ -417,18 +350,6 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
                 a = a + planes[at:at + n] * w[t, col0 + m]
             acc[row0 + m, li0:li0 + n] = a
 
-    def peak_popcount(reps):  # noqa: F811
-        """Python twin of ``peak_popcount`` (only for coverage, not a ceiling)."""
-        return sum(bin((i ^ 0x5A5A5A5A) & 0xFFFFFFFF).count("1") for i in range(reps))
-
-    def peak_chains(reps, fused):  # noqa: F811
-        """Python twin of ``peak_chains`` (one chain: only for coverage, not a ceiling)."""
-        v = np.float32(1.0)
-        for _ in range(reps):
-            v = v * np.float32(0.999) + np.float32(0.001)
-        return np.float32(v * CHAINS * LANES)
-
-
     def popc_ge_mask16(f, fo, r, ro, b):  # noqa: F811
         """Return the 16-bit mask of popcount32(b ^ f.flat[fo+i]) >= r.flat[ro+i]."""
         x = (f.ravel()[fo:fo + 16].astype(np.int64) ^ int(b)) & 0xFFFFFFFF
@@ -446,4 +367,4 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
         return np.int32(sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i]))
 
 
-__all__ = ["CHAINS", "LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "peak_chains", "peak_popcount", "popc_ge_mask16", "popc_ge_words"]
+__all__ = ["LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "popc_ge_mask16", "popc_ge_words"]
