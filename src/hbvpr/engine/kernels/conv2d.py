@@ -24,8 +24,11 @@ from numba import prange
 from .jit import pkernel
 from .simd import LANES, WIDE, conv_taps
 
-PIX = 8 if WIDE else 6  # output pixels per register block (``simd.conv_taps``)
-VECS = 3 if WIDE else 1  # 16-lane vectors of output channels per block (AVX2: a vector is two ymm)
+# Register block (``simd.conv_taps``), sized by the register file (``isa.register_file``): pix x vecs sums +
+# vecs weight vectors + 1 broadcast. AVX-512 (a 16-lane value in one of 32 zmm): 24 + 3 + 1 = 28 zmm; AVX2 (two
+# of 16 ymm each): 12 + 2 + 1 = 15 ymm; NEON (four of 32 q each): 24 + 4 + 1 = 29 q.
+PIX = 8 if WIDE else 6  # output pixels per register block
+VECS = 3 if WIDE else 1  # 16-lane vectors of output channels per block
 BLOCK_CH = VECS * LANES  # output channels per block (48; 16 on AVX2)
 
 

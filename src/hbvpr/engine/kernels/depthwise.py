@@ -17,7 +17,9 @@ from .jit import FLT_MIN, JIT, pkernel
 from .simd import LANES, WIDE, dw_taps
 
 DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
-DW_OUTS = 12 if WIDE else 6  # outputs per register block (AVX-512: 12 x 2 vectors; AVX2: 6 x 1)
+# outputs per register block (outs x vecs sums + vecs inputs + 1 broadcast weight): AVX-512 12 x 2 = 27 of 32 zmm;
+# AVX2 6 x 1 = 15 of 16 ymm (a 16-lane value is two); NEON 6 x 1 = 29 of 32 q (a 16-lane value is four)
+DW_OUTS = 12 if WIDE else 6
 DW_VECS = 2 if WIDE else 1  # 16-position vectors per register block
 
 
