@@ -15,9 +15,9 @@ from .base import Backend, SearchParams
 BACKENDS: dict[str, str] = {
     "exact": "hbvpr.maps.backends.exact:ExactBackend",
     "twostage": "hbvpr.maps.backends.twostage:TwoStageBackend",
-    "faiss-flat": "hbvpr.maps.backends.faiss:FaissFlatBackend",
-    "faiss-hnsw": "hbvpr.maps.backends.faiss:FaissHNSWBackend",
-    "faiss-ivf": "hbvpr.maps.backends.faiss:FaissIVFBackend",
+    "faiss-flat": "hbvpr.maps.backends.faiss_index:FaissFlatBackend",
+    "faiss-hnsw": "hbvpr.maps.backends.faiss_index:FaissHNSWBackend",
+    "faiss-ivf": "hbvpr.maps.backends.faiss_index:FaissIVFBackend",
     "milvus": "hbvpr.maps.backends.milvus:MilvusBackend",
 }
 

@@ -114,3 +114,65 @@ def order_results(ids: np.ndarray, hamming: np.ndarray, k: int, n_bits: int) -> 
     out_d = np.take_along_axis(hamming, order, 1)
     out_i = np.where(out_d > n_bits, -1, out_i)
     return pad_results(out_i, out_d, k, n_bits)
+
+
+class LocalBackend:
+    """Shared parts of the in-process backends: ``save``/``load`` through ``to_bytes``/``from_bytes``.
+
+    Additions to the protocol that ``map.Map`` uses when a backend has them (all optional):
+    ``params`` (dict: the build options, stored in the map's manifest), ``to_bytes()`` /
+    ``from_bytes(data, n_bits, **params)`` (the map file embeds the bytes instead of a separate file),
+    ``attach(source)`` (the backend reads full-length codes from the map's own segments instead of
+    keeping a copy: ``source.code_blocks(start, stop)`` yields (first_id, codes) with ids = positions,
+    ``source.codes(ids)`` gathers).
+    """
+
+    kind = "local"
+    n_bits = 0
+    params: dict = {}
+
+    def to_bytes(self) -> bytes:
+        """Return the backend's state as bytes (``from_bytes`` reads them back)."""
+        raise NotImplementedError
+
+    @classmethod
+    def from_bytes(cls, data: bytes, n_bits: int, **params):
+        """Return the backend saved by ``to_bytes``."""
+        raise NotImplementedError
+
+    def save(self, path) -> None:
+        """Write ``to_bytes()`` to ``path`` atomically."""
+        from ...fileio import write_bytes
+
+        write_bytes(path, self.to_bytes())
+
+    @classmethod
+    def load(cls, path, n_bits: int, **params):
+        """Return the backend written by ``save``; HbvprError when the file cannot be read."""
+        try:
+            with open(path, "rb") as fh:
+                data = fh.read()
+        except OSError as exc:
+            raise HbvprError(f"cannot read the {cls.kind} backend file {path}: {exc.strerror or exc}") from None
+        return cls.from_bytes(data, int(n_bits), **params)
+
+
+def npz_bytes(**arrays) -> bytes:
+    """Return arrays as the bytes of an uncompressed .npz (no pickles)."""
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def npz_arrays(data: bytes, names: tuple, what: str) -> dict:
+    """Return the named arrays of ``npz_bytes`` output; HbvprError naming ``what`` when they are missing."""
+    import io
+    import zipfile
+
+    try:
+        with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as z:
+            return {n: z[n] for n in names}
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile) as exc:
+        raise HbvprError(f"the {what} backend data cannot be read: {exc}") from None

@@ -1,0 +1,184 @@
+"""``twostage``: an exact scan of short codes, then an exact full-length re-rank of the best R places.
+
+Short code: ``short_bits`` (256 or 512; a multiple of 64) bits chosen from the full code by variance
+rank: over a sample of the codes given to ``build`` (``train_n`` places, evenly spaced), bit b's
+frequency p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in
+ascending bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
+so places added later get the same short code.
+
+Search of query q (``k`` results, ``R = max(k, rerank)``):
+1. ``d_s(q, r) = hamming(short(q), short(r))`` over every place; the R places with the smallest ``d_s``
+   (ties to the lower position; histogram selection, ``vpr.hamming.topr_small``);
+2. their full codes' exact Hamming distances; the k best by (hamming asc, id asc).
+Exact when R is the number of places; otherwise a place whose short distance is not among the R
+smallest is missed (recall against ``exact`` rises with R: ``hbvpr benchmark --map-search`` reports it).
+Full codes for step 2 come from the map's segments (``attach``) or, used on its own, from a copy.
+Memory: ``short_bits / 8`` bytes per place (+ 8 for the ids; + the full codes when not attached).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numba import njit, prange
+
+from ...errors import HbvprError
+from ...vpr import hamming
+from .base import (LocalBackend, SearchParams, check_codes, check_ids, check_k, npz_arrays, npz_bytes,
+                   order_results, pad_results)
+
+
+@njit(parallel=True, cache=True)
+def _gather_bits(codes, byte_index, shift, out):
+    """out[i, j] bit b = bit (j*8+b) of the selection of code i: ``(codes[i, byte_index[t]] >> shift[t]) & 1``."""
+    for i in prange(codes.shape[0]):
+        for j in range(out.shape[1]):
+            v = 0
+            for b in range(8):
+                t = j * 8 + b
+                v |= ((codes[i, byte_index[t]] >> shift[t]) & 1) << b
+            out[i, j] = v
+
+
+def variance_ranked_bits(codes_bits: np.ndarray, short_bits: int, train_n: int) -> np.ndarray:
+    """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)`` over ``train_n`` evenly spaced codes."""
+    n = len(codes_bits)
+    rows = np.unique(np.linspace(0, n - 1, min(n, int(train_n))).astype(np.int64)) if n else np.zeros(0, np.int64)
+    ones = np.zeros(codes_bits.shape[1] * 8, np.int64)
+    for a in range(0, len(rows), 4096):
+        ones += np.unpackbits(np.asarray(codes_bits[rows[a : a + 4096]]), axis=1, bitorder="little").sum(0, dtype=np.int64)
+    p = ones / max(len(rows), 1)
+    score = p * (1.0 - p)
+    order = np.lexsort((np.arange(len(score)), -score))  # largest variance first, ties to the lower bit
+    return np.sort(order[:short_bits]).astype(np.int64)
+
+
+class TwoStageBackend(LocalBackend):
+    """Short-code scan + exact re-rank (see the module docstring)."""
+
+    kind = "twostage"
+    DEFAULTS = {"short_bits": 512, "rerank": 1024, "train_n": 65536}
+
+    def __init__(self, n_bits: int, short_bits: int | None = None, rerank: int | None = None,
+                 train_n: int | None = None):
+        self.n_bits = int(n_bits)
+        given = {"short_bits": short_bits, "rerank": rerank, "train_n": train_n}
+        self.params = {**self.DEFAULTS, **{k: int(v) for k, v in given.items() if v is not None}}
+        sb = self.params["short_bits"]
+        if sb < 64 or sb % 64 or sb > self.n_bits:
+            raise HbvprError(f"twostage short_bits must be a multiple of 64 in [64, {self.n_bits}], got {sb}")
+        if self.params["rerank"] < 1:
+            raise HbvprError(f"twostage rerank must be >= 1, got {self.params['rerank']}")
+        self.bits = None  # int64 [short_bits]: the selected bit positions
+        self._short = np.zeros((0, sb // 8), np.uint8)
+        self._ids = np.zeros(0, np.int64)
+        self._codes = np.zeros((0, self.n_bits // 8), np.uint8)
+        self._n = 0
+        self._source = None
+        self.build_s = 0.0
+
+    def attach(self, source) -> None:
+        """Re-rank with ``source.codes(ids)`` (ids = positions) instead of a copy of the full codes."""
+        self._source = source
+
+    def short_codes(self, codes_bits: np.ndarray) -> np.ndarray:
+        """Return uint8 [n, short_bits / 8]: the selected bits of codes uint8 [n, n_bits / 8], packed LSB first."""
+        if self.bits is None:
+            raise HbvprError("the twostage backend has no bit selection yet: build it first")
+        out = np.empty((len(codes_bits), len(self.bits) // 8), np.uint8)
+        if len(codes_bits):
+            _gather_bits(np.ascontiguousarray(codes_bits), self.bits >> 3, (self.bits & 7).astype(np.uint8), out)
+        return out
+
+    def build(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
+        """Learn the bit selection from ``codes_bits`` uint8 [n, n_bits / 8], then index them under ``ids``."""
+        t0 = time.perf_counter()
+        codes_bits = check_codes(codes_bits, self.n_bits)
+        self.bits = variance_ranked_bits(codes_bits, self.params["short_bits"], self.params["train_n"])
+        self._n = 0
+        self.add(codes_bits, ids)
+        self.build_s = time.perf_counter() - t0
+
+    def _grow(self, need: int) -> None:
+        if need > len(self._short):
+            cap = max(need, 2 * len(self._short), 1024)
+            for name in ("_short", "_ids") + (("_codes",) if self._source is None else ()):
+                old = getattr(self, name)
+                new = np.zeros((cap, *old.shape[1:]), old.dtype)
+                new[: self._n] = old[: self._n]
+                setattr(self, name, new)
+
+    def add(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
+        """Insert codes uint8 [n, n_bits / 8] under ids int64 [n] (the first call learns the selection)."""
+        codes_bits = check_codes(codes_bits, self.n_bits)
+        ids = check_ids(ids, len(codes_bits))
+        if self.bits is None:
+            self.build(codes_bits, ids)
+            return
+        need = self._n + len(codes_bits)
+        self._grow(need)
+        for a in range(0, len(codes_bits), 65536):
+            part = codes_bits[a : a + 65536]
+            self._short[self._n + a : self._n + a + len(part)] = self.short_codes(part)
+        self._ids[self._n : need] = ids
+        if self._source is None:
+            self._codes[self._n : need] = codes_bits
+        self._n = need
+
+    def _full(self, pos: np.ndarray) -> np.ndarray:
+        if self._source is not None:
+            return self._source.codes(pos)
+        return self._codes[pos]
+
+    def search(self, query_bits: np.ndarray, k: int, params: SearchParams | None = None):
+        """Return (ids int64 [q, k], hamming int64 [q, k]) by (hamming asc, id asc); missing: -1, n_bits + 1."""
+        query_bits = check_codes(query_bits, self.n_bits, "queries")
+        k = check_k(k)
+        rerank = (params.rerank if params is not None and params.rerank is not None else self.params["rerank"])
+        if rerank < 1:
+            raise HbvprError(f"twostage rerank must be >= 1, got {rerank}")
+        r = min(max(k, int(rerank)), self._n)
+        q = len(query_bits)
+        if r == 0:
+            return pad_results(np.zeros((q, 0), np.int64), np.zeros((q, 0), np.int64), k, self.n_bits)
+        cand, _ = hamming.topr_small(self.short_codes(query_bits), self._short[: self._n], r)
+        out_i = np.empty((q, r), np.int64)
+        out_d = np.empty((q, r), np.int64)
+        for qi in range(q):
+            pos = cand[qi]
+            out_i[qi] = self._ids[pos]
+            out_d[qi] = hamming.hamming_row(query_bits[qi], self._full(pos))
+        return order_results(out_i, out_d, k, self.n_bits)
+
+    def to_bytes(self) -> bytes:
+        """Return the selection, short codes and ids (+ the full codes when not attached to a map)."""
+        arrays = {"bits": np.zeros(0, np.int64) if self.bits is None else self.bits,
+                  "short": self._short[: self._n], "ids": self._ids[: self._n]}
+        if self._source is None:
+            arrays["codes"] = self._codes[: self._n]
+        return npz_bytes(**arrays)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, n_bits: int, **params) -> "TwoStageBackend":
+        """Return the backend saved by ``to_bytes`` (attach it to its map when it holds no full codes)."""
+        out = cls(n_bits, **params)
+        arrays = npz_arrays(data, ("bits", "short", "ids"), cls.kind)
+        bits, short, ids = arrays["bits"].astype(np.int64), arrays["short"], arrays["ids"].astype(np.int64)
+        if len(bits) != out.params["short_bits"] or short.shape != (len(ids), len(bits) // 8) or \
+                (len(bits) and (bits.min() < 0 or bits.max() >= n_bits)):
+            raise HbvprError("the twostage backend data do not fit its parameters (corrupt map?)")
+        out.bits, out._short, out._ids, out._n = bits, short, ids, len(ids)
+        try:
+            out._codes = npz_arrays(data, ("codes",), cls.kind)["codes"]
+        except HbvprError:
+            out._codes = np.zeros((0, n_bits // 8), np.uint8)
+        return out
+
+    def stats(self) -> dict:
+        """Return {"kind", "n", "build_s", "memory_bytes" (short codes + ids [+ full copy]), "params"}."""
+        held = self._n * (self.params["short_bits"] // 8 + 8)
+        if self._source is None:
+            held += self._n * self.n_bits // 8
+        return {"kind": self.kind, "n": self._n, "build_s": self.build_s, "memory_bytes": int(held),
+                "params": dict(self.params)}

@@ -1,0 +1,272 @@
+"""The one Hamming kernel: packed sign codes, distances, batched top-k and top-R selection, in numba.
+
+Codes are uint8 [n, code_bytes] (``code_bytes`` a multiple of 8, LSB-first sign bits, pad bits 0) read as
+uint64 words [n, code_bytes / 8]; ``hamming = sum_w popcount(q_w XOR c_w)`` (LLVM ctpop). Similarity
+``S = f32(D - 2 * hamming) / f32(D)`` in [-1, 1] (D = number of bits): exact in float32 (integers below
+2**24), so ranks and scores are those of ``x . y / D`` with x, y in {-1, +1}^D.
+
+Every Hamming distance in hbvpr comes from here: evaluate's binary matching (``vpr.matching``), the map
+backends ``exact`` and ``twostage`` (``maps.backends``), the loop closer's rows.
+
+- :func:`topk`: Q queries at once; places are split into blocks of ``BLOCK_PLACES`` (prange over blocks);
+  inside a block the queries go in tiles of 4 against each place, so a place's code is read once per 4
+  queries from L1 and the block once per tile from L2: the codes stream from memory once per call, not
+  once per query. Each (query, block) keeps its k best (no allocation per place), then the blocks' lists
+  are merged. Memory O(Q * n_blocks * k). Order: distance ascending, ties to the lower index.
+- :func:`topr_small`: for short codes and large R (twostage's first stage): each query's distances go
+  into a row and a histogram of distances, the R-th smallest distance t is read off the histogram, and
+  the places with distance < t, then those with distance == t in index order, are taken: O(n) per
+  query whatever R.
+- :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import config as numba_config
+from numba import njit, prange, types
+from numba.extending import intrinsic
+
+_NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
+BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
+QUERY_TILE = 4
+TOPK_CHUNKS = 64  # top-k: at most this many runs of places (one per thread), each with its own k best
+ABANDON_WORDS = 48  # top-k: a place's partial distance is checked against the k-th best every 3,072 bits
+
+
+@intrinsic
+def _popcount64(typingctx, x):
+    """Return popcount of a 64-bit integer as int64 (LLVM ctpop)."""
+    if not isinstance(x, types.Integer):
+        return None
+    sig = types.int64(x)
+
+    def codegen(context, builder, signature, args):
+        v = args[0]
+        if x.bitwidth < 64:
+            v = builder.zext(v, ir.IntType(64))
+        return builder.ctpop(v)
+
+    return sig, codegen
+
+
+if numba_config.DISABLE_JIT:  # pure-Python fallback
+
+    def _popcount64(x):  # noqa: F811
+        """Return popcount of x as int."""
+        return bin(int(x) & 0xFFFFFFFFFFFFFFFF).count("1")
+
+
+@njit(cache=True, inline="always")
+def _dist(q, codes, i):
+    d = 0
+    for w in range(codes.shape[1]):
+        d += _popcount64(q[w] ^ codes[i, w])
+    return d
+
+
+@njit(cache=True, inline="always")
+def _dist4(queries, t, codes, i, th0, th1, th2, th3):
+    d0 = 0
+    d1 = 0
+    d2 = 0
+    d3 = 0
+    n_w = codes.shape[1]
+    full = n_w - n_w % ABANDON_WORDS
+    for a in range(0, full, ABANDON_WORDS):
+        for w in range(a, a + ABANDON_WORDS):
+            c = codes[i, w]
+            d0 += _popcount64(queries[t, w] ^ c)
+            d1 += _popcount64(queries[t + 1, w] ^ c)
+            d2 += _popcount64(queries[t + 2, w] ^ c)
+            d3 += _popcount64(queries[t + 3, w] ^ c)
+        if d0 >= th0 and d1 >= th1 and d2 >= th2 and d3 >= th3:
+            return d0, d1, d2, d3  # no query of the tile can take this place: its partial distances lose
+    for w in range(full, n_w):
+        c = codes[i, w]
+        d0 += _popcount64(queries[t, w] ^ c)
+        d1 += _popcount64(queries[t + 1, w] ^ c)
+        d2 += _popcount64(queries[t + 2, w] ^ c)
+        d3 += _popcount64(queries[t + 3, w] ^ c)
+    return d0, d1, d2, d3
+
+
+@njit(cache=True, inline="always")
+def _dist_below(q, codes, i, th):
+    d = 0
+    n_w = codes.shape[1]
+    full = n_w - n_w % ABANDON_WORDS
+    for a in range(0, full, ABANDON_WORDS):
+        for w in range(a, a + ABANDON_WORDS):
+            d += _popcount64(q[w] ^ codes[i, w])
+        if d >= th:
+            return d
+    for w in range(full, n_w):
+        d += _popcount64(q[w] ^ codes[i, w])
+    return d
+
+
+@njit(cache=True, inline="always")
+def _insert(dd, ii, d, i):
+    k = dd.shape[0]
+    if d < dd[k - 1]:
+        j = k - 1
+        while j > 0 and dd[j - 1] > d:
+            dd[j] = dd[j - 1]
+            ii[j] = ii[j - 1]
+            j -= 1
+        dd[j] = d
+        ii[j] = i
+
+
+@njit(parallel=True, cache=True)
+def _topk_chunks(queries, codes, block, out_d, out_i):
+    n = codes.shape[0]
+    n_q = queries.shape[0]
+    n_chunks = out_d.shape[1]
+    k = out_d.shape[2]
+    for ch in prange(n_chunks):
+        for qi in range(n_q):
+            for j in range(k):
+                out_d[qi, ch, j] = 2147483647
+                out_i[qi, ch, j] = -1
+        for a in range(n * ch // n_chunks, n * (ch + 1) // n_chunks, block):
+            e = min(n * (ch + 1) // n_chunks, a + block)
+            t = 0
+            while t + QUERY_TILE <= n_q:
+                for i in range(a, e):
+                    d0, d1, d2, d3 = _dist4(queries, t, codes, i, out_d[t, ch, k - 1], out_d[t + 1, ch, k - 1],
+                                            out_d[t + 2, ch, k - 1], out_d[t + 3, ch, k - 1])
+                    _insert(out_d[t, ch], out_i[t, ch], d0, i)
+                    _insert(out_d[t + 1, ch], out_i[t + 1, ch], d1, i)
+                    _insert(out_d[t + 2, ch], out_i[t + 2, ch], d2, i)
+                    _insert(out_d[t + 3, ch], out_i[t + 3, ch], d3, i)
+                t += QUERY_TILE
+            for qi in range(t, n_q):
+                q = queries[qi]
+                for i in range(a, e):
+                    _insert(out_d[qi, ch], out_i[qi, ch], _dist_below(q, codes, i, out_d[qi, ch, k - 1]), i)
+
+
+@njit(parallel=True, cache=True)
+def _rows(queries, codes, out):
+    n_q = queries.shape[0]
+    n_tiles = n_q // QUERY_TILE
+    n = codes.shape[0]
+    n_chunks = max(1, min(256, n // 256))
+    for ch in prange(n_chunks):
+        a = n * ch // n_chunks
+        e = n * (ch + 1) // n_chunks
+        for tt in range(n_tiles):
+            t = tt * QUERY_TILE
+            for i in range(a, e):
+                d0, d1, d2, d3 = _dist4(queries, t, codes, i, _NEVER, _NEVER, _NEVER, _NEVER)
+                out[t, i] = d0
+                out[t + 1, i] = d1
+                out[t + 2, i] = d2
+                out[t + 3, i] = d3
+        for qi in range(n_tiles * QUERY_TILE, n_q):
+            q = queries[qi]
+            for i in range(a, e):
+                out[qi, i] = _dist(q, codes, i)
+
+
+@njit(parallel=True, cache=True)
+def _topr(queries, codes, r, max_d, out_i, out_d):
+    n = codes.shape[0]
+    for qi in prange(queries.shape[0]):
+        q = queries[qi]
+        row = np.empty(n, np.int32)
+        hist = np.zeros(max_d + 2, np.int64)
+        for i in range(n):
+            d = _dist(q, codes, i)
+            row[i] = d
+            hist[d] += 1
+        below = 0
+        t = 0
+        while t <= max_d and below + hist[t] < r:
+            below += hist[t]
+            t += 1
+        ties = r - below  # places at distance t taken, in index order
+        j = 0
+        for i in range(n):
+            d = row[i]
+            if d < t or (d == t and ties > 0):
+                if d == t:
+                    ties -= 1
+                out_i[qi, j] = i
+                out_d[qi, j] = d
+                j += 1
+        while j < r:
+            out_i[qi, j] = -1
+            out_d[qi, j] = max_d + 1
+            j += 1
+
+
+def as_words(codes_bits: np.ndarray) -> np.ndarray:
+    """Return uint64 words [n, code_bytes / 8] viewing packed codes uint8 [n, code_bytes] (no copy if possible)."""
+    arr = np.ascontiguousarray(np.asarray(codes_bits, dtype=np.uint8))
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    return arr.view(np.uint64)
+
+
+def similarity_from_distance(dist: np.ndarray, n_bits: int) -> np.ndarray:
+    """Return float32 ``S = f32(D - 2 * dist) / f32(D)`` for int Hamming distances ``dist``."""
+    return (np.float32(n_bits) - np.float32(2.0) * dist.astype(np.float32)) / np.float32(n_bits)
+
+
+def hamming_rows(query_bits: np.ndarray, codes_bits: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Return int32 [Q, n]: Hamming distances of packed queries uint8 [Q, W] to codes uint8 [n, W]."""
+    queries, codes = as_words(query_bits), as_words(codes_bits)
+    out = np.empty((len(queries), len(codes)), np.int32) if out is None else out
+    if len(queries) and len(codes):
+        _rows(queries, codes, out)
+    return out
+
+
+def hamming_row(query_bits: np.ndarray, codes_bits: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Return int32 [n]: Hamming distances of one packed query uint8 [W] to codes uint8 [n, W]."""
+    codes = as_words(codes_bits)
+    out = np.empty(len(codes), np.int32) if out is None else out
+    if len(codes):
+        _rows(as_words(query_bits)[:1], codes, out[None, :])
+    return out
+
+
+def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BLOCK_PLACES):
+    """Return (dist int32 [Q, k'], index int64 [Q, k']) of the k nearest codes, k' = min(k, n).
+
+    ``query_bits`` uint8 [Q, W], ``codes_bits`` uint8 [n, W]; ordered by distance ascending, ties by
+    index ascending (blocked, see the module docstring).
+    """
+    queries, codes = as_words(query_bits), as_words(codes_bits)
+    n = len(codes)
+    k_eff = min(int(k), n)
+    if k_eff <= 0 or len(queries) == 0:
+        return np.zeros((len(queries), 0), np.int32), np.zeros((len(queries), 0), np.int64)
+    n_chunks = max(1, min(TOPK_CHUNKS, numba.get_num_threads(), n // max(int(block), 4 * k_eff)))
+    out_d = np.empty((len(queries), n_chunks, k_eff), np.int32)
+    out_i = np.empty((len(queries), n_chunks, k_eff), np.int64)
+    _topk_chunks(queries, codes, int(block), out_d, out_i)
+    out_d = out_d.reshape(len(queries), -1)
+    out_i = out_i.reshape(len(queries), -1)
+    order = np.argsort(out_d, axis=1, kind="stable")[:, :k_eff]  # chunks in index order: stable = ties by index
+    return np.take_along_axis(out_d, order, 1), np.take_along_axis(out_i, order, 1)
+
+
+def topr_small(query_bits: np.ndarray, codes_bits: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (index int64 [Q, R], dist int32 [Q, R]): the R nearest codes per query in index order.
+
+    The set is that of :func:`topk` (distance, then lower index); within it places are in index order.
+    Missing places (R > n) are index -1, distance ``W * 8 + 1``. Histogram selection (module docstring).
+    """
+    queries, codes = as_words(query_bits), as_words(codes_bits)
+    r = int(r)
+    out_i = np.empty((len(queries), r), np.int64)
+    out_d = np.empty((len(queries), r), np.int32)
+    if len(queries):
+        _topr(queries, codes, r, codes.shape[1] * 64, out_i, out_d)
+    return out_i, out_d
