@@ -40,13 +40,14 @@ def test_hnsw_persisted_and_extended(tmp_path):
     path = tmp_path / "a.hbmap"
     m.save(path)
     o = Map.open(path)
-    assert o.index is not None and o.index.kind == "faiss-hnsw" and o.index.n == 500 and o.index.params["M"] == 16
+    assert o.backend is not None and o.backend.kind == "faiss-hnsw" and o.backend.stats()["n"] == 500
+    assert o.backend.params["M"] == 16
     extra = _clustered(100, seed=5)
     o.add_codes(extra.codes(np.arange(100)))
     _, ids = o.search_bits(extra.codes(np.arange(100)), 1)  # synced before the search
     assert (ids[:, 0] == np.arange(500, 600)).mean() >= 0.95
     o.append_to()
     r = Map.open(path)
-    assert r.index.n == 600 and len(r) == 600
+    assert r.backend.stats()["n"] == 600 and len(r) == 600
     _, ids = r.search_bits(r.codes([3]), 5, stop=400)
     assert ids.max() < 400

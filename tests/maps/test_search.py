@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from maps_helpers import synthetic_map
 
-from hbvpr.maps import search
+from hbvpr.vpr import hamming
 from hbvpr.maps.loop import LoopCloser
 from hbvpr.vpr.matching import hamming_distance
 from hbvpr.vpr.sequence import sequence_similarity
@@ -24,7 +24,7 @@ def test_topk_equals_naive_with_ties(n, block):
     codes = rng.integers(0, 256, (n, 1152), dtype=np.uint8)
     codes[n // 2 :: 3] = codes[0]  # many exact ties: lower index first
     q = np.concatenate([codes[:2] ^ (rng.random((2, 1152)) < 0.02).astype(np.uint8), codes[:1]])
-    d, i = search.topk(q, codes, 7, block=block)
+    d, i = hamming.topk(q, codes, 7, block=block)
     nd, ni = _naive_topk(q, codes, 7, 9216)
     np.testing.assert_array_equal(d, nd)
     np.testing.assert_array_equal(i, ni)

@@ -37,7 +37,7 @@ def test_codes_are_memory_mapped(tmp_path):
     m = synthetic_map(50)
     m.save(tmp_path / "a.hbmap")
     o = Map.open(tmp_path / "a.hbmap")
-    block = o._segments[0].codes
+    block = o.places.segments[0].codes
     assert isinstance(block.base, np.memmap) or isinstance(block, np.memmap)
     assert not block.flags.writeable
 

@@ -38,6 +38,7 @@ import numpy as np
 from ..errors import HbvprError
 from .describe import frame_meta, pack_codes, as_rgb, describe_batch
 from . import search
+from ..vpr.hamming import similarity_from_distance
 
 STATUSES = ("loop", "new_place", "too_recent", "low_score", "inconsistent")
 
@@ -121,7 +122,7 @@ class LoopCloser:
         n = len(m)
         self._grow(n)
         slot = self._seen % self.sequence
-        single = search.similarity_from_distance(m.hamming_row(code_bits, n, self._dist), m.n_bits)
+        single = similarity_from_distance(m.hamming_row(code_bits, n, self._dist), m.n_bits)
         with search.numba_threads(m.threads):
             self._ring[slot, :n] = contrast_row(single, self.contrast)
         self._seen += 1

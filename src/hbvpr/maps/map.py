@@ -1,13 +1,14 @@
-"""``Map``: a persistent place map (codes, optional floats, metadata, model identity, threshold, index).
+"""``Map``: a persistent place map (codes, optional floats, metadata, model identity, threshold, backend).
 
 >>> m = Map.create("HB12-FN", threads=1)
 >>> ids = m.add(["a.jpg", rgb_uint8])                 # paths, RGB uint8 arrays or source Frames
 >>> hits = m.query(rgb_uint8, k=5)                    # [Match(id, score, meta), ...], best first
 >>> m.save("office.hbmap"); m = Map.open("office.hbmap"); m.add(more); m.append_to()
 
-Places have ids 0, 1, 2, ... in the order they were added. Scores are the binary similarity
-``1 - 2 * hamming / D`` (``search.py``). Saved places live in read-only memory-mapped segments (one per
-save/append); new places in a growing in-memory buffer until ``append_to`` writes them as a new segment.
+The facade over three parts: the places (``segments.SegmentStore``: ids 0, 1, 2, ... in the order added,
+saved places memory-mapped, new ones buffered until ``append_to``), the describer (``describe``), and
+search through a backend (``maps.backends``: the map's stored one, or ``exact`` attached to the places).
+Scores are the binary similarity ``1 - 2 * hamming / D`` (``vpr.hamming``). Persistence: ``persist``.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
-from . import search
+from ..vpr.hamming import similarity_from_distance
+from . import backends
+from .backends.base import SearchParams
 from .describe import check_identity, identity_of, iter_described, load_describer
-
-INDEX_KINDS = ("exact", "faiss-hnsw", "faiss-flat")
+from .segments import SegmentStore
 
 
 @dataclass
@@ -34,27 +36,12 @@ class Match:
     meta: dict
 
 
-class _Segment:
-    """Places ``first_id .. first_id + n - 1``: codes uint8 [n, W], floats float32 [n, D] or None, metadata."""
-
-    def __init__(self, first_id: int, codes, floats=None, meta_rows=None, meta_loader=None):
-        self.first_id, self.codes, self.floats = first_id, codes, floats
-        self._rows, self._loader = meta_rows, meta_loader
-
-    @property
-    def n(self) -> int:
-        return len(self.codes)
-
-    def rows(self) -> list:
-        if self._rows is None:
-            columns = self._loader()
-            names = list(columns)
-            self._rows = [{k: columns[k][i] for k in names if columns[k][i] is not None} for i in range(self.n)]
-        return self._rows
-
-
 class Map:
-    """A place map (see the module docstring). Create with ``Map.create`` or ``Map.open``."""
+    """A place map (see the module docstring). Create with ``Map.create`` or ``Map.open``.
+
+    Public state that ``persist`` reads and sets: ``places`` (the SegmentStore), ``n_saved`` (places already
+    in the file at ``path``), ``settings_changed`` (threshold or backend changed since the last write).
+    """
 
     def __init__(self, identity: dict, n_bits: int, *, threads: int = 1, float_descriptors: bool = False,
                  describer=None, path: Path | None = None):
@@ -64,15 +51,12 @@ class Map:
         self.path = path
         self.threshold: float | None = None
         self.calibration: dict | None = None
+        self.places = SegmentStore(self.code_bytes, self.float_descriptors)
+        self.n_saved = 0
+        self.settings_changed = False
+        self.backend = None  # the stored search backend (maps.backends), None = exact scan of the places
         self._describer = describer
-        self._segments: list[_Segment] = []
-        self._n_saved = 0  # places already in the file at self.path
-        self._buf_codes = np.zeros((0, self.code_bytes), np.uint8)
-        self._buf_floats = None
-        self._buf_meta: list[dict] = []
-        self._buf_n = 0
-        self.index = None  # a maps.index.FaissIndex or None
-        self._dirty_settings = False
+        self._in_memory: dict = {}  # backends made for a search by name, not stored: kind -> Backend
 
     # -- construction ---------------------------------------------------------------------------------
     @classmethod
@@ -106,42 +90,24 @@ class Map:
 
     # -- contents -------------------------------------------------------------------------------------
     def __len__(self) -> int:
-        return sum(s.n for s in self._segments) + self._buf_n
+        return len(self.places)
 
     @property
     def n_places(self) -> int:
         """Number of places."""
-        return len(self)
+        return len(self.places)
 
     def code_blocks(self, stop: int | None = None):
         """Yield (first_id, codes uint8 [n, W]) blocks covering places [0, stop) in id order."""
-        stop = len(self) if stop is None else min(int(stop), len(self))
-        for seg in self._segments:
-            if seg.first_id >= stop:
-                return
-            yield seg.first_id, seg.codes[: stop - seg.first_id]
-        first = len(self) - self._buf_n
-        if stop > first:
-            yield first, self._buf_codes[: stop - first]
+        return self.places.code_blocks(0, stop)
 
     def codes(self, ids) -> np.ndarray:
         """Return uint8 [len(ids), W]: the codes of the given place ids."""
-        ids = np.asarray(ids, np.int64)
-        out = np.empty((len(ids), self.code_bytes), np.uint8)
-        for first, block in self.code_blocks():
-            sel = (ids >= first) & (ids < first + len(block))
-            out[sel] = block[ids[sel] - first]
-        return out
+        return self.places.codes(ids)
 
     def meta(self, place_id: int) -> dict:
         """Return the metadata dict of one place (``path`` or ``video`` + ``frame``, ``timestamp_s``, ...)."""
-        place_id = int(place_id)
-        if not 0 <= place_id < len(self):
-            raise HbvprError(f"no place {place_id} in a map of {len(self)} places")
-        for seg in self._segments:
-            if place_id < seg.first_id + seg.n:
-                return dict(seg.rows()[place_id - seg.first_id])
-        return dict(self._buf_meta[place_id - (len(self) - self._buf_n)])
+        return self.places.meta(place_id)
 
     def add_codes(self, codes_bits: np.ndarray, floats: np.ndarray | None = None, meta=None) -> np.ndarray:
         """Append places from packed codes uint8 [n, W] (+ float32 [n, D]); return their ids int64 [n]."""
@@ -154,24 +120,7 @@ class Map:
             raise HbvprError(f"{len(meta)} metadata rows for {n} places")
         if self.float_descriptors and floats is None:
             raise HbvprError("this map stores float descriptors: add_codes needs floats")
-        need = self._buf_n + n
-        if need > len(self._buf_codes):
-            cap = max(need, 2 * len(self._buf_codes), 64)
-            grown = np.zeros((cap, self.code_bytes), np.uint8)
-            grown[: self._buf_n] = self._buf_codes[: self._buf_n]
-            self._buf_codes = grown
-            if self.float_descriptors:
-                gf = np.zeros((cap, floats.shape[1]), np.float32)
-                if self._buf_floats is not None:
-                    gf[: self._buf_n] = self._buf_floats[: self._buf_n]
-                self._buf_floats = gf
-        first = len(self)
-        self._buf_codes[self._buf_n : need] = codes_bits
-        if self.float_descriptors:
-            self._buf_floats[self._buf_n : need] = floats
-        self._buf_meta.extend(meta)
-        self._buf_n = need
-        return np.arange(first, first + n, dtype=np.int64)
+        return self.places.add(codes_bits, floats, meta)
 
     def add(self, images, meta=None, progress: bool = False) -> np.ndarray:
         """Describe and append images (paths, RGB uint8 arrays, Frames or a source); return ids int64 [n].
@@ -199,51 +148,85 @@ class Map:
         return np.concatenate(ids)
 
     # -- search ---------------------------------------------------------------------------------------
-    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto"):
-        """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) of packed queries uint8 [n_q, W].
+    def search_backend(self, kind: str | None = None, **options):
+        """Return the backend for ``kind``, holding every place (new ones are added first).
 
-        ``stop``: only places with id < stop are candidates. ``backend``: "exact" (numba), "faiss-hnsw" or
-        "faiss-flat" (the map's index, which must exist), "auto" = the map's index if any, else exact.
+        None or "auto": the stored backend, else ``exact``; the stored backend's kind: it; "exact": the
+        exact scan of the places; another kind: one built in memory over the places on first use (kept
+        for the map's lifetime, not saved: ``build_index`` stores one). ``options``: the backend's own
+        (a backend with options is always made anew).
+        """
+        if kind in (None, "auto"):
+            kind = self.backend.kind if self.backend is not None else "exact"
+        if self.backend is not None and kind == self.backend.kind and not options:
+            backend = self.backend
+        elif kind in self._in_memory and not options:
+            backend = self._in_memory[kind]
+        else:
+            backend = backends.get_backend(kind, self.code_bytes * 8, **options)
+            if hasattr(backend, "attach"):
+                backend.attach(self.places)
+            if not options:
+                self._in_memory[kind] = backend
+        return self._sync(backend)
+
+    def _sync(self, backend):
+        have, n = int(backend.stats()["n"]), len(self)
+        if have > n:
+            raise HbvprError(f"the map's {backend.kind} backend holds {have} places, more than the map's {n}")
+        for first, block in self.places.code_blocks(have):
+            backend.add(block, np.arange(first, first + len(block), dtype=np.int64))
+        return backend
+
+    def search(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str | None = None,
+               params: SearchParams | None = None):
+        """Return (ids int64 [n_q, k], hamming int64 [n_q, k]) of packed queries uint8 [n_q, W].
+
+        Ordered by (hamming asc, id asc); missing places: id -1, hamming ``n_bits + 1`` (``backends.base``).
+        ``stop``: only places with id < stop are candidates. ``backend``: see ``search_backend``.
         """
         query_bits = np.atleast_2d(np.asarray(query_bits, np.uint8))
-        stop = len(self) if stop is None else min(int(stop), len(self))
-        if backend == "auto":
-            backend = self.index.kind if self.index is not None else "exact"
-        if backend != "exact":
-            if self.index is None or self.index.kind != backend:
-                raise HbvprError(f"this map has no {backend} index (build it with --index {backend})")
-            self.index.sync(self)
-            dist, ids = self.index.search(query_bits, k, stop, self.threads)
-        else:
-            dist, ids = self._exact(query_bits, k, stop)
-        return search.similarity_from_distance(dist, self.n_bits), ids
+        n = len(self)
+        stop = n if stop is None else max(0, min(int(stop), n))
+        b = self.search_backend(backend)
+        from .search import numba_threads
 
-    def _exact(self, query_bits, k, stop):
-        parts_d, parts_i = [], []
-        with search.numba_threads(self.threads):
-            for first, block in self.code_blocks(stop):
-                d, i = search.topk(query_bits, block, k)
-                parts_d.append(d)
-                parts_i.append(i + first)
-        if not parts_d:
-            return np.zeros((len(query_bits), 0), np.int32), np.zeros((len(query_bits), 0), np.int64)
-        d, i = np.concatenate(parts_d, 1), np.concatenate(parts_i, 1)
-        order = np.argsort(d, axis=1, kind="stable")[:, : min(k, d.shape[1])]
-        return np.take_along_axis(d, order, 1), np.take_along_axis(i, order, 1)
+        with numba_threads(self.threads):
+            ids, dist = b.search(query_bits, int(k) + (n - stop), params)
+        if stop < n:
+            from .backends.base import order_results
+
+            keep = ids < stop
+            ids, dist = order_results(np.where(keep, ids, -1), dist, int(k), self.code_bytes * 8)
+        return ids, dist
+
+    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto",
+                    params: SearchParams | None = None):
+        """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) of packed queries uint8 [n_q, W].
+
+        k' = min(k, candidates): the places ``search`` found (no padding); ``score = 1 - 2 hamming / D``.
+        """
+        ids, dist = self.search(query_bits, k, stop, backend, params)
+        found = int((ids >= 0).sum(1).max()) if ids.size else 0
+        ids, dist = ids[:, :found], dist[:, :found]
+        return similarity_from_distance(dist, self.n_bits), ids
 
     def hamming_row(self, query_bits: np.ndarray, stop: int | None = None, out=None) -> np.ndarray:
-        """Return int32 [stop]: Hamming distances of one packed query to places [0, stop)."""
+        """Return int32 [stop]: Hamming distances of one packed query to places [0, stop) (the whole row)."""
+        from ..vpr.hamming import hamming_row
+        from .search import numba_threads
+
         stop = len(self) if stop is None else min(int(stop), len(self))
         out = np.empty(stop, np.int32) if out is None else out[:stop]
-        with search.numba_threads(self.threads):
+        with numba_threads(self.threads):
             for first, block in self.code_blocks(stop):
-                search.hamming_row(query_bits, block, out[first : first + len(block)])
+                hamming_row(query_bits, block, out[first : first + len(block)])
         return out
 
-    def query(self, image, k: int = 5) -> list[Match]:
+    def query(self, image, k: int = 5, backend: str | None = None) -> list[Match]:
         """Return the k best places for one image (path, RGB uint8 array or Frame), best first."""
         codes, _, _ = next(iter(self.describe([image])))
-        scores, ids = self.search_bits(codes, k)
+        scores, ids = self.search_bits(codes, k, backend=backend)
         return [Match(int(i), float(s), self.meta(int(i))) for s, i in zip(scores[0], ids[0])]
 
     # -- settings and persistence ----------------------------------------------------------------------
@@ -251,19 +234,41 @@ class Map:
         """Store the loop-closure threshold (and the calibration that chose it) with the map."""
         self.threshold = float(threshold)
         self.calibration = calibration
-        self._dirty_settings = True
+        self.settings_changed = True
 
-    def build_index(self, kind: str = "faiss-hnsw", **params) -> None:
-        """Build a faiss binary index over all places (persisted with the map on save/append)."""
+    def build_index(self, kind: str = "faiss-hnsw", **options) -> None:
+        """Build backend ``kind`` over all places and store it with the map (on save/append); "exact": none."""
         if kind == "exact":
-            self.index = None
-        elif kind in INDEX_KINDS:
-            from .index import FaissIndex
-
-            self.index = FaissIndex.build(kind, self, **params)
+            self.backend = None
         else:
-            raise HbvprError(f"unknown index {kind!r} (choose from {', '.join(INDEX_KINDS)})")
-        self._dirty_settings = True
+            self.backend = None
+            self._in_memory.pop(kind, None)
+            backend = backends.get_backend(kind, self.code_bytes * 8, threads=self.threads, **options) \
+                if kind.startswith("faiss") else backends.get_backend(kind, self.code_bytes * 8, **options)
+            if hasattr(backend, "attach"):
+                backend.attach(self.places)
+            self.backend = self._sync(backend)
+        self.settings_changed = True
+
+    def index_state(self):
+        """Return (kind, params, n, data bytes) of the stored backend (all places added first), or None."""
+        if self.backend is None:
+            return None
+        self._sync(self.backend)
+        data = self.backend.to_bytes() if hasattr(self.backend, "to_bytes") else _saved_bytes(self.backend)
+        stats = self.backend.stats()
+        return self.backend.kind, dict(stats.get("params") or {}), int(stats["n"]), data
+
+    def restore_index(self, kind: str, params: dict, n: int, data: bytes) -> None:
+        """Set the stored backend from ``index_state`` output (read from the map file)."""
+        cls = backends.backend_class(kind)
+        backend = cls.from_bytes(data, self.code_bytes * 8, **params) if hasattr(cls, "from_bytes") else \
+            _loaded(cls, data, self.code_bytes * 8)
+        if hasattr(backend, "attach"):
+            backend.attach(self.places)
+        if int(backend.stats()["n"]) != int(n):
+            raise HbvprError(f"the map's {kind} backend holds {backend.stats()['n']} places, expected {n}")
+        self.backend = backend
 
     def save(self, path) -> None:
         """Write the whole map to a new ``.hbmap`` file (atomically replacing ``path``)."""
@@ -282,8 +287,28 @@ class Map:
         return {"path": str(self.path) if self.path else None, "places": len(self), "model": self.identity,
                 "n_bits": self.n_bits, "code_bytes": self.code_bytes, "float_descriptors": self.float_descriptors,
                 "threshold": self.threshold, "calibration": self.calibration,
-                "index": self.index.kind if self.index is not None else "exact",
-                "segments": len(self._segments) + (1 if self._buf_n else 0)}
+                "index": self.backend.kind if self.backend is not None else "exact",
+                "segments": len(self.places.segments) + (1 if self.places.n_pending else 0)}
+
+
+def _saved_bytes(backend) -> bytes:
+    """Return what ``backend.save`` writes (backends without ``to_bytes``, e.g. a remote handle)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="hbvpr-backend-") as tmp:
+        path = Path(tmp) / "backend"
+        backend.save(path)
+        return path.read_bytes()
+
+
+def _loaded(cls, data: bytes, n_bits: int):
+    """Return ``cls.load`` of ``data`` written to a temporary file (backends without ``from_bytes``)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="hbvpr-backend-") as tmp:
+        path = Path(tmp) / "backend"
+        path.write_bytes(data)
+        return cls.load(path, n_bits)
 
 
 def now_iso() -> str:

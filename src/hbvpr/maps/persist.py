@@ -15,7 +15,8 @@ import numpy as np
 
 from ..errors import HbvprError
 from . import store
-from .map import _Segment, now_iso
+from .map import now_iso
+from .segments import Segment
 
 FORMAT_NAME = "hbmap"
 
@@ -53,31 +54,12 @@ def _manifest(m, segments: list[dict], index: dict | None) -> dict:
             "index": index}
 
 
-def _pending(m):
-    """Return (first_id, codes, floats, rows) of the places not yet in a segment, or None."""
-    if m._buf_n == 0:
-        return None
-    n = m._buf_n
-    floats = m._buf_floats[:n] if m.float_descriptors else None
-    return len(m) - n, m._buf_codes[:n], floats, m._buf_meta[:n]
-
-
-def _seal_pending(m) -> None:
-    """Turn the in-memory buffer into an (in-memory) segment after it was written."""
-    pend = _pending(m)
-    if pend is not None:
-        first, codes, floats, rows = pend
-        m._segments.append(_Segment(first, codes.copy(), None if floats is None else floats.copy(), list(rows)))
-        m._buf_codes = np.zeros((0, m.code_bytes), np.uint8)
-        m._buf_floats, m._buf_meta, m._buf_n = None, [], 0
-
-
 def _index_entry(m, writer) -> dict | None:
-    if m.index is None:
+    state = m.index_state()
+    if state is None:
         return None
-    m.index.sync(m)
-    return {"kind": m.index.kind, "params": m.index.params, "n": m.index.n,
-            "blob": writer.write(m.index.serialize()).to_json()}
+    kind, params, n, data = state
+    return {"kind": kind, "params": params, "n": n, "blob": writer.write(np.frombuffer(data, np.uint8)).to_json()}
 
 
 def save_map(m, path: Path) -> None:
@@ -85,16 +67,16 @@ def save_map(m, path: Path) -> None:
 
     def build(writer):
         segments = []
-        for seg in m._segments:
+        for seg in m.places.segments:
             segments.append(_write_segment(writer, seg.first_id, seg.codes, seg.floats, seg.rows()))
-        pend = _pending(m)
+        pend = m.places.pending()
         if pend is not None:
             segments.append(_write_segment(writer, *pend))
         return _manifest(m, segments, _index_entry(m, writer))
 
     store.write_new(path, build)
-    _seal_pending(m)
-    m.path, m._n_saved, m._dirty_settings = path, len(m), False
+    m.places.seal_pending()
+    m.path, m.n_saved, m.settings_changed = path, len(m), False
 
 
 def append_map(m, path: Path | None) -> None:
@@ -108,19 +90,19 @@ def append_map(m, path: Path | None) -> None:
         old = la.published.manifest
         if old.get("model") != m.identity:
             raise HbvprError(f"map {path} was built with another model than this map")
-        if int(old.get("places", -1)) != m._n_saved:
+        if int(old.get("places", -1)) != m.n_saved:
             raise HbvprError(f"map {path} holds {old.get('places')} places, but this map expected "
-                             f"{m._n_saved}: it was changed by someone else since it was opened")
+                             f"{m.n_saved}: it was changed by someone else since it was opened")
         segments = list(old["segments"])
-        pend = _pending(m)
-        if pend is None and not m._dirty_settings:
+        pend = m.places.pending()
+        if pend is None and not m.settings_changed:
             return
         if pend is not None:
             segments.append(_write_segment(la.writer, *pend))
-        index = old.get("index") if (pend is None and not m._dirty_settings) else _index_entry(m, la.writer)
+        index = old.get("index") if (pend is None and not m.settings_changed) else _index_entry(m, la.writer)
         la.publish(_manifest(m, segments, index))
-    _seal_pending(m)
-    m.path, m._n_saved, m._dirty_settings = path, len(m), False
+    m.places.seal_pending()
+    m.path, m.n_saved, m.settings_changed = path, len(m), False
 
 
 def open_map(cls, path: Path, threads: int, verify: bool | None):
@@ -155,18 +137,16 @@ def open_map(cls, path: Path, threads: int, verify: bool | None):
                 floats = np.asarray(store.memmap_codes(path, store.Blob.from_json(seg["floats"]),
                                                        (n, int(man["float_dim"])), np.float32, check,
                                                        f"float descriptors of segment {k}"))
-            m._segments.append(_Segment(first, codes, floats, meta_loader=_meta_loader(path, seg["meta"], n, k)))
+            m.places.append_segment(Segment(first, codes, floats, meta_loader=_meta_loader(path, seg["meta"], n, k)))
         if expected_first != int(man.get("places", -1)):
             raise store.MapFileError(f"map {path}: segments hold {expected_first} places, manifest says {man.get('places')}")
         if man.get("index"):
-            from .index import FaissIndex
-
             entry = man["index"]
             data = store.read_blob(fh, store.Blob.from_json(entry["blob"]), path, "index")
-            m.index = FaissIndex.deserialize(entry["kind"], entry["params"], int(entry["n"]), data)
+            m.restore_index(entry["kind"], entry["params"], int(entry["n"]), data)
         m.threshold = man.get("threshold")
         m.calibration = man.get("calibration")
-        m._n_saved = len(m)
+        m.n_saved = len(m)
     return m
 
 

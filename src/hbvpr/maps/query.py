@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from . import search
+from ..vpr.hamming import similarity_from_distance
 from .describe import iter_described
 
 
@@ -32,7 +33,7 @@ def query_stream(m, frames, k: int = 5, sequence: int = 1):
                 scores, ids = m.search_bits(codes[i : i + 1], k)
                 scores, ids = scores[0], ids[0]
             else:
-                row_s = search.similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
+                row_s = similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
                 with search.numba_threads(m.threads):
                     seq = online.push(row_s)
                 ids = topk_indices(seq, k)

@@ -119,12 +119,18 @@ class _FaissBackend(LocalBackend):
     def from_bytes(cls, data: bytes, n_bits: int, **params):
         """Return the backend saved by ``to_bytes``; HbvprError if faiss cannot read it."""
         out = cls(n_bits, **params)
-        arrays = npz_arrays(data, ("index", "ids"), cls.kind)
+        data = bytes(data)
+        if not data.startswith(b"PK"):  # maps written before the backends: raw faiss bytes, ids 0..n-1
+            arrays = {"index": np.frombuffer(data, np.uint8), "ids": None}
+        else:
+            arrays = npz_arrays(data, ("index", "ids"), cls.kind)
         if len(arrays["index"]):
             try:
                 out.index = _faiss().deserialize_index_binary(arrays["index"])
             except RuntimeError as exc:
                 raise HbvprError(f"the map's {cls.kind} index cannot be read: {exc}") from None
+            if arrays["ids"] is None:
+                arrays["ids"] = np.arange(out.index.ntotal, dtype=np.int64)
             if out.index.ntotal != len(arrays["ids"]) or out.index.d != n_bits:
                 raise HbvprError(f"the map's {cls.kind} index holds {out.index.ntotal} codes of {out.index.d} "
                                  f"bits, expected {len(arrays['ids'])} of {n_bits}")
