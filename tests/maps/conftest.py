@@ -21,3 +21,6 @@ def summer_map(sample_dir, models_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("maps") / "summer.hbmap"
     run_cli("map", "build", sample_dir / "summer", "-o", out, "-q")
     return out
+
+
+from milvus_fixture import milvus_server  # noqa: E402,F401 - the embedded Milvus server (session)

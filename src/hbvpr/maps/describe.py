@@ -40,7 +40,11 @@ def identity_of(describer) -> dict:
 
 def check_identity(stored: dict, describer, where) -> None:
     """Raise HbvprError unless ``describer`` is the network a map was built with."""
-    have = identity_of(describer)
+    check_same_identity(stored, identity_of(describer), where)
+
+
+def check_same_identity(stored: dict, have: dict, where) -> None:
+    """Raise HbvprError unless model identities ``stored`` (a map's) and ``have`` name the same network."""
     for k in IDENTITY_KEYS:
         if stored.get(k) != have.get(k):
             raise HbvprError(
