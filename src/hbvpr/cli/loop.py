@@ -7,6 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 from ..errors import HbvprError
+from .milvusargs import add_backend_arguments, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, write_json
 
 
@@ -35,6 +36,7 @@ def add_parser(sub):
                         "positions, loop_trajectory_*.png (route with loop-closure lines)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
+    add_backend_arguments(p)
     add_source_arguments(p)
     p.set_defaults(func=run)
     return p
@@ -53,6 +55,9 @@ def run(args) -> int:
             check_identity(m.identity, load_describer(args.model, args.threads), args.map)
     else:
         m = Map.create(args.model or "HB12-FN", threads=args.threads)
+    if args.backend == "milvus" and args.map is None:
+        raise HbvprError("--backend milvus needs --map MAP: the published map the collection holds")
+    m = searched_map(m, args, growing=True)
     threshold = args.threshold if args.threshold is not None else m.threshold
     if threshold is None:
         raise HbvprError("no threshold: give --threshold T or a --map calibrated with hbvpr map calibrate")

@@ -1,4 +1,4 @@
-"""`hbvpr map build|add|info|query|calibrate`: persistent place maps (``.hbmap``) and their threshold."""
+"""`hbvpr map build|add|info|query|calibrate|publish`: persistent place maps (``.hbmap``), threshold, Milvus."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from ..errors import HbvprError
+from .milvusargs import add_backend_arguments, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
 
 
@@ -61,6 +62,7 @@ def add_parser(sub):
     qg.add_argument("--gt-meters", type=float, metavar="D",
                     help="ground truth for the figure and a top-1 line: positions within D metres")
     _threads(q)
+    add_backend_arguments(q)
     add_source_arguments(q)
     q.set_defaults(func=run_query)
 
@@ -79,10 +81,40 @@ def add_parser(sub):
     c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
+    add_backend_arguments(c)
     add_source_arguments(c)
     c.set_defaults(func=run_calibrate)
+    add_publish_parser(msub)
     p.set_defaults(func=lambda args: p.error("choose an action"))
     return p
+
+
+def add_publish_parser(msub) -> None:
+    """Add ``map publish``: upload a map to a Milvus collection (``run_publish``)."""
+    from .milvusargs import add_milvus_arguments
+
+    u = msub.add_parser("publish", help="upload a map (ids, codes, metadata, model identity) to Milvus",
+                        description="Publish a map to Milvus for fleet queries (--backend milvus); the token "
+                                    "comes from the environment variable HBVPR_MILVUS_TOKEN.")
+    u.add_argument("map", type=Path, metavar="MAP")
+    add_milvus_arguments(u, publishing=True)
+    u.add_argument("--json", type=Path, metavar="FILE", help="write the collection's summary as JSON")
+    u.set_defaults(func=run_publish)
+
+
+def run_publish(args) -> int:
+    from ..maps.backends.milvus import publish
+    from ..maps.map import Map
+    from .milvusargs import milvus_backend_from_args
+
+    m = Map.open(args.map)
+    backend = milvus_backend_from_args(args, m.code_bytes * 8, m.identity, map_path=args.map)
+    info = publish(m, backend, replace=args.replace)
+    print(f"published {info['places']} places of {args.map} ({m.identity.get('name')}) to {backend.where()}, "
+          f"index {info['index']}, in {info['build_s']:.1f} s")
+    if args.json:
+        write_json(args.json, {"map": str(args.map), **info})
+    return 0
 
 
 def _threads(p) -> None:
@@ -164,7 +196,7 @@ def run_query(args) -> int:
         raise HbvprError(f"--k must be >= 1, got {args.k}")
     if args.sequence < 1:
         raise HbvprError(f"--sequence must be >= 1, got {args.sequence}")
-    m = _open(args.map, args)
+    m = searched_map(_open(args.map, args), args, growing=False)
     source, frames = frames_from_args(args.source, args, "querying")
     figure = _QueryFigure(m, args) if (args.plot or args.tolerance is not None or args.gt_meters is not None) else None
     out = []
@@ -238,7 +270,8 @@ def run_calibrate(args) -> int:
 
     _, frames = frames_from_args(args.source, args, "calibrating")
     config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
-    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters)
+    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters,
+                           searched=lambda m: searched_map(m, args, growing=True))
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "
           f"{result['frames']} frames)")

@@ -248,14 +248,17 @@ def truth_for(m, records, tolerance: int | None, gt_file=None, n_places: int | N
 
 
 def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | None = None, gt_file=None,
-                  meters: float | None = None) -> dict:
+                  meters: float | None = None, searched=None) -> dict:
     """Run a calibration traversal like ``hbvpr loop``, choose the threshold, store it in the map file.
 
     Returns the chosen PR point plus the run settings. The traversal's frames are not kept in the map.
+    ``searched``: None, or a function of the opened map returning what the run searches instead (e.g. a
+    ``backends.remote_view.RemoteMapView`` of it).
     """
     from .map import Map
 
     m = Map.open(map_path, threads=config.threads)
+    m = m if searched is None else searched(m)
     n_places = len(m)
     records = run_records(m, frames, float("inf"), config)
     truth = truth_for(m, records, tolerance, gt_file, n_places, meters)

@@ -134,19 +134,19 @@ class MilvusBackend:
         self._description: str | None = None
 
     # -- connection and errors -----------------------------------------------------------------------
-    def _where(self) -> str:
+    def where(self) -> str:
+        """Return "Milvus at URI (collection NAME)" for messages (the token scrubbed out)."""
         return f"Milvus at {scrub(self.uri)} (collection {self.collection})"
 
     def _call(self, what: str, fn, *args, **kwargs):
         """Return ``fn(*args, **kwargs)``; pymilvus and network errors as HbvprError naming the URI."""
-        pymilvus = _pymilvus()
         try:
             return fn(*args, **kwargs)
         except HbvprError:
             raise
-        except (pymilvus.exceptions.MilvusException, OSError, RuntimeError, ValueError, TypeError) as exc:
+        except Exception as exc:  # noqa: BLE001 - pymilvus and grpc raise many kinds; none may leak the token
             detail = getattr(exc, "message", None) or str(exc) or type(exc).__name__
-            raise HbvprError(f"{self._where()}: {what} failed: {scrub(str(detail))}") from None
+            raise HbvprError(f"{self.where()}: {what} failed: {scrub(str(detail))}") from None
 
     @property
     def client(self):
@@ -163,8 +163,8 @@ class MilvusBackend:
     # -- the collection's identity -----------------------------------------------------------------------
     def read_header(self) -> dict:
         """Return the collection's {"format", "n_bits", "identity"}; HbvprError if it is no hbvpr map."""
-        if not self._call("has_collection", self.client.has_collection, self.collection):
-            raise HbvprError(f"{self._where()}: no such collection (publish it with hbvpr map publish)")
+        if not self.exists():
+            raise HbvprError(f"{self.where()}: no such collection (publish it with hbvpr map publish)")
         info = self._call("describe_collection", self.client.describe_collection, self.collection)
         text = str(info.get("description") or "")
         try:
@@ -173,9 +173,9 @@ class MilvusBackend:
             header = None
         if not isinstance(header, dict) or header.get("format") != FORMAT or \
                 not isinstance(header.get("identity"), dict):
-            raise HbvprError(f"{self._where()}: not an hbvpr map (its description has no hbvpr model identity)")
+            raise HbvprError(f"{self.where()}: not an hbvpr map (its description has no hbvpr model identity)")
         if header.get("n_bits") != self.n_bits:
-            raise HbvprError(f"{self._where()}: holds {header.get('n_bits')}-bit codes, this map has {self.n_bits}")
+            raise HbvprError(f"{self.where()}: holds {header.get('n_bits')}-bit codes, this map has {self.n_bits}")
         header["description"] = text
         return header
 
@@ -184,19 +184,42 @@ class MilvusBackend:
         header = self.read_header()
         if self.identity is None:
             self.identity = header["identity"]
-        check_same_identity(header["identity"], self.identity, self._where())
+        check_same_identity(header["identity"], self.identity, self.where())
         self._description = header["description"]
         return header
 
     # -- Backend protocol ---------------------------------------------------------------------------------
     def build(self, codes_bits: np.ndarray, ids: np.ndarray, meta: list | None = None) -> None:
         """Replace the collection with codes uint8 [n, n_bits / 8] under ids int64 [n] (+ metadata rows)."""
+        self.build_blocks([(codes_bits, ids, meta)])
+
+    def build_blocks(self, blocks) -> None:
+        """Replace the collection with blocks of (codes uint8 [b, n_bits / 8], ids int64 [b], meta rows or None)."""
         if self.identity is None:
             raise HbvprError("milvus backend: build needs the map's model identity (identity=...)")
         t0 = time.perf_counter()
+        self._create()
+        for codes_bits, ids, meta in blocks:
+            self._insert(codes_bits, ids, meta)
+        client = self.client
+        if self.index == "ivf":  # BIN_IVF_FLAT is built on sealed segments (Milvus seals the others itself)
+            self._call("flush", client.flush, self.collection)
+        params = client.prepare_index_params()
+        params.add_index("code", index_type=INDEX_TYPES[self.index], metric_type="HAMMING",
+                         params={"nlist": self.nlist} if self.index == "ivf" else {})
+        self._call("create_index", client.create_index, self.collection, params)
+        self._call("load_collection", client.load_collection, self.collection)
+        self.check()
+        self.build_s = time.perf_counter() - t0
+
+    def exists(self) -> bool:
+        """Return True when the collection exists on the server."""
+        return bool(self._call("has_collection", self.client.has_collection, self.collection))
+
+    def _create(self) -> None:
         pymilvus = _pymilvus()
         client = self.client
-        if self._call("has_collection", client.has_collection, self.collection):
+        if self.exists():
             self._call("drop_collection", client.drop_collection, self.collection)
         schema = client.create_schema(auto_id=False, enable_dynamic_field=False,
                                       description=description_of(self.identity, self.n_bits))
@@ -205,15 +228,6 @@ class MilvusBackend:
         schema.add_field("meta", pymilvus.DataType.JSON)
         self._call("create_collection", client.create_collection, self.collection, schema=schema,
                    consistency_level="Strong")
-        self._insert(codes_bits, ids, meta)
-        self._call("flush", client.flush, self.collection)
-        params = client.prepare_index_params()
-        params.add_index("code", index_type=INDEX_TYPES[self.index], metric_type="HAMMING",
-                         params={"nlist": self.nlist} if self.index == "ivf" else {})
-        self._call("create_index", client.create_index, self.collection, params)
-        self._call("load_collection", client.load_collection, self.collection)
-        self.check()
-        self.build_s = time.perf_counter() - t0
 
     def add(self, codes_bits: np.ndarray, ids: np.ndarray, meta: list | None = None) -> None:
         """Insert codes uint8 [n, n_bits / 8] under new ids int64 [n] (+ metadata rows)."""
@@ -239,7 +253,7 @@ class MilvusBackend:
         """
         queries, k = check_codes(query_bits, self.n_bits, "queries"), check_k(k)
         if k > MAX_TOPK:
-            raise HbvprError(f"{self._where()}: k {k} is more than Milvus's top-k limit {MAX_TOPK}")
+            raise HbvprError(f"{self.where()}: k {k} is more than Milvus's top-k limit {MAX_TOPK}")
         self.check()
         nprobe = params.nprobe if params is not None and params.nprobe else DEFAULT_NPROBE
         search_params = {"metric_type": "HAMMING", "params": {"nprobe": int(nprobe)} if self.index == "ivf" else {}}
@@ -299,9 +313,33 @@ class MilvusBackend:
 
     def stats(self) -> dict:
         """Return {"kind", "n", "build_s", "memory_bytes" (0: held by the server), "uri", "collection", ...}."""
-        rows = self._call("count", self.client.query, self.collection, filter="", output_fields=["count(*)"])
+        rows = self._call("count", self.client.query, self.collection, filter="id >= 0",
+                          output_fields=["count(*)"])
         n = int(rows[0]["count(*)"]) if rows else 0
-        return {**self.handle(), "n": n, "build_s": self.build_s, "memory_bytes": 0}
+        index = self._call("describe_index", self.client.describe_index, self.collection, index_name="code")
+        return {**self.handle(), "n": n, "build_s": self.build_s, "memory_bytes": 0,
+                "index_type": (index or {}).get("index_type"), "metric_type": (index or {}).get("metric_type")}
+
+
+def publish(m, backend: MilvusBackend, replace: bool = False) -> dict:
+    """Upload every place of map ``m`` (ids, codes, metadata rows, model identity) to ``backend``'s collection.
+
+    An existing collection is replaced only with ``replace``. Returns ``backend.stats()`` plus ``places``.
+    """
+    if backend.n_bits != m.code_bytes * 8:
+        raise HbvprError(f"map has {m.code_bytes * 8}-bit codes, the backend {backend.n_bits}")
+    if backend.exists() and not replace:
+        raise HbvprError(f"{backend.where()} exists already: give --replace to overwrite it")
+    backend.identity = dict(m.identity)
+
+    def blocks():
+        for first, codes in m.code_blocks():
+            for a in range(0, len(codes), INSERT_ROWS):
+                ids = np.arange(first + a, first + min(a + INSERT_ROWS, len(codes)), dtype=np.int64)
+                yield codes[a : a + INSERT_ROWS], ids, [m.meta(int(i)) for i in ids]
+
+    backend.build_blocks(blocks())
+    return {**backend.stats(), "places": len(m)}
 
 
 def _complete(dist: np.ndarray, k: int, limit: int) -> bool:

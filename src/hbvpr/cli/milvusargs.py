@@ -1,0 +1,58 @@
+"""Command-line options of the Milvus backend (``--milvus-uri``, ``--collection``, ``--milvus-index``, ``--nlist``).
+
+Shared by ``map publish`` and the commands that search with ``--backend milvus`` (``map query``,
+``map calibrate``, ``loop``). The token is never an option: it comes from ``HBVPR_MILVUS_TOKEN``.
+"""
+
+from __future__ import annotations
+
+from ..errors import HbvprError
+
+
+def add_milvus_arguments(p, publishing: bool = False) -> None:
+    """Add the Milvus options to parser ``p`` (``publishing``: the collection name defaults to the map's)."""
+    g = p.add_argument_group("Milvus (token from the environment variable HBVPR_MILVUS_TOKEN)")
+    g.add_argument("--milvus-uri", metavar="URI", required=publishing,
+                   help="Milvus standalone or cluster, e.g. http://localhost:19530 (no credentials in it)")
+    g.add_argument("--collection", metavar="NAME",
+                   help="the map's collection" + (" (default: the map file's stem)" if publishing else ""))
+    if publishing:
+        g.add_argument("--milvus-index", default="flat", choices=["flat", "ivf"],
+                       help="flat = BIN_FLAT, exact (default); ivf = BIN_IVF_FLAT with --nlist lists")
+        g.add_argument("--nlist", type=int, default=None, metavar="N", help="BIN_IVF_FLAT lists (default 1024)")
+        g.add_argument("--replace", action="store_true", help="overwrite an existing collection of that name")
+
+
+def milvus_backend_from_args(args, n_bits: int, identity: dict | None = None, map_path=None):
+    """Return a ``MilvusBackend`` for the parsed options (checked against ``identity`` when searching)."""
+    from ..maps.backends.milvus import DEFAULT_NLIST, MilvusBackend, collection_for
+
+    if not getattr(args, "milvus_uri", None):
+        raise HbvprError("--backend milvus needs --milvus-uri URI and --collection NAME")
+    collection = args.collection or (collection_for(map_path) if map_path is not None else None)
+    if collection is None:
+        raise HbvprError("--backend milvus needs --collection NAME (the name given to hbvpr map publish)")
+    index = getattr(args, "milvus_index", "flat")
+    nlist = getattr(args, "nlist", None)
+    if nlist is not None and index != "ivf":
+        raise HbvprError("--nlist is for --milvus-index ivf")
+    return MilvusBackend(n_bits, uri=args.milvus_uri, collection=collection, index=index,
+                         nlist=DEFAULT_NLIST if nlist is None else nlist, identity=identity)
+
+
+def add_backend_arguments(p) -> None:
+    """Add ``--backend exact|milvus`` and the Milvus options to a searching command's parser."""
+    p.add_argument("--backend", default="exact", choices=["exact", "milvus"],
+                   help="search the map exactly here (default) or in its published Milvus collection")
+    add_milvus_arguments(p)
+
+
+def searched_map(m, args, growing: bool):
+    """Return ``m``, or with ``--backend milvus`` a ``RemoteMapView`` of it over its collection (checked)."""
+    if getattr(args, "backend", "exact") != "milvus":
+        if getattr(args, "milvus_uri", None) or getattr(args, "collection", None):
+            raise HbvprError("--milvus-uri and --collection are for --backend milvus")
+        return m
+    from ..maps.backends.remote_view import RemoteMapView
+
+    return RemoteMapView(m, milvus_backend_from_args(args, m.code_bytes * 8, m.identity), growing=growing)
