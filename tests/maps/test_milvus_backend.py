@@ -173,6 +173,9 @@ def test_bin_ivf_flat_recall(milvus_server):
     recall_few = float((few == want).mean())
     assert recall_few >= 0.95, recall_few
     np.testing.assert_array_equal(every, want)
+    fresh = MilvusBackend(N_BITS, uri=milvus_server.uri, collection="test_ivf")  # a query-side handle
+    fresh.check()
+    assert (fresh.index, fresh.nlist) == ("ivf", 32)
 
 
 def test_the_token_is_in_the_environment_only(milvus_server):

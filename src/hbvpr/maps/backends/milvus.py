@@ -180,11 +180,19 @@ class MilvusBackend:
         return header
 
     def check(self) -> dict:
-        """Check the collection against the expected identity (first call: adopt it if none); return header."""
+        """Check the collection against the expected identity (first call: adopt it if none); return header.
+
+        The first check also adopts the collection's index (``flat`` or ``ivf`` and its ``nlist``).
+        """
         header = self.read_header()
         if self.identity is None:
             self.identity = header["identity"]
         check_same_identity(header["identity"], self.identity, self.where())
+        if self._description is None:
+            index = self._call("describe_index", self.client.describe_index, self.collection, index_name="code")
+            kinds = {v: k for k, v in INDEX_TYPES.items()}
+            self.index = kinds.get((index or {}).get("index_type"), self.index)
+            self.nlist = int((index or {}).get("nlist", self.nlist))
         self._description = header["description"]
         return header
 
