@@ -15,11 +15,12 @@ from typing import Any
 
 from ..errors import ConfigError
 from ..settings import int_list, name_list, option, split_list
+from ..vpr.describers.registry import methods_help
 
 __all__ = ["BACKENDS", "BenchmarkConfig", "StudyConfig", "check_positive_ints"]
 
 BACKENDS = ("engine", "torch_fp32", "lce")
-_MODEL_HELP = "model name (HB12-FN, FloppyNet, HOG, CoHOG, VGG16, AlexNet, CALC) or a .tflite/.hbvpr path"
+_MODEL_HELP = f"method: {methods_help()}"
 
 
 @dataclass(frozen=True)

@@ -16,9 +16,9 @@ from __future__ import annotations
 import argparse
 
 from ..catalog import paper_model_names
+from ..vpr.describers.registry import demo_methods
 
-DEMO_METHODS = ["HB12-FN", "FloppyNet", "HOG", "HOG-vprbench", "CoHOG", "CoHOG-vprbench"]
-NEEDS_WEIGHTS = ["VGG16", "AlexNet", "CALC"]
+DEMO_METHODS, NEEDS_WEIGHTS = demo_methods()  # from the one method table (``MethodSpec.demo``, kind CNN)
 
 
 def add_parser(sub):
@@ -73,6 +73,6 @@ def run(args) -> int:
         print("Place recognition (paper Table I layout; T_i = median descriptor time per image, batch 1):")
         print(format_table(results))
         print(f"(not run: {', '.join(NEEDS_WEIGHTS)} need pretrained weights: "
-              "hbvpr evaluate --method VGG16 --weights FILE)\n")
+              f"hbvpr evaluate --method {NEEDS_WEIGHTS[0]} --weights FILE)\n")
     print(format_summary_table([complexity_of(name) for name in paper_model_names()]))
     return 0

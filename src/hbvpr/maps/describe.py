@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
+from ..vpr.describers.base import input_shape, prepare_into
 from ..vpr.images import read_rgb
 from ..vpr.matching import pack_signs
 from ..vpr.sources import Frame
@@ -89,11 +90,11 @@ def describe_batch(describer, images: list, batch: np.ndarray | None = None) -> 
 
     ``batch``: a float32 [N, *input_shape] buffer to prepare into (reused by per-frame callers).
     """
-    shape = tuple(describer.model.input_shape)
+    shape = input_shape(describer)
     if batch is None or batch.shape != (len(images), *shape):
         batch = np.empty((len(images), *shape), np.float32)
     for i, img in enumerate(images):
-        describer.prepare_into(img, batch[i])
+        prepare_into(describer, img, batch[i])
     return np.asarray(describer.describe(batch), np.float32)
 
 

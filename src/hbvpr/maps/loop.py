@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import HbvprError
+from ..vpr.describers.base import input_shape
 from .describe import frame_meta, pack_codes, as_rgb, describe_batch
 from . import search
 
@@ -107,7 +108,7 @@ class LoopCloser:
         t0 = time.perf_counter()
         describer = self.map.describer
         if self._batch is None:
-            self._batch = np.empty((1, *describer.model.input_shape), np.float32)
+            self._batch = np.empty((1, *input_shape(describer)), np.float32)
         desc = describe_batch(describer, [as_rgb(frame)], self._batch)
         codes = pack_codes(desc)
         return self.step_codes(codes[0], desc[0] if self.map.float_descriptors else None, frame_meta(frame, 0),

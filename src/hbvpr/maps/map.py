@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import HbvprError
 from . import search
+from ..vpr.describers.base import descriptor_dim
 from .describe import check_identity, identity_of, iter_described, load_describer
 
 INDEX_KINDS = ("exact", "faiss-hnsw", "faiss-flat")
@@ -79,7 +80,7 @@ class Map:
     def create(cls, model: str = "HB12-FN", threads: int = 1, float_descriptors: bool = False) -> "Map":
         """Return an empty map for ``model`` (a BNN name or model file)."""
         describer = load_describer(model, threads)
-        n_bits = int(np.prod(describer.model.output_shape))
+        n_bits = descriptor_dim(describer)
         return cls(identity_of(describer), n_bits, threads=threads, float_descriptors=float_descriptors,
                    describer=describer)
 

@@ -429,8 +429,9 @@ def _evaluate_methods(config: EvaluateConfig) -> tuple[list[dict], dict[str, lis
     describers = []  # (describer, kind, warm-up)
     for m in method_list:
         if isinstance(m, (str, Path)):
-            d = registry.get_describer(str(m), weights=c.weights, allow_random_weights=c.allow_random_weights,
-                                       threads=c.threads, seqslam_size=c.seqslam_size)
+            d = registry.get_describer(str(m), **registry.applicable_options(
+                str(m), weights=c.weights, allow_random_weights=c.allow_random_weights, threads=c.threads,
+                seqslam_size=c.seqslam_size))
             describers.append((d, registry.method_kind(str(m)), _WarmUp(d)))
         else:
             describers.append((base.check_describer(m), m.kind, _WarmUp(m)))

@@ -7,11 +7,12 @@ import time
 import numpy as np
 
 from ...paths import data_dir
+from ...vpr.describers.registry import baselines
 from .base import RANDOM_WEIGHTS, SEED, Runner
 
 __all__ = ["BASELINES", "DescriberRunner", "benchmark_images", "set_library_threads"]
 
-BASELINES = ("HOG", "HOG-vprbench", "CoHOG", "CoHOG-vprbench", "VGG16", "AlexNet", "CALC")
+BASELINES = baselines()  # every registered method that is not a BNN (derived from METHODS)
 
 
 def benchmark_images(count: int) -> tuple[list[np.ndarray], str]:
@@ -63,8 +64,9 @@ class DescriberRunner(Runner):
     def __init__(self, source: str, map_size: int, max_batch: int):
         super().__init__(source)
         from ...vpr.describers import base, get_describer
+        from ...vpr.describers.registry import applicable_options
 
-        self.describer = get_describer(source, allow_random_weights=True)
+        self.describer = get_describer(source, **applicable_options(source, allow_random_weights=True))
         self.type = self.describer.kind
         self.weights = RANDOM_WEIGHTS if self.type == "CNN" else "none (trainless)"
         images, note = benchmark_images(max(max_batch, 1))

@@ -15,7 +15,7 @@ Importing this package loads neither numba, OpenCV nor torch (the describer modu
 from __future__ import annotations
 
 from .base import HOOKS, BaseDescriber, Describer, check_describer
-from .registry import METHODS, MethodSpec, get_describer, list_methods, method_kind
+from .registry import METHODS, MethodSpec, applicable_options, get_describer, list_methods, method_kind
 
-__all__ = ["HOOKS", "METHODS", "BaseDescriber", "Describer", "MethodSpec", "check_describer", "get_describer",
-           "list_methods", "method_kind"]
+__all__ = ["HOOKS", "METHODS", "BaseDescriber", "Describer", "MethodSpec", "applicable_options", "check_describer",
+           "get_describer", "list_methods", "method_kind"]

@@ -9,6 +9,12 @@ A describer turns images into one float vector each::
     prepare(image_rgb)        # uint8 [H, W, 3] RGB -> model input (untimed; runs in decode threads)
     describe(batch)           # stacked prepare() outputs [N, ...] -> float32 [N, D] (timed)
 
+Optional shape attributes, for callers that preallocate (maps, loop closure); None (or absent) when not
+fixed, read through :func:`input_shape` and :func:`descriptor_dim`:
+
+    input_shape: tuple[int, ...] | None   # the shape of one prepare() output, e.g. (227, 227, 3)
+    descriptor_dim: int | None            # D, the length of one descriptor (= the sign bits of a map code)
+
 Optional hooks, used only when named in ``hooks`` (never looked up with ``getattr``):
 
 - ``prepare_into(image_rgb, out)``: write ``prepare(image_rgb)`` into a preallocated batch row ``out``;
@@ -64,6 +70,8 @@ class BaseDescriber(ABC):
     name: str = ""
     kind: str = "custom"
     hooks: ClassVar[frozenset[str]] = frozenset()
+    input_shape: tuple[int, ...] | None = None
+    descriptor_dim: int | None = None
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -118,6 +126,22 @@ def prepare_into(describer, image_rgb: np.ndarray, out: np.ndarray) -> None:
         raise HbvprError(f"describer {describer.name} prepared images of different shapes "
                          f"({list(out.shape)} and {list(np.shape(x))}); cannot batch them")
     out[...] = x
+
+
+def input_shape(describer) -> tuple[int, ...]:
+    """Return the fixed shape of one ``prepare`` output (``describer.input_shape``), or raise HbvprError."""
+    shape = getattr(describer, "input_shape", None)
+    if shape is None:
+        raise HbvprError(f"describer {describer.name} declares no fixed input_shape (needed to batch frames)")
+    return tuple(int(v) for v in shape)
+
+
+def descriptor_dim(describer) -> int:
+    """Return the descriptor length D (``describer.descriptor_dim``), or raise HbvprError."""
+    dim = getattr(describer, "descriptor_dim", None)
+    if dim is None:
+        raise HbvprError(f"describer {describer.name} declares no descriptor_dim (needed to size map codes)")
+    return int(dim)
 
 
 def replicas(describer, n: int) -> list | None:

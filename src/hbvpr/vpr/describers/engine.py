@@ -66,6 +66,16 @@ class EngineDescriber(BaseDescriber):
                     self._model = import_module("hbvpr.formats.loader").load_model(self._source, threads=self._threads)
         return self._model
 
+    @property
+    def input_shape(self) -> tuple[int, ...]:
+        """The shape of one ``prepare`` output: the engine model's input, (227, 227, 3) for the paper's nets."""
+        return tuple(self.model.input_shape)
+
+    @property
+    def descriptor_dim(self) -> int:
+        """D: the flattened pool5 size (6 * 6 * 256 = 9216 for the paper's nets)."""
+        return int(np.prod(self.model.output_shape))
+
     def cache_key(self) -> dict:
         """Return the method, weights hash and preprocessing parameters."""
         model_name = self._model_name or getattr(self.model, "name", self.name)
@@ -77,7 +87,7 @@ class EngineDescriber(BaseDescriber):
         """Return float32 [227, 227, 3] in [0, 1] from RGB uint8 [H, W, 3]."""
         from hbvpr.engine.preprocess import prepare_image
 
-        return prepare_image(image_rgb, self.model.input_shape[:2])
+        return prepare_image(image_rgb, self.input_shape[:2])
 
     def prepare_into(self, image_rgb: np.ndarray, out: np.ndarray) -> None:
         """Write ``prepare(image_rgb)`` into ``out`` float32 [227, 227, 3] (same values, no temporaries).
@@ -91,7 +101,7 @@ class EngineDescriber(BaseDescriber):
         h, w = out.shape[:2]
         if (isinstance(image_rgb, np.ndarray) and image_rgb.dtype == np.uint8 and image_rgb.ndim == 3
                 and image_rgb.shape[2] == 3 and out.dtype == np.float32 and out.shape == (h, w, 3)
-                and out.flags.c_contiguous and tuple(self.model.input_shape) == (h, w, 3)):
+                and out.flags.c_contiguous and self.input_shape == (h, w, 3)):
             resized = cv2.resize(np.ascontiguousarray(image_rgb), (w, h), interpolation=cv2.INTER_LINEAR)
             if cv2.LUT(resized, _DIVIDE_BY_255, dst=out) is out:
                 return
