@@ -1,5 +1,6 @@
-"""Every code block of the README declares whether it runs (python, sh) or is a synopsis (text); the python
-and sh blocks are executed against ../shared, so the README cannot drift from the code."""
+"""Every code block of the README and of docs/*.md declares whether it runs (python, sh) or is a synopsis
+(text); the python and sh blocks are executed against ../shared, so the documentation cannot drift from the
+code. Expensive jobs are written as text blocks: their complete ``hbvpr ...`` lines are only parsed."""
 
 from __future__ import annotations
 
@@ -15,36 +16,45 @@ ROOT = Path(__file__).resolve().parents[1]
 FENCE = re.compile(r"^(\s*)```(\w*)\s*$")
 
 
-def readme_blocks() -> list[dict]:
-    """Return the fenced blocks of README.md: line (1-based), language, section title, code."""
+DOCUMENTS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def doc_blocks(path: Path) -> list[dict]:
+    """Return the fenced blocks of one markdown file: file, line (1-based), language, section title, code."""
     blocks, section, current = [], "", None
-    for number, line in enumerate((ROOT / "README.md").read_text().splitlines(), start=1):
+    name = path.relative_to(ROOT).as_posix()
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
         if current is None and line.startswith("## "):
             section = line[3:].strip()
         match = FENCE.match(line)
         if match and current is None:
-            current = {"line": number, "lang": match.group(2), "section": section, "indent": len(match.group(1)),
-                       "code": []}
+            current = {"file": name, "line": number, "lang": match.group(2), "section": section,
+                       "indent": len(match.group(1)), "code": []}
         elif match and current is not None:
             current["code"] = "\n".join(c[current["indent"]:] for c in current["code"]) + "\n"
             blocks.append(current)
             current = None
         elif current is not None:
             current["code"].append(line)
-    assert current is None, "unterminated code block in README.md"
+    assert current is None, f"unterminated code block in {name}"
     return blocks
 
 
-BLOCKS = readme_blocks()
+BLOCKS = [block for path in DOCUMENTS for block in doc_blocks(path)]
+README = [b for b in BLOCKS if b["file"] == "README.md"]
 OUTSIDE_MAKE = "Using `hbvpr` outside `make`"
+
+
+def _where(block) -> str:
+    return f"{block['file']}:{block['line']}"
 
 
 def test_every_block_says_whether_it_runs():
     assert all(b["lang"] in ("python", "sh", "text") for b in BLOCKS), [
-        (b["line"], b["lang"]) for b in BLOCKS if b["lang"] not in ("python", "sh", "text")]
-    quick = [b["lang"] for b in BLOCKS if b["section"] == "Quick start"]
+        (_where(b), b["lang"]) for b in BLOCKS if b["lang"] not in ("python", "sh", "text")]
+    quick = [b["lang"] for b in README if b["section"] == "Quick start"]
     assert "python" in quick and "sh" in quick
-    (outside,) = [b for b in BLOCKS if b["section"] == OUTSIDE_MAKE]
+    (outside,) = [b for b in README if b["section"] == OUTSIDE_MAKE]
     assert outside["lang"] == "sh" and "hbvpr demo" in outside["code"] and ".venv/bin/activate" in outside["code"]
 
 
@@ -68,21 +78,21 @@ def readme_env(tmp_path, models_dir, data_dir):
 
 def _run(cmd, env, cwd, block):
     proc = subprocess.run(cmd, env=env, cwd=cwd, capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0, (f"README block at line {block['line']} failed (exit {proc.returncode}):\n"
+    assert proc.returncode == 0, (f"block at {_where(block)} failed (exit {proc.returncode}):\n"
                                   f"{block['code']}\n--- stdout\n{proc.stdout[-3000:]}\n--- stderr\n{proc.stderr[-3000:]}")
     return proc
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("block", [b for b in BLOCKS if b["lang"] == "python"], ids=lambda b: f"line{b['line']}")
+@pytest.mark.parametrize("block", [b for b in BLOCKS if b["lang"] == "python"], ids=_where)
 def test_python_block_runs_as_pasted(block, readme_env):
     env, work = readme_env
     _run([sys.executable, "-c", block["code"]], env, work, block)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("block", [b for b in BLOCKS if b["lang"] == "sh" and b["section"] != OUTSIDE_MAKE],
-                         ids=lambda b: f"line{b['line']}")
+@pytest.mark.parametrize("block", [b for b in BLOCKS if b["lang"] == "sh" and not (
+    b["file"] == "README.md" and b["section"] == OUTSIDE_MAKE)], ids=_where)
 def test_shell_block_runs_as_pasted(block, readme_env):
     env, work = readme_env
     proc = _run(["bash", "-e", "-o", "pipefail", "-c", block["code"]], env, work, block)
@@ -96,15 +106,15 @@ def test_outside_make_lines_run_hbvpr_demo(tmp_path):
         if os.environ.get("CI"):
             pytest.fail("CI runs after `make test`, which creates .venv")
         pytest.skip("no .venv in this checkout (run `make demo` first)")
-    (block,) = [b for b in BLOCKS if b["section"] == OUTSIDE_MAKE]
+    (block,) = [b for b in README if b["section"] == OUTSIDE_MAKE]
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HBVPR_", "VIRTUAL_ENV", "PYTHONPATH"))}
     proc = _run(["bash", "-e", "-c", block["code"]], env, ROOT, block)
     row = next(line for line in proc.stdout.splitlines() if line.startswith("HB12-FN ") and "BNN" in line)
     assert row.split()[3:6] == ["0.633", "0.917", "90.9"]
 
 
-def _text_block_commands() -> list[tuple[int, list[str]]]:
-    """Return (README line, argv) of every complete `hbvpr ...` command in the text blocks.
+def _text_block_commands() -> list[tuple[str, list[str]]]:
+    """Return ("file:line", argv) of every complete `hbvpr ...` command in the text blocks.
 
     Synopsis lines (with ``[optional]`` parts, ``a|b`` choices or ``...``) and lines with placeholders
     in capitals (``SOURCE``, ``T``) are usage patterns, not commands, and are left out.
@@ -124,11 +134,17 @@ def _text_block_commands() -> list[tuple[int, list[str]]]:
                 continue
             if any(re.fullmatch(r"[A-Z][A-Z0-9_]*", w) for w in words[1:]):
                 continue
-            commands.append((block["line"] + offset, words[1:]))
+            commands.append((f"{block['file']}:{block['line'] + offset}", words[1:]))
     return commands
 
 
-@pytest.mark.parametrize("line, argv", _text_block_commands(), ids=lambda v: str(v) if isinstance(v, int) else "")
+def test_the_docs_have_blocks_that_run():
+    """At least five topic files in docs/ carry python or sh blocks (run by the tests above)."""
+    running = {b["file"] for b in BLOCKS if b["lang"] in ("python", "sh") and b["file"].startswith("docs/")}
+    assert len(running) >= 5, sorted(running)
+
+
+@pytest.mark.parametrize("line, argv", _text_block_commands(), ids=lambda v: v if isinstance(v, str) else "")
 def test_text_block_commands_use_real_flags(line, argv):
     """Commands shown but not run (long jobs) still use existing subcommands, flags and values."""
     from hbvpr.cli import build_parser
@@ -136,4 +152,4 @@ def test_text_block_commands_use_real_flags(line, argv):
     try:
         build_parser().parse_args(argv)
     except SystemExit as exc:  # argparse's error exit
-        pytest.fail(f"README line {line}: `hbvpr {' '.join(argv)}` does not parse (exit {exc.code})")
+        pytest.fail(f"{line}: `hbvpr {' '.join(argv)}` does not parse (exit {exc.code})")
