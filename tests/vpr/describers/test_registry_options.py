@@ -28,3 +28,6 @@ def test_run_wide_options_keep_what_each_method_takes():
     assert applicable_options("HOG", **run) == {}
     assert applicable_options("HOG", **{**run, "weights": "w.pth"}) == {"weights": "w.pth"}  # refused, not dropped
     assert applicable_options("some/model.hbvpr", **{**run, "weights": "w.pth"}) == {"threads": 2}
+    assert get_describer("HOG", run_wide=True, **run).name == "HOG"
+    with pytest.raises(HbvprError, match="method HOG has no weights"):
+        get_describer("HOG", run_wide=True, **{**run, "weights": "w.pth"})

@@ -64,9 +64,8 @@ class DescriberRunner(Runner):
     def __init__(self, source: str, map_size: int, max_batch: int):
         super().__init__(source)
         from ...vpr.describers import base, get_describer
-        from ...vpr.describers.registry import applicable_options
 
-        self.describer = get_describer(source, **applicable_options(source, allow_random_weights=True))
+        self.describer = get_describer(source, run_wide=True, allow_random_weights=True)
         self.type = self.describer.kind
         self.weights = RANDOM_WEIGHTS if self.type == "CNN" else "none (trainless)"
         images, note = benchmark_images(max(max_batch, 1))

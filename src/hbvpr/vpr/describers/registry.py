@@ -127,20 +127,22 @@ def _spec_of(name) -> tuple[str, MethodSpec]:
     return _lookup(str(name))
 
 
-def get_describer(name: str, **options):
+def get_describer(name: str, *, run_wide: bool = False, **options):
     """Return the describer for a method name or a ``.tflite``/``.hbvpr`` path.
 
     ``options`` are checked against the method's spec (``MethodSpec.options``); a value of None means
     "not given". ``weights``: a model file for a BNN name, or the weights of a CNN reference;
     ``allow_random_weights`` (CNNs); ``threads``: the engine's thread count (BNNs); ``seqslam_size``:
-    SeqSLAM's thumbnail "WxH". An option the method does not take raises HbvprError naming it.
+    SeqSLAM's thumbnail "WxH". An option the method does not take raises HbvprError naming it, unless
+    ``run_wide``: then ``options`` are one run's settings for several methods and this method gets
+    :func:`applicable_options` of them (``weights`` is never dropped).
     """
     unknown = [k for k in options if k not in OPTIONS]
     if unknown:
         raise HbvprError(f"unknown describer option {unknown[0]!r}{did_you_mean(unknown[0], OPTIONS)} "
                          f"(known: {', '.join(OPTIONS)})")
     label, spec = _spec_of(name)
-    given = {k: v for k, v in options.items() if v is not None}
+    given = applicable_options(name, **options) if run_wide else {k: v for k, v in options.items() if v is not None}
     refused = [k for k in given if k not in spec.options]
     if refused == ["weights"] and spec is not _PATH_SPEC:
         raise HbvprError(f"method {label} has no weights (weights apply to BNN and CNN methods)")
