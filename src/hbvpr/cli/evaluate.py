@@ -9,6 +9,7 @@ import json
 import functools
 from pathlib import Path
 
+from ..errors import HbvprError
 from ..fileio import atomic_write, write_json
 from ..vpr.config import EvaluateConfig
 from ..util import fmt
@@ -28,6 +29,9 @@ def add_parser(sub):
     out.add_argument("--per-query", type=Path, metavar="FILE.csv|.json",
                      help="write each query's best reference, score, correctness and the rank of its first "
                           "correct reference (1 = best match), per method")
+    out.add_argument("--report", type=Path, metavar="DIR",
+                     help="write an HTML report (DIR/index.html, offline): each query with its top-5 references "
+                          "and ground truth, PR curves, similarity matrices")
     out.add_argument("--list", action="store_true", help="list the built-in methods and datasets, then exit")
     p.set_defaults(func=run)
     return p
@@ -131,7 +135,16 @@ def run(args) -> int:
     prepare_output_file(config.save_similarity, "--save-similarity", (".npy",))
     if per_query_path is not None:
         config = dataclasses.replace(config, per_query=True)
+    if args.report is not None:
+        if config.similarity is not None:
+            raise HbvprError("--report shows images: it does not apply to --similarity scores")
+        prepare_output_dir(args.report, "--report")
+        config = dataclasses.replace(config, report=True)
     results = evaluate(config=config)
+    if args.report is not None:
+        from ..vpr.report import write_evaluate_report
+
+        print(f"wrote {write_evaluate_report(args.report, results)}")
     per_query = [(result_label(r), r["dataset"], r.pop("per_query")) for r in results if "per_query" in r]
     print(format_table(results))
     for r in results:

@@ -90,6 +90,9 @@ class EvaluateConfig:
     per_query: bool = option(False, "add each query's best reference, score, correctness and first correct rank "
                              "to every result (key per_query; the CLI writes them with --per-query FILE)", cli=False,
                              group=_OUT)
+    report: bool = option(False, "add each query's top-k references, ground truth and image paths to every result "
+                          "(key report: a hbvpr.vpr.report.QueryRun; the CLI writes the page with --report DIR)",
+                          cli=False, group=_OUT)
     sequence: Any = option(
         None, "score each query by the mean similarity along a trajectory of L frames (SeqSLAM-style; "
         "hbvpr.vpr.sequence), for every method; 1 = single-image scores. Query and reference lists must be "
