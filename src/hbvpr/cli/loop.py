@@ -34,6 +34,9 @@ def add_parser(sub):
                    help="write loop_events_*.png (score per frame, decisions, threshold) and, when frames carry "
                         "positions, loop_trajectory_*.png (route with loop-closure lines)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
+    p.add_argument("--report", type=Path, metavar="DIR",
+                   help="write an HTML report (DIR/index.html, offline): decision timeline, trajectory, loop events "
+                        "with thumbnails")
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
     add_source_arguments(p)
     p.set_defaults(func=run)
@@ -65,6 +68,12 @@ def run(args) -> int:
             raise HbvprError(f"the map's threshold was calibrated with {', '.join(differ)}: run with those "
                              "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
+    if args.report is not None:
+        from ..maps.report import report_frames
+        from .outputs import prepare_output_dir
+
+        prepare_output_dir(args.report, "--report")
+        frames, thumbs = report_frames(frames, args.report)
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
                                contrast=args.contrast)
     records = run_records(m, frames, threshold, config)
@@ -84,6 +93,12 @@ def run(args) -> int:
         for path in loop_figures(m, records, threshold, args.plot, Path(str(args.source)).name,
                                  None if scored is None else scored.correct):
             print(f"wrote {path}", file=sys.stderr)
+    if args.report is not None:
+        from ..maps.report import loop_report
+
+        page = loop_report(args.report, m, records, summary, Path(str(args.source)).name,
+                           None if scored is None else scored.correct, thumbs)
+        print(f"wrote {page}", file=sys.stderr)
     print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
     if "accuracy" in summary:
         a = summary["accuracy"]

@@ -75,6 +75,8 @@ def _rows_data(run_index: int, run: QueryRun, thumbs: ThumbWriter, refs: dict) -
     for q in range(len(run.query_names)):
         hits = []
         for j, (r, s) in enumerate(zip(run.topk_index[q], run.topk_score[q])):
+            if r < 0 or not np.isfinite(s):  # fewer than k hits
+                continue
             ok = None if run.topk_correct is None else bool(run.topk_correct[q, j])
             hits.append([int(r), round(float(s), 6), ok])
             _ref(refs, run, int(r), thumbs)
@@ -126,13 +128,14 @@ def _matrix_section(out_dir: Path, runs: list[QueryRun]) -> str:
 
 
 def write_query_report(out_dir, runs: list[QueryRun], title: str, summary: tuple[list, list],
-                       notes: list[str] = ()) -> Path:
+                       notes: list[str] = (), thumbs: ThumbWriter | None = None) -> Path:
     """Write the query report of ``runs`` into ``out_dir``; return ``index.html``.
 
-    ``summary``: (column names, rows of values) for the summary table; ``notes``: lines shown under it.
+    ``summary``: (column names, rows of values) for the summary table; ``notes``: lines shown under it;
+    ``thumbs``: the writer that held frames without files (default: a new one for ``out_dir``).
     """
     out = page.prepare_dir(out_dir)
-    thumbs = ThumbWriter(out)
+    thumbs = thumbs or ThumbWriter(out)
     runs_data, rows = [], []
     for i, run in enumerate(runs):
         refs: dict = {}

@@ -87,7 +87,7 @@ def _ticks(lo: float, hi: float, n: int = 5) -> list[float]:
     raw = (hi - lo) / n
     step = 10 ** np.floor(np.log10(raw))
     step *= next(m for m in (1, 2, 5, 10) if raw <= m * step)
-    return [float(v) for v in np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)]
+    return [round(float(v), 12) + 0.0 for v in np.arange(np.ceil(lo / step) * step, hi + step * 1e-9, step)]
 
 
 def timeline_svg(scores, statuses, threshold, wrong=None, w: int = 1000, h: int = 300) -> str:

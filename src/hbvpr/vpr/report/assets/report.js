@@ -1,12 +1,15 @@
 // hbvpr report: renders the rows of data.js (window.HBVPR_REPORT) a page at a time; filters; no network.
 // Every text from the data goes through textContent/setAttribute (never innerHTML), so file names stay text.
-// After each page is drawn and its images have loaded (or failed), <body> gets data-images (count),
-// data-images-broken (images that did not decode), data-rendered-rows and data-ready-ms
-// (performance.now() at that moment: milliseconds since the page began to load).
+// After each page is drawn and its images have loaded (or failed), <body> gets data-images (images waited
+// for: those on screen, or every one with index.html#all), data-images-total, data-images-broken (images that did not decode), data-rendered-rows and data-ready-ms
+// (performance.now() at that moment: milliseconds since the page began to load); data-rows-drawn-ms is
+// the moment the rows were in the DOM (before their images loaded).
 (function () {
   "use strict";
   var R = window.HBVPR_REPORT;
   var state = { page: 0, wrongOnly: false, method: "all" };
+  // images load lazily (those on screen first), except with index.html#all (every image of the page at once)
+  var EAGER = window.location.hash === "#all";
 
   function el(tag, cls, text) {
     var e = document.createElement(tag);
@@ -19,6 +22,7 @@
     var f = el("figure", "thumb" + (ok === true ? " ok" : ok === false ? " bad" : ""));
     if (href) {
       var img = el("img");
+      if (!EAGER) img.setAttribute("loading", "lazy");
       img.setAttribute("src", href);
       img.setAttribute("alt", caption);
       img.setAttribute("title", caption);
@@ -90,8 +94,14 @@
     });
   }
 
+  function onScreen(img) {
+    var r = img.getBoundingClientRect();
+    return r.bottom >= 0 && r.top <= window.innerHeight;
+  }
+
   function waitForImages() {
-    var imgs = Array.prototype.slice.call(document.images);
+    var all = Array.prototype.slice.call(document.images);
+    var imgs = EAGER ? all : all.filter(onScreen);
     var pending = imgs.map(function (img) {
       return img.complete ? Promise.resolve() : new Promise(function (done) {
         img.addEventListener("load", done); img.addEventListener("error", done);
@@ -101,6 +111,7 @@
       var broken = imgs.filter(function (img) { return !img.naturalWidth; }).length;
       var b = document.body;
       b.setAttribute("data-images", String(imgs.length));
+      b.setAttribute("data-images-total", String(all.length));
       b.setAttribute("data-images-broken", String(broken));
       b.setAttribute("data-rendered-rows", String(document.querySelectorAll("#rows > tr").length));
       b.setAttribute("data-ready-ms", performance.now().toFixed(1));
@@ -124,6 +135,7 @@
     document.getElementById("prev").disabled = state.page === 0;
     document.getElementById("next").disabled = state.page >= pages - 1;
     ["data-images", "data-images-broken", "data-ready-ms"].forEach(function (a) { document.body.removeAttribute(a); });
+    document.body.setAttribute("data-rows-drawn-ms", performance.now().toFixed(1));
     waitForImages();
   }
 
