@@ -60,6 +60,9 @@ def add_parser(sub):
                     help="ground truth for the figure and a top-1 line: frame numbers within N")
     qg.add_argument("--gt-meters", type=float, metavar="D",
                     help="ground truth for the figure and a top-1 line: positions within D metres")
+    q.add_argument("--report", type=Path, metavar="DIR",
+                   help="write an HTML report (DIR/index.html, offline): each frame with its top-k places, ground "
+                        "truth and a similarity matrix (maps up to 50,000 places)")
     _threads(q)
     add_source_arguments(q)
     q.set_defaults(func=run_query)
@@ -169,10 +172,18 @@ def run_query(args) -> int:
     figure = _QueryFigure(m, args) if (args.plot or args.tolerance is not None or args.gt_meters is not None) else None
     out = []
     k = figure.k if figure is not None else args.k
+    report = None
+    if args.report is not None:
+        from ..maps.figures import MAX_FIGURE_PLACES
+
+        frames, report = _query_report(m, args, frames)
+        k = max(k, len(m) if len(m) <= MAX_FIGURE_PLACES else args.k)
     for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
         if figure is not None:
             figure.add(row, scores, ids)
-            scores, ids = scores[: args.k], ids[: args.k]
+        if report is not None:
+            report[0].add(row, scores, ids)
+        scores, ids = scores[: args.k], ids[: args.k]
         hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
         out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
         if not args.json:
@@ -181,10 +192,25 @@ def run_query(args) -> int:
                   f"{top.get('path') or top.get('frame')}")
     if figure is not None:
         figure.finish(source.label)
+    if report is not None:
+        print(f"wrote {report[0].write(args.report, args.map, source.label, report[1])}", file=sys.stderr)
     if args.json:
         write_json(args.json, {"map": str(args.map), "k": args.k, "sequence": args.sequence, "queries": out})
         print(f"{len(out)} queries -> {args.json}", file=sys.stderr)
     return 0
+
+
+def _query_report(m, args, frames):
+    """Return (frames holding thumbnails, (QueryReport, ThumbWriter)) for ``map query --report``."""
+    from ..maps.calibrate import PlaceTruth
+    from ..maps.report import QueryReport, report_frames
+    from .outputs import prepare_output_dir
+
+    prepare_output_dir(args.report, "--report")
+    truth = None if args.tolerance is None and args.gt_meters is None else \
+        PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters)
+    frames, thumbs = report_frames(frames, args.report)
+    return frames, (QueryReport(m, truth, args.k), thumbs)
 
 
 class _QueryFigure:

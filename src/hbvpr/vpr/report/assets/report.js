@@ -55,7 +55,7 @@
     tr.appendChild(el("td", "muted", String(r[1])));
     var tq = el("td"); tq.appendChild(thumb(r[3], r[2], null)); tr.appendChild(tq);
     tr.appendChild(mark(tr, r[4]));
-    var th = el("td");
+    var th = el("td", "hits");
     r[5].forEach(function (h, i) {
       var ref = run.refs[String(h[0])];
       th.appendChild(thumb(ref[1], (i + 1) + ". " + ref[0] + " (" + fmt(h[1]) + ")", h[2]));
