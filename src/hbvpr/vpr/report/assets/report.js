@@ -1,15 +1,20 @@
 // hbvpr report: renders the rows of data.js (window.HBVPR_REPORT) a page at a time; filters; no network.
 // Every text from the data goes through textContent/setAttribute (never innerHTML), so file names stay text.
 // After each page is drawn and its images have loaded (or failed), <body> gets data-images (images waited
-// for: those on screen, or every one with index.html#all), data-images-total, data-images-broken (images that did not decode), data-rendered-rows and data-ready-ms
+// for: those on screen, or every one with index.html#all), data-images-total, data-images-broken (images
+// that did not decode), data-rendered-rows and data-ready-ms
 // (performance.now() at that moment: milliseconds since the page began to load); data-rows-drawn-ms is
 // the moment the rows were in the DOM (before their images loaded).
 (function () {
   "use strict";
   var R = window.HBVPR_REPORT;
-  var state = { page: 0, wrongOnly: false, method: "all" };
-  // images load lazily (those on screen first), except with index.html#all (every image of the page at once)
-  var EAGER = window.location.hash === "#all";
+  // index.html#all,wrong,method=NAME: "all" loads every image of a page at once (default: lazily, those on
+  // screen first), "wrong" starts with the wrong-only filter, "method=NAME" with that method
+  var HASH = [];
+  try { HASH = decodeURIComponent(window.location.hash.slice(1)).split(","); } catch (e) { HASH = []; }
+  var EAGER = HASH.indexOf("all") >= 0;
+  var state = { page: 0, wrongOnly: HASH.indexOf("wrong") >= 0, method: "all" };
+  HASH.forEach(function (h) { if (h.indexOf("method=") === 0) state.method = h.slice(7); });
 
   function el(tag, cls, text) {
     var e = document.createElement(tag);
@@ -141,9 +146,13 @@
 
   function setUp() {
     var wrong = document.getElementById("wrong-only");
+    wrong.checked = state.wrongOnly && !wrong.disabled;
+    state.wrongOnly = wrong.checked;
     wrong.addEventListener("change", function () { state.wrongOnly = wrong.checked; state.page = 0; render(); });
     var method = document.getElementById("method");
     if (method) {
+      method.value = state.method;
+      state.method = method.value || "all";
       method.addEventListener("change", function () { state.method = method.value; state.page = 0; render(); });
     }
     document.getElementById("prev").addEventListener("click", function () { state.page -= 1; render(); });
