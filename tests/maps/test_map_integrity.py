@@ -257,7 +257,7 @@ def test_a_killed_append_is_not_a_damage_and_is_never_rolled_forward(tmp_path):
     with commits.LockedAppend(path) as la:  # an append that stops after its manifest and trailer
         from hbvpr.maps import persist
 
-        seg = persist._write_segment(la.writer, 20, *persist._pending(m)[1:])
+        seg = persist._write_segment(la.writer, 20, *m.places.pending()[1:])
         manifest = persist._manifest(m, [*la.published.manifest["segments"], seg], None)
         data = store.manifest_bytes(dict(manifest, generation=2, previous=la.published.ref.to_json()))
         blob = la.writer.write(data)
