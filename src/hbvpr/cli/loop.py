@@ -7,12 +7,11 @@ from collections import Counter
 from pathlib import Path
 
 from ..errors import HbvprError
+from ..maps.loop_settings import EXCLUDE_RECENT, STATUS_HELP  # no numpy: cheap at parser build
 from .sourceargs import add_source_arguments, frames_from_args, write_json
 
 
 def add_parser(sub):
-    from ..maps.loop_settings import EXCLUDE_RECENT, STATUS_HELP
-
     statuses = "; ".join(f"{k}: {v}" for k, v in STATUS_HELP.items())
     p = sub.add_parser("loop", help="loop-closure decisions (loop / new_place / ...) for each frame of a source",
                        description="Run a LoopCloser over a traversal: each frame is queried against the map "

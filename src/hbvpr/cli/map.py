@@ -7,12 +7,11 @@ import sys
 from pathlib import Path
 
 from ..errors import HbvprError
+from ..maps.loop_settings import EXCLUDE_RECENT  # no numpy: cheap at parser build
 from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
 
 
 def add_parser(sub):
-    from ..maps.loop_settings import EXCLUDE_RECENT
-
     p = sub.add_parser("map", help="build, grow, inspect, query and calibrate a place map (.hbmap)",
                        description="Persistent maps of places: binary descriptors + metadata + model identity.")
     msub = p.add_subparsers(dest="map_command", metavar="ACTION")
