@@ -78,6 +78,7 @@ def test_loop_events_legend_counts_correct_and_wrong_loops():
         texts = _legend_texts(fig)
         assert "loop, correct (8)" in texts and "loop, wrong (34)" in texts and "low score (3)" in texts
         assert "next traversal starts" in texts and not any(t.startswith("loop (") for t in texts)
+        assert "no candidate (5, no score)" in texts and fig.axes[0].get_xlim() == (-0.5, 49.5)
         assert _legend_outside_axes(fig)
     finally:
         plots.pyplot().close(fig)

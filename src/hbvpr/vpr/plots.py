@@ -143,8 +143,12 @@ def _similarity_figure(similarity, gt, title: str, max_side: int, ref_starts=(),
     if fy > 1 or fx > 1:
         ax.set_title(f"{title} (block max {fy}x{fx})", fontsize=9)
     ax.set_facecolor("black")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), ncol=3, fontsize=7,
-              markerscale=max(1.0, 20.0 / size))  # below the axes: no match is hidden
+    from matplotlib.transforms import offset_copy
+
+    below_label = offset_copy(ax.transAxes, fig=fig, y=-34, units="points")  # under the tick labels and x label
+    leg = ax.legend(loc="upper center", bbox_to_anchor=(0.5, 0.0), bbox_transform=below_label, ncol=3, fontsize=7,
+                    markerscale=max(1.0, 20.0 / size))  # below the axes: no match is hidden
+    leg.get_frame().set_facecolor("gray")  # the white ground-truth and traversal lines stay visible
     return fig
 
 
@@ -217,6 +221,8 @@ def _loop_events_figure(scores, statuses, threshold, title: str, correct=None, t
         if m.any():
             ax.scatter(idx[m], sc[m], s=4 if status != "loop" else 7, c=colour, linewidths=0,
                        label=f"{name} ({int(m.sum())})")
+        elif status == "new_place" and (st == status).any():  # no candidate, so no score to draw
+            ax.scatter([], [], s=4, c=colour, label=f"no candidate ({int((st == status).sum())}, no score)")
     wrong = (st == "loop") & ~ok & np.isfinite(sc)
     if wrong.any():
         ax.scatter(idx[wrong], sc[wrong], s=30, c="red", marker="x", linewidths=1.0,
@@ -227,6 +233,7 @@ def _loop_events_figure(scores, statuses, threshold, title: str, correct=None, t
         ax.axhline(threshold, color="black", lw=0.8, ls="--", label=f"threshold {threshold:.4g}")
     for i, x in enumerate(traversal_starts):
         ax.axvline(x - 0.5, color="0.3", ls=":", lw=1.0, label="next traversal starts" if i == 0 else None)
+    ax.set_xlim(-0.5, max(sc.size, 1) - 0.5)
     ax.set_xlabel("frame index")
     ax.set_ylabel("score of the best candidate")
     ax.set_title(title, fontsize=9)
