@@ -165,7 +165,7 @@ def test_offline_error_names_the_mirror_and_its_layout(empty_env, tmp_path, caps
     with pytest.raises(HbvprError) as exc:  # the upstream URL itself fails: as offline
         downloads.install([item], tmp_path / "models", progress=False)
     msg = str(exc.value)
-    assert "offline? set HBVPR_MIRROR=ROOT or pass --from ROOT" in msg
+    assert "offline? set HBVPR_MIRROR=ROOT, or run `hbvpr models fetch --from ROOT` / `hbvpr data fetch" in msg
     assert "models/lce/<name>.tflite and data/nordland_sample/{summer,winter}/*.jpg" in msg
 
 

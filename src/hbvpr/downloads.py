@@ -46,8 +46,8 @@ MAX_FILE_BYTES = 64 << 20  # the largest upstream file is 0.3 MB
 TIMEOUT_S = 60.0
 MIRROR_ENV = "HBVPR_MIRROR"
 MIRROR_LAYOUT = "models/lce/<name>.tflite and data/nordland_sample/{summer,winter}/*.jpg"
-OFFLINE_HINT = (f"offline? set {MIRROR_ENV}=ROOT or pass --from ROOT, a folder or URL holding {MIRROR_LAYOUT} "
-                "(the layout of ../shared)")
+OFFLINE_HINT = (f"offline? set {MIRROR_ENV}=ROOT, or run `hbvpr models fetch --from ROOT` / `hbvpr data fetch "
+                f"--from ROOT`, where ROOT is a folder or URL holding {MIRROR_LAYOUT} (the layout of ../shared)")
 
 
 @dataclass(frozen=True)
