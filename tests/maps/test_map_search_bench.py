@@ -46,5 +46,6 @@ def test_opening_does_not_read_the_codes(tmp_path):
     m.save(tmp_path / "big.hbmap")
     mem = opened_rss_mb(tmp_path / "big.hbmap", m.codes([5])[0], verify=False)
     assert mem["opened_rss_mb"] - mem["rss_before_mb"] < 10, mem
+    assert mem["after_query_rss_mb"] - mem["rss_before_mb"] > 50, mem  # the probe sees reads: a query reads all
     verified = opened_rss_mb(tmp_path / "big.hbmap", m.codes([5])[0], verify=True)
-    assert verified["opened_rss_mb"] - verified["rss_before_mb"] > 50, verified  # the probe sees reads
+    assert verified["opened_rss_mb"] - verified["rss_before_mb"] < 10, verified  # checksums unmap what they read

@@ -124,8 +124,8 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
 def opened_rss_mb(path: Path, query: np.ndarray, verify: bool | None = None) -> dict:
     """Return {"rss_before_mb", "opened_rss_mb", "after_query_rss_mb"} of a fresh process opening ``path``.
 
-    ``verify`` as ``Map.open`` (None: codes checksummed only up to ``store.VERIFY_CODES_BYTES``, which
-    reads them and so counts them as resident).
+    ``verify`` as ``Map.open`` (None: codes checksummed only up to ``store.VERIFY_CODES_BYTES``; the
+    checksum pass maps the codes only while it reads them, so they do not stay resident).
     """
     code = (
         "import sys, numpy as np\n"
