@@ -44,7 +44,7 @@ def atomic_write(path: str | os.PathLike, what: str = "file") -> Iterator[Binary
     except OSError as exc:
         raise HbvprError(f"cannot write {what} {str(path)!r}: {exc.strerror or exc}") from None
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX)  # held until closed: remove_stale_temps leaves a locked file alone
+        _lock_quietly(fd)  # held until closed: remove_stale_temps leaves a locked file alone
         os.fchmod(fd, 0o666 & ~current_umask())
         with os.fdopen(fd, "wb") as fh:
             yield fh
@@ -95,6 +95,13 @@ def remove_stale_temps(path: str | os.PathLike) -> list[Path]:
         finally:
             os.close(fd)
     return removed
+
+
+def _lock_quietly(fd: int) -> None:
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        pass  # a file system without flock: the pid in the name still guards the file on this machine
 
 
 def _pid_alive(pid: int) -> bool:
