@@ -3,7 +3,8 @@ answers exactly as the intact one; never a different answer, a silent rollback, 
 next append; and ``repair`` rolls back to exactly the newest generation whose bytes are untouched.
 
 The map (random codes, no model): generation 1 = 40 places, 2 = +5, 3 = +4, 4 = a threshold only (no
-new segment), 5 = +3: 52 places. The oracle for repair is independent of the reader: the byte ranges each
+new segment), 5 = +3: 52 places; once with metadata only, once with float descriptors and a faiss index
+too (searched through the index, as ``map query`` does). The oracle for repair is independent of the reader: the byte ranges each
 generation consists of (its manifest and trailer, every blob it lists), read once from the intact file.
 """
 
@@ -24,16 +25,35 @@ GENERATIONS = [("add", 40), ("add", 5), ("add", 4), ("threshold", 0.125), ("add"
 N_QUERIES = 16
 
 
-def _build(path):
+def _base(variant: str) -> Map:
+    """Return generation 1: 40 places of random codes; "floats" also float descriptors and a faiss index."""
+    if variant == "plain":
+        return synthetic_map(GENERATIONS[0][1], seed=1)
+    pytest.importorskip("faiss")
+    rng = np.random.default_rng(1)
+    m = Map(dict(synthetic_map(0).identity), 256, float_descriptors=True)
+    n = GENERATIONS[0][1]
+    m.add_codes(rng.integers(0, 256, (n, m.code_bytes), dtype=np.uint8), rng.random((n, 256), np.float32),
+                meta=[{"path": f"place_{i}.png"} for i in range(n)])
+    m.build_index("faiss-flat")
+    return m
+
+
+def _new_places(m: Map, n: int, rng, g: int) -> None:
+    floats = rng.random((n, m.n_bits), np.float32) if m.float_descriptors else None
+    m.add_codes(rng.integers(0, 256, (n, m.code_bytes), dtype=np.uint8), floats,
+                meta=[{"path": f"gen{g}_{i}.png", "x": float(g * 100 + i)} for i in range(n)])
+
+
+def _build(path, variant: str):
     """Write the 5-generation map; return the place count and threshold of each generation (1-based)."""
     rng = np.random.default_rng(11)
-    synthetic_map(GENERATIONS[0][1], seed=1).save(path)
+    _base(variant).save(path)
     places, thresholds = [GENERATIONS[0][1]], [None]
     for g, (kind, value) in enumerate(GENERATIONS[1:], start=2):
         m = Map.open(path)
         if kind == "add":
-            m.add_codes(rng.integers(0, 256, (value, m.code_bytes), dtype=np.uint8),
-                        meta=[{"path": f"gen{g}_{i}.png", "x": float(g * 100 + i)} for i in range(value)])
+            _new_places(m, value, rng, g)
         else:
             m.set_threshold(value, {"note": f"generation {g}"})
         m.append_to()
@@ -122,9 +142,9 @@ def _mutate(data: bytes, flip, cut, k: int) -> bytes:
     return bytes(b)
 
 
-def _append_two(path, codes) -> int:
+def _append_two(path) -> int:
     m = Map.open(path)
-    m.add_codes(codes, meta=[{"path": "after_0.png"}, {"path": "after_1.png"}])
+    _new_places(m, 2, np.random.default_rng(99), 6)
     m.append_to()
     return len(m)
 
@@ -132,10 +152,10 @@ def _append_two(path, codes) -> int:
 class _Campaign:
     """The intact map's answers per generation, and the counts of what each mutant did."""
 
-    def __init__(self, tmp_path):
+    def __init__(self, tmp_path, variant: str):
         self.tmp, self.path = tmp_path, tmp_path / "m.hbmap"
         intact_path = tmp_path / "intact.hbmap"
-        places, thresholds = _build(intact_path)
+        places, thresholds = _build(intact_path, variant)
         assert places == [40, 45, 49, 49, 52]
         self.data, self.ranges = intact_path.read_bytes(), _ranges(intact_path)
         assert sorted(self.ranges) == [1, 2, 3, 4, 5]
@@ -145,7 +165,6 @@ class _Campaign:
         for g in self.ranges:
             answer = _answer(intact_path, self.queries, stop=places[g - 1])
             self.expected[g] = (answer[0], thresholds[g - 1], *answer[2:])
-        self.extra = np.random.default_rng(99).integers(0, 256, (2, self.intact.code_bytes), dtype=np.uint8)
         self.counts = dict.fromkeys(["mutants", "detected", "identical", "silent", "lost", "verify_missed",
                                      "repaired", "repair_refused", "repair_wrong"], 0)
 
@@ -180,7 +199,7 @@ class _Campaign:
     def _append(self, bad: bytes, label: str) -> None:
         """Append two places: refused without a byte written, or all 52 old places kept."""
         try:
-            after = _append_two(self.path, self.extra)
+            after = _append_two(self.path)
         except HbvprError:
             assert self.path.read_bytes() == bad, label
             return
@@ -212,13 +231,20 @@ class _Campaign:
             Path(done["backup"]).unlink()
 
 
-def test_mutant_campaign(tmp_path, capsys):
-    campaign = _Campaign(tmp_path)
+@pytest.mark.parametrize("variant", ["plain", "floats"])
+def test_mutant_campaign(tmp_path, capsys, monkeypatch, variant):
+    """plain: 9,216-bit codes and metadata; floats: 256-bit codes, float descriptors and a faiss-flat index.
+
+    ``os.fsync`` is a no-op here: durability is not what the campaign checks, and thousands of fsyncs
+    would make it take minutes on a busy disk.
+    """
+    monkeypatch.setattr("os.fsync", lambda fd: None)
+    campaign = _Campaign(tmp_path, variant)
     for k, (label, flip, cut) in enumerate(_mutants(campaign.data, campaign.ranges)):
         campaign.run(f"{label} flip={flip} cut={cut}", flip, cut, k)
     counts = campaign.counts
     with capsys.disabled():
-        print(f"\nmap mutants: {counts}")
+        print(f"\nmap mutants ({variant}): {counts}")
     assert counts["mutants"] >= 200
     assert counts["silent"] == 0 and counts["lost"] == 0 and counts["verify_missed"] == 0
     assert counts["repair_wrong"] == 0 and counts["repaired"] + counts["repair_refused"] == counts["detected"]
