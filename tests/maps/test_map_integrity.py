@@ -248,22 +248,57 @@ def test_repair_of_an_intact_map_writes_nothing(tmp_path):
     assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["m.hbmap"]
 
 
+def _unpublished_append(path, m: Map, generation: int) -> None:
+    """Write an append's blobs, manifest and trailer but not its slot: what a kill before the slot leaves."""
+    from hbvpr.maps import persist
+
+    with commits.LockedAppend(path) as la:
+        seg = persist._write_segment(la.writer, *persist._pending(m))
+        manifest = persist._manifest(m, [*la.published.manifest["segments"], seg], None)
+        data = store.manifest_bytes(dict(manifest, generation=generation, previous=la.published.ref.to_json()))
+        blob = la.writer.write(data)
+        la.writer.write(store.slot_bytes(generation, blob.offset, data))
+
+
 def test_a_killed_append_is_not_a_damage_and_is_never_rolled_forward(tmp_path):
     """Bytes an append left before its slot was written (killed) are no generation, even for repair."""
     path = tmp_path / "m.hbmap"
     synthetic_map(20).save(path)
     m = Map.open(path)
     m.add_codes(synthetic_map(5, seed=1).codes(np.arange(5)))
-    with commits.LockedAppend(path) as la:  # an append that stops after its manifest and trailer
-        from hbvpr.maps import persist
-
-        seg = persist._write_segment(la.writer, 20, *persist._pending(m)[1:])
-        manifest = persist._manifest(m, [*la.published.manifest["segments"], seg], None)
-        data = store.manifest_bytes(dict(manifest, generation=2, previous=la.published.ref.to_json()))
-        blob = la.writer.write(data)
-        la.writer.write(store.slot_bytes(2, blob.offset, data))
+    _unpublished_append(path, m, 2)
     assert len(Map.open(path, verify=True)) == 20 and repair.verify_map(path)["generation"] == 1
     raw = bytearray(path.read_bytes())
     raw[store.COMMIT_OFFSET + 3] ^= 1  # now damage the commit record: repair must restore generation 1
     path.write_bytes(bytes(raw))
     assert repair.repair(path)["generation"] == 1 and len(Map.open(path, verify=True)) == 20
+
+
+def test_repair_prefers_the_real_generation_to_a_killed_attempt_of_the_same_number(tmp_path):
+    """A killed append of generation 2 (long) left a trailer behind the real, shorter generation 2.
+
+    With generation 3's codes and the real generation 2's trailer damaged, repair must find the real
+    generation 2 along the manifests' links, not the killed attempt's trailer (whose codes were overwritten).
+    """
+    path = tmp_path / "m.hbmap"
+    synthetic_map(20).save(path)
+    killed = Map.open(path)
+    killed.add_codes(synthetic_map(60, seed=1).codes(np.arange(60)))
+    _unpublished_append(path, killed, 2)
+    for n, seed in ((1, 2), (2, 3), (1, 4)):  # the real generations 2, 3 and 4
+        m = Map.open(path)
+        m.add_codes(synthetic_map(n, seed=seed).codes(np.arange(n)))
+        m.append_to()
+    with open(path, "rb") as fh:
+        pub = commits.read_published(fh, path)
+        gen3 = store.ManifestRef.from_json(pub.manifest["previous"])
+        gen2 = store.ManifestRef.from_json(store.read_manifest(fh, gen3, pub.head.size)[0]["previous"])
+    trailers = store.scan_trailers(path, pub.head.size)
+    assert pub.seq == 4 and sorted(r.generation for r in trailers) == [1, 2, 2, 3, 4]
+    raw = bytearray(path.read_bytes())
+    raw[pub.manifest["segments"][2]["codes"]["offset"]] ^= 1  # generation 3's codes (in 3 and 4)
+    raw[store.append_end(gen2) - 100] ^= 1  # the real generation 2's trailer
+    path.write_bytes(bytes(raw))
+    done = repair.repair(path)
+    assert (done["generation"], done["places"]) == (2, 21)
+    assert len(Map.open(path, verify=True)) == 21

@@ -144,29 +144,41 @@ def last_intact(fh, path, head: store.HeadState) -> Intact | None:
     readable manifest, and the manifest trailers found in the file (``store.scan_trailers``); none newer
     than the newest completed append (a killed append's leftovers past the published end are no candidate).
     """
-    refs = {s.ref.generation: s.ref for s in head.slots if s.status == "valid"}
+    refs: dict = {}  # generation -> candidate refs, the head's and the links' before the trailers'
+
+    def add(ref, first: bool) -> None:
+        known = refs.setdefault(ref.generation, [])
+        if ref in known:
+            return
+        if first:
+            known.insert(0, ref)
+        else:
+            known.append(ref)
+
+    for slot in head.slots:
+        if slot.status == "valid":
+            add(slot.ref, True)
     if isinstance(head.commit, store.Commit):
-        refs.setdefault(head.commit.generation, head.commit.ref)
+        add(head.commit.ref, True)
     newest = max(refs, default=None)
     for ref in store.scan_trailers(path, head.size):
         if newest is None or ref.generation <= newest:
-            refs.setdefault(ref.generation, ref)
+            add(ref, False)
     seen, checked = set(), {}
-    while True:
-        todo = [g for g in refs if g not in seen]
-        if not todo:
-            return None
-        gen = max(todo)
+    while len(seen) < len(refs):
+        gen = max(g for g in refs if g not in seen)
         seen.add(gen)
-        manifest, _ = store.read_manifest(fh, refs[gen], head.size)
-        if manifest is None:
-            continue
-        prev = manifest.get("previous")
-        prev = store.ManifestRef.from_json(prev) if isinstance(prev, dict) else None
-        if prev is not None and prev.generation < gen and prev.generation not in refs:
-            refs[prev.generation] = prev
-        if _all_intact(path, manifest, head.size, checked):
-            return Intact(refs[gen], manifest)
+        for ref in refs[gen]:
+            manifest, _ = store.read_manifest(fh, ref, head.size)
+            if manifest is None:
+                continue
+            prev = manifest.get("previous")
+            prev = store.ManifestRef.from_json(prev) if isinstance(prev, dict) else None
+            if prev is not None and prev.generation < gen:
+                add(prev, True)
+            if _all_intact(path, manifest, head.size, checked):
+                return Intact(ref, manifest)
+    return None
 
 
 def _all_intact(path, manifest: dict, size: int, checked: dict) -> bool:
