@@ -302,3 +302,21 @@ def test_repair_prefers_the_real_generation_to_a_killed_attempt_of_the_same_numb
     done = repair.repair(path)
     assert (done["generation"], done["places"]) == (2, 21)
     assert len(Map.open(path, verify=True)) == 21
+
+
+def test_repair_keeps_the_permissions_and_the_backup_is_the_damaged_file(tmp_path):
+    path = tmp_path / "m.hbmap"
+    synthetic_map(10).save(path)
+    m = Map.open(path)
+    m.add_codes(synthetic_map(2, seed=1).codes(np.arange(2)))
+    m.append_to()
+    os.chmod(path, 0o600)
+    raw = bytearray(path.read_bytes())
+    with open(path, "rb") as fh:
+        raw[store.read_head(fh, path).commit.ref.offset + 5] ^= 1  # the newest manifest
+    path.write_bytes(bytes(raw))
+    done = repair.repair(path)
+    assert (done["from_generation"], done["from_places"], done["generation"], done["places"]) == (2, 12, 1, 10)
+    assert open(done["backup"], "rb").read() == bytes(raw)
+    assert os.stat(path).st_mode & 0o777 == 0o600 and os.stat(done["backup"]).st_mode & 0o777 == 0o600
+    assert "checksum mismatch in its manifest" in done["reason"]

@@ -10,6 +10,7 @@ point). The appends after it are dropped, and said so. Nothing is written when t
 from __future__ import annotations
 
 import datetime
+import os
 import shutil
 from pathlib import Path
 
@@ -114,6 +115,7 @@ def _backup(fh, path: Path) -> Path:
         backup = path.with_name(f"{path.name}.bak-{stamp}-{k}")
     fh.seek(0)
     with atomic_write(backup, "map backup") as out:
+        os.fchmod(out.fileno(), os.fstat(fh.fileno()).st_mode & 0o7777)  # as private as the map
         shutil.copyfileobj(fh, out, COPY_CHUNK)
     return backup
 
@@ -129,6 +131,7 @@ def _rewrite(fh, path: Path, head: store.HeadState, intact: commits.Intact) -> N
     if rollback is not None:
         slots[rollback[0]] = rollback[1]
     with atomic_write(path, "map") as out:
+        os.fchmod(out.fileno(), os.fstat(fh.fileno()).st_mode & 0o7777)  # keep the map's permissions
         out.write(store.file_header() + slots[0] + slots[1])
         out.write(store.commit_bytes(ref.generation, intact.places, ref.offset, manifest))
         fh.seek(store.HEAD_BYTES)
