@@ -4,8 +4,9 @@ next append; and ``repair`` rolls back to exactly the newest generation whose by
 
 The map (random codes, no model): generation 1 = 40 places, 2 = +5, 3 = +4, 4 = a threshold only (no
 new segment), 5 = +3: 52 places; once with metadata only, once with float descriptors and a faiss index
-too (searched through the index, as ``map query`` does). The oracle for repair is independent of the reader: the byte ranges each
-generation consists of (its manifest and trailer, every blob it lists), read once from the intact file.
+too (searched through the index, as ``map query`` does). The oracle for repair is independent of the
+reader: the byte ranges each generation consists of (its manifest and trailer, every blob it lists),
+read once from the intact file.
 """
 
 from __future__ import annotations

@@ -127,7 +127,8 @@ def blob_damaged_error(path, what: str) -> MapDamagedError:
     """Return the MapDamagedError for a blob found damaged while reading it (``store.BlobDamaged``)."""
     try:
         with open(path, "rb") as fh:
-            return damage_error(fh, path, store.read_head(fh, path), f"{what} {_verb(what)} damaged (checksum mismatch)")
+            head = store.read_head(fh, path)
+            return damage_error(fh, path, head, f"{what} {_verb(what)} damaged (checksum mismatch)")
     except OSError as exc:
         return MapDamagedError(f"map {path}: {what} {_verb(what)} damaged (checksum mismatch); cannot reread the "
                                f"map: {exc.strerror or exc}")

@@ -283,8 +283,9 @@ def blob_problem(path, blob: Blob, size: int, check_crc: bool) -> str | None:
     """Return why a blob is unusable ("missing: truncated", "checksum mismatch") or None when it is intact."""
     if blob.offset < DATA_START or blob.offset + blob.length > size:
         return f"missing: the file ends at byte {size} (truncated)"
-    if check_crc and blob.length and crc32_of(np.memmap(path, np.uint8, "r", blob.offset, (blob.length,))) != blob.crc32:
-        return "checksum mismatch"
+    if check_crc and blob.length:
+        if crc32_of(np.memmap(path, np.uint8, "r", blob.offset, (blob.length,))) != blob.crc32:
+            return "checksum mismatch"
     return None
 
 
