@@ -3,7 +3,7 @@
 The view stands in for a ``Map`` wherever one is searched (``map query``'s ``query_stream``, ``LoopCloser``,
 ``calibrate``): places ``0 .. n_remote - 1`` are the remote collection's (``backend.search``), places a
 run adds after them (``loop`` and ``calibrate`` add every frame) live in the local map and are scanned
-exactly (``search.hamming_row`` / ``search.topk``); every other attribute is the local map's.
+exactly (``vpr.hamming.hamming_row`` / ``topk``); every other attribute is the local map's.
 
 - ``search_bits``: the remote top-k merged with the local top-k by (hamming, id): exact when the backend
   is (Milvus ``flat``).
@@ -21,7 +21,8 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import HbvprError
-from .. import search
+from ...vpr.hamming import hamming_row, similarity_from_distance, topk
+from ..search import numba_threads
 
 META_BATCH = 1024
 
@@ -53,10 +54,7 @@ class RemoteMapView:
 
     def _local_blocks(self, start: int, stop: int):
         """Yield (first_id, codes) of the local places [start, stop)."""
-        for first, block in self._map.code_blocks(stop):
-            a = max(start - first, 0)
-            if a < len(block):
-                yield first + a, block[a:]
+        return self._map.places.code_blocks(start, stop)
 
     def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto"):
         """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) among places < stop, as ``Map.search_bits``."""
@@ -68,9 +66,9 @@ class RemoteMapView:
             ids, dist = self.backend.search(query_bits, k, stop=remote if remote < self.n_remote else None)
             parts_i.append(ids)
             parts_d.append(dist)
-        with search.numba_threads(self._map.threads):
+        with numba_threads(self._map.threads):
             for first, block in self._local_blocks(self.n_remote, stop):
-                d, i = search.topk(query_bits, block, k)
+                d, i = topk(query_bits, block, k)
                 parts_i.append(i + first)
                 parts_d.append(d.astype(np.int64))
         if not parts_i:
@@ -80,7 +78,7 @@ class RemoteMapView:
         order = np.lexsort((np.where(ids < 0, big, ids), np.where(ids < 0, big, dist)), axis=-1)
         ids, dist = np.take_along_axis(ids, order, 1), np.take_along_axis(dist, order, 1)
         width = min(int(k), int((ids >= 0).sum(axis=1).min()))  # an approximate backend may find fewer
-        return search.similarity_from_distance(dist[:, :width], self._map.n_bits), ids[:, :width]
+        return similarity_from_distance(dist[:, :width], self._map.n_bits), ids[:, :width]
 
     def hamming_row(self, query_bits: np.ndarray, stop: int | None = None, out=None) -> np.ndarray:
         """Return int32 [stop]: Hamming distances of one packed query to places [0, stop) (module docstring)."""
@@ -99,9 +97,9 @@ class RemoteMapView:
                 raise HbvprError(f"{self.backend.where()} returned {int((ids[0] >= 0).sum())} of the {remote} places "
                                  "below the row's end (an approximate index, or places missing from the collection)")
             out[ids[0]] = dist[0]
-        with search.numba_threads(self._map.threads):
+        with numba_threads(self._map.threads):
             for first, block in self._local_blocks(self.n_remote, stop):
-                search.hamming_row(query_bits, block, out[first : first + len(block)])
+                hamming_row(query_bits, block, out[first : first + len(block)])
         return out
 
     def meta(self, place_id: int) -> dict:
