@@ -95,6 +95,14 @@ def test_search_equals_brute_force_with_ties(ties, k):
         assert ids[0].tolist() == [100, 101, 102, 103, 104]  # a 40-way tie: the lowest ids, in order
 
 
+def test_a_batch_of_queries_in_several_requests(ties):
+    b, codes = ties  # 400 queries: two search requests of at most 256; rows 100..139 retry for their ties
+    ids, dist = b.search(codes, 3)
+    want_i, want_d = reference(codes, codes, 3)
+    np.testing.assert_array_equal(ids, want_i)
+    np.testing.assert_array_equal(dist, want_d)
+
+
 def test_stop_filter_and_padding(ties):
     b, codes = ties
     ids, dist = b.search(codes[[100, 5]], 30, stop=120)

@@ -8,7 +8,8 @@ it is not the identity the backend was opened with (a map is never queried with 
 
 Index ``flat`` = ``BIN_FLAT`` (exact, the default), ``ivf`` = ``BIN_IVF_FLAT`` with ``nlist`` lists and
 ``nprobe`` lists visited per query (``SearchParams.nprobe``; default ``DEFAULT_NPROBE``). The metric is
-``HAMMING``; the collection is read with ``Strong`` consistency (a search sees every insert before it).
+``HAMMING``; reads are ``Session``-consistent (a process sees its own inserts at once, others' after
+Milvus's time tick, ~0.2 s; ``Strong`` would make every search wait for that tick).
 
 Ties: Milvus orders equal distances arbitrarily. ``search`` asks for ``k + TIE_MARGIN`` hits and re-sorts
 them by (hamming, id); a query whose k-th distance is also the largest one returned (the tie group may go
@@ -47,6 +48,8 @@ DEFAULT_NPROBE = 16
 TIE_MARGIN = 8
 MAX_TOPK = 16384
 INSERT_ROWS = 2048
+CONSISTENCY = "Session"
+SEARCH_QUERIES = 256  # queries per search request (Milvus caps nq and the message size)
 DEFAULT_TIMEOUT_S = 30.0
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]{0,254}$")
 
@@ -163,9 +166,12 @@ class MilvusBackend:
     # -- the collection's identity -----------------------------------------------------------------------
     def read_header(self) -> dict:
         """Return the collection's {"format", "n_bits", "identity"}; HbvprError if it is no hbvpr map."""
-        if not self.exists():
-            raise HbvprError(f"{self.where()}: no such collection (publish it with hbvpr map publish)")
-        info = self._call("describe_collection", self.client.describe_collection, self.collection)
+        try:  # one round trip per search: has_collection only to explain a failure
+            info = self._call("describe_collection", self.client.describe_collection, self.collection)
+        except HbvprError:
+            if not self.exists():
+                raise HbvprError(f"{self.where()}: no such collection (publish it with hbvpr map publish)") from None
+            raise
         text = str(info.get("description") or "")
         try:
             header = json.loads(text[len(DESCRIPTION_PREFIX):]) if text.startswith(DESCRIPTION_PREFIX) else None
@@ -235,7 +241,7 @@ class MilvusBackend:
         schema.add_field("code", pymilvus.DataType.BINARY_VECTOR, dim=self.n_bits)
         schema.add_field("meta", pymilvus.DataType.JSON)
         self._call("create_collection", client.create_collection, self.collection, schema=schema,
-                   consistency_level="Strong")
+                   consistency_level=CONSISTENCY)
 
     def add(self, codes_bits: np.ndarray, ids: np.ndarray, meta: list | None = None) -> None:
         """Insert codes uint8 [n, n_bits / 8] under new ids int64 [n] (+ metadata rows)."""
@@ -269,10 +275,12 @@ class MilvusBackend:
         got_d = [np.zeros(0, np.int64)] * len(queries)
         pending, limit = list(range(len(queries))), min(k + TIE_MARGIN, MAX_TOPK)
         while pending:
-            hits = self._call("search", self.client.search, self.collection,
-                              data=[queries[i].tobytes() for i in pending], limit=limit, anns_field="code",
-                              search_params=search_params, filter="" if stop is None else f"id < {int(stop)}",
-                              consistency_level="Strong")
+            hits = []
+            for a in range(0, len(pending), SEARCH_QUERIES):
+                hits += self._call("search", self.client.search, self.collection,
+                                   data=[queries[i].tobytes() for i in pending[a : a + SEARCH_QUERIES]], limit=limit,
+                                   anns_field="code", search_params=search_params, consistency_level=CONSISTENCY,
+                                   filter="" if stop is None else f"id < {int(stop)}")
             still = []
             for i, row in zip(pending, hits):
                 got_ids[i] = np.asarray([h["id"] for h in row], np.int64)
