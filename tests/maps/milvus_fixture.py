@@ -4,13 +4,14 @@
 ports chosen free by the package, every component advertised on 127.0.0.1), with authorization on: the
 tests reach it as user ``hbvpr_fleet`` whose password ``SECRET`` is a recognisable string, so a test can
 grep every output for it. The fixture sets ``HBVPR_MILVUS_TOKEN`` for the session (subprocesses inherit
-it) and stops the server afterwards. It skips (with the reason) only when the package is not installed
-or the server does not start on this machine.
+it), stops the server afterwards and removes its folder. It skips (with the reason) only when the
+package is not installed or the server does not start on this machine.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 
@@ -72,6 +73,7 @@ def milvus_server(tmp_path_factory):
         yield MilvusServer(uri, os.environ["HBVPR_MILVUS_TOKEN"], start_s)
     finally:
         server.stop()
+        shutil.rmtree(base, ignore_errors=True)  # ~0.5 GB: the unpacked server and its data
         if previous is None:
             os.environ.pop("HBVPR_MILVUS_TOKEN", None)
         else:
