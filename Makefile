@@ -16,7 +16,7 @@ endif
 export HBVPR_CACHE ?= $(abspath .cache/hbvpr)
 export NUMBA_CACHE_DIR ?= $(abspath .cache/numba)
 
-.PHONY: demo test test-boundscheck install clean fuzz lce-venv
+.PHONY: demo test test-boundscheck install clean fuzz lce-venv chromium
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -35,7 +35,7 @@ LCE_VENV := .venv-lce
 LCE_STAMP := $(LCE_VENV)/.installed
 export HBVPR_LCE_PYTHON ?= $(abspath $(LCE_VENV)/bin/python)
 
-test: $(STAMP) $(LCE_STAMP)
+test: $(STAMP) $(LCE_STAMP) chromium
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 	$(MAKE) test-boundscheck
@@ -47,6 +47,16 @@ $(LCE_STAMP):
 	touch $(LCE_STAMP)
 
 lce-venv: $(LCE_STAMP)
+
+# Headless Chromium for the HTML-report tests (tests/report): found on the PATH, else the Debian package
+# `chromium` installed with apt-get when running as root; otherwise the browser tests skip, saying so.
+chromium:
+	@command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1 || \
+	command -v google-chrome >/dev/null 2>&1 || \
+	{ if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    { apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; } || \
+	    echo "make: could not install chromium: the report browser tests will skip"; \
+	  else echo "make: no Chromium and not root: the report browser tests will skip"; fi; }
 
 # Golden bit-exactness with numba's bounds checks on: every golden test (all 7 models x 11 inputs, both
 # kernel paths, 1 and 2 threads, intermediates, describe), its own numba cache (bounds-checked code must

@@ -1,7 +1,7 @@
 // hbvpr report: renders the rows of data.js (window.HBVPR_REPORT) a page at a time; filters; no network.
 // Every text from the data goes through textContent/setAttribute (never innerHTML), so file names stay text.
 // After each page is drawn and its images have loaded (or failed), <body> gets data-images (images waited
-// for: those on screen, or every one with index.html#all), data-images-total, data-images-broken (images
+// for: those on and near the screen, or every one with index.html#all), data-images-total, data-images-broken (images
 // that did not decode), data-rendered-rows and data-ready-ms
 // (performance.now() at that moment: milliseconds since the page began to load); data-rows-drawn-ms is
 // the moment the rows were in the DOM (before their images loaded).
@@ -27,8 +27,7 @@
     var f = el("figure", "thumb" + (ok === true ? " ok" : ok === false ? " bad" : ""));
     if (href) {
       var img = el("img");
-      if (!EAGER) img.setAttribute("loading", "lazy");
-      img.setAttribute("src", href);
+      img.setAttribute("data-src", href);  // src set by showImages: on screen (or near it) only
       img.setAttribute("alt", caption);
       img.setAttribute("title", caption);
       f.appendChild(img);
@@ -99,14 +98,31 @@
     });
   }
 
-  function onScreen(img) {
-    var r = img.getBoundingClientRect();
-    return r.bottom >= 0 && r.top <= window.innerHeight;
+  var MARGIN_PX = 800;
+  var observer = null;
+
+  function load(img) {
+    if (!img.getAttribute("src")) img.setAttribute("src", img.getAttribute("data-src"));
+  }
+
+  function showImages() {
+    // the images on screen (and MARGIN_PX around it) now, the others when they scroll near; #all: every one
+    var waiting = Array.prototype.slice.call(document.querySelectorAll("img[data-src]:not([src])"));
+    if (!EAGER && !observer && "IntersectionObserver" in window) {
+      observer = new IntersectionObserver(function (entries) {
+        entries.forEach(function (e) { if (e.isIntersecting) { load(e.target); observer.unobserve(e.target); } });
+      }, { rootMargin: MARGIN_PX + "px" });
+    }
+    var bottom = window.innerHeight + MARGIN_PX;
+    waiting.forEach(function (img) {
+      var r = EAGER || !observer ? null : img.getBoundingClientRect();
+      if (!r || (r.top <= bottom && r.bottom >= -MARGIN_PX)) load(img); else observer.observe(img);
+    });
   }
 
   function waitForImages() {
     var all = Array.prototype.slice.call(document.images);
-    var imgs = EAGER ? all : all.filter(onScreen);
+    var imgs = all.filter(function (img) { return img.getAttribute("src"); });
     var pending = imgs.map(function (img) {
       return img.complete ? Promise.resolve() : new Promise(function (done) {
         img.addEventListener("load", done); img.addEventListener("error", done);
@@ -127,6 +143,7 @@
     var rows = selected(), size = R.pageSize, pages = Math.max(1, Math.ceil(rows.length / size));
     state.page = Math.min(state.page, pages - 1);
     var body = document.getElementById("rows");
+    if (observer) observer.disconnect();
     while (body.firstChild) body.removeChild(body.firstChild);
     var frag = document.createDocumentFragment();
     rows.slice(state.page * size, (state.page + 1) * size).forEach(function (r) {
@@ -141,6 +158,7 @@
     document.getElementById("next").disabled = state.page >= pages - 1;
     ["data-images", "data-images-broken", "data-ready-ms"].forEach(function (a) { document.body.removeAttribute(a); });
     document.body.setAttribute("data-rows-drawn-ms", performance.now().toFixed(1));
+    showImages();
     waitForImages();
   }
 
