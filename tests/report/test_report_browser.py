@@ -57,7 +57,8 @@ def test_evaluate_report_rows_match_results(data_dir, models_dir, tmp_path):
         img = cv2.imread(str(t))
         assert img is not None and max(img.shape[:2]) <= 120
     wrong = Page(dump_dom(index, "all,wrong")).of_class("query")
-    assert sorted(int(r["data-query-index"]) for r in wrong) == [q["query_index"] for q in per_query if not q["correct"]]
+    wrong_queries = [q["query_index"] for q in per_query if not q["correct"]]
+    assert sorted(int(r["data-query-index"]) for r in wrong) == wrong_queries and len(wrong_queries) == 3
     shot = screenshot(index, _shots(tmp_path) / "evaluate_report.png")
     assert cv2.imread(str(shot)).shape[:2] == (1400, 1280)
 

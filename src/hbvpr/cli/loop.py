@@ -68,12 +68,7 @@ def run(args) -> int:
             raise HbvprError(f"the map's threshold was calibrated with {', '.join(differ)}: run with those "
                              "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
-    if args.report is not None:
-        from ..maps.report import report_frames
-        from .outputs import prepare_output_dir
-
-        prepare_output_dir(args.report, "--report")
-        frames, thumbs = report_frames(frames, args.report)
+    frames, thumbs = _report_frames(args, frames)
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
                                contrast=args.contrast)
     records = run_records(m, frames, threshold, config)
@@ -93,12 +88,7 @@ def run(args) -> int:
         for path in loop_figures(m, records, threshold, args.plot, Path(str(args.source)).name,
                                  None if scored is None else scored.correct):
             print(f"wrote {path}", file=sys.stderr)
-    if args.report is not None:
-        from ..maps.report import loop_report
-
-        page = loop_report(args.report, m, records, summary, Path(str(args.source)).name,
-                           None if scored is None else scored.correct, thumbs)
-        print(f"wrote {page}", file=sys.stderr)
+    _write_report(args, m, records, summary, scored, thumbs)
     print(", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + f" ({len(events)} frames, threshold {threshold:.6f})")
     if "accuracy" in summary:
         a = summary["accuracy"]
@@ -110,3 +100,25 @@ def run(args) -> int:
         write_json(args.json, {"summary": summary, "events": events})
         print(f"{len(events)} events -> {args.json}", file=sys.stderr)
     return 0
+
+
+def _report_frames(args, frames):
+    """Return (frames holding thumbnails of file-less frames, ThumbWriter) for --report, else (frames, None)."""
+    if args.report is None:
+        return frames, None
+    from ..maps.report import report_frames
+    from .outputs import prepare_output_dir
+
+    prepare_output_dir(args.report, "--report")
+    return report_frames(frames, args.report)
+
+
+def _write_report(args, m, records, summary: dict, scored, thumbs) -> None:
+    """Write the --report page of a run (nothing without --report)."""
+    if args.report is None:
+        return
+    from ..maps.report import loop_report
+
+    page = loop_report(args.report, m, records, summary, Path(str(args.source)).name,
+                       None if scored is None else scored.correct, thumbs)
+    print(f"wrote {page}", file=sys.stderr)

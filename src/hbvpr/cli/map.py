@@ -60,9 +60,8 @@ def add_parser(sub):
                     help="ground truth for the figure and a top-1 line: frame numbers within N")
     qg.add_argument("--gt-meters", type=float, metavar="D",
                     help="ground truth for the figure and a top-1 line: positions within D metres")
-    q.add_argument("--report", type=Path, metavar="DIR",
-                   help="write an HTML report (DIR/index.html, offline): each frame with its top-k places, ground "
-                        "truth and a similarity matrix (maps up to 50,000 places)")
+    q.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report (DIR/index.html): top-k places "
+                   "per frame, ground truth, similarity matrix")
     _threads(q)
     add_source_arguments(q)
     q.set_defaults(func=run_query)

@@ -41,6 +41,7 @@ from .describers import base, registry
 from .extract import extract, measure_describe_ms
 from .matching import _Similarity, match, matches_from_similarity, pack_signs
 from .metrics import RECALL_NS, compute_metrics
+from .report.evaluation import evaluation_run
 
 
 def load_similarity(path) -> np.ndarray:
@@ -346,12 +347,7 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
     metrics = compute_metrics(m.best_index, m.best_score, gt, similarity=final, topk_index=m.topk_index,
                               recall_denominator=config.recall_denominator)
     saved = _save_final(scoring, final, ds.name, describer.name)
-    report = None
-    if config.report:  # the HTML report's rows and matrix, while the final matrix is at hand
-        from .report import evaluation_run
-
-        report = evaluation_run(m, final, gt, metrics, [p for p, k in zip(ds.query_paths, qry.keep) if k],
-                                [p for p, k in zip(ds.ref_paths, ref.keep) if k])
+    extra = {"report": evaluation_run(m, final, gt, metrics, ds, (ref, qry))} if config.report else {}  # --report
     if config.plot_dir is not None and final is not None:
         from .plots import similarity_figure
 
@@ -371,9 +367,7 @@ def _match_and_score(describer, kind, ds, extractions, t0, config: EvaluateConfi
                   match_s=m.match_s, similarity=mode, bytes_per_image=bytes_per_image, descriptor_dim=int(ref.descriptors.shape[1]),
                   gt_rule=ds.gt_rule, skipped_images=skipped, cache_hit=bool(ref.cache_hit and qry.cache_hit),
                   sequence=None if cfg is None else cfg.as_dict(), sequence_s=seq_s, similarity_file=saved,
-                  weights=weights_of(describer, kind))
-    if report is not None:
-        res["report"] = report
+                  weights=weights_of(describer, kind), **extra)
     if config.per_query:
         res["per_query"] = per_query_rows([p.name for p, k in zip(ds.query_paths, qry.keep) if k],
                                           [p.name for p, k in zip(ds.ref_paths, ref.keep) if k],

@@ -15,14 +15,18 @@ from .matrix import matrix_preview
 from .queries import TOP_K, QueryRun, gt_middle, topk_of_rows, write_query_report
 
 
-def evaluation_run(matches, similarity, gt, metrics, query_paths, ref_paths, k: int = TOP_K) -> QueryRun:
+def evaluation_run(matches, similarity, gt, metrics, dataset, extractions, k: int = TOP_K) -> QueryRun:
     """Return the QueryRun of one evaluation (label and dataset filled in by ``write_evaluate_report``).
 
     ``matches``: ``vpr.matching.Matches`` after the sequence step; ``similarity`` the final dense
     [n_query, n_ref] matrix or None (blocked/faiss matching: the matches' own top-k, no matrix figure);
-    ``gt`` the ``GroundTruth``; ``metrics`` their ``Metrics`` (``correct`` per query); paths of the kept
-    query and reference images (the rows and columns).
+    ``gt`` the ``GroundTruth``; ``metrics`` their ``Metrics`` (``correct`` per query); ``dataset`` the
+    ``Dataset`` and ``extractions`` its (reference, query) extractions: their ``keep`` masks select the
+    images that are the matrix's columns and rows.
     """
+    ref, qry = extractions
+    query_paths = [p for p, keep in zip(dataset.query_paths, qry.keep) if keep]
+    ref_paths = [p for p, keep in zip(dataset.ref_paths, ref.keep) if keep]
     if similarity is not None:
         top_i, top_s = topk_of_rows(similarity, k)
     elif matches.topk_index is not None and matches.topk_score is not None:

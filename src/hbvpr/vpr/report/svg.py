@@ -51,14 +51,16 @@ class _Axes:
                'stroke="#444"/>']
         for t in x_ticks:
             px = _n(float(self.x(t)))
-            out.append(f'<line x1="{px}" y1="{self.top}" x2="{px}" y2="{self.top + self.ph}" stroke="#e4e4e4"/>'
-                       f'<text x="{px}" y="{self.top + self.ph + 14}" text-anchor="middle">{esc(fmt_x.format(t))}</text>')
+            bottom = self.top + self.ph
+            out.append(f'<line x1="{px}" y1="{self.top}" x2="{px}" y2="{bottom}" stroke="#e4e4e4"/>'
+                       f'<text x="{px}" y="{bottom + 14}" text-anchor="middle">{esc(fmt_x.format(t))}</text>')
         for t in y_ticks:
             py = _n(float(self.y(t)))
             out.append(f'<line x1="{self.left}" y1="{py}" x2="{self.left + self.pw}" y2="{py}" stroke="#e4e4e4"/>'
                        f'<text x="{self.left - 4}" y="{py}" text-anchor="end" dominant-baseline="middle">'
                        f'{esc(fmt_y.format(t))}</text>')
-        out.append(f'<text x="{self.left + self.pw / 2:.0f}" y="{self.h - 4}" text-anchor="middle">{esc(x_label)}</text>'
+        out.append(f'<text x="{self.left + self.pw / 2:.0f}" y="{self.h - 4}" text-anchor="middle">'
+                   f'{esc(x_label)}</text>'
                    f'<text transform="translate(11 {self.top + self.ph / 2:.0f}) rotate(-90)" text-anchor="middle">'
                    f'{esc(y_label)}</text>')
         return out
