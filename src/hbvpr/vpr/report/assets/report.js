@@ -168,6 +168,7 @@
     state.wrongOnly = wrong.checked;
     wrong.addEventListener("change", function () { state.wrongOnly = wrong.checked; state.page = 0; render(); });
     var method = document.getElementById("method");
+    if (!method) state.method = "all";
     if (method) {
       method.value = state.method;
       state.method = method.value || "all";
