@@ -123,3 +123,31 @@ def test_loop_report_events_match_json(data_dir, models_dir, tmp_path):
     assert np.isclose(float(json.loads((out / "data.js").read_text().split("=", 1)[1].rstrip(";\n"))
                             ["rows"][0][3]), data["events"][loops[0]]["score"], atol=1e-6)
     screenshot(out / "index.html", _shots(tmp_path) / "loop_report.png")
+
+
+@pytest.mark.slow
+def test_map_query_report_of_a_video(data_dir, models_dir, tmp_path):
+    """map query --report with a video SOURCE: its frames' thumbnails are held as they stream by."""
+    sample = data_dir / "nordland_sample"
+    files = sorted((sample / "winter").iterdir())[:12]
+    first = cv2.imread(str(files[0]))
+    video = tmp_path / "winter.mp4"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 5.0, first.shape[1::-1])
+    assert writer.isOpened()
+    for f in files:
+        writer.write(cv2.imread(str(f)))
+    writer.release()
+    m, q_json, out = tmp_path / "s.hbmap", tmp_path / "q.json", tmp_path / "rep"
+    run_cli("map", "build", sample / "summer", "-o", m, "-q")
+    run_cli("map", "query", m, video, "--k", "3", "--json", q_json, "--report", out, "-q")
+    queries = json.loads(q_json.read_text())["queries"]
+    page = Page(dump_dom(out / "index.html"))
+    rows = page.of_class("query")
+    assert [int(r["data-query-index"]) for r in rows] == list(range(len(queries))) == list(range(12))
+    assert not any("data-correct" in r for r in rows)  # no ground truth given: no marks
+    dom = dump_dom(out / "index.html")
+    assert "no image" not in dom and 'id="wrong-only" disabled' in dom  # video frames held, places from files
+    top1 = {q["frame"]: q["hits"][0]["id"] for q in queries}
+    data = json.loads((out / "data.js").read_text().split("=", 1)[1].rstrip(";\n"))
+    assert {r[1]: r[5][0][0] for r in data["rows"]} == top1  # the rows' first hit is the JSON's
+    assert page.body["data-images-broken"] == "0" and int(page.body["data-images"]) == 1 + 12 * 4
