@@ -68,5 +68,7 @@ def write_evaluate_report(out_dir, results: list[dict]) -> Path:
     columns = ["dataset", "method", "type", "queries", "references", "T_i [ms]", "EP", "AUC", "TP%", "R@1", "R@5",
                "R@10", "correct"]
     rules = sorted({f"{r['dataset']}: correct when {r['gt_rule']}" for r in results if r.get("gt_rule")})
+    rules += [f"{r.label} on {r.dataset}: no similarity matrix (matched in blocks or by faiss: the dense matrix "
+              "was never formed)" for r in runs if r.matrix is None]
     datasets = ", ".join(dict.fromkeys(r.dataset for r in runs))
     return write_query_report(out_dir, runs, f"hbvpr evaluate: {datasets}", (columns, table), rules)
