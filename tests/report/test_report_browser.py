@@ -34,12 +34,14 @@ def _offline(folder: Path) -> None:
 
 @pytest.mark.slow
 def test_evaluate_report_rows_match_results(data_dir, models_dir, tmp_path):
-    results = evaluate(["HB12-FN"], "nordland_sample", report=True, per_query=True, progress=False)
-    (res,) = results
-    per_query = res.pop("per_query")
-    index = write_evaluate_report(tmp_path / "out", results)
-    assert "report" not in res and index == tmp_path / "out" / "index.html"
-    json.dumps(results)  # the results stay JSON after the report took its part
+    ev, pq, out = tmp_path / "ev.json", tmp_path / "pq.json", tmp_path / "out"
+    proc = run_cli("evaluate", "--method", "HB12-FN", "--dataset", "nordland_sample", "--report", out, "--json", ev,
+                   "--per-query", pq, "-q")
+    index = out / "index.html"
+    assert f"wrote {index}" in proc.stdout
+    (res,) = json.loads(ev.read_text())["results"]
+    assert "report" not in res
+    per_query = json.loads(pq.read_text())["per_query"][0]["queries"]
     _offline(index.parent)
     page = Page(dump_dom(index))
     rows = page.of_class("query")
@@ -47,7 +49,7 @@ def test_evaluate_report_rows_match_results(data_dir, models_dir, tmp_path):
     assert {int(r["data-query-index"]): r["data-correct"] == "true" for r in rows} == \
         {q["query_index"]: q["correct"] for q in per_query}
     assert sum(r["data-correct"] == "true" for r in rows) == sum(q["correct"] for q in per_query) == 30
-    assert sum(r["data-correct"] == "false" for r in rows) == 3
+    assert sum(r["data-correct"] == "false" for r in rows) == 3 and round(res["tp_pct"] * 33 / 100) == 30
     n_img = int(page.body["data-images"])
     assert page.body["data-images-broken"] == "0" and n_img == int(page.body["data-images-total"]) == len(page.images)
     assert n_img == 1 + 33 * 7  # the matrix + per query: itself, top-5, its ground-truth reference
@@ -107,19 +109,21 @@ def _nordland_lists(data_dir: Path, tmp_path: Path, n: int) -> Path:
 def test_loop_report_events_match_json(data_dir, models_dir, tmp_path):
     stream = _nordland_lists(data_dir, tmp_path, 150)
     out, events_json = tmp_path / "loop", tmp_path / "events.json"
-    run_cli("loop", stream, "--threshold", "0.9236", "--sequence", "20", "--exclude-recent", "50", "--tolerance",
+    run_cli("loop", stream, "--threshold", "0.45", "--sequence", "20", "--exclude-recent", "50", "--tolerance",
             "10", "--report", out, "--json", events_json, "-q")
     data = json.loads(events_json.read_text())
     loops = [i for i, e in enumerate(data["events"]) if e["status"] == "loop"]
     acc = data["summary"]["accuracy"]
-    assert loops and acc["loops"] == len(loops)
+    assert acc["loops"] == len(loops) and 0 < acc["correct"] < len(loops)  # a low threshold: some loops wrong
     page = Page(dump_dom(out / "index.html"))
     rows = page.of_class("event")
     assert [int(r["data-frame-index"]) for r in rows] == loops
     assert sum(r["data-correct"] == "true" for r in rows) == acc["correct"]
+    assert sum(r["data-correct"] == "false" for r in rows) == len(loops) - acc["correct"]
     assert page.body["data-images-broken"] == "0"
     index = (out / "index.html").read_text()
     assert 'class="threshold"' in index and "status-loop" in index  # the timeline's threshold and loop dots
+    assert index.count("l8,8") == len(loops) - acc["correct"]  # one red cross per wrong loop
     assert np.isclose(float(json.loads((out / "data.js").read_text().split("=", 1)[1].rstrip(";\n"))
                             ["rows"][0][3]), data["events"][loops[0]]["score"], atol=1e-6)
     screenshot(out / "index.html", _shots(tmp_path) / "loop_report.png")
