@@ -114,10 +114,13 @@
       }, { rootMargin: MARGIN_PX + "px" });
     }
     var bottom = window.innerHeight + MARGIN_PX;
-    waiting.forEach(function (img) {
-      var r = EAGER || !observer ? null : img.getBoundingClientRect();
-      if (!r || (r.top <= bottom && r.bottom >= -MARGIN_PX)) load(img); else observer.observe(img);
+    // every position first, then the src changes: setting a src between two reads would force a new layout
+    var near = waiting.map(function (img) {
+      if (EAGER || !observer) return true;
+      var r = img.getBoundingClientRect();
+      return r.top <= bottom && r.bottom >= -MARGIN_PX;
     });
+    waiting.forEach(function (img, i) { if (near[i]) load(img); else observer.observe(img); });
   }
 
   function waitForImages() {
