@@ -79,12 +79,7 @@ def run(args) -> int:
             raise HbvprError(f"the map's threshold was calibrated with {', '.join(differ)}: run with those "
                              "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
-    if args.report is not None:
-        from ..maps.report import report_frames
-        from .outputs import prepare_output_dir
-
-        prepare_output_dir(args.report, "--report")
-        frames, thumbs = report_frames(frames, args.report)
+    frames, thumbs = _report_frames(args, frames)
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
                                contrast=args.contrast)
     records = run_records(m, frames, threshold, config)
@@ -103,12 +98,7 @@ def run(args) -> int:
         for path in loop_figures(m, records, threshold, args.plot, Path(str(args.source)).name,
                                  None if scored is None else scored.correct):
             print(f"wrote {path}", file=sys.stderr)
-    if args.report is not None:
-        from ..maps.report import loop_report
-
-        page = loop_report(args.report, m, records, summary, Path(str(args.source)).name,
-                           None if scored is None else scored.correct, thumbs)
-        print(f"wrote {page}", file=sys.stderr)
+    _write_report(args, m, records, summary, scored, thumbs)
     print(format_summary(counts, len(events), threshold))
     if "accuracy" in summary:
         a = summary["accuracy"]
@@ -132,3 +122,25 @@ def format_summary(counts, n_frames: int, threshold: float) -> str:
     parts = [f"{_STATUS_WORDS.get(k, k)} {counts[k]}" for k in _STATUS_WORDS if counts.get(k)]
     return (f"{n_frames} frames: {', '.join(parts) or 'none'}; every frame was added as a place "
             f"(threshold {threshold:.6f})")
+
+
+def _report_frames(args, frames):
+    """Return (frames holding thumbnails of file-less frames, ThumbWriter) for --report, else (frames, None)."""
+    if args.report is None:
+        return frames, None
+    from ..maps.report import report_frames
+    from .outputs import prepare_output_dir
+
+    prepare_output_dir(args.report, "--report")
+    return report_frames(frames, args.report)
+
+
+def _write_report(args, m, records, summary: dict, scored, thumbs) -> None:
+    """Write the --report page of a run (nothing without --report)."""
+    if args.report is None:
+        return
+    from ..maps.report import loop_report
+
+    page = loop_report(args.report, m, records, summary, Path(str(args.source)).name,
+                       None if scored is None else scored.correct, thumbs)
+    print(f"wrote {page}", file=sys.stderr)

@@ -19,7 +19,7 @@ from ..vpr.report.loop import LoopRun, write_loop_report
 from ..vpr.report.matrix import MatrixPreview, gt_blocks
 from ..vpr.report.queries import QueryRun, gt_middle, write_query_report
 from ..vpr.plots import _block_max
-from .calibrate import _xy
+from .truth import xy_of as _xy
 
 __all__ = ["QueryReport", "frame_key", "loop_report", "report_frames"]
 

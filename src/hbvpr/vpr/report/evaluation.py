@@ -15,14 +15,18 @@ from .matrix import matrix_preview
 from .queries import TOP_K, QueryRun, gt_middle, topk_of_rows, write_query_report
 
 
-def evaluation_run(matches, similarity, gt, metrics, query_paths, ref_paths, k: int = TOP_K) -> QueryRun:
+def evaluation_run(matches, similarity, gt, metrics, dataset, extractions, k: int = TOP_K) -> QueryRun:
     """Return the QueryRun of one evaluation (label and dataset filled in by ``write_evaluate_report``).
 
     ``matches``: ``vpr.matching.Matches`` after the sequence step; ``similarity`` the final dense
     [n_query, n_ref] matrix or None (blocked/faiss matching: the matches' own top-k, no matrix figure);
-    ``gt`` the ``GroundTruth``; ``metrics`` their ``Metrics`` (``correct`` per query); paths of the kept
-    query and reference images (the rows and columns).
+    ``gt`` the ``GroundTruth``; ``metrics`` their ``Metrics`` (``correct`` per query); ``dataset`` the
+    ``Dataset`` and ``extractions`` its (reference, query) extractions: their ``keep`` masks select the
+    images that are the matrix's columns and rows.
     """
+    ref, qry = extractions
+    query_paths = [p for p, keep in zip(dataset.query_paths, qry.keep) if keep]
+    ref_paths = [p for p, keep in zip(dataset.ref_paths, ref.keep) if keep]
     if similarity is not None:
         top_i, top_s = topk_of_rows(similarity, k)
     elif matches.topk_index is not None and matches.topk_score is not None:
@@ -64,5 +68,7 @@ def write_evaluate_report(out_dir, results: list[dict]) -> Path:
     columns = ["dataset", "method", "type", "queries", "references", "T_i [ms]", "EP", "AUC", "TP%", "R@1", "R@5",
                "R@10", "correct"]
     rules = sorted({f"{r['dataset']}: correct when {r['gt_rule']}" for r in results if r.get("gt_rule")})
+    rules += [f"{r.label} on {r.dataset}: no similarity matrix (matched in blocks or by faiss: the dense matrix "
+              "was never formed)" for r in runs if r.matrix is None]
     datasets = ", ".join(dict.fromkeys(r.dataset for r in runs))
     return write_query_report(out_dir, runs, f"hbvpr evaluate: {datasets}", (columns, table), rules)
