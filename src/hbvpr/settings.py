@@ -1,10 +1,12 @@
-"""Settings dataclasses (``EvaluateConfig``, ``BenchmarkConfig``, ``StudyConfig``): field metadata, updates.
+"""Settings dataclasses (``EvaluateConfig``, ``BenchmarkConfig``, ``StudyConfig``, ``TrainConfig``, ...): field
+metadata, updates.
 
 A settings field is declared once, with its default and its help text, by :func:`option`; the CLI
 generates its options from these fields (``hbvpr.cli._options``), so defaults and their help text live
 in one place. Metadata keys (all optional besides ``help``): ``flag`` (default ``--field-name``),
 ``short``, ``metavar``, ``type`` (argparse type; default: the default value's type), ``choices``,
-``action`` (``"append"`` or ``"store_true"``; booleans default to ``store_true``), ``negate`` (the flag
+``action`` (``"append"``, ``"store_true"`` or ``"boolean_optional"`` for ``--flag``/``--no-flag``; booleans
+default to ``store_true``), ``negate`` (the flag
 sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``cli``
 (False: library only), ``aliases`` (old flag spellings: accepted, hidden from ``--help``) and
 ``default_text`` (the "(default: ...)" wording when the value is not telling).

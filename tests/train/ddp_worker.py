@@ -13,7 +13,7 @@ def one_step_gradients(rank: int, world: int, port: int, x: torch.Tensor, y: tor
     """Compute DDP gradients of the mean cross-entropy for samples ``rank::world``; rank 0 saves them."""
     from hbvpr.models.registry import create_model
     from hbvpr.train.ddp import prepare_batchnorm
-    from hbvpr.train.loop import _Classify
+    from hbvpr.train.epoch import Classify as _Classify
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)

@@ -1,22 +1,47 @@
-"""`hbvpr train --help` shows the TrainConfig defaults (taken from the fields, not repeated by hand)."""
+"""`hbvpr train`'s options are generated from TrainConfig's fields: help and defaults are declared once there."""
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 
-from hbvpr.cli.train import help_text
-from hbvpr.train.config import TrainConfig
+import pytest
+
+from hbvpr.cli import build_parser, main
+from hbvpr.errors import ConfigError
+from hbvpr.train.config import TrainConfig, validate
 
 
-def test_help_defaults_are_the_field_defaults():
+def _train_parser() -> argparse.ArgumentParser:
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices["train"]
+
+
+def test_every_field_is_an_option_with_its_own_default_in_the_help():
+    parser = _train_parser()
+    actions = {a.dest: a for a in parser._actions}
     for field in dataclasses.fields(TrainConfig):
-        text = help_text(field.name, field.default)
+        assert field.metadata.get("help"), f"{field.name} has no help (declare it with settings.option)"
+        action = actions[field.name]
+        assert action.default is None  # "not given": the config's (or the checkpoint's) value stays
+        assert action.option_strings[0] == "--" + field.name.replace("_", "-")
+        text = action.help
         if field.default is None:
-            assert "from the recipe" in text, field.name
+            assert text.endswith("(default: from the recipe; see --show-config)"), field.name
         elif isinstance(field.default, bool):
-            assert text.endswith(f"(default {'on' if field.default else 'off'})"), field.name
-        elif field.default not in ("", 0) and "(default" in text:
-            shown = f"{field.default:g}" if isinstance(field.default, float) else str(field.default)
-            assert text.endswith(f"(default {shown})") or "(default " + shown in text, field.name
-    changed = help_text("seed", 7)
-    assert changed.endswith("(default 7)")  # follows the field, whatever its value
+            assert isinstance(action, argparse.BooleanOptionalAction), field.name
+            assert text.endswith(f"(default: {'on' if field.default else 'off'})"), field.name
+        elif field.default != "":
+            assert text.endswith(f"(default: {field.default})"), (field.name, text)
+
+
+def test_flags_reach_the_fields_and_errors_name_them(tmp_path, capsys):
+    args = build_parser().parse_args(["train", "--no-augment", "--plateau", "--lr", "0.01", "--keep-every", "2"])
+    assert (args.augment, args.plateau, args.lr, args.keep_every, args.epochs) == (False, True, 0.01, 2, None)
+    with pytest.raises(ConfigError, match=r"training option: lr must be > 0, got -1.0") as err:
+        validate(dataclasses.replace(TrainConfig(data="d", epochs=1, batch_size=1, lr=-1.0, plateau=False,
+                                                 plateau_factor=0.5, plateau_patience=1, plateau_min_delta=0.0,
+                                                 min_lr=0.0)))
+    assert err.value.fields == ("lr",)
+    assert main(["train", "--epochs", "1"]) == 2  # no --data: the field's error, shown with its flag
+    assert "hbvpr: error: --data is required" in capsys.readouterr().err

@@ -189,7 +189,7 @@ def test_pickled_code_is_not_executed(tmp_path):
 
 def test_bad_options_are_clear_errors(synthetic_dataset, tmp_path, capsys):
     assert main(["train", "--data", str(synthetic_dataset), "--batch-size", "0"]) == 2
-    assert "batch_size must be >= 1" in capsys.readouterr().err
+    assert "--batch-size must be >= 1, got 0" in capsys.readouterr().err  # the library's field, as its flag
     bad = tmp_path / "cfg.toml"
     bad.write_text("epochs = 3\nlearning_rate = 0.1\n")
     assert main(["train", "--data", str(synthetic_dataset), "--config", str(bad)]) == 2
@@ -232,7 +232,7 @@ def test_finetune_from_authors_tflite(synthetic_dataset, lce_model_path, tmp_pat
             assert np.array_equal(a.arrays["filter_bits"], b.arrays["filter_bits"]), a.name
         if a.kind in ("mul", "add"):
             np.testing.assert_allclose(a.arrays["constant"], b.arrays["constant"], rtol=1e-6, atol=1e-6)
-    with pytest.raises(HbvprError, match="holds a HB1-FN network, but --model is HB4-FN"):
+    with pytest.raises(HbvprError, match="holds a HB1-FN network, but model is HB4-FN"):
         build_model(TrainConfig(init=str(path), model="HB4-FN", data="unused"), num_classes=4)
     out = tmp_path / "ft"
     assert main(["train", "--init", str(path), "--data", str(synthetic_dataset), "--out", str(out),

@@ -1,7 +1,7 @@
 """Generate argparse options from a settings dataclass (``hbvpr.settings.option`` fields), and back.
 
-One place for each setting: its default and help text are the dataclass field's; the help shows the
-default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
+One place for each setting: its default and help text are the dataclass field's (``action="boolean_optional"``
+gives ``--flag``/``--no-flag``); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
 given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
 is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
 """
@@ -21,12 +21,22 @@ def flag_of(field: dataclasses.Field) -> str:
     return field.metadata.get("flag") or "--" + field.name.replace("_", "-")
 
 
+def _with_flags(text: str, flags: dict[str, str]) -> str:
+    """Return ``text`` with ``{field}`` references replaced by their flags and ``%`` escaped for argparse."""
+    return re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), text).replace("%", "%%")
+
+
 def _help(field: dataclasses.Field, flags: dict[str, str]) -> str:
     """Return the help text: ``{other_field}`` references become flags, then ``(default: X)``."""
     meta = field.metadata
-    text = re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), meta["help"]).replace("%", "%%")
+    text = _with_flags(meta["help"], flags)
     shown = meta.get("default_text")
-    if shown is None and not meta.get("negate") and field.default not in (None, False, (), ""):
+    if shown is not None:
+        shown = _with_flags(shown, flags)
+    elif meta.get("action") == "boolean_optional":  # --flag / --no-flag
+        shown = "on" if field.default else "off"
+    elif not meta.get("negate") and field.default is not None and field.default is not False \
+            and field.default not in ((), ""):
         default = field.default
         shown = ",".join(map(str, default)) if isinstance(default, (tuple, list)) else str(default)
     return f"{text} (default: {shown})" if shown is not None else text
@@ -38,6 +48,8 @@ def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
     action = meta.get("action")
     if meta.get("negate"):
         kwargs.update(action="store_const", const=not field.default)
+    elif action == "boolean_optional":
+        kwargs.update(action=argparse.BooleanOptionalAction)
     elif action == "store_true" or (action is None and isinstance(field.default, bool)):
         kwargs.update(action="store_const", const=True)
     else:

@@ -15,7 +15,8 @@ import typing
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError, did_you_mean
+from ..settings import option
 
 try:  # Python >= 3.11
     import tomllib
@@ -26,48 +27,64 @@ except ImportError:  # pragma: no cover - Python 3.10: TOML configs need the 'to
         tomllib = None
 
 
+_RECIPE = "from the recipe; see --show-config"  # the help's default of a field the recipe fills (None)
+_ONOFF = {"action": "boolean_optional"}  # --flag / --no-flag
+
+
+def _recipe(help: str, kind: type, **meta):  # noqa: A002 - the argparse name
+    """Return a field whose default (None) is the recipe's value, resolved when the run starts."""
+    return option(None, help, type=kind, default_text=_RECIPE, **meta)
+
+
 @dataclass
 class TrainConfig:
-    """Every training hyper-parameter; ``None`` = the recipe's value (see :mod:`hbvpr.train.recipes`)."""
+    """Every training hyper-parameter; ``None`` = the recipe's value (see :mod:`hbvpr.train.recipes`).
 
-    model: str = ""  # "" = the --init file's architecture, else HB12-FN (the paper's headline model)
-    data: str = ""  # dataset root (Places365 layout) or a train file list
-    val_data: str = ""  # optional: separate validation root or file list (default: DATA's "val" split)
-    out: str = "runs/train"  # output folder: last.pt, best.pt, epoch_NNN.pt, log.csv
-    num_classes: int = 0  # 0: number of classes found in the training data
-    recipe: str = ""  # "" = the model's own: "hbds" for HB{d}-FN, "floppynet" for FloppyNet
-    epochs: int | None = None
-    batch_size: int | None = None  # global batch size (split across DDP processes)
-    lr: float | None = None  # Adam learning rate
-    adam_eps: float = 1e-7  # Keras' Adam epsilon (beta 0.9 / 0.999 as Keras and PyTorch)
-    weight_decay: float = 0.0
-    plateau: bool | None = None  # reduce the lr on a plateau of the validation loss
-    plateau_factor: float | None = None
-    plateau_patience: int | None = None  # Keras semantics: epochs without improvement before a reduction
-    plateau_min_delta: float | None = None  # absolute (Keras min_delta; PyTorch threshold_mode='abs')
-    min_lr: float | None = None
-    head: str = "authors"  # "authors" (full precision, ReLU) | "binary"
-    head_units: int = 256
-    clip_latent: bool = True  # clip binary layers' latent weights to [-1, 1] after each step
-    augment: bool = True  # Keras ImageDataGenerator-equivalent augmentation for training
-    aug_flip: bool = True  # horizontal_flip
-    aug_zoom: float = 0.2  # zoom_range: zx, zy ~ U(1 - z, 1 + z)
-    aug_shear: float = 0.2  # shear_range, degrees (Keras' unit)
-    aug_width_shift: float = 0.3  # width_shift_range, fraction of the width
-    aug_height_shift: float = 0.3  # height_shift_range, fraction of the height
-    aug_rotation: float = 35.0  # rotation_range, degrees
-    num_workers: int = 4
-    seed: int = 0
-    amp: bool = True  # mixed precision (torch.autocast float16 + GradScaler); CUDA only, ignored on CPU
-    sync_bn: bool = True  # batch-norm statistics over the global batch under DDP
-    device: str = "auto"  # "auto" | "cpu" | "cuda" | "cuda:N"
-    init: str = ""  # .tflite / .hbvpr / checkpoint to start from (fine-tuning; the head is new)
-    skip_bad_images: bool = False
-    keep_every: int = 0  # also keep epoch_NNN.pt every N epochs (0: only last.pt and best.pt)
-    max_train_batches: int = 0  # limit batches per epoch (0: all); for smoke runs
-    tensorboard: bool = False  # also log to TensorBoard if it is installed
-    progress: bool = True  # tqdm progress bars
-    deterministic: bool = False  # torch.use_deterministic_algorithms (slower on CUDA)
+    Each field is declared once with its default and help (``hbvpr.settings.option``); ``hbvpr train``'s
+    options are generated from them (``hbvpr.cli._options``), and errors name the field (``ConfigError``).
+    """
+
+    model: str = option("", "network: HB{d}-FN or FloppyNet", default_text="HB12-FN, or the {init} model's")
+    data: str = option("", "dataset root (train/<class>/..., or Places365 file lists) or a train file list")
+    val_data: str = option("", "validation root/file list", default_text="the val split of {data}")
+    out: str = option("runs/train", "output folder for checkpoints (last.pt, best.pt, epoch_NNN.pt) and log.csv")
+    num_classes: int = option(0, "number of classes (0: as many as found in the training data)")
+    recipe: str = option("", "hbds | floppynet: the authors' preset",
+                         default_text="hbds for HB{d}-FN, floppynet for FloppyNet")
+    epochs: int | None = _recipe("epochs", int)
+    batch_size: int | None = _recipe("global batch size, split across DDP processes", int)
+    lr: float | None = _recipe("Adam learning rate", float)
+    adam_eps: float = option(1e-7, "Adam epsilon (Keras'; betas 0.9 / 0.999 as Keras and PyTorch)")
+    weight_decay: float = option(0.0, "Adam weight decay")
+    plateau: bool | None = _recipe("reduce the lr on a plateau of the validation loss", bool, **_ONOFF)
+    plateau_factor: float | None = _recipe("plateau: lr factor", float)
+    plateau_patience: int | None = _recipe("plateau: epochs without improvement before a reduction (Keras')", int)
+    plateau_min_delta: float | None = _recipe(
+        "plateau: absolute improvement that counts (Keras min_delta; PyTorch threshold_mode='abs')", float)
+    min_lr: float | None = _recipe("plateau: lowest learning rate", float)
+    head: str = option("authors", "classification head: authors (full precision, ReLU) | binary")
+    head_units: int = option(256, "hidden width of the head")
+    clip_latent: bool = option(True, "clip binary latent weights to [-1, 1] after each step", **_ONOFF)
+    augment: bool = option(True, "Keras ImageDataGenerator-equivalent augmentation for training", **_ONOFF)
+    aug_flip: bool = option(True, "augmentation: random horizontal flip (horizontal_flip)", **_ONOFF)
+    aug_zoom: float = option(0.2, "augmentation: zoom_range, zx, zy ~ U(1-Z, 1+Z)")
+    aug_shear: float = option(0.2, "augmentation: shear_range in degrees (Keras' unit)")
+    aug_width_shift: float = option(0.3, "augmentation: width_shift_range, fraction of the width")
+    aug_height_shift: float = option(0.3, "augmentation: height_shift_range, fraction of the height")
+    aug_rotation: float = option(35.0, "augmentation: rotation_range in degrees")
+    num_workers: int = option(4, "DataLoader decoding processes")
+    seed: int = option(0, "random seed")
+    amp: bool = option(True, "mixed precision on CUDA (torch.autocast float16 + GradScaler; never on CPU)",
+                       **_ONOFF)
+    sync_bn: bool = option(True, "batch-norm statistics over the global batch under DDP", **_ONOFF)
+    device: str = option("auto", "auto | cpu | cuda | cuda:N")
+    init: str = option("", "start from these weights (.tflite / .hbvpr / checkpoint); the head is trained afresh")
+    skip_bad_images: bool = option(False, "skip (with a warning) files that are not decodable images", **_ONOFF)
+    keep_every: int = option(0, "also keep epoch_NNN.pt every N epochs (0: last.pt and best.pt only)")
+    max_train_batches: int = option(0, "at most N batches per epoch (0: all; for smoke runs)")
+    tensorboard: bool = option(False, "also log to TensorBoard (if installed)", **_ONOFF)
+    progress: bool = option(True, "tqdm progress bars", **_ONOFF)
+    deterministic: bool = option(False, "torch.use_deterministic_algorithms(True) (slower on CUDA)", **_ONOFF)
 
     def to_dict(self) -> dict:
         """Return the settings as a JSON-able dict."""
@@ -82,6 +99,7 @@ for _name, _hint in typing.get_type_hints(TrainConfig).items():
 
 
 def _coerce(name: str, value, source: str):
+    """Return ``value`` as field ``name``'s type; ConfigError naming ``source`` and the key (as written there)."""
     kind = FIELD_TYPES[name]
     if value is None and FIELDS[name].default is None:
         return None
@@ -90,23 +108,23 @@ def _coerce(name: str, value, source: str):
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
-        raise HbvprError(f"{source}: option '{name}' must be true/false, got {value!r}")
+        raise ConfigError(f"{source}: option '{name}' must be true/false, got {value!r}")
     if kind is int:
         if isinstance(value, bool) or not isinstance(value, (int, str)):
-            raise HbvprError(f"{source}: option '{name}' must be an integer, got {value!r}")
+            raise ConfigError(f"{source}: option '{name}' must be an integer, got {value!r}")
         try:
             return int(value)
         except ValueError:
-            raise HbvprError(f"{source}: option '{name}' must be an integer, got {value!r}") from None
+            raise ConfigError(f"{source}: option '{name}' must be an integer, got {value!r}") from None
     if kind is float:
         if isinstance(value, bool):
-            raise HbvprError(f"{source}: option '{name}' must be a number, got {value!r}")
+            raise ConfigError(f"{source}: option '{name}' must be a number, got {value!r}")
         try:
             return float(value)
         except (TypeError, ValueError):
-            raise HbvprError(f"{source}: option '{name}' must be a number, got {value!r}") from None
+            raise ConfigError(f"{source}: option '{name}' must be a number, got {value!r}") from None
     if not isinstance(value, str):
-        raise HbvprError(f"{source}: option '{name}' must be a string, got {value!r}")
+        raise ConfigError(f"{source}: option '{name}' must be a string, got {value!r}")
     return value
 
 
@@ -116,7 +134,8 @@ def apply_overrides(config: TrainConfig, values: dict, source: str) -> TrainConf
     for name, value in values.items():
         key = name.replace("-", "_")
         if key not in FIELDS:
-            raise HbvprError(f"{source}: unknown training option '{name}' (known: {', '.join(FIELDS)})")
+            raise ConfigError(f"{source}: unknown training option '{name}'{did_you_mean(key, FIELDS)} "
+                              f"(known: {', '.join(FIELDS)})")
         changes[key] = _coerce(key, value, source)
     return dataclasses.replace(config, **changes)
 
@@ -143,31 +162,28 @@ def load_config_file(path: Path, base: TrainConfig | None = None) -> TrainConfig
 
 
 def validate(config: TrainConfig) -> None:
-    """Raise ``HbvprError`` for settings of a resolved config that cannot work (naming the option)."""
+    """Raise ``ConfigError`` (naming the field) for settings of a resolved config that cannot work."""
     unset = [name for name in FIELDS if getattr(config, name) is None]
     if unset:
-        raise HbvprError(f"training options not resolved from the recipe: {', '.join(unset)}")
-    finite = all(math.isfinite(getattr(config, n)) for n, t in FIELD_TYPES.items() if t is float)
+        raise ConfigError(f"training options not resolved from the recipe: {', '.join(unset)}", *unset)
+    floats = [n for n, t in FIELD_TYPES.items() if t is float and not math.isfinite(getattr(config, n))]
+    if floats:
+        raise ConfigError(f"training option: {floats[0]} must be finite, got {getattr(config, floats[0])}", floats[0])
+    c = config
     checks = [
-        (finite, "every numeric option must be finite"),
-        (config.epochs >= 1, "epochs must be >= 1"),
-        (config.batch_size >= 1, "batch_size must be >= 1"),
-        (config.lr > 0, "lr must be > 0"),
-        (config.adam_eps > 0, "adam_eps must be > 0"),
-        (config.weight_decay >= 0, "weight_decay must be >= 0"),
-        (config.num_workers >= 0, "num_workers must be >= 0"),
-        (0 < config.plateau_factor < 1, "plateau_factor must be in (0, 1)"),
-        (config.plateau_patience >= 0, "plateau_patience must be >= 0"),
-        (config.plateau_min_delta >= 0, "plateau_min_delta must be >= 0"),
-        (config.min_lr >= 0, "min_lr must be >= 0"),
-        (config.num_classes >= 0, "num_classes must be >= 0"),
-        (config.keep_every >= 0, "keep_every must be >= 0"),
-        (config.max_train_batches >= 0, "max_train_batches must be >= 0"),
-        (bool(config.data), "data (the training dataset) is required"),
+        (c.epochs >= 1, "epochs", ">= 1"), (c.batch_size >= 1, "batch_size", ">= 1"), (c.lr > 0, "lr", "> 0"),
+        (c.adam_eps > 0, "adam_eps", "> 0"), (c.weight_decay >= 0, "weight_decay", ">= 0"),
+        (c.num_workers >= 0, "num_workers", ">= 0"), (0 < c.plateau_factor < 1, "plateau_factor", "in (0, 1)"),
+        (c.plateau_patience >= 0, "plateau_patience", ">= 0"),
+        (c.plateau_min_delta >= 0, "plateau_min_delta", ">= 0"), (c.min_lr >= 0, "min_lr", ">= 0"),
+        (c.num_classes >= 0, "num_classes", ">= 0"), (c.keep_every >= 0, "keep_every", ">= 0"),
+        (c.max_train_batches >= 0, "max_train_batches", ">= 0"),
     ]
-    for ok, message in checks:
+    for ok, name, rule in checks:
         if not ok:
-            raise HbvprError(f"training option: {message}")
+            raise ConfigError(f"training option: {name} must be {rule}, got {getattr(c, name)}", name)
+    if not c.data:
+        raise ConfigError("training option: data (the training dataset) is required", "data")
     head_spec(config)
     augment_settings(config)
 

@@ -14,6 +14,10 @@ bit-for-bit like the uninterrupted run (same device, thread count and world size
 
 Distributed: see :mod:`hbvpr.train.ddp` for the ``torchrun`` commands. Mixed precision
 (``torch.autocast(float16)`` + ``GradScaler``) is used on CUDA when ``config.amp``; never on CPU.
+
+The parts: :mod:`.model` builds the network (``--init``), :mod:`.epoch` runs one pass over a loader; here a
+run is started (``_start_run``: data, network, optimizer, or a checkpoint's state), then each epoch is
+trained, validated and recorded (``_epoch``, ``_record``).
 """
 
 from __future__ import annotations
@@ -21,7 +25,6 @@ from __future__ import annotations
 import csv
 import io
 import dataclasses
-import math
 import os
 import random
 import time
@@ -31,18 +34,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import DataLoader, DistributedSampler, Sampler
+from torch.utils.data import DistributedSampler
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..fileio import write_text
-from ..nn import clip_latent_weights
 from . import ddp
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
-from .config import TrainConfig, augment_settings, head_spec, validate
-from .data import ImageList, PlacesDataset, check_batch, read_file_list, scan_class_folders, scan_dataset
-from .recipes import DEFAULT_MODEL, make_plateau, resolve
+from .config import TrainConfig, augment_settings, validate
+from .data import ImageList, PlacesDataset, read_file_list, scan_class_folders, scan_dataset
+from .epoch import Classify, ShardSampler, make_loader, run_epoch
+from .model import build_model, init_architecture
+from .recipes import make_plateau, resolve
+
+__all__ = ["LOG_FIELDS", "TrainResult", "build_model", "init_architecture", "train"]
 
 LOG_FIELDS = ["epoch", "train_loss", "train_acc", "val_loss", "val_acc", "lr", "epoch_s", "train_images_per_s"]
 
@@ -57,94 +62,6 @@ class TrainResult:
     best_checkpoint: Path | None
     best_acc: float
     model: nn.Module = field(repr=False)
-
-
-class _Classify(nn.Module):
-    """Expose ``net.classify`` as ``forward`` so that DDP's gradient hooks see the whole network."""
-
-    def __init__(self, net: nn.Module):
-        super().__init__()
-        self.net = net
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net.classify(x)
-
-
-class _ShardSampler(Sampler):
-    """Yield ``rank, rank + world, ...`` (evaluation sharding without DistributedSampler's padding)."""
-
-    def __init__(self, n: int, info: ddp.DistInfo):
-        self.indices = list(range(info.rank, n, info.world_size))
-
-    def __iter__(self):
-        return iter(self.indices)
-
-    def __len__(self) -> int:
-        return len(self.indices)
-
-
-# ---- model construction ---------------------------------------------------------------------
-
-def _graph_model_name(graph) -> str:
-    """Return the registry name of the architecture an engine graph encodes (HB{d}-FN or FloppyNet)."""
-    first = graph.ops[0]
-    if first.kind == "depthwise_conv2d":
-        return f"HB{int(first.params['depth_multiplier'])}-FN"
-    if first.kind == "conv2d":
-        return "FloppyNet"
-    raise HbvprError(f"model {graph.name}: cannot tell its architecture (first op {first.kind})")
-
-
-def _init_state(path: Path) -> tuple[str | None, dict]:
-    """Return (architecture name or None, body state_dict) of a ``--init`` source (.tflite/.hbvpr/.pt)."""
-    suffix = path.suffix.lower()
-    if not path.is_file():
-        raise HbvprError(f"--init file not found: {path}")
-    if suffix in (".tflite", ".hbvpr"):
-        from ..formats.loader import read_model_graph
-        from ..models.torch_bridge import graph_to_torch
-
-        graph = read_model_graph(path)
-        name = _graph_model_name(graph)
-        return name, graph_to_torch(graph, name).state_dict()
-    state = load_checkpoint(path)
-    return state.get("model_name"), state["model"]
-
-
-def init_architecture(path: str) -> str:
-    """Return the registry name of the network in a ``--init`` file (.tflite / .hbvpr / checkpoint)."""
-    name, _ = _init_state(Path(path))
-    if not name:
-        raise HbvprError(f"--init {path} does not name its model; pass --model")
-    return name
-
-
-def build_model(config: TrainConfig, num_classes: int) -> tuple[nn.Module, str]:
-    """Create ``config.model`` with a ``num_classes`` head; load the ``config.init`` body weights if set.
-
-    The head (``head.*``, built per ``config.head``/``head_units``) is always freshly initialised; every
-    other parameter/buffer must come from the init source. Returns (model, model name).
-    """
-    from ..models.registry import create_model
-
-    init_name, init_body = (None, None)
-    if config.init:
-        init_name, init_body = _init_state(Path(config.init))
-    name = config.model or init_name or DEFAULT_MODEL
-    if init_name and config.model and config.model != init_name:
-        raise HbvprError(f"--init {config.init} holds a {init_name} network, but --model is {config.model}")
-    model = create_model(name, num_classes=num_classes, head=head_spec(config))
-    if init_body is not None:
-        body = {k: v for k, v in init_body.items() if not k.startswith("head.")}
-        expected = {k for k in model.state_dict() if not k.startswith("head.")}
-        missing = sorted(expected - set(body))
-        if missing:
-            raise HbvprError(f"--init {config.init} lacks weights for {', '.join(missing[:5])}")
-        try:
-            model.load_state_dict(body, strict=False)
-        except RuntimeError as exc:
-            raise HbvprError(f"--init {config.init} does not fit {name}: {str(exc).splitlines()[0]}") from None
-    return model, name
 
 
 # ---- data -----------------------------------------------------------------------------------
@@ -163,14 +80,6 @@ def _val_images(config: TrainConfig, classes: list[str]) -> ImageList | None:
         if "no 'val' split" not in str(exc):
             raise
         return None
-
-
-def _loader(dataset, batch_size: int, sampler, config: TrainConfig, device: torch.device, seed: int,
-            drop_last: bool) -> DataLoader:
-    generator = torch.Generator().manual_seed(seed)  # worker base seeds; never the global torch RNG
-    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, num_workers=config.num_workers,
-                      pin_memory=device.type == "cuda", drop_last=drop_last, generator=generator,
-                      persistent_workers=False)
 
 
 # ---- logging ----------------------------------------------------------------------------------
@@ -196,58 +105,12 @@ def _tensorboard(out_dir: Path, enabled: bool):
     return SummaryWriter(str(out_dir / "tensorboard"))
 
 
-def _progress(iterable, total: int, desc: str, enabled: bool):
-    if not enabled:
-        return iterable
-    from tqdm import tqdm
-
-    return tqdm(iterable, total=total, desc=desc, leave=False, dynamic_ncols=True)
-
-
 # ---- the loop ---------------------------------------------------------------------------------
 
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % (2**32))
     torch.manual_seed(seed)
-
-
-def _run_epoch(model, loader, images, optimizer, scaler, config, device, info, train: bool, desc: str):
-    """Return (loss sum, correct, count) over all processes for one pass over ``loader``."""
-    totals = torch.zeros(3, dtype=torch.float64)
-    use_amp = scaler is not None
-    limit = config.max_train_batches if train and config.max_train_batches else None
-    n_batches = len(loader) if limit is None else min(limit, len(loader))
-    model.train(train)
-    with torch.set_grad_enabled(train):
-        for step, batch in enumerate(_progress(loader, n_batches, desc, config.progress and info.is_main)):
-            if limit is not None and step >= limit:
-                break
-            x, y = check_batch(batch, images, skip_bad_images=config.skip_bad_images)
-            if len(y) == 0:
-                continue
-            x = x.to(device, non_blocking=True)
-            y = y.to(device, non_blocking=True)
-            with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=use_amp):
-                logits = model(x)
-                loss = F.cross_entropy(logits.float(), y)
-            if train:
-                optimizer.zero_grad(set_to_none=True)
-                if use_amp:
-                    scaler.scale(loss).backward()
-                    scaler.step(optimizer)
-                    scaler.update()
-                else:
-                    loss.backward()
-                    optimizer.step()
-                if config.clip_latent:
-                    clip_latent_weights(model)
-            loss_value = float(loss.detach())
-            if not math.isfinite(loss_value):
-                raise HbvprError(f"training diverged: loss is {loss_value} at {desc}, step {step}")
-            correct = float((logits.detach().argmax(1) == y).sum())
-            totals += torch.tensor([loss_value * len(y), correct, len(y)], dtype=torch.float64)
-    return ddp.all_reduce_sum(totals.to(device), info).cpu()
 
 
 def train(config: TrainConfig, *, resume: str | None = None) -> TrainResult:
@@ -270,138 +133,210 @@ def train(config: TrainConfig, *, resume: str | None = None) -> TrainResult:
         ddp.shutdown_distributed()
 
 
-def _train(config: TrainConfig, resume: str | None, device: torch.device, info: ddp.DistInfo) -> TrainResult:
-    if config.batch_size % info.world_size:
-        raise HbvprError(f"batch_size {config.batch_size} is not divisible by the {info.world_size} processes")
-    if config.deterministic:
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # required by deterministic cuBLAS
-        torch.use_deterministic_algorithms(True)
-    _seed_everything(config.seed)
-    out_dir = Path(config.out)
+@dataclass
+class _Run:
+    """One training run's parts: settings, process group, data, network (``net``; ``module`` is what is
+    called, DDP-wrapped when distributed), optimizer, scheduler, scaler, and what it has done so far."""
 
+    config: TrainConfig
+    device: torch.device
+    info: ddp.DistInfo
+    train_images: ImageList
+    val_images: ImageList | None
+    num_classes: int
+    net: nn.Module
+    model_name: str
+    module: nn.Module = None
+    optimizer: torch.optim.Optimizer = None
+    scheduler: object = None
+    scaler: object = None
+    start_epoch: int = 0
+    best_acc: float = -1.0
+    history: list = field(default_factory=list)
+    sampler_seed: int = 0
+
+
+def _load_data(config: TrainConfig, info: ddp.DistInfo) -> tuple[ImageList, ImageList | None, int]:
+    """Return (training images, validation images or None, number of classes); check them against the batch."""
     train_images = scan_dataset(Path(config.data), "train", skip_bad_images=config.skip_bad_images)
     val_images = _val_images(config, train_images.classes)
     num_classes = config.num_classes or len(train_images.classes)
     if max(train_images.labels) >= num_classes:
-        raise HbvprError(f"num_classes {num_classes} is smaller than the dataset's {len(train_images.classes)}")
-    local_batch = config.batch_size // info.world_size
+        raise ConfigError(f"num_classes {num_classes} is smaller than the dataset's {len(train_images.classes)}",
+                          "num_classes")
     if len(train_images) < config.batch_size:
-        raise HbvprError(f"dataset {config.data} has {len(train_images)} training images, fewer than one "
-                         f"batch ({config.batch_size})")
+        raise ConfigError(f"dataset {config.data} has {len(train_images)} training images, fewer than one "
+                          f"batch (batch_size {config.batch_size})", "batch_size")
     if val_images is None and info.is_main:
         warnings.warn(f"no validation split found in {config.data}; using the training loss/accuracy "
-                      "for the learning-rate schedule and best.pt", stacklevel=2)
+                      "for the learning-rate schedule and best.pt", stacklevel=3)
+    return train_images, val_images, num_classes
 
-    state = load_checkpoint(resume) if resume else None
+
+def _network(config: TrainConfig, state: dict | None, resume: str | None, num_classes: int):
+    """Return (network, model name): built per ``config``, or from the checkpoint ``state`` when resuming."""
     if state is None:
-        net, model_name = build_model(config, num_classes)
-    else:  # the checkpoint supplies every weight: do not re-read --init
-        stored_name = str(state.get("model_name") or "")
-        net, model_name = build_model(dataclasses.replace(config, init="", model=config.model or stored_name),
-                                      num_classes)
-        if state.get("model_name") != model_name:
-            raise HbvprError(f"checkpoint {resume} is for {state.get('model_name')}, not {model_name}")
-        try:
-            net.load_state_dict(state["model"])
-        except RuntimeError as exc:
-            raise HbvprError(f"checkpoint {resume} does not fit {model_name} with {num_classes} classes: "
-                             f"{str(exc).splitlines()[0]}") from None
-    net = ddp.prepare_batchnorm(net, device, distributed=info.distributed, sync=config.sync_bn)
-    net.to(device)
-    module: nn.Module = _Classify(net)
-    if info.distributed:
+        return build_model(config, num_classes)
+    # the checkpoint supplies every weight: do not re-read --init
+    stored_name = str(state.get("model_name") or "")
+    net, model_name = build_model(dataclasses.replace(config, init="", model=config.model or stored_name),
+                                  num_classes)
+    if state.get("model_name") != model_name:
+        raise HbvprError(f"checkpoint {resume} is for {state.get('model_name')}, not {model_name}")
+    try:
+        net.load_state_dict(state["model"])
+    except RuntimeError as exc:
+        raise HbvprError(f"checkpoint {resume} does not fit {model_name} with {num_classes} classes: "
+                         f"{str(exc).splitlines()[0]}") from None
+    return net, model_name
+
+
+def _prepare(run: _Run) -> None:
+    """Place the network on its device (batch norm per DDP), wrap it, and create optimizer, scheduler, scaler."""
+    config, device = run.config, run.device
+    run.net = ddp.prepare_batchnorm(run.net, device, distributed=run.info.distributed, sync=config.sync_bn)
+    run.net.to(device)
+    run.module = Classify(run.net)
+    if run.info.distributed:
         from torch.nn.parallel import DistributedDataParallel
 
-        module = DistributedDataParallel(module, device_ids=[device.index] if device.type == "cuda" else None)
+        run.module = DistributedDataParallel(run.module, device_ids=[device.index] if device.type == "cuda" else None)
+    run.optimizer = torch.optim.Adam(run.net.parameters(), lr=config.lr, betas=(0.9, 0.999), eps=config.adam_eps,
+                                     weight_decay=config.weight_decay)
+    run.scheduler = make_plateau(run.optimizer, config)
+    run.scaler = torch.amp.GradScaler("cuda") if (config.amp and device.type == "cuda") else None
+    run.sampler_seed = config.seed
 
-    optimizer = torch.optim.Adam(net.parameters(), lr=config.lr, betas=(0.9, 0.999), eps=config.adam_eps,
-                                 weight_decay=config.weight_decay)
-    scheduler = make_plateau(optimizer, config)
-    scaler = torch.amp.GradScaler("cuda") if (config.amp and device.type == "cuda") else None
 
-    start_epoch, best_acc, history = 0, -1.0, []
-    sampler_seed = config.seed
+def _restore(run: _Run, state: dict, resume: str) -> None:
+    """Continue ``run`` from a checkpoint: optimizer, scheduler, scaler, epoch, history and RNG states."""
+    try:
+        run.optimizer.load_state_dict(state["optimizer"])
+        if run.scheduler is not None:
+            run.scheduler.load_state_dict(state["scheduler"])
+        if run.scaler is not None and state.get("scaler"):
+            run.scaler.load_state_dict(state["scaler"])
+    except (KeyError, ValueError, RuntimeError) as exc:
+        raise HbvprError(f"checkpoint {resume}: cannot restore the optimizer/scheduler ({exc})") from None
+    run.start_epoch = int(state["epoch"])
+    run.best_acc = float(state.get("best_acc", -1.0))
+    run.history = list(state.get("history", []))
+    run.sampler_seed = restore_rng_state(state["rng"])
+    if run.start_epoch >= run.config.epochs and run.info.is_main:
+        warnings.warn(f"checkpoint {resume} has already completed {run.start_epoch} of {run.config.epochs} "
+                      "epochs; nothing to do (raise --epochs to continue)", stacklevel=3)
+
+
+def _start_run(config: TrainConfig, resume: str | None, device: torch.device, info: ddp.DistInfo) -> _Run:
+    """Return a prepared run: settings checked, data scanned, network built or restored from ``resume``."""
+    if config.batch_size % info.world_size:
+        raise ConfigError(f"batch_size {config.batch_size} is not divisible by the {info.world_size} processes",
+                          "batch_size")
+    if config.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")  # required by deterministic cuBLAS
+        torch.use_deterministic_algorithms(True)
+    _seed_everything(config.seed)
+    train_images, val_images, num_classes = _load_data(config, info)
+    state = load_checkpoint(resume) if resume else None
+    net, model_name = _network(config, state, resume, num_classes)
+    run = _Run(config, device, info, train_images, val_images, num_classes, net, model_name)
+    _prepare(run)
     if state is not None:
-        try:
-            optimizer.load_state_dict(state["optimizer"])
-            if scheduler is not None:
-                scheduler.load_state_dict(state["scheduler"])
-            if scaler is not None and state.get("scaler"):
-                scaler.load_state_dict(state["scaler"])
-        except (KeyError, ValueError, RuntimeError) as exc:
-            raise HbvprError(f"checkpoint {resume}: cannot restore the optimizer/scheduler ({exc})") from None
-        start_epoch = int(state["epoch"])
-        best_acc = float(state.get("best_acc", -1.0))
-        history = list(state.get("history", []))
-        sampler_seed = restore_rng_state(state["rng"])
-        if start_epoch >= config.epochs and info.is_main:
-            warnings.warn(f"checkpoint {resume} has already completed {start_epoch} of {config.epochs} "
-                          "epochs; nothing to do (raise --epochs to continue)", stacklevel=2)
+        _restore(run, state, resume)
+    return run
 
-    train_ds = PlacesDataset(train_images, augment=augment_settings(config), seed=config.seed)
+
+def _epoch(run: _Run, epoch: int, train_ds, train_sampler, val_ds) -> dict:
+    """Train one epoch and validate; return its log row (see ``LOG_FIELDS``)."""
+    config, info = run.config, run.info
+    local_batch = config.batch_size // info.world_size
+    t0 = time.perf_counter()
+    train_sampler.set_epoch(epoch)
+    train_ds.set_epoch(epoch)
+    loader = make_loader(train_ds, local_batch, train_sampler, config, run.device, config.seed + epoch, True)
+    tr = run_epoch(run.module, loader, run.train_images, run.optimizer, run.scaler, config, run.device, info, True,
+                    f"epoch {epoch + 1}/{config.epochs} train")
+    train_s = time.perf_counter() - t0
+    if val_ds is not None:
+        vloader = make_loader(val_ds, local_batch, ShardSampler(len(val_ds), info), config, run.device, 0, False)
+        va = run_epoch(run.module, vloader, run.val_images, None, None, config, run.device, info, False,
+                        f"epoch {epoch + 1}/{config.epochs} val")
+    else:
+        va = tr
+    return {"epoch": epoch + 1, "train_loss": float(tr[0] / tr[2]), "train_acc": float(tr[1] / tr[2]),
+            "val_loss": float(va[0] / max(va[2], 1)), "val_acc": float(va[1] / max(va[2], 1)),
+            "lr": run.optimizer.param_groups[0]["lr"], "epoch_s": time.perf_counter() - t0,
+            "train_images_per_s": float(tr[2]) / train_s if train_s > 0 else 0.0}
+
+
+def _payload(run: _Run, epoch: int) -> dict:
+    """Return the checkpoint of ``run`` after ``epoch`` (0-based): weights, optimizer, RNG and the settings."""
+    return {
+        "model": {k: v.detach().cpu() for k, v in run.net.state_dict().items()},
+        "optimizer": run.optimizer.state_dict(),
+        "scheduler": run.scheduler.state_dict() if run.scheduler is not None else {},
+        "scaler": run.scaler.state_dict() if run.scaler is not None else {},
+        "epoch": epoch + 1, "best_acc": run.best_acc, "history": run.history,
+        "config": run.config.to_dict(), "model_name": run.model_name, "num_classes": run.num_classes,
+        "classes": list(run.train_images.classes), "world_size": run.info.world_size,
+        "rng": capture_rng_state(run.sampler_seed),
+    }
+
+
+def _record(run: _Run, epoch: int, row: dict, improved: bool, writer) -> tuple[Path, Path | None]:
+    """Write the log, TensorBoard scalars and checkpoints of one epoch (rank 0); return (last.pt, best.pt or None)."""
+    out_dir, config = Path(run.config.out), run.config
+    _write_log(out_dir / "log.csv", run.history)
+    if writer is not None:
+        for key in ("train_loss", "train_acc", "val_loss", "val_acc", "lr", "train_images_per_s"):
+            writer.add_scalar(key, row[key], epoch + 1)
+    payload = _payload(run, epoch)
+    last_path = save_checkpoint(payload, out_dir / "last.pt")
+    best_path = save_checkpoint(payload, out_dir / "best.pt") if improved else None
+    if config.keep_every and (epoch + 1) % config.keep_every == 0:
+        save_checkpoint(payload, out_dir / f"epoch_{epoch + 1:03d}.pt")
+    print(f"epoch {epoch + 1}/{config.epochs}: train loss {row['train_loss']:.4f} acc "
+          f"{row['train_acc']:.3f} | val loss {row['val_loss']:.4f} acc {row['val_acc']:.3f} | "
+          f"lr {row['lr']:.2e} | {row['train_images_per_s']:.1f} img/s", flush=True)
+    return last_path, best_path
+
+
+def _announce(run: _Run, resume: str | None) -> None:
+    """Create the output folder and print what the run will do (rank 0)."""
+    config, out_dir = run.config, Path(run.config.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_val = len(run.val_images) if run.val_images is not None else "no"
+    print(f"training {run.model_name} on {run.device} ({run.info.world_size} process(es)): {len(run.train_images)} "
+          f"training images, {run.num_classes} classes, {n_val} validation images; batch {config.batch_size}, "
+          f"epochs {run.start_epoch + 1}-{config.epochs}, lr {config.lr:g}; checkpoints in {out_dir}"
+          + (f" (resumed from {resume})" if resume else ""), flush=True)
+
+
+def _train(config: TrainConfig, resume: str | None, device: torch.device, info: ddp.DistInfo) -> TrainResult:
+    run = _start_run(config, resume, device, info)
+    train_ds = PlacesDataset(run.train_images, augment=augment_settings(config), seed=config.seed)
     train_sampler = DistributedSampler(train_ds, num_replicas=info.world_size, rank=info.rank, shuffle=True,
-                                       seed=sampler_seed, drop_last=True)
-    val_ds = PlacesDataset(val_images, augment=None) if val_images is not None else None
-
+                                       seed=run.sampler_seed, drop_last=True)
+    val_ds = PlacesDataset(run.val_images, augment=None) if run.val_images is not None else None
+    out_dir = Path(config.out)
     if info.is_main:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        n_val = len(val_images) if val_images is not None else "no"
-        print(f"training {model_name} on {device} ({info.world_size} process(es)): {len(train_images)} training "
-              f"images, {num_classes} classes, {n_val} validation images; batch {config.batch_size}, epochs "
-              f"{start_epoch + 1}-{config.epochs}, lr {config.lr:g}; checkpoints in {out_dir}"
-              + (f" (resumed from {resume})" if state is not None else ""), flush=True)
+        _announce(run, resume)
     writer = _tensorboard(out_dir, config.tensorboard) if info.is_main else None
     last_path = best_path = None
-    for epoch in range(start_epoch, config.epochs):
-        t0 = time.perf_counter()
-        train_sampler.set_epoch(epoch)
-        train_ds.set_epoch(epoch)
-        loader = _loader(train_ds, local_batch, train_sampler, config, device, config.seed + epoch, True)
-        tr = _run_epoch(module, loader, train_images, optimizer, scaler, config, device, info, True,
-                        f"epoch {epoch + 1}/{config.epochs} train")
-        train_s = time.perf_counter() - t0
-        if val_ds is not None:
-            vloader = _loader(val_ds, local_batch, _ShardSampler(len(val_ds), info), config, device, 0, False)
-            va = _run_epoch(module, vloader, val_images, None, None, config, device, info, False,
-                            f"epoch {epoch + 1}/{config.epochs} val")
-        else:
-            va = tr
-        row = {"epoch": epoch + 1, "train_loss": float(tr[0] / tr[2]), "train_acc": float(tr[1] / tr[2]),
-               "val_loss": float(va[0] / max(va[2], 1)), "val_acc": float(va[1] / max(va[2], 1)),
-               "lr": optimizer.param_groups[0]["lr"], "epoch_s": time.perf_counter() - t0,
-               "train_images_per_s": float(tr[2]) / train_s if train_s > 0 else 0.0}
-        if scheduler is not None:
-            scheduler.step(row["val_loss"])
-        history.append(row)
-        improved = row["val_acc"] > best_acc
-        best_acc = max(best_acc, row["val_acc"])
+    for epoch in range(run.start_epoch, config.epochs):
+        row = _epoch(run, epoch, train_ds, train_sampler, val_ds)
+        if run.scheduler is not None:
+            run.scheduler.step(row["val_loss"])
+        run.history.append(row)
+        improved = row["val_acc"] > run.best_acc
+        run.best_acc = max(run.best_acc, row["val_acc"])
         if info.is_main:
-            _write_log(out_dir / "log.csv", history)
-            if writer is not None:
-                for key in ("train_loss", "train_acc", "val_loss", "val_acc", "lr", "train_images_per_s"):
-                    writer.add_scalar(key, row[key], epoch + 1)
-            payload = {
-                "model": {k: v.detach().cpu() for k, v in net.state_dict().items()},
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict() if scheduler is not None else {},
-                "scaler": scaler.state_dict() if scaler is not None else {},
-                "epoch": epoch + 1, "best_acc": best_acc, "history": history,
-                "config": config.to_dict(), "model_name": model_name, "num_classes": num_classes,
-                "classes": list(train_images.classes), "world_size": info.world_size,
-                "rng": capture_rng_state(sampler_seed),
-            }
-            last_path = save_checkpoint(payload, out_dir / "last.pt")
-            if improved:
-                best_path = save_checkpoint(payload, out_dir / "best.pt")
-            if config.keep_every and (epoch + 1) % config.keep_every == 0:
-                save_checkpoint(payload, out_dir / f"epoch_{epoch + 1:03d}.pt")
-            print(f"epoch {epoch + 1}/{config.epochs}: train loss {row['train_loss']:.4f} acc "
-                  f"{row['train_acc']:.3f} | val loss {row['val_loss']:.4f} acc {row['val_acc']:.3f} | "
-                  f"lr {row['lr']:.2e} | {row['train_images_per_s']:.1f} img/s", flush=True)
+            last_path, best = _record(run, epoch, row, improved, writer)
+            best_path = best or best_path
         ddp.barrier(info)
     if writer is not None:
         writer.close()
     if info.is_main and best_path is None and (out_dir / "best.pt").exists():
         best_path = out_dir / "best.pt"
-    return TrainResult(history=history, out_dir=out_dir, last_checkpoint=last_path, best_checkpoint=best_path,
-                       best_acc=best_acc, model=net)
+    return TrainResult(history=run.history, out_dir=out_dir, last_checkpoint=last_path, best_checkpoint=best_path,
+                       best_acc=run.best_acc, model=run.net)
