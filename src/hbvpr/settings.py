@@ -8,7 +8,7 @@ in one place. Metadata keys (all optional besides ``help``): ``flag`` (default `
 ``action`` (``"append"``, ``"store_true"`` or ``"boolean_optional"`` for ``--flag``/``--no-flag``; booleans
 default to ``store_true``), ``negate`` (the flag
 sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``cli``
-(False: library only), ``aliases`` (old flag spellings: accepted, hidden from ``--help``) and
+(False: library only), ``positional`` (a positional argument, named by its ``metavar``), ``required``, ``aliases`` (old flag spellings: accepted, hidden from ``--help``) and
 ``default_text`` (the "(default: ...)" wording when the value is not telling).
 """
 

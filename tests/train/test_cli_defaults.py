@@ -45,3 +45,16 @@ def test_flags_reach_the_fields_and_errors_name_them(tmp_path, capsys):
     assert err.value.fields == ("lr",)
     assert main(["train", "--epochs", "1"]) == 2  # no --data: the field's error, shown with its flag
     assert "hbvpr: error: --data is required" in capsys.readouterr().err
+
+
+def test_export_options_come_from_export_config(capsys):
+    from hbvpr.train.config import ExportConfig
+
+    args = build_parser().parse_args(["export", "runs/x/best.pt", "-o", "m.tflite"])
+    assert (args.source, args.output, args.output_format) == ("runs/x/best.pt", "m.tflite", None)
+    assert ExportConfig("a.pt", "m.tflite").resolved_format() == "tflite"
+    with pytest.raises(ConfigError, match="cannot tell the format from m.onnx: set output_format") as err:
+        ExportConfig("a.pt", "m.onnx").resolved_format()
+    assert err.value.fields == ("output_format",)
+    assert main(["export", "a.pt", "-o", "m.onnx"]) == 2
+    assert "hbvpr: error: cannot tell the format from m.onnx: set --format (engine or tflite)" in capsys.readouterr().err

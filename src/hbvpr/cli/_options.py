@@ -1,7 +1,7 @@
 """Generate argparse options from a settings dataclass (``hbvpr.settings.option`` fields), and back.
 
 One place for each setting: its default and help text are the dataclass field's (``action="boolean_optional"``
-gives ``--flag``/``--no-flag``); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
+gives ``--flag``/``--no-flag``, ``positional``/``required`` a required argument); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
 given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
 is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
 """
@@ -17,7 +17,12 @@ __all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_
 
 
 def flag_of(field: dataclasses.Field) -> str:
-    """Return the long command-line flag of a settings field (``--batch-size`` for ``batch_size``)."""
+    """Return the long command-line flag of a settings field (``--batch-size`` for ``batch_size``).
+
+    A ``positional`` field has no flag: its metavar (e.g. ``CHECKPOINT``) names it in messages.
+    """
+    if field.metadata.get("positional"):
+        return field.metadata.get("metavar") or field.name.upper()
     return field.metadata.get("flag") or "--" + field.name.replace("_", "-")
 
 
@@ -81,6 +86,11 @@ def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: 
         target = parser if title is None else groups[title]
         names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
         kwargs = _argparse_kwargs(field, flags)
+        if meta.get("positional"):  # a required positional argument (no dest keyword: its name is the dest)
+            names = [kwargs.pop("dest")]
+            kwargs.pop("default")
+        elif meta.get("required"):
+            kwargs["required"] = True
         target.add_argument(*names, **kwargs)
         if meta.get("aliases"):  # old spellings, accepted but not shown (one release)
             target.add_argument(*meta["aliases"], **{**kwargs, "help": argparse.SUPPRESS})

@@ -1,24 +1,28 @@
-"""`hbvpr export`: write a checkpoint (or a .tflite/.hbvpr model) as an engine ``.hbvpr`` or an LCE ``.tflite``."""
+"""`hbvpr export`: write a checkpoint (or a .tflite/.hbvpr model) as an engine ``.hbvpr`` or an LCE ``.tflite``.
+
+The options are generated from :class:`hbvpr.train.config.ExportConfig` (``hbvpr.cli._options``).
+"""
 
 from __future__ import annotations
 
+from ._options import add_config_options, config_from_args
+
 
 def add_parser(sub):
+    from ..train.config import ExportConfig
+
     p = sub.add_parser("export", help="export a trained checkpoint to .hbvpr (engine) or .tflite (LCE)",
                        description="Write a training checkpoint (or a .tflite / .hbvpr model) as an "
                                    "engine .hbvpr file or an LCE .tflite flatbuffer.")
-    p.add_argument("source", metavar="CHECKPOINT",
-                   help="training checkpoint (.pt), or a .tflite / .hbvpr model to convert")
-    p.add_argument("--format", dest="fmt", choices=["engine", "tflite"],
-                   help="output format (default: from the -o suffix, .hbvpr or .tflite)")
-    p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
+    add_config_options(p, ExportConfig)
     p.set_defaults(func=run)
     return p
 
 
 def run(args) -> int:
-    from ..train.export import export_model
+    from ..train.config import ExportConfig
+    from ..train.export import run_export
 
-    path = export_model(args.source, args.output, args.fmt)
+    path = run_export(config_from_args(ExportConfig, args))
     print(f"wrote {path}")
     return 0

@@ -91,6 +91,32 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
+EXPORT_FORMATS = {"engine": ".hbvpr", "tflite": ".tflite"}  # output format -> its file suffix
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """What ``hbvpr export`` writes: ``source`` as ``output`` in ``output_format`` (default: from the suffix)."""
+
+    source: str = option("", "training checkpoint (.pt), or a .tflite / .hbvpr model to convert", positional=True,
+                         metavar="CHECKPOINT")
+    output: str = option("", "file to write", short="-o", required=True, metavar="FILE")
+    output_format: str | None = option(None, "output format", flag="--format", choices=tuple(EXPORT_FORMATS),
+                                       default_text="from the {output} suffix, .hbvpr or .tflite")
+
+    def resolved_format(self) -> str:
+        """Return the output format (``output_format``, else the suffix of ``output``); ConfigError naming the field."""
+        fmt = self.output_format
+        if fmt is None:
+            fmt = {v: k for k, v in EXPORT_FORMATS.items()}.get(Path(self.output).suffix.lower())
+            if fmt is None:
+                raise ConfigError(f"cannot tell the format from {Path(self.output).name}: set output_format "
+                                  f"({' or '.join(EXPORT_FORMATS)})", "output_format")
+        if fmt not in EXPORT_FORMATS:
+            raise ConfigError(f"unknown output_format {fmt!r} (use {' or '.join(EXPORT_FORMATS)})", "output_format")
+        return fmt
+
+
 FIELDS = {f.name: f for f in dataclasses.fields(TrainConfig)}
 FIELD_TYPES: dict[str, type] = {}
 for _name, _hint in typing.get_type_hints(TrainConfig).items():

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..errors import HbvprError
-
-FORMATS = {"engine": ".hbvpr", "tflite": ".tflite"}
+from ..errors import ConfigError, HbvprError
+from .config import EXPORT_FORMATS as FORMATS
+from .config import ExportConfig
 _OLD_HEAD_NAMES = {"bn_fc7": "bn6", "bn_fc8": "bn7", "out_bn": "bn8"}  # binary head before the authors' head
 
 
@@ -69,17 +69,16 @@ def load_graph(source: str | Path):
 
 def export_model(source: str | Path, output: str | Path, fmt: str | None = None) -> Path:
     """Write ``source`` (checkpoint / .tflite / .hbvpr) as ``fmt`` ("engine" | "tflite"; default from the
-    output suffix) to ``output``; return the path written."""
-    output = Path(output)
-    if fmt is None:
-        by_suffix = {v: k for k, v in FORMATS.items()}
-        fmt = by_suffix.get(output.suffix.lower())
-        if fmt is None:
-            raise HbvprError(f"cannot tell the format from {output.name}: pass --format engine|tflite")
-    if fmt not in FORMATS:
-        raise HbvprError(f"unknown export format {fmt!r} (use engine or tflite)")
+    output suffix) to ``output``; return the path written (the settings of :class:`ExportConfig`)."""
+    return run_export(ExportConfig(str(source), str(output), fmt))
+
+
+def run_export(config: ExportConfig) -> Path:
+    """Write ``config.source`` as ``config.output`` in its format; return the path written."""
+    fmt = config.resolved_format()
+    source, output = config.source, Path(config.output)
     if not output.parent.is_dir():
-        raise HbvprError(f"output folder does not exist: {output.parent}")
+        raise ConfigError(f"output folder does not exist: {output.parent}", "output")
     graph = load_graph(source)
     if fmt == "engine":
         from ..formats.hbvpr_file import write_hbvpr
