@@ -11,7 +11,7 @@
 - ``lce``: Larq Compute Engine's ``Interpreter(flatbuffer, num_threads, use_indirect_bgemm=True,
   use_xnnpack=True)`` (its fastest x86 options; flags recorded per row) when ``larq_compute_engine``
   is importable (TensorFlow not needed, see ``import_lce_interpreter``); otherwise skipped with a note.
-- ``describe``: a baseline describer (HOG, CoHOG, VGG16, AlexNet, CALC, ...) from
+- ``describe``: a baseline describer (every ``METHODS`` row that is not a BNN: HOG, CoHOG, SeqSLAM, VGG16, ...) from
   ``hbvpr.vpr.describers.get_describer``: ``describe(batch)`` on stacked ``prepare()`` outputs of real
   dataset images (nordland_sample when present, else seeded noise images, noted), CNNs with random
   weights. CoHOG-like describers (with ``similarity``) also get their matching time per query against
@@ -26,6 +26,7 @@ import importlib.util
 from ...catalog import is_bnn_family
 from ..config import BACKENDS
 from .base import INPUT_HW, RANDOM_WEIGHTS, SEED, Runner, SkipBackend, engine_input, model_label
+from ...vpr.describers.registry import baselines
 from .describe import BASELINES, DescriberRunner, benchmark_images, set_library_threads
 from .engine import EngineRunner
 from .lce import LCE_FAST_FLAGS, LceRunner, import_lce_interpreter, resolve_tflite
@@ -48,7 +49,7 @@ def make_runners(sources: list[str], backends, map_size: int, batches) -> tuple[
     notes: list[str] = []
     lce_available = importlib.util.find_spec("larq_compute_engine") is not None
     for source in sources:
-        if source in BASELINES:
+        if source in baselines():  # read from METHODS now (a row added at run time counts too)
             runners.append(DescriberRunner(source, map_size, max(batches)))
             continue
         if "engine" in backends:

@@ -12,7 +12,7 @@ from .base import RANDOM_WEIGHTS, SEED, Runner
 
 __all__ = ["BASELINES", "DescriberRunner", "benchmark_images", "set_library_threads"]
 
-BASELINES = baselines()  # every registered method that is not a BNN (derived from METHODS)
+BASELINES = baselines()  # every registered method that is not a BNN (derived from METHODS at import)
 
 
 def benchmark_images(count: int) -> tuple[list[np.ndarray], str]:
@@ -72,7 +72,8 @@ class DescriberRunner(Runner):
         self.notes.append(f"{self.model}: describe() timed on prepare()d {note}; decoding and resizing untimed")
         self._prepared = [self.describer.prepare(img) for img in images]
         self.map_size = int(map_size)
-        self.has_matcher = base.has_hook(self.describer, "similarity")
+        self._matcher = base.own_similarity(self.describer)  # its own matcher (CoHOG, SeqSLAM) or None
+        self.has_matcher = self._matcher is not None
         self._threads = 1
 
     def prepare(self, threads, batch):
@@ -89,11 +90,11 @@ class DescriberRunner(Runner):
         descs = self.describer.describe(np.stack(self._prepared[: min(len(self._prepared), 8)]))
         ref = np.concatenate([descs] * (-(-self.map_size // len(descs))))[: self.map_size]
         query = descs[:1]
-        self.describer.similarity(query, ref[: min(2, len(ref))])  # warm-up (compilation)
+        self._matcher(query, ref[: min(2, len(ref))])  # warm-up (compilation)
         samples = []
         for _ in range(5):
             t0 = time.perf_counter_ns()
-            self.describer.similarity(query, ref)
+            self._matcher(query, ref)
             samples.append((time.perf_counter_ns() - t0) / 1e6)
         per_query = float(np.median(samples))
         return {"map_size": self.map_size, "match_ms_per_query": per_query,
