@@ -27,6 +27,7 @@ except ImportError:  # pragma: no cover - Python 3.10: TOML configs need the 'to
         tomllib = None
 
 
+DEFAULT_MODEL = "HB12-FN"  # the model a run trains when neither model nor init names one (the paper's headline)
 _RECIPE = "from the recipe; see --show-config"  # the help's default of a field the recipe fills (None)
 _ONOFF = {"action": "boolean_optional"}  # --flag / --no-flag
 
@@ -44,7 +45,7 @@ class TrainConfig:
     options are generated from them (``hbvpr.cli._options``), and errors name the field (``ConfigError``).
     """
 
-    model: str = option("", "network: HB{d}-FN or FloppyNet", default_text="HB12-FN, or the {init} model's")
+    model: str = option("", "network: HB{d}-FN or FloppyNet", default_text=DEFAULT_MODEL + ", or the {init} model's")
     data: str = option("", "dataset root (train/<class>/..., or Places365 file lists) or a train file list")
     val_data: str = option("", "validation root/file list", default_text="the val split of {data}")
     out: str = option("runs/train", "output folder for checkpoints (last.pt, best.pt, epoch_NNN.pt) and log.csv")

@@ -13,8 +13,7 @@ from torch import nn
 
 from ..errors import ConfigError, HbvprError
 from .checkpoint import load_checkpoint
-from .config import TrainConfig, head_spec
-from .recipes import DEFAULT_MODEL
+from .config import DEFAULT_MODEL, TrainConfig, head_spec
 
 __all__ = ["build_model", "init_architecture"]
 

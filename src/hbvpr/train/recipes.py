@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 
 from ..errors import HbvprError
-from .config import TrainConfig, augment_settings, head_spec
+from .config import DEFAULT_MODEL, TrainConfig, augment_settings, head_spec
 
 RECIPE_FIELDS = ("lr", "batch_size", "epochs", "plateau", "plateau_factor", "plateau_patience",
                  "plateau_min_delta", "min_lr")
@@ -34,7 +34,6 @@ RECIPES: dict[str, dict] = {
     "floppynet": {"lr": 5e-4, "batch_size": 24, "epochs": 150, "plateau": False, "plateau_factor": 0.1,
                   "plateau_patience": 10, "plateau_min_delta": 1e-4, "min_lr": 0.0},
 }
-DEFAULT_MODEL = "HB12-FN"
 
 
 def default_recipe(model: str) -> str:
