@@ -1,7 +1,7 @@
 """The authors' training recipes as named presets: ``hbds`` (HB{d}-FN) and ``floppynet`` (FloppyNet).
 
 Values and where they come from (``HB-DS/`` = repository ``bferrarini/Half-Binary-Depthwise-Separable-Module``,
-``FloppyNet_TRO/`` = ``bferrarini/FloppyNet_TRO``; the README lists the lines):
+``FloppyNet_TRO/`` = ``bferrarini/FloppyNet_TRO``; docs/training.md lists the lines):
 
 - ``hbds``: Adam lr 2e-4, batch 32, 200 epochs (``HB-DS/experiment_presets.py``, every HBd-FN preset);
   ``ReduceLROnPlateau(monitor='val_loss', factor=0.5, patience=5, min_delta=5e-4, min_lr=1e-5)``
