@@ -1,7 +1,7 @@
 """Generate argparse options from a settings dataclass (``hbvpr.settings.option`` fields), and back.
 
-One place for each setting: its default and help text are the dataclass field's; the help shows the
-default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
+One place for each setting: its default and help text are the dataclass field's (``action="boolean_optional"``
+gives ``--flag``/``--no-flag``, ``positional``/``required`` a required argument); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
 given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
 is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
 """
@@ -17,16 +17,31 @@ __all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_
 
 
 def flag_of(field: dataclasses.Field) -> str:
-    """Return the long command-line flag of a settings field (``--batch-size`` for ``batch_size``)."""
+    """Return the long command-line flag of a settings field (``--batch-size`` for ``batch_size``).
+
+    A ``positional`` field has no flag: its metavar (e.g. ``CHECKPOINT``) names it in messages.
+    """
+    if field.metadata.get("positional"):
+        return field.metadata.get("metavar") or field.name.upper()
     return field.metadata.get("flag") or "--" + field.name.replace("_", "-")
+
+
+def _with_flags(text: str, flags: dict[str, str]) -> str:
+    """Return ``text`` with ``{field}`` references replaced by their flags and ``%`` escaped for argparse."""
+    return re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), text).replace("%", "%%")
 
 
 def _help(field: dataclasses.Field, flags: dict[str, str]) -> str:
     """Return the help text: ``{other_field}`` references become flags, then ``(default: X)``."""
     meta = field.metadata
-    text = re.sub(r"\{(\w+)\}", lambda m: flags.get(m.group(1), m.group(0)), meta["help"]).replace("%", "%%")
+    text = _with_flags(meta["help"], flags)
     shown = meta.get("default_text")
-    if shown is None and not meta.get("negate") and field.default not in (None, False, (), ""):
+    if shown is not None:
+        shown = _with_flags(shown, flags)
+    elif meta.get("action") == "boolean_optional":  # --flag / --no-flag
+        shown = "on" if field.default else "off"
+    elif not meta.get("negate") and field.default is not None and field.default is not False \
+            and field.default not in ((), ""):
         default = field.default
         shown = ",".join(map(str, default)) if isinstance(default, (tuple, list)) else str(default)
     return f"{text} (default: {shown})" if shown is not None else text
@@ -38,6 +53,8 @@ def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
     action = meta.get("action")
     if meta.get("negate"):
         kwargs.update(action="store_const", const=not field.default)
+    elif action == "boolean_optional":
+        kwargs.update(action=argparse.BooleanOptionalAction)
     elif action == "store_true" or (action is None and isinstance(field.default, bool)):
         kwargs.update(action="store_const", const=True)
     else:
@@ -69,6 +86,11 @@ def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: 
         target = parser if title is None else groups[title]
         names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
         kwargs = _argparse_kwargs(field, flags)
+        if meta.get("positional"):  # a required positional argument (no dest keyword: its name is the dest)
+            names = [kwargs.pop("dest")]
+            kwargs.pop("default")
+        elif meta.get("required"):
+            kwargs["required"] = True
         target.add_argument(*names, **kwargs)
         if meta.get("aliases"):  # old spellings, accepted but not shown (one release)
             target.add_argument(*meta["aliases"], **{**kwargs, "help": argparse.SUPPRESS})
