@@ -1,15 +1,21 @@
-"""``hbvpr benchmark --map-search 10000,1000000``: query time of map search at scale, exact vs faiss HNSW.
+"""``hbvpr benchmark --map-search N[,N] [--map-backends exact,twostage,...]``: map search at scale, per backend.
 
 For each size N a map is made of real descriptors (the reference traversal of ``nordland_64x32``, or
 ``nordland_sample`` when it is missing, described with the model) padded with uniformly random codes to N
-places; queries are real descriptors of the other traversal. Per backend and thread count, one query at
-a time (k = 1) is timed ``repeats`` times (median and p90 in ms). ``map-faiss-hnsw`` also reports
-``recall_at_1``: the fraction of queries whose HNSW top-1 has the exact top-1's Hamming distance (the
-exact search's own result, ties included), and ``build_s``. ``opened_rss_mb`` (largest size only): the
-resident memory of a fresh process after ``Map.open`` of the saved map and one exact query, against
-``codes_mb`` = N x 1,152 bytes (the codes are memory-mapped, not read into new copies). ``loop-step``
-(sizes up to 100,000): ``LoopCloser.step`` on a decoded 640x480 frame at 1 thread (describe + search +
-decision), ``--sequence`` 1 and 20.
+places; queries are real descriptors of the other traversal. Per backend (``maps.backends``) the map's
+backend is built (``build_s``, wall seconds, on the largest thread count) and, per thread count, timed
+with one query at a time (``batch`` 1, k = 1, ``repeats`` queries: median and p90 ms) and with 64 queries
+in one call (``batch`` 64: ms per query = call time / 64, median over the calls). Records are named
+``map-<backend>`` with ``map_size``, ``threads``, ``batch``, ``build_s``, ``recall_at_1`` (the fraction of
+queries whose top-1 has the exact top-1's Hamming distance: ties count as found), ``memory_mb`` (what
+the backend holds beyond the map's own codes, its ``stats()``) and ``rss_mb`` (the process's resident
+memory after building). ``map-twostage`` also carries ``rerank_curve``: recall@1 and median ms at
+batch 1 for several re-rank depths R. Without ``--map-backends`` the default list is run, leaving out
+builds estimated (``BUILD_S_PER_PLACE``) to take over ``MAX_DEFAULT_BUILD_S`` (logged as skipped).
+``opened_rss_mb`` (largest size only): the resident memory of a fresh process after ``Map.open`` of the
+saved map and one exact query, against ``codes_mb`` = N x 1,152 bytes (memory-mapped codes).
+``loop-step`` (sizes up to 100,000): ``LoopCloser.step`` on a decoded 640x480 frame at 1 thread
+(describe + search + decision), ``--sequence`` 1 and 20.
 """
 
 from __future__ import annotations
@@ -51,8 +57,16 @@ def real_codes(model: str, log=None, dataset: str | None = None) -> tuple[np.nda
 
 def padded_map(real: np.ndarray, size: int, seed: int = 0):
     """Return a Map of ``size`` places: ``real`` codes first, then uniformly random codes."""
-    from ..maps.map import Map, _Segment
+    from ..maps.map import Map
 
+    m = Map({"model": "benchmark", "weights_sha256": None, "preprocess": None, "descriptor": None,
+             "name": "benchmark"}, real.shape[1] * 8)
+    _set_codes(m, padded_codes(real, size, seed))
+    return m
+
+
+def padded_codes(real: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
+    """Return uint8 [size, W]: ``real`` codes first, then uniformly random codes (seeded)."""
     rng = np.random.default_rng(seed)
     codes = np.empty((size, real.shape[1]), np.uint8)
     n_real = min(size, len(real))
@@ -60,22 +74,25 @@ def padded_map(real: np.ndarray, size: int, seed: int = 0):
     for a in range(n_real, size, 1 << 16):
         b = min(size, a + (1 << 16))
         codes[a:b] = rng.integers(0, 256, (b - a, real.shape[1]), dtype=np.uint8)
-    m = Map({"model": "benchmark", "weights_sha256": None, "preprocess": None, "descriptor": None,
-             "name": "benchmark"}, real.shape[1] * 8)
-    m._segments.append(_Segment(0, codes, meta_loader=lambda: {}))
-    return m
+    return codes
 
 
-def _time_queries(m, queries: np.ndarray, backend: str, repeats: int) -> tuple[list[float], np.ndarray]:
-    m.search_bits(queries[:1], 1, backend=backend)  # warm-up (compile, page in)
-    times, found = [], []
-    for r in range(repeats):
-        q = queries[r % len(queries) : r % len(queries) + 1]
-        t0 = time.perf_counter()
-        scores, _ids = m.search_bits(q, 1, backend=backend)
-        times.append((time.perf_counter() - t0) * 1e3)
-        found.append(scores[0, 0])
-    return times, np.asarray(found)
+def _set_codes(m, codes: np.ndarray) -> None:
+    """Give an empty map ``codes`` as one segment without metadata (no copy)."""
+    from ..maps.segments import Segment
+
+    m.places.append_segment(Segment(0, codes, meta_loader=dict))
+
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")
 
 
 def _record(backend: str, size: int, threads: int, times: list[float], **extra) -> dict:
@@ -97,7 +114,7 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
     import cv2
 
     from ..maps.loop import LoopCloser
-    from ..maps.map import Map, _Segment
+    from ..maps.map import Map
     from ..vpr.images import list_images, read_rgb
 
     sample = next((data_dir() / n / "winter" for n in ("nordland_sample", "nordland_64x32")
@@ -106,7 +123,7 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
         return []
     frame = cv2.resize(read_rgb(list_images(sample)[0]), (640, 480), interpolation=cv2.INTER_LINEAR)
     m = Map.create(model, threads=1)
-    m._segments.append(_Segment(0, padded_map(ref, size)._segments[0].codes, meta_loader=lambda: {}))
+    _set_codes(m, padded_codes(ref, size))
     out = []
     for sequence in (1, 20):
         closer = LoopCloser(m, threshold=0.9, exclude_recent=50, sequence=sequence, add=False)
@@ -145,69 +162,154 @@ def opened_rss_mb(path: Path, query: np.ndarray, verify: bool | None = None) -> 
     return {"rss_before_mb": before, "opened_rss_mb": opened, "after_query_rss_mb": after}
 
 
-def run_map_search(sizes, model: str = "HB12-FN", threads=(1, 2), repeats: int = 30, hnsw: bool = True,
+DEFAULT_BACKENDS = ("exact", "twostage", "faiss-ivf", "faiss-hnsw")
+BUILD_S_PER_PLACE = {"faiss-hnsw": 1.1e-3, "faiss-ivf": 1e-4, "twostage": 5e-6, "exact": 0.0}  # 1 thread, here
+MAX_DEFAULT_BUILD_S = 600.0
+BATCH = 64
+RERANK_CURVE = (64, 256, 1024, 4096)
+
+
+def default_backends(size: int, log=None) -> list[str]:
+    """Return ``DEFAULT_BACKENDS`` less those whose build is estimated over ``MAX_DEFAULT_BUILD_S`` at ``size``."""
+    keep = []
+    for kind in DEFAULT_BACKENDS:
+        estimate = BUILD_S_PER_PLACE.get(kind, 0.0) * size
+        if estimate > MAX_DEFAULT_BUILD_S:
+            if log:
+                log(f"map-{kind} N={size}: skipped, its build would take about {estimate / 60:.0f} minutes "
+                    f"(name it in --map-backends to run it)")
+            continue
+        keep.append(kind)
+    return keep
+
+
+def _time_single(m, kind: str, qry: np.ndarray, repeats: int, params=None) -> list[float]:
+    m.search(qry[:1], 1, backend=kind, params=params)  # warm-up (compile, page in)
+    times = []
+    for r in range(repeats):
+        q = qry[r % len(qry) : r % len(qry) + 1]
+        t0 = time.perf_counter()
+        m.search(q, 1, backend=kind, params=params)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def _time_batch(m, kind: str, qry: np.ndarray, repeats: int) -> list[float]:
+    batch = np.ascontiguousarray(np.resize(qry, (BATCH, qry.shape[1])))
+    m.search(batch[:4], 1, backend=kind)
+    times = []
+    for _ in range(max(3, repeats // 10)):
+        t0 = time.perf_counter()
+        m.search(batch, 1, backend=kind)
+        times.append((time.perf_counter() - t0) * 1e3 / BATCH)
+    return times
+
+
+def _recall(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, params=None) -> float:
+    _, dist = m.search(qry, 1, backend=kind, params=params)
+    return float(np.mean(dist[:, 0] == exact_dist[:, 0]))
+
+
+def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threads, repeats: int,
+                    log=None, **common) -> list[dict]:
+    """Return the ``map-<kind>`` records of one map: build, batch 1 and 64 per thread count, recall, memory."""
+    from ..maps.search import numba_threads
+
+    size = len(m)
+    m.threads = max(threads)
+    t0 = time.perf_counter()
+    with numba_threads(m.threads):
+        backend = m.search_backend(kind)
+    build_s = time.perf_counter() - t0
+    recall = _recall(m, kind, qry, exact_dist)
+    extra = {"build_s": build_s, "recall_at_1": recall, "memory_mb": backend.stats()["memory_bytes"] / 2**20,
+             "rss_mb": _rss_mb(), "params": backend.stats().get("params", {}), **common}
+    out = []
+    for t in threads:
+        m.threads = int(t)
+        for batch, times in ((1, _time_single(m, kind, qry, repeats)), (BATCH, _time_batch(m, kind, qry, repeats))):
+            out.append(_record(f"map-{kind}", size, t, times, batch=batch, **extra))
+            if log:
+                log(f"map-{kind} N={size:>8} threads={t} batch={batch}: {out[-1]['median_ms']:.3f} ms/query, "
+                    f"recall@1 {recall:.3f}, build {build_s:.1f} s")
+    if kind == "twostage":
+        m.threads = int(threads[0])
+        curve = [_curve_point(m, qry, exact_dist, r, repeats) for r in RERANK_CURVE]
+        for rec in out:
+            rec["rerank_curve"] = curve
+        if log:
+            log("map-twostage rerank curve: " + ", ".join(f"R={c['rerank']} recall {c['recall_at_1']:.3f} "
+                                                         f"{c['median_ms']:.2f} ms" for c in curve))
+    return out
+
+
+def _curve_point(m, qry, exact_dist, rerank: int, repeats: int) -> dict:
+    from ..maps.backends import SearchParams
+
+    params = SearchParams(rerank=rerank)
+    times = _time_single(m, "twostage", qry, repeats, params)
+    return {"rerank": rerank, "recall_at_1": _recall(m, "twostage", qry, exact_dist, params),
+            "median_ms": float(np.median(times))}
+
+
+def run_map_search(sizes, model: str = "HB12-FN", threads=(1, 2), repeats: int = 30, backends=None,
                    memory: bool = True, log=None, dataset: str | None = None) -> list[dict]:
-    """Return the benchmark records (module docstring) for maps of the given sizes."""
+    """Return the benchmark records (module docstring) for maps of the given sizes.
+
+    ``backends``: the backend kinds to run (None: ``default_backends`` of each size).
+    """
     ref, qry, dataset = real_codes(model, log, dataset)
+    threads = sorted({int(t) for t in threads})
     records = []
     for size in sorted(int(s) for s in sizes):
         m = padded_map(ref, size)
-        exact_best = None
-        for t in threads:
-            m.threads = int(t)
-            times, found = _time_queries(m, qry, "exact", repeats)
-            exact_best = found if exact_best is None else exact_best
-            records.append(_record("map-exact", size, t, times, dataset=dataset, n_real=min(size, len(ref))))
-            if log:
-                log(f"map-exact  N={size:>8} threads={t}: {records[-1]['median_ms']:.3f} ms")
-        if hnsw:
-            t0 = time.perf_counter()
-            m.threads = max(threads)
-            m.build_index("faiss-hnsw")
-            build_s = time.perf_counter() - t0
-            exact_scores, _ = m.search_bits(qry, 1, backend="exact")
-            hnsw_scores, _ = m.search_bits(qry, 1, backend="faiss-hnsw")
-            recall = float(np.mean(hnsw_scores[:, 0] == exact_scores[:, 0]))
-            for t in threads:
-                m.threads = int(t)
-                times, _ = _time_queries(m, qry, "faiss-hnsw", repeats)
-                records.append(_record("map-faiss-hnsw", size, t, times, recall_at_1=recall, build_s=build_s,
-                                       params=m.index.params, dataset=dataset, n_real=min(size, len(ref))))
-                if log:
-                    log(f"map-faiss-hnsw N={size:>8} threads={t}: {records[-1]['median_ms']:.3f} ms, "
-                        f"recall@1 {recall:.3f}")
-            m.index = None
+        common = {"dataset": dataset, "n_real": min(size, len(ref))}
+        _, exact_dist = m.search(qry, 1, backend="exact")
+        kinds = list(backends) if backends else default_backends(size, log)
+        for kind in (["exact"] + [k for k in kinds if k != "exact"]) if "exact" in kinds else kinds:
+            records.extend(backend_records(m, kind, qry, exact_dist, threads, repeats, log, **common))
+            m.forget_backends()  # free the backend before the next one is built
         if size <= LOOP_STEP_MAX_PLACES:
             records.extend(loop_step_records(model, ref, size, repeats, log))
         if memory and size == max(int(s) for s in sizes):
-            with tempfile.TemporaryDirectory(prefix="hbvpr-mapsearch-") as tmp:
-                path = Path(tmp) / "big.hbmap"
-                m.save(path)
-                mem = opened_rss_mb(path, qry[0])
-            records.append({"backend": "map-open", "map_size": size, "threads": 1,
-                            "codes_mb": size * m.code_bytes / 2**20, **mem})
-            if log:
-                log(f"map-open N={size}: RSS {mem['opened_rss_mb']:.1f} MB after open, "
-                    f"{mem['after_query_rss_mb']:.1f} MB after a query (codes {size * m.code_bytes / 2**20:.0f} MB)")
+            records.append(_open_record(m, qry, log))
         del m
     return records
 
 
+def _open_record(m, qry, log=None) -> dict:
+    size = len(m)
+    with tempfile.TemporaryDirectory(prefix="hbvpr-mapsearch-") as tmp:
+        path = Path(tmp) / "big.hbmap"
+        m.save(path)
+        mem = opened_rss_mb(path, qry[0])
+    rec = {"backend": "map-open", "map_size": size, "threads": 1, "codes_mb": size * m.code_bytes / 2**20, **mem}
+    if log:
+        log(f"map-open N={size}: RSS {mem['opened_rss_mb']:.1f} MB after open, "
+            f"{mem['after_query_rss_mb']:.1f} MB after a query (codes {rec['codes_mb']:.0f} MB)")
+    return rec
+
+
 def format_records(records: list[dict]) -> str:
     """Return a plain-text table of the records."""
-    lines = [f"{'backend':16s} {'map_size':>9s} {'threads':>7s} {'median_ms':>10s} {'p90_ms':>9s} {'recall@1':>8s}"]
+    lines = [f"{'backend':16s} {'map_size':>9s} {'threads':>7s} {'batch':>5s} {'median_ms':>10s} {'p90_ms':>9s} "
+             f"{'recall@1':>8s} {'build_s':>8s} {'memory_mb':>9s}"]
     for r in records:
         if r["backend"] == "loop-step":
             lines.append(f"{'loop-step L=' + str(r['sequence']):16s} {r['map_size']:>9d} {r['threads']:>7d} "
-                         f"{r['median_ms']:>10.3f} {r['p90_ms']:>9.3f}")
+                         f"{1:>5d} {r['median_ms']:>10.3f} {r['p90_ms']:>9.3f}")
             continue
         if r["backend"] == "map-open":
             lines.append(f"{'map-open':16s} {r['map_size']:>9d} {'':>7s} RSS {r['opened_rss_mb']:.1f} MB opened, "
                          f"{r['after_query_rss_mb']:.1f} MB after a query (codes {r['codes_mb']:.0f} MB)")
             continue
-        rec = f"{r['recall_at_1']:.3f}" if "recall_at_1" in r else ""
-        lines.append(f"{r['backend']:16s} {r['map_size']:>9d} {r['threads']:>7d} {r['median_ms']:>10.3f} "
-                     f"{r['p90_ms']:>9.3f} {rec:>8s}")
+        lines.append(f"{r['backend']:16s} {r['map_size']:>9d} {r['threads']:>7d} {r['batch']:>5d} "
+                     f"{r['median_ms']:>10.3f} {r['p90_ms']:>9.3f} {r['recall_at_1']:>8.3f} {r['build_s']:>8.1f} "
+                     f"{r['memory_mb']:>9.1f}")
+        for c in r.get("rerank_curve", []) if r["batch"] == 1 and r["threads"] == min(
+                x["threads"] for x in records if x["backend"] == r["backend"]) else []:
+            lines.append(f"{'  R=' + str(c['rerank']):16s} {'':>9s} {'':>7s} {1:>5d} {c['median_ms']:>10.3f} "
+                         f"{'':>9s} {c['recall_at_1']:>8.3f}")
     return "\n".join(lines)
 
 

@@ -27,8 +27,11 @@ def add_parser(sub):
     )
     p.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the full result as JSON")
     p.add_argument("--map-search", type=_sizes, default=None, metavar="N[,N]",
-                   help="instead: time map search (exact numba and faiss HNSW, 1 and 2 threads) on maps of "
+                   help="instead: time map search (per backend, --map-backends) on maps of "
                         "N places (real descriptors padded with random codes); e.g. 10000,1000000")
+    p.add_argument("--map-backends", type=_names, default=None, metavar="NAME[,NAME]",
+                   help="with --map-search: the search backends to time (default: exact,twostage,faiss-ivf,"
+                        "faiss-hnsw, leaving out builds over 10 minutes)")
     p.set_defaults(func=run)
     return p
 
@@ -45,13 +48,28 @@ def _sizes(text: str) -> list[int]:
     return values
 
 
+def _names(text: str) -> list[str]:
+    import argparse
+
+    from ..maps.backends import BACKENDS
+
+    names = [v.strip() for v in text.split(",") if v.strip()]
+    unknown = [n for n in names if n not in BACKENDS]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown map backend(s) {', '.join(unknown) or text!r} "
+                                         f"(choose from {', '.join(BACKENDS)})")
+    return names
+
+
 def run_map_search(args) -> int:
     from ..bench.map_search import format_records, run_map_search as run_search
     from ..settings import split_list
 
     models = [str(m) for m in split_list(getattr(args, "models", None) or ())] or ["HB12-FN"]
-    threads = sorted({1, 2} | {int(t) for t in (getattr(args, "threads", None) or ())})
-    records = run_search(args.map_search, model=models[0], threads=threads, log=log_to_stderr)
+    given = {int(t) for t in (getattr(args, "threads", None) or ())}
+    threads = sorted(given) if args.map_backends else sorted({1, 2} | given)
+    records = run_search(args.map_search, model=models[0], threads=threads, backends=args.map_backends,
+                         log=log_to_stderr)
     print(format_records(records))
     if args.json is not None:
         write_json(args.json, {"map_search": records})

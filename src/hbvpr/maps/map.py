@@ -14,6 +14,7 @@ Scores are the binary similarity ``1 - 2 * hamming / D`` (``vpr.hamming``). Pers
 from __future__ import annotations
 
 import datetime
+import inspect
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,12 +164,27 @@ class Map:
         elif kind in self._in_memory and not options:
             backend = self._in_memory[kind]
         else:
-            backend = backends.get_backend(kind, self.code_bytes * 8, **options)
-            if hasattr(backend, "attach"):
-                backend.attach(self.places)
+            backend = self._new_backend(kind, options)
             if not options:
                 self._in_memory[kind] = backend
+        if hasattr(backend, "threads"):
+            backend.threads = self.threads
         return self._sync(backend)
+
+    def _new_backend(self, kind: str, options: dict):
+        cls = backends.backend_class(kind)
+        if "threads" in inspect.signature(cls).parameters:
+            options = {"threads": self.threads, **options}
+        backend = backends.get_backend(kind, self.code_bytes * 8, **options)
+        if hasattr(backend, "attach"):
+            backend.attach(self.places)
+        return backend
+
+    def forget_backends(self) -> None:
+        """Drop the stored backend and those made in memory (the map then searches exactly)."""
+        self.backend = None
+        self._in_memory.clear()
+        self.settings_changed = True
 
     def _sync(self, backend):
         have, n = int(backend.stats()["n"]), len(self)
@@ -243,11 +259,7 @@ class Map:
         else:
             self.backend = None
             self._in_memory.pop(kind, None)
-            backend = backends.get_backend(kind, self.code_bytes * 8, threads=self.threads, **options) \
-                if kind.startswith("faiss") else backends.get_backend(kind, self.code_bytes * 8, **options)
-            if hasattr(backend, "attach"):
-                backend.attach(self.places)
-            self.backend = self._sync(backend)
+            self.backend = self._sync(self._new_backend(kind, options))
         self.settings_changed = True
 
     def index_state(self):

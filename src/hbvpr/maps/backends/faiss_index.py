@@ -3,9 +3,10 @@
 - ``faiss-flat``: ``IndexBinaryFlat`` (exact: faiss's own popcount scan);
 - ``faiss-hnsw``: ``IndexBinaryHNSW`` (approximate graph; ``M`` links per node, ``ef_construction``;
   ``ef`` = candidate list size per query, ``SearchParams.ef`` or the build-time ``ef_search``);
-- ``faiss-ivf``: ``IndexBinaryIVF`` (approximate: places go to the nearest of ``nlist`` centroids trained by
-  faiss's k-means on ``train_n`` places; a query scans the ``nprobe`` nearest lists, ``SearchParams.nprobe``
-  or the build-time default). ``nlist`` default: ``clip(4 * sqrt(n), 16, 4096)`` at build.
+- ``faiss-ivf``: ``IndexBinaryIVF`` (approximate: places go to the nearest of ``nlist`` centroids, trained
+  by Hamming k-means on ``train_n`` places (default 16 per list); a query scans the ``nprobe`` nearest
+  lists, ``SearchParams.nprobe`` or the build-time default). ``nlist`` default: ``clip(sqrt(n) / 2, 16,
+  4096)`` at build (1M places: 500 lists).
 
 faiss numbers places 0, 1, ... in insertion order; the backend maps them to the given ids. Results are
 re-ordered by (hamming asc, id asc) so ties do not depend on faiss. The index is kept with the map as
@@ -20,6 +21,7 @@ import time
 import numpy as np
 
 from ...errors import HbvprError
+from ...vpr import hamming
 from .base import LocalBackend, SearchParams, check_codes, check_ids, check_k, npz_arrays, npz_bytes, order_results
 
 ADD_BLOCK = 65536
@@ -175,26 +177,82 @@ class FaissHNSWBackend(_FaissBackend):
 
 
 class FaissIVFBackend(_FaissBackend):
-    """``IndexBinaryIVF`` (approximate; see the module docstring)."""
+    """``IndexBinaryIVF`` (approximate; see the module docstring).
+
+    The coarse quantizer is trained and applied with the one Hamming kernel rather than faiss's float
+    k-means (which runs on 9,216-dimensional floats): ``kmeans_iters`` Lloyd steps in Hamming space on
+    ``train_n`` evenly spaced places (start: ``nlist`` of them; assign each to its nearest centroid by
+    ``vpr.hamming.topk``, ties to the lower centroid; a centroid's bit = the majority bit of its places,
+    ties to 0; empty lists keep their centroid). Places are then assigned by the same kernel and handed to
+    faiss with ``add_core`` (precomputed lists); queries probe the ``nprobe`` nearest lists in faiss.
+    """
 
     kind = "faiss-ivf"
-    DEFAULTS = {"nlist": None, "nprobe": 16, "train_n": 65536, "seed": 0}
+    DEFAULTS = {"nlist": None, "nprobe": 16, "train_n": None, "kmeans_iters": 4}
 
     def _new_index(self, codes_bits):
         faiss = _faiss()
         n = len(codes_bits)
-        nlist = self.params["nlist"] or int(np.clip(4 * np.sqrt(max(n, 1)), 16, 4096))
+        nlist = self.params["nlist"] or int(np.clip(np.sqrt(max(n, 1)) / 2, 16, 4096))
         nlist = max(1, min(int(nlist), n))
         self.params["nlist"] = nlist
+        train_n = min(n, int(self.params["train_n"] or 16 * nlist))
+        self.params["train_n"] = train_n
+        sample = np.ascontiguousarray(codes_bits[np.linspace(0, n - 1, train_n).astype(np.int64)])
+        centroids = hamming_kmeans(sample, nlist, int(self.params["kmeans_iters"]))
         quantizer = faiss.IndexBinaryFlat(self.n_bits)
+        quantizer.add(centroids)
         index = faiss.IndexBinaryIVF(quantizer, self.n_bits, nlist)
         index.own_fields = True
         quantizer.this.disown()
-        rng = np.random.default_rng(int(self.params["seed"]))
-        take = min(n, max(int(self.params["train_n"]), nlist))
-        sample = codes_bits if take == n else codes_bits[np.sort(rng.choice(n, take, replace=False))]
-        index.train(np.ascontiguousarray(sample))
+        index.is_trained = True
+        self._centroids = centroids
         return index
+
+    def add(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
+        """Insert codes uint8 [n, n_bits / 8] under ids int64 [n] into their nearest lists."""
+        codes_bits = check_codes(codes_bits, self.n_bits)
+        ids = check_ids(ids, len(codes_bits))
+        if self.index is None:
+            self.build(codes_bits, ids)
+            return
+        faiss = _faiss()
+        centroids = self._quantizer_codes()
+        for s in range(0, len(codes_bits), ADD_BLOCK):
+            part = np.ascontiguousarray(codes_bits[s : s + ADD_BLOCK])
+            _, assign = hamming.topk(part, centroids, 1)
+            assign = np.ascontiguousarray(assign[:, 0], np.int64)
+            pos = np.arange(self.index.ntotal, self.index.ntotal + len(part), dtype=np.int64)
+            self.index.add_core(len(part), faiss.swig_ptr(part), faiss.swig_ptr(pos), faiss.swig_ptr(assign))
+        self._ids = np.concatenate([self._ids, ids])
+
+    def _quantizer_codes(self) -> np.ndarray:
+        if getattr(self, "_centroids", None) is None:
+            faiss = _faiss()
+            q = faiss.downcast_IndexBinary(self.index.quantizer)
+            self._centroids = faiss.vector_to_array(q.xb).reshape(q.ntotal, self.n_bits // 8)
+        return self._centroids
 
     def _set_search_params(self, params: SearchParams) -> None:
         self.index.nprobe = int(params.nprobe or self.params["nprobe"])
+
+
+def hamming_kmeans(sample_bits: np.ndarray, n_centroids: int, iters: int) -> np.ndarray:
+    """Return uint8 [n_centroids, W]: Lloyd's k-means in Hamming space (majority bits; ``FaissIVFBackend``)."""
+    n, w = sample_bits.shape
+    centroids = np.ascontiguousarray(sample_bits[np.linspace(0, n - 1, n_centroids).astype(np.int64)])
+    for _ in range(int(iters)):
+        _, assign = hamming.topk(sample_bits, centroids, 1)
+        assign = assign[:, 0]
+        ones = np.zeros((n_centroids, w * 8), np.int64)
+        counts = np.bincount(assign, minlength=n_centroids)
+        for a in range(0, n, 4096):
+            part, lab = sample_bits[a : a + 4096], assign[a : a + 4096]
+            order = np.argsort(lab, kind="stable")
+            bits = np.unpackbits(part[order], axis=1, bitorder="little")
+            labels, starts = np.unique(lab[order], return_index=True)
+            ones[labels] += np.add.reduceat(bits, starts, axis=0, dtype=np.int64)
+        keep = counts > 0
+        majority = (2 * ones[keep] > counts[keep, None]).astype(np.uint8)
+        centroids[keep] = np.packbits(majority, axis=1, bitorder="little")
+    return centroids
