@@ -28,12 +28,13 @@ def _naive(q, codes, ids, k, n_bits):
     return out_i, out_d
 
 
-def _clustered(n, n_bits=N_BITS, seed=0, flip=0.08):
+def _clustered(n, n_bits=N_BITS, seed=0, flip=0.08, duplicates=True):
     """n codes in 20 clusters (centres flipped ``flip``), with exact duplicates for ties."""
     rng = np.random.default_rng(seed)
     centres = rng.integers(0, 256, (20, n_bits // 8), dtype=np.uint8)
     codes = centres[rng.integers(0, 20, n)] ^ np.packbits(rng.random((n, n_bits)) < flip, axis=1)
-    codes[n // 2 :: 7] = codes[1]
+    if duplicates:
+        codes[n // 2 :: 7] = codes[1]
     return codes
 
 
@@ -132,7 +133,7 @@ def test_save_and_load_give_the_same_answers(kind, tmp_path):
 
 def test_hnsw_ef_is_per_call():
     pytest.importorskip("faiss")
-    codes = _clustered(2000, seed=7)
+    codes = _clustered(2000, seed=7, duplicates=False)  # (an HNSW graph degrades on many equal codes)
     b = _make("faiss-hnsw", M=16, ef_construction=64, ef_search=1)
     b.build(codes, np.arange(2000))
     q = codes[::40]  # stored places: the nearest is at distance 0
