@@ -191,3 +191,29 @@ def test_bad_requests_are_clear_errors():
         b.search(np.zeros((1, 64), np.uint8), 0)
     with pytest.raises(HbvprError, match="ids must be"):
         b.add(np.zeros((3, 64), np.uint8), np.arange(2))
+
+
+def test_loop_closer_through_a_backend_gives_the_exact_events():
+    """sequence 1, no contrast: twostage with R >= n is exact, so its events equal the whole-row path's."""
+    rng = np.random.default_rng(12)
+    base = _clustered(40, n_bits=9216, seed=13, duplicates=False)
+    frames = np.concatenate([base, base[rng.integers(0, 40, 30)] ^ np.packbits(rng.random((30, 9216)) < 0.02,
+                                                                                axis=1)])
+    from hbvpr.maps.loop import LoopCloser
+
+    def run(backend):
+        m = synthetic_map(0)
+        closer = LoopCloser(m, threshold=0.8, exclude_recent=5, backend=backend, params=SearchParams(rerank=500),
+                            candidates=8)
+        out = []
+        for c in frames:
+            ev = closer.step_codes(c)
+            out.append((ev.status, ev.id, ev.score, *map(tuple, closer.last_candidates(8))))
+        return out
+
+    whole, through = run(None), run("twostage")
+    assert [e[:3] for e in through] == [e[:3] for e in whole]
+    assert [e[3] for e in through] == [e[3] for e in whole]  # the calibration's candidate lists too
+    assert {e[0] for e in whole} >= {"loop", "new_place", "low_score"}
+    with pytest.raises(HbvprError, match="whole"):
+        LoopCloser(synthetic_map(0), threshold=0.8, sequence=3, backend="twostage")

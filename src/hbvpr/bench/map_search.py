@@ -5,7 +5,9 @@ For each size N a map is made of real descriptors (the reference traversal of ``
 places; queries are real descriptors of the other traversal. Per backend (``maps.backends``) the map's
 backend is built (``build_s``, wall seconds, on the largest thread count) and, per thread count, timed
 with one query at a time (``batch`` 1, k = 1, ``repeats`` queries: median and p90 ms) and with 64 queries
-in one call (``batch`` 64: ms per query = call time / 64, median over the calls). Records are named
+in one call (``batch`` 64: ms per query = call time / 64, median over the calls); ``median_ms`` is wall
+time, ``median_cpu_ms`` the process's CPU time (all threads; on a shared machine the steadier figure at
+one thread). Records are named
 ``map-<backend>`` with ``map_size``, ``threads``, ``batch``, ``build_s``, ``recall_at_1`` (the fraction of
 queries whose top-1 has the exact top-1's Hamming distance: ties count as found), ``memory_mb`` (what
 the backend holds beyond the map's own codes, its ``stats()``) and ``rss_mb`` (the process's resident
@@ -149,9 +151,9 @@ def opened_rss_mb(path: Path, query: np.ndarray, verify: bool | None = None) -> 
         "def rss():\n"
         "    for line in open('/proc/self/status'):\n"
         "        if line.startswith('VmRSS:'): return int(line.split()[1]) / 1024\n"
-        "from hbvpr.maps.map import Map\nfrom hbvpr.maps import persist, search\n"
+        "from hbvpr.maps.map import Map\nfrom hbvpr.vpr import hamming\n"
         "q = np.frombuffer(bytes.fromhex(sys.argv[2]), np.uint8)[None, :]\n"
-        "search.topk(q, q, 1)\nbefore = rss()\nm = Map.open(sys.argv[1], verify=eval(sys.argv[3]))\nopened = rss()\n"
+        "hamming.topk(q, q, 1)\nbefore = rss()\nm = Map.open(sys.argv[1], verify=eval(sys.argv[3]))\nopened = rss()\n"
         "m.search_bits(q, 1, backend='exact')\nprint(before, opened, rss())\n")
     out = subprocess.run([sys.executable, "-c", code, str(path), query.tobytes().hex(), repr(verify)],
                          capture_output=True,
@@ -183,26 +185,30 @@ def default_backends(size: int, log=None) -> list[str]:
     return keep
 
 
-def _time_single(m, kind: str, qry: np.ndarray, repeats: int, params=None) -> list[float]:
+def _time_single(m, kind: str, qry: np.ndarray, repeats: int, params=None) -> tuple[list[float], list[float]]:
+    """Return (wall ms, process CPU ms) of ``repeats`` one-query searches."""
     m.search(qry[:1], 1, backend=kind, params=params)  # warm-up (compile, page in)
-    times = []
+    times, cpu = [], []
     for r in range(repeats):
         q = qry[r % len(qry) : r % len(qry) + 1]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m.search(q, 1, backend=kind, params=params)
         times.append((time.perf_counter() - t0) * 1e3)
-    return times
+        cpu.append((time.process_time() - c0) * 1e3)
+    return times, cpu
 
 
-def _time_batch(m, kind: str, qry: np.ndarray, repeats: int) -> list[float]:
+def _time_batch(m, kind: str, qry: np.ndarray, repeats: int) -> tuple[list[float], list[float]]:
+    """Return (wall ms, process CPU ms) per query of searches of ``BATCH`` queries in one call."""
     batch = np.ascontiguousarray(np.resize(qry, (BATCH, qry.shape[1])))
     m.search(batch[:4], 1, backend=kind)
-    times = []
+    times, cpu = [], []
     for _ in range(max(3, repeats // 10)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m.search(batch, 1, backend=kind)
         times.append((time.perf_counter() - t0) * 1e3 / BATCH)
-    return times
+        cpu.append((time.process_time() - c0) * 1e3 / BATCH)
+    return times, cpu
 
 
 def _recall(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, params=None) -> float:
@@ -227,11 +233,13 @@ def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threa
     out = []
     for t in threads:
         m.threads = int(t)
-        for batch, times in ((1, _time_single(m, kind, qry, repeats)), (BATCH, _time_batch(m, kind, qry, repeats))):
-            out.append(_record(f"map-{kind}", size, t, times, batch=batch, **extra))
+        for batch, (times, cpu) in ((1, _time_single(m, kind, qry, repeats)),
+                                    (BATCH, _time_batch(m, kind, qry, repeats))):
+            out.append(_record(f"map-{kind}", size, t, times, batch=batch, median_cpu_ms=float(np.median(cpu)),
+                               **extra))
             if log:
-                log(f"map-{kind} N={size:>8} threads={t} batch={batch}: {out[-1]['median_ms']:.3f} ms/query, "
-                    f"recall@1 {recall:.3f}, build {build_s:.1f} s")
+                log(f"map-{kind} N={size:>8} threads={t} batch={batch}: {out[-1]['median_ms']:.3f} ms/query "
+                    f"(CPU {out[-1]['median_cpu_ms']:.3f} ms), recall@1 {recall:.3f}, build {build_s:.1f} s")
     if kind == "twostage":
         m.threads = int(threads[0])
         curve = [_curve_point(m, qry, exact_dist, r, repeats) for r in RERANK_CURVE]
@@ -247,9 +255,9 @@ def _curve_point(m, qry, exact_dist, rerank: int, repeats: int) -> dict:
     from ..maps.backends import SearchParams
 
     params = SearchParams(rerank=rerank)
-    times = _time_single(m, "twostage", qry, repeats, params)
+    times, cpu = _time_single(m, "twostage", qry, repeats, params)
     return {"rerank": rerank, "recall_at_1": _recall(m, "twostage", qry, exact_dist, params),
-            "median_ms": float(np.median(times))}
+            "median_ms": float(np.median(times)), "median_cpu_ms": float(np.median(cpu))}
 
 
 def run_map_search(sizes, model: str = "HB12-FN", threads=(1, 2), repeats: int = 30, backends=None,
@@ -293,7 +301,7 @@ def _open_record(m, qry, log=None) -> dict:
 def format_records(records: list[dict]) -> str:
     """Return a plain-text table of the records."""
     lines = [f"{'backend':16s} {'map_size':>9s} {'threads':>7s} {'batch':>5s} {'median_ms':>10s} {'p90_ms':>9s} "
-             f"{'recall@1':>8s} {'build_s':>8s} {'memory_mb':>9s}"]
+             f"{'cpu_ms':>8s} {'recall@1':>8s} {'build_s':>8s} {'memory_mb':>9s}"]
     for r in records:
         if r["backend"] == "loop-step":
             lines.append(f"{'loop-step L=' + str(r['sequence']):16s} {r['map_size']:>9d} {r['threads']:>7d} "
@@ -304,12 +312,13 @@ def format_records(records: list[dict]) -> str:
                          f"{r['after_query_rss_mb']:.1f} MB after a query (codes {r['codes_mb']:.0f} MB)")
             continue
         lines.append(f"{r['backend']:16s} {r['map_size']:>9d} {r['threads']:>7d} {r['batch']:>5d} "
-                     f"{r['median_ms']:>10.3f} {r['p90_ms']:>9.3f} {r['recall_at_1']:>8.3f} {r['build_s']:>8.1f} "
+                     f"{r['median_ms']:>10.3f} {r['p90_ms']:>9.3f} {r['median_cpu_ms']:>8.3f} {r['recall_at_1']:>8.3f} "
+                     f"{r['build_s']:>8.1f} "
                      f"{r['memory_mb']:>9.1f}")
         for c in r.get("rerank_curve", []) if r["batch"] == 1 and r["threads"] == min(
                 x["threads"] for x in records if x["backend"] == r["backend"]) else []:
             lines.append(f"{'  R=' + str(c['rerank']):16s} {'':>9s} {'':>7s} {1:>5d} {c['median_ms']:>10.3f} "
-                         f"{'':>9s} {c['recall_at_1']:>8.3f}")
+                         f"{'':>9s} {c['median_cpu_ms']:>8.3f} {c['recall_at_1']:>8.3f}")
     return "\n".join(lines)
 
 

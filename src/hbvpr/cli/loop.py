@@ -7,6 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 from ..errors import HbvprError
+from .map import add_backend_arguments, search_params
 from .sourceargs import add_source_arguments, frames_from_args, write_json
 
 
@@ -35,6 +36,7 @@ def add_parser(sub):
                         "positions, loop_trajectory_*.png (route with loop-closure lines)")
     p.add_argument("--json", type=Path, metavar="FILE", help='write {"events": [...]}, one per frame')
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
+    add_backend_arguments(p, "exact: whole rows")
     add_source_arguments(p)
     p.set_defaults(func=run)
     return p
@@ -66,7 +68,7 @@ def run(args) -> int:
                              "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
-                               contrast=args.contrast)
+                               contrast=args.contrast, backend=args.backend, params=search_params(args))
     records = run_records(m, frames, threshold, config)
     events = [rec[1].to_json(m) for rec in records]
     counts = Counter(e["status"] for e in events)

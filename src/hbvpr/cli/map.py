@@ -22,8 +22,8 @@ def add_parser(sub):
     b.add_argument("--model", default="HB12-FN", help="binary network (default HB12-FN) or a .tflite/.hbvpr path")
     b.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns (pose, GPS; see docs)")
     b.add_argument("--float", action="store_true", help="also store the float32 descriptors (36,864 B/place)")
-    b.add_argument("--index", default="exact", choices=["exact", "faiss-hnsw", "faiss-flat"],
-                   help="search index stored with the map (default exact numba search)")
+    b.add_argument("--index", default="exact", choices=list(_backend_kinds()),
+                   help="search backend stored with the map (default exact: no index)")
     b.add_argument("--executor", default="local", choices=["local", "ray"],
                    help="describe locally (default) or with Ray Data (pip install 'hbvpr[distributed]')")
     b.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start a local Ray)")
@@ -61,6 +61,7 @@ def add_parser(sub):
     qg.add_argument("--gt-meters", type=float, metavar="D",
                     help="ground truth for the figure and a top-1 line: positions within D metres")
     _threads(q)
+    add_backend_arguments(q, "the map's stored backend, else exact")
     add_source_arguments(q)
     q.set_defaults(func=run_query)
 
@@ -79,10 +80,17 @@ def add_parser(sub):
     c.add_argument("--exclude-recent", type=int, default=50, metavar="N", help="as hbvpr loop (default 50)")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
+    add_backend_arguments(c, "exact: whole rows")
     add_source_arguments(c)
     c.set_defaults(func=run_calibrate)
     p.set_defaults(func=lambda args: p.error("choose an action"))
     return p
+
+
+def _backend_kinds():
+    from ..maps.backends import BACKENDS
+
+    return BACKENDS
 
 
 def _threads(p) -> None:
@@ -157,6 +165,29 @@ def run_info(args) -> int:
     return 0
 
 
+def add_backend_arguments(p, default: str) -> None:
+    """Add ``--backend NAME`` and the per-call search parameters ``--ef``, ``--nprobe``, ``--rerank``."""
+    from ..maps.backends import BACKENDS
+
+    p.add_argument("--backend", choices=list(BACKENDS), default=None, metavar="NAME",
+                   help=f"search backend: {', '.join(BACKENDS)} (default: {default}); one the map does not "
+                        "store is built in memory for this run")
+    p.add_argument("--ef", type=int, default=None, metavar="N", help="faiss-hnsw: search breadth per query")
+    p.add_argument("--nprobe", type=int, default=None, metavar="N", help="faiss-ivf: lists visited per query")
+    p.add_argument("--rerank", type=int, default=None, metavar="R", help="twostage: places re-ranked exactly")
+
+
+def search_params(args):
+    """Return the ``SearchParams`` of ``add_backend_arguments``' flags; HbvprError for values < 1."""
+    from ..maps.backends import SearchParams
+
+    for name in ("ef", "nprobe", "rerank"):
+        value = getattr(args, name, None)
+        if value is not None and value < 1:
+            raise HbvprError(f"--{name} must be >= 1, got {value}")
+    return SearchParams(ef=args.ef, nprobe=args.nprobe, rerank=args.rerank)
+
+
 def run_query(args) -> int:
     from ..maps.query import query_stream
 
@@ -169,7 +200,8 @@ def run_query(args) -> int:
     figure = _QueryFigure(m, args) if (args.plot or args.tolerance is not None or args.gt_meters is not None) else None
     out = []
     k = figure.k if figure is not None else args.k
-    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
+    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence, args.backend,
+                                                                 search_params(args)):
         if figure is not None:
             figure.add(row, scores, ids)
             scores, ids = scores[: args.k], ids[: args.k]
@@ -237,7 +269,8 @@ def run_calibrate(args) -> int:
     from ..maps.calibrate import CalibrationConfig, calibrate_map
 
     _, frames = frames_from_args(args.source, args, "calibrating")
-    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
+    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast,
+                               args.backend, search_params(args))
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters)
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops, {result['with_match']} frames with a match, "

@@ -210,6 +210,8 @@ class CalibrationConfig:
     exclude_recent: int = 50
     threads: int = 1
     contrast: int | None = None
+    backend: str | None = None  # candidate search (maps.backends; None = exact whole rows)
+    params: object = None  # maps.backends.SearchParams of the candidate search (None: the backend's defaults)
 
 
 def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
@@ -219,16 +221,14 @@ def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
     kept per frame for the replay score.
     """
     from .loop import LoopCloser
-    from .query import topk_indices
 
     closer = LoopCloser(m, threshold=threshold, exclude_recent=config.exclude_recent, sequence=config.sequence,
-                        contrast=config.contrast)
+                        contrast=config.contrast, backend=config.backend, params=config.params,
+                        candidates=REPLAY_TOP)
     records = []
     for meta, ev in run_stream(closer, frames):
-        lo, stop = closer.last_lo, closer.last_stop
-        cand = closer.last_scores[lo:stop]
-        top = topk_indices(cand, REPLAY_TOP)
-        records.append((meta, ev, len(m) - 1, top + lo, cand[top].astype(np.float64)))
+        top_ids, top_scores = closer.last_candidates(REPLAY_TOP)
+        records.append((meta, ev, len(m) - 1, top_ids, top_scores.astype(np.float64)))
     return records
 
 

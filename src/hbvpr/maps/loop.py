@@ -25,6 +25,13 @@ Per step (frame t; the map holds n places before it is added):
 5. the frame is added to the map as a new place (``add=True``, the default), whatever the status.
 
 ``Event.score`` is ``D_t[best]`` (None for ``new_place``), ``Event.id`` the candidate ``best``.
+
+Candidate search: by default (``backend`` None or "exact") step 1 computes the whole row with the one
+Hamming kernel (the sequence score and the contrast need whole rows). With another backend
+(``maps.backends``, e.g. "twostage", "faiss-ivf", "milvus"; ``sequence = 1`` and no contrast only) the
+frame's ``candidates + exclude_recent`` nearest places come from ``Map.search``: that list holds the best
+place below ``n - exclude_recent`` and, when one reaches the threshold, the best recent one, so an exact
+backend gives the same events as the whole row (an approximate one may miss places).
 ``contrast`` default: 10 (SeqSLAM's R) with ``sequence > 1``, none with ``sequence = 1``; 0 = none.
 """
 
@@ -76,7 +83,8 @@ class LoopCloser:
     """
 
     def __init__(self, m, threshold: float | None = None, exclude_recent: int = 50, sequence: int = 1,
-                 add: bool = True, contrast: int | None = None):
+                 add: bool = True, contrast: int | None = None, backend: str | None = None, params=None,
+                 candidates: int = 64):
         if threshold is None:
             threshold = m.threshold
         if threshold is None:
@@ -89,6 +97,13 @@ class LoopCloser:
         self.map, self.threshold = m, float(threshold)
         self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)
         self.contrast = default_contrast(self.sequence, contrast)
+        self.backend = None if backend in (None, "exact") else str(backend)
+        if self.backend is not None and (self.sequence > 1 or self.contrast is not None):
+            raise HbvprError(f"backend {self.backend!r}: the sequence score and the contrast need whole "
+                             "similarity rows, which only the exact backend computes: use sequence 1 "
+                             "without contrast, or the exact backend")
+        self.params, self.candidates = params, max(1, int(candidates))
+        self._last_ids, self._last_top = np.zeros(0, np.int64), np.zeros(0, np.float32)
         self._ring = np.zeros((self.sequence, 0), np.float64)
         self._dist = np.zeros(0, np.int32)
         self._seq = np.zeros(0, np.float32)
@@ -120,6 +135,8 @@ class LoopCloser:
         t0 = time.perf_counter() if t0 is None else t0
         m = self.map
         n = len(m)
+        if self.backend is not None:
+            return self._step_backend(code_bits, floats, meta, add, t0)
         self._grow(n)
         slot = self._seen % self.sequence
         single = similarity_from_distance(m.hamming_row(code_bits, n, self._dist), m.n_bits)
@@ -139,6 +156,59 @@ class LoopCloser:
         event.latency_ms = (time.perf_counter() - t0) * 1e3
         event.frame = dict(meta or {})
         return event
+
+    def _step_backend(self, code_bits, floats, meta, add, t0) -> Event:
+        """``step_codes`` with the candidates from the backend (sequence 1, no contrast; module docstring)."""
+        m = self.map
+        n = len(m)
+        stop = n - self.exclude_recent
+        self.last_scores, self.last_lo, self.last_stop = np.zeros(0, np.float32), 0, max(0, stop)
+        if stop <= 0:
+            event = Event("new_place", None, None, 0.0, None)
+            self._last_ids, self._last_top = np.zeros(0, np.int64), np.zeros(0, np.float32)
+        else:
+            ids, dist = m.search(code_bits[None, :], self.candidates + self.exclude_recent, backend=self.backend,
+                                 params=self.params)
+            ids, dist = ids[0], dist[0]
+            found = ids >= 0
+            scores = similarity_from_distance(dist[found], m.n_bits)
+            ids = ids[found]
+            below = ids < stop
+            self._last_ids, self._last_top = ids[below], scores[below]
+            event = self._decide_from_list(ids, scores, stop)
+        if self.add if add is None else add:
+            m.add_codes(code_bits[None, :], None if floats is None else floats[None, :], [meta or {}])
+        event.latency_ms = (time.perf_counter() - t0) * 1e3
+        event.frame = dict(meta or {})
+        return event
+
+    def _decide_from_list(self, ids: np.ndarray, scores: np.ndarray, stop: int) -> Event:
+        below = ids < stop
+        if not below.any():  # an approximate backend found no old-enough place
+            return Event("low_score", None, None, 0.0, None)
+        best = int(np.flatnonzero(below)[0])  # the list is best first, ties to the lower id
+        score = float(scores[best])
+        if score >= self.threshold:
+            status = "loop"
+        elif (~below).any() and float(scores[~below].max()) >= self.threshold:
+            status = "too_recent"
+        else:
+            status = "low_score"
+        return Event(status, int(ids[best]), score, 0.0, score)
+
+    def last_candidates(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return (ids int64 [k'], scores float32 [k']) of the last step's best candidates, best first.
+
+        Candidates are places ``last_lo <= id < last_stop``; ties to the lower id. With a backend other
+        than exact, at most ``candidates`` of them (those the backend returned).
+        """
+        if self.backend is not None:
+            return self._last_ids[:k], self._last_top[:k]
+        from .query import topk_indices
+
+        cand = self.last_scores[self.last_lo : self.last_stop]
+        top = topk_indices(cand, k)
+        return top + self.last_lo, cand[top]
 
     def _decide(self, scores: np.ndarray, single: np.ndarray, n: int, lo: int, filling: bool) -> Event:
         thr = self.threshold

@@ -180,6 +180,11 @@ class Map:
             backend.attach(self.places)
         return backend
 
+    def use_backend(self, kind: str, **options):
+        """Make backend ``kind`` with ``options`` (e.g. a remote one's address) for searches by that name."""
+        self._in_memory[kind] = self._new_backend(kind, options)
+        return self.search_backend(kind)
+
     def forget_backends(self) -> None:
         """Drop the stored backend and those made in memory (the map then searches exactly)."""
         self.backend = None

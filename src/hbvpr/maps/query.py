@@ -1,6 +1,7 @@
 """Querying a map with a stream of frames: top-k per frame, single-image or causal sequence scores.
 
-Single image (``sequence=1``): ``Map.search_bits`` (exact numba top-k, or the map's faiss index).
+Single image (``sequence=1``): ``Map.search_bits`` through a search backend (the map's stored one or
+``exact``, or the one named).
 Sequence (``sequence=L > 1``): each frame's whole similarity row is pushed into
 ``vpr.sequence.OnlineSequence`` (causal, the rows of ``sequence_similarity(S, L, mode="causal")``) and the
 top-k of its sequence scores is returned (frames in traversal order), ties to the lower id.
@@ -17,9 +18,18 @@ from ..vpr.hamming import similarity_from_distance
 from .describe import iter_described
 
 
-def query_stream(m, frames, k: int = 5, sequence: int = 1):
-    """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order."""
+def query_stream(m, frames, k: int = 5, sequence: int = 1, backend: str | None = None, params=None):
+    """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order.
+
+    ``backend``/``params``: ``Map.search_backend`` / ``SearchParams`` of the single-image search (the
+    sequence score needs whole rows: exact only).
+    """
     online = None
+    if sequence > 1 and backend not in (None, "auto", "exact"):
+        from ..errors import HbvprError
+
+        raise HbvprError(f"backend {backend!r}: the sequence score needs whole similarity rows, which only the "
+                         "exact backend computes")
     if sequence > 1:
         from ..vpr.sequence import OnlineSequence
 
@@ -30,7 +40,7 @@ def query_stream(m, frames, k: int = 5, sequence: int = 1):
         for i, row in enumerate(rows):
             t1 = time.perf_counter()
             if sequence <= 1:
-                scores, ids = m.search_bits(codes[i : i + 1], k)
+                scores, ids = m.search_bits(codes[i : i + 1], k, backend=backend or "auto", params=params)
                 scores, ids = scores[0], ids[0]
             else:
                 row_s = similarity_from_distance(m.hamming_row(codes[i]), m.n_bits)
