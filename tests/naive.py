@@ -195,3 +195,10 @@ def sequence_similarity(S, length, mode="causal", contrast=None, velocities=(1.0
                 best = max(best, total / count)
             out[q, r] = best
     return out
+
+
+def hamming(query_bits, ref_bits):
+    """Return int64 [n_q, n_r]: Hamming distances of packed codes by unpacking every bit (slow reference)."""
+    q = np.unpackbits(np.asarray(query_bits, np.uint8), axis=1).astype(np.int64)
+    r = np.unpackbits(np.asarray(ref_bits, np.uint8), axis=1).astype(np.int64)
+    return (q[:, None, :] != r[None, :, :]).sum(2)

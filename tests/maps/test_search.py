@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from maps_helpers import synthetic_map
+from naive import hamming as naive_hamming
 
 from hbvpr.vpr import hamming
 from hbvpr.maps.loop import LoopCloser
-from hbvpr.vpr.matching import hamming_distance
 from hbvpr.vpr.sequence import sequence_similarity
 
 
 def _naive_topk(q, codes, k, n_bits):
-    d = hamming_distance(q, codes, n_bits)
+    d = naive_hamming(q, codes)
     order = np.argsort(d, axis=1, kind="stable")[:, :k]
     return np.take_along_axis(d, order, 1), order
 
@@ -45,7 +45,7 @@ def test_map_search_spans_segments_and_stop(tmp_path):
     np.testing.assert_array_equal(scores, ((9216 - 2 * nd) / 9216).astype(np.float32))
     _, ids_stop = o.search_bits(q, k=1, stop=450)
     assert ids_stop[1, 0] != 450 and ids_stop.max() < 450
-    np.testing.assert_array_equal(o.hamming_row(q[0]), hamming_distance(q[:1], all_codes, 9216)[0])
+    np.testing.assert_array_equal(o.hamming_row(q[0]), naive_hamming(q[:1], all_codes)[0])
 
 
 @pytest.mark.parametrize("length", [1, 2, 5, 20])
@@ -56,7 +56,7 @@ def test_loop_closer_sequence_scores_equal_offline_causal(length):
     base = rng.integers(0, 256, (n_frames, 1152), dtype=np.uint8)
     m = synthetic_map(0)
     closer = LoopCloser(m, threshold=2.0, exclude_recent=3, sequence=length, contrast=0)
-    S_full = (9216 - 2 * hamming_distance(base, base, 9216)).astype(np.float32) / np.float32(9216)
+    S_full = (9216 - 2 * naive_hamming(base, base)).astype(np.float32) / np.float32(9216)
     offline = sequence_similarity(S_full, length, mode="causal")
     for t in range(n_frames):
         closer.step_codes(base[t])
@@ -72,7 +72,7 @@ def test_loop_closer_with_contrast_equals_offline_on_a_fixed_map(length, contras
     m = synthetic_map(80, seed=length)
     frames = m.codes(rng.integers(0, 80, 40)) ^ (rng.random((40, 1152)) < 0.2).astype(np.uint8)
     closer = LoopCloser(m, threshold=9.0, exclude_recent=0, sequence=length, contrast=contrast, add=False)
-    S = (9216 - 2 * hamming_distance(frames, m.codes(np.arange(80)), 9216)).astype(np.float32) / np.float32(9216)
+    S = (9216 - 2 * naive_hamming(frames, m.codes(np.arange(80)))).astype(np.float32) / np.float32(9216)
     offline = sequence_similarity(S, length, mode="causal", contrast=contrast)
     for t in range(40):
         closer.step_codes(frames[t])

@@ -1,4 +1,4 @@
-"""The loop closer's numba parts: causal sequence scores over a ring of rows, numba's thread count.
+"""The loop closer's numba part: causal sequence scores over a ring of rows (+ ``numba_threads``, from vpr).
 
 Hamming distances come from the one kernel, ``vpr.hamming``; searches go through ``maps.backends``.
 
@@ -8,10 +8,12 @@ Hamming distances come from the one kernel, ``vpr.hamming``; searches go through
 
 from __future__ import annotations
 
-import contextlib
-
 import numpy as np
 from numba import njit, prange
+
+from ..vpr.hamming import numba_threads
+
+__all__ = ["causal_sequence_scores", "numba_threads"]
 
 
 @njit(parallel=True, cache=True)
@@ -29,22 +31,6 @@ def _sequence_scores(ring, newest, m, n, out):
                 acc[r - a] += src[r - i]
         for r in range(a, e):
             out[r] = np.float32(acc[r - a] / min(m, r + 1))
-
-
-@contextlib.contextmanager
-def numba_threads(threads: int | None):
-    """Run numba parallel regions inside on ``threads`` threads (None: leave as is)."""
-    if threads is None:
-        yield
-        return
-    import numba
-
-    previous = numba.get_num_threads()
-    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
-    try:
-        yield
-    finally:
-        numba.set_num_threads(previous)
 
 
 def causal_sequence_scores(ring: np.ndarray, newest: int, m: int, n: int, out: np.ndarray | None = None):

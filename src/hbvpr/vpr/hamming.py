@@ -5,8 +5,10 @@ uint64 words [n, code_bytes / 8]; ``hamming = sum_w popcount(q_w XOR c_w)`` (LLV
 ``S = f32(D - 2 * hamming) / f32(D)`` in [-1, 1] (D = number of bits): exact in float32 (integers below
 2**24), so ranks and scores are those of ``x . y / D`` with x, y in {-1, +1}^D.
 
-Every Hamming distance in hbvpr comes from here: evaluate's binary matching (``vpr.matching``), the map
-backends ``exact`` and ``twostage`` (``maps.backends``), the loop closer's rows.
+Every Hamming distance in hbvpr comes from here: evaluate's binary matching (``vpr.matching``: dense and
+blocked), the map backends ``exact``, ``twostage`` and ``faiss-ivf``'s quantizer (``maps.backends``), the
+loop closer's rows. (faiss's own indexes, ``--matcher faiss-*`` and the faiss backends' list scans, use
+faiss's kernels.)
 
 - :func:`topk`: Q queries at once; places are split into blocks of ``BLOCK_PLACES`` (prange over blocks);
   inside a block the queries go in tiles of 4 against each place, so a place's code is read once per 4
@@ -21,6 +23,8 @@ backends ``exact`` and ``twostage`` (``maps.backends``), the loop closer's rows.
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import numba
 import numpy as np
@@ -211,6 +215,29 @@ def as_words(codes_bits: np.ndarray) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[None, :]
     return arr.view(np.uint64)
+
+
+def pad_to_words(codes_bits: np.ndarray) -> np.ndarray:
+    """Return uint8 [n, ceil(W / 8) * 8]: packed codes with zero bytes appended (no copy when W % 8 == 0)."""
+    arr = np.asarray(codes_bits, np.uint8)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    extra = -arr.shape[1] % 8
+    return np.pad(arr, ((0, 0), (0, extra))) if extra else arr
+
+
+@contextlib.contextmanager
+def numba_threads(threads: int | None):
+    """Run numba parallel regions inside on ``threads`` threads (None: leave as is)."""
+    if threads is None:
+        yield
+        return
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 def similarity_from_distance(dist: np.ndarray, n_bits: int) -> np.ndarray:

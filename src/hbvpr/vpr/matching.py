@@ -7,9 +7,8 @@ toward the lowest reference index, top-k lists are ordered by (score descending,
 - **hamming** (``--binary``): descriptors are reduced to sign bits, bit 1 = negative (the ``_bits``
   convention of engine/packing.py; LSB first, so 32 bytes read as little-endian int32 words put channel c
   at word c//32, bit c%32). 9216 bits = 1152 bytes per image instead of 36,864 for float32.
-  ``S = 1 - 2 * hamming / D`` in [-1, 1]. Computed exactly as ``x . y / D`` with x, y in {-1, +1}^D
-  unpacked per block (integer dot products below 2**24 are exact in float32), since
-  ``hamming = (D - x . y) / 2``.
+  ``S = f32(D - 2 * hamming) / f32(D)`` in [-1, 1] (= ``x . y / D`` with x, y in {-1, +1}^D, exact in
+  float32), the distances from the one Hamming kernel, ``vpr.hamming`` (XOR + popcount on 64-bit words).
 - **blocked**: the map is processed in [block_rows x block_cols] tiles; only the best index/score and a
   running top-k per query are kept, so memory is O(block_rows * block_cols + n_query * k), never the
   dense matrix.
@@ -85,9 +84,13 @@ def unpack_signs(bits: np.ndarray, n_bits: int) -> np.ndarray:
 
 
 def hamming_distance(query_bits: np.ndarray, ref_bits: np.ndarray, n_bits: int) -> np.ndarray:
-    """Return int64 [n_q, n_r] exact Hamming distances between packed sign descriptors."""
-    dot = unpack_signs(query_bits, n_bits) @ unpack_signs(ref_bits, n_bits).T
-    return np.rint((n_bits - dot) * 0.5).astype(np.int64)
+    """Return int64 [n_q, n_r] exact Hamming distances between packed sign descriptors (pad bits 0).
+
+    The one Hamming kernel (``vpr.hamming``) on the codes padded with zero bytes to whole 64-bit words.
+    """
+    from .hamming import hamming_rows, pad_to_words
+
+    return hamming_rows(pad_to_words(query_bits), pad_to_words(ref_bits)).astype(np.int64)
 
 
 class _Similarity:
@@ -102,7 +105,9 @@ class _Similarity:
         elif metric == "hamming":
             if n_bits is None:
                 raise HbvprError("hamming matching needs the number of bits")
-            self.query, self.ref, self.n_bits = query, ref, int(n_bits)
+            from .hamming import pad_to_words
+
+            self.query, self.ref, self.n_bits = pad_to_words(query), pad_to_words(ref), int(n_bits)
         else:
             raise HbvprError(f"unknown similarity {metric!r} (cosine, hamming or a describer's similarity)")
         self.n_query, self.n_ref = len(query), len(ref)
@@ -116,12 +121,12 @@ class _Similarity:
             return out
         if self.metric == "cosine":
             return self.query[qa:qb] @ r.T
-        return (unpack_signs(self.query[qa:qb], self.n_bits) @ r.T) / np.float32(self.n_bits)
+        from .hamming import hamming_rows, similarity_from_distance
+
+        return similarity_from_distance(hamming_rows(self.query[qa:qb], r), self.n_bits)
 
     def ref_block(self, ra: int, rb: int):
-        """Return the ref block prepared once per column tile (unpacked bits for hamming)."""
-        if self.metric == "hamming":
-            return unpack_signs(self.ref[ra:rb], self.n_bits)
+        """Return the ref block prepared once per column tile."""
         return self.ref[ra:rb]
 
 
@@ -252,6 +257,11 @@ def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray
     threads = usable_cpus() if threads is None else max(1, int(threads))
     ref_block = sim.ref_block(0, n_r)
     bands = max(1, n_q // PARALLEL_MIN_ROWS)
+    if sim.metric == "hamming":  # one numba kernel call, parallel over places (integers: any split is exact)
+        from .hamming import numba_threads
+
+        with numba_threads(threads):
+            return sim.block(0, n_q, 0, n_r, ref_block)
     if bands == 1 or callable(sim.metric):
         return sim.block(0, n_q, 0, n_r, ref_block)
     from threadpoolctl import threadpool_limits
