@@ -217,3 +217,50 @@ def test_loop_closer_through_a_backend_gives_the_exact_events():
     assert {e[0] for e in whole} >= {"loop", "new_place", "low_score"}
     with pytest.raises(HbvprError, match="whole"):
         LoopCloser(synthetic_map(0), threshold=0.8, sequence=3, backend="twostage")
+
+
+class NaiveBackend:
+    """A backend written the way docs/ARCHITECTURE.md "Add a map backend" says: one class, one registry entry."""
+
+    kind = "naive-test"
+
+    def __init__(self, n_bits: int):
+        self.n_bits = n_bits
+        self.codes, self.ids = np.zeros((0, n_bits // 8), np.uint8), np.zeros(0, np.int64)
+
+    def build(self, codes_bits, ids):
+        self.codes, self.ids = np.zeros((0, self.n_bits // 8), np.uint8), np.zeros(0, np.int64)
+        self.add(codes_bits, ids)
+
+    def add(self, codes_bits, ids):
+        self.codes = np.concatenate([self.codes, codes_bits])
+        self.ids = np.concatenate([self.ids, ids])
+
+    def search(self, query_bits, k, params=None):
+        return _naive(query_bits, self.codes, self.ids, k, self.n_bits)
+
+    def save(self, path):
+        np.savez(path, codes=self.codes, ids=self.ids)
+
+    @classmethod
+    def load(cls, path, n_bits):
+        out = cls(n_bits)
+        with np.load(path) as z:
+            out.codes, out.ids = z["codes"], z["ids"]
+        return out
+
+    def stats(self):
+        return {"kind": self.kind, "n": len(self.ids), "build_s": 0.0, "memory_bytes": self.codes.nbytes}
+
+
+def test_a_new_backend_is_one_class_and_one_registry_entry(tmp_path, monkeypatch):
+    monkeypatch.setitem(backends.BACKENDS, "naive-test", f"{NaiveBackend.__module__}:NaiveBackend")
+    m = synthetic_map(0)
+    m.add_codes(_clustered(120, n_bits=9216, seed=14))
+    q = m.codes([7, 100])
+    np.testing.assert_array_equal(m.search(q, 3, backend="naive-test")[0], m.search(q, 3, backend="exact")[0])
+    m.build_index("naive-test")  # stored with the map through save/load (no to_bytes)
+    m.save(tmp_path / "a.hbmap")
+    o = Map.open(tmp_path / "a.hbmap")
+    assert o.backend.kind == "naive-test" and o.backend.stats()["n"] == 120
+    np.testing.assert_array_equal(o.search(q, 3)[0], m.search(q, 3, backend="exact")[0])

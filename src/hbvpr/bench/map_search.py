@@ -3,7 +3,8 @@
 For each size N a map is made of real descriptors (the reference traversal of ``nordland_64x32``, or
 ``nordland_sample`` when it is missing, described with the model) padded with uniformly random codes to N
 places; queries are real descriptors of the other traversal. Per backend (``maps.backends``) the map's
-backend is built (``build_s``, wall seconds, on the largest thread count) and, per thread count, timed
+backend is built (``build_s`` wall seconds, ``build_cpu_s`` process CPU seconds, on the largest thread
+count) and, per thread count, timed
 with one query at a time (``batch`` 1, k = 1, ``repeats`` queries: median and p90 ms) and with 64 queries
 in one call (``batch`` 64: ms per query = call time / 64, median over the calls); ``median_ms`` is wall
 time, ``median_cpu_ms`` the process's CPU time (all threads; on a shared machine the steadier figure at
@@ -223,12 +224,12 @@ def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threa
 
     size = len(m)
     m.threads = max(threads)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with numba_threads(m.threads):
         backend = m.search_backend(kind)
-    build_s = time.perf_counter() - t0
+    build_s, build_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     recall = _recall(m, kind, qry, exact_dist)
-    extra = {"build_s": build_s, "recall_at_1": recall, "memory_mb": backend.stats()["memory_bytes"] / 2**20,
+    extra = {"build_s": build_s, "build_cpu_s": build_cpu_s, "recall_at_1": recall, "memory_mb": backend.stats()["memory_bytes"] / 2**20,
              "rss_mb": _rss_mb(), "params": backend.stats().get("params", {}), **common}
     out = []
     for t in threads:

@@ -313,9 +313,11 @@ def _saved_bytes(backend) -> bytes:
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="hbvpr-backend-") as tmp:
-        path = Path(tmp) / "backend"
-        backend.save(path)
-        return path.read_bytes()
+        backend.save(Path(tmp) / "backend")
+        written = list(Path(tmp).iterdir())  # the backend may have added a suffix (numpy's .npz)
+        if len(written) != 1 or not written[0].is_file():
+            raise HbvprError(f"the {backend.kind} backend's save() wrote {len(written)} files, expected one")
+        return written[0].read_bytes()
 
 
 def _loaded(cls, data: bytes, n_bits: int):
