@@ -179,9 +179,12 @@ def test_order_results_sorts_by_distance_then_id_and_drops_missing():
     assert got_i.tolist() == [[9, 2, 5, -1, -1]] and got_d.tolist() == [[1, 3, 3, 17, 17]]
 
 
-def test_bad_requests_are_clear_errors():
+def test_bad_requests_are_clear_errors(monkeypatch):
     with pytest.raises(HbvprError, match="unknown map backend 'nope'"):
         get_backend("nope", 512)
+    monkeypatch.setitem(backends.BACKENDS, "gone", "hbvpr.maps.backends.no_such_module:Gone")
+    with pytest.raises(HbvprError, match="map backend 'gone' is not available"):
+        get_backend("gone", 512)
     with pytest.raises(HbvprError, match="short_bits"):
         get_backend("twostage", 512, short_bits=100)
     b = _make("exact")

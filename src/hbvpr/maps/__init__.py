@@ -1,8 +1,10 @@
 """Persistent place maps, search at scale and loop-closure decisions (no torch).
 
-- ``map.Map``: places (sign-bit codes, optional floats, metadata), model identity, threshold, index;
+- ``map.Map``: the facade: places (``segments.SegmentStore``: codes, optional floats, metadata), model
+  identity, threshold, search backend;
 - ``store`` / ``persist``: the ``.hbmap`` file (versioned, checksummed, atomic appends, memory-mapped);
-- ``search``: exact Hamming top-k and causal sequence scores in numba; ``index``: faiss binary indexes;
+- ``backends``: the search-backend protocol and registry (exact, twostage, faiss-*, milvus);
+  ``search``: the loop closer's causal sequence scores in numba (Hamming: ``vpr.hamming``);
 - ``loop.LoopCloser``: one call per frame -> Event(status, id, score, latency_ms);
 - ``calibrate``: scoring runs against ground truth and choosing the threshold; ``query``: stream queries;
 - ``meta``: pose/GPS columns from CSV; ``distributed``: Ray Data map building.

@@ -37,7 +37,10 @@ def backend_class(kind: str):
     if target is None:
         raise HbvprError(f"unknown map backend {kind!r} (choose from {', '.join(BACKENDS)})")
     module, _, name = target.partition(":")
-    return getattr(importlib.import_module(module), name)
+    try:
+        return getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise HbvprError(f"map backend {kind!r} is not available ({target}): {exc}") from None
 
 
 def get_backend(kind: str, n_bits: int, **options) -> Backend:
