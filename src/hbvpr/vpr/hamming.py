@@ -25,6 +25,7 @@ faiss's kernels.)
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import numba
 import numpy as np
@@ -33,10 +34,13 @@ from numba import config as numba_config
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
+from ..errors import HbvprError
+
 _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
 QUERY_TILE = 4
 TOPK_CHUNKS = 64  # top-k: at most this many runs of places (one per thread), each with its own k best
+TOPR_CHUNK = 16  # topr_small: queries per kernel call (each needs an n-long uint16 row)
 ABANDON_WORDS = 48  # top-k: a place's partial distance is checked against the k-th best every 3,072 bits
 
 
@@ -178,11 +182,11 @@ def _rows(queries, codes, out):
 
 
 @njit(parallel=True, cache=True)
-def _topr(queries, codes, r, max_d, out_i, out_d):
+def _topr(queries, codes, r, max_d, rows, out_i, out_d):
     n = codes.shape[0]
     for qi in prange(queries.shape[0]):
         q = queries[qi]
-        row = np.empty(n, np.int32)
+        row = rows[qi]
         hist = np.zeros(max_d + 2, np.int64)
         for i in range(n):
             d = _dist(q, codes, i)
@@ -294,6 +298,21 @@ def topr_small(query_bits: np.ndarray, codes_bits: np.ndarray, r: int) -> tuple[
     r = int(r)
     out_i = np.empty((len(queries), r), np.int64)
     out_d = np.empty((len(queries), r), np.int32)
-    if len(queries):
-        _topr(queries, codes, r, codes.shape[1] * 64, out_i, out_d)
+    if codes.shape[1] * 64 >= 65535:
+        raise HbvprError(f"topr_small is for short codes (under 65,535 bits), got {codes.shape[1] * 64}")
+    for a in range(0, len(queries), TOPR_CHUNK):
+        part = queries[a : a + TOPR_CHUNK]
+        _topr(part, codes, r, codes.shape[1] * 64, _scratch_rows(len(part), len(codes)), out_i[a : a + len(part)],
+              out_d[a : a + len(part)])
     return out_i, out_d
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch_rows(q: int, n: int) -> np.ndarray:
+    """Return a reused uint16 [q, n] buffer (no page faults on every call; one per Python thread)."""
+    rows = getattr(_SCRATCH, "rows", None)
+    if rows is None or rows.shape[0] < q or rows.shape[1] < n:
+        rows = _SCRATCH.rows = np.empty((q, n), np.uint16)
+    return rows[:q, :n]
