@@ -15,17 +15,17 @@ faiss's kernels.)
   queries from L1 and the block once per tile from L2: the codes stream from memory once per call, not
   once per query. Each (query, block) keeps its k best (no allocation per place), then the blocks' lists
   are merged. Memory O(Q * n_blocks * k). Order: distance ascending, ties to the lower index.
-- :func:`topr_small`: for short codes and large R (twostage's first stage): each query's distances go
-  into a row and a histogram of distances, the R-th smallest distance t is read off the histogram, and
-  the places with distance < t, then those with distance == t in index order, are taken: O(n) per
-  query whatever R.
+- :func:`topr_small`: for short codes and large R (twostage's first stage): one pass in index order; a
+  place enters a buffer of 4R when its distance is below the R-th smallest kept so far (or fewer than R
+  are kept); a full buffer is cut back to its R best by a histogram of its distances (those below the
+  R-th smallest t, then those at t in index order: ties to the lower index). O(n) per query, no
+  n-long row.
 - :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).
 """
 
 from __future__ import annotations
 
 import contextlib
-import threading
 
 import numba
 import numpy as np
@@ -40,7 +40,6 @@ _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
 QUERY_TILE = 4
 TOPK_CHUNKS = 64  # top-k: at most this many runs of places (one per thread), each with its own k best
-TOPR_CHUNK = 16  # topr_small: queries per kernel call (each needs an n-long uint16 row)
 ABANDON_WORDS = 48  # top-k: a place's partial distance is checked against the k-th best every 3,072 bits
 
 
@@ -181,36 +180,58 @@ def _rows(queries, codes, out):
                 out[qi, i] = _dist(q, codes, i)
 
 
+@njit(cache=True)
+def _compact(buf_i, buf_d, m, r, max_d, hist):
+    """Keep the r smallest of buf[:m] by (distance, position), in position order; return (count, threshold)."""
+    for t in range(max_d + 2):
+        hist[t] = 0
+    for j in range(m):
+        hist[buf_d[j]] += 1
+    below = 0
+    t = 0
+    while t <= max_d and below + hist[t] < r:
+        below += hist[t]
+        t += 1
+    ties = r - below
+    out = 0
+    for j in range(m):
+        d = buf_d[j]
+        if d < t or (d == t and ties > 0):
+            if d == t:
+                ties -= 1
+            buf_i[out] = buf_i[j]
+            buf_d[out] = d
+            out += 1
+    return out, (t if out >= r else max_d + 1)
+
+
 @njit(parallel=True, cache=True)
-def _topr(queries, codes, r, max_d, rows, out_i, out_d):
+def _topr(queries, codes, r, max_d, bufs_i, bufs_d, out_i, out_d):
     n = codes.shape[0]
+    cap = bufs_i.shape[1]
     for qi in prange(queries.shape[0]):
         q = queries[qi]
-        row = rows[qi]
+        buf_i = bufs_i[qi]
+        buf_d = bufs_d[qi]
         hist = np.zeros(max_d + 2, np.int64)
+        m = 0
+        thr = max_d + 1  # a place enters when its distance is below the r-th smallest kept so far
         for i in range(n):
             d = _dist(q, codes, i)
-            row[i] = d
-            hist[d] += 1
-        below = 0
-        t = 0
-        while t <= max_d and below + hist[t] < r:
-            below += hist[t]
-            t += 1
-        ties = r - below  # places at distance t taken, in index order
-        j = 0
-        for i in range(n):
-            d = row[i]
-            if d < t or (d == t and ties > 0):
-                if d == t:
-                    ties -= 1
-                out_i[qi, j] = i
-                out_d[qi, j] = d
-                j += 1
-        while j < r:
-            out_i[qi, j] = -1
-            out_d[qi, j] = max_d + 1
-            j += 1
+            if d < thr or m < r:
+                buf_i[m] = i
+                buf_d[m] = d
+                m += 1
+                if m == cap:
+                    m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
+        m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
+        for j in range(r):
+            if j < m:
+                out_i[qi, j] = buf_i[j]
+                out_d[qi, j] = buf_d[j]
+            else:
+                out_i[qi, j] = -1
+                out_d[qi, j] = max_d + 1
 
 
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
@@ -300,19 +321,8 @@ def topr_small(query_bits: np.ndarray, codes_bits: np.ndarray, r: int) -> tuple[
     out_d = np.empty((len(queries), r), np.int32)
     if codes.shape[1] * 64 >= 65535:
         raise HbvprError(f"topr_small is for short codes (under 65,535 bits), got {codes.shape[1] * 64}")
-    for a in range(0, len(queries), TOPR_CHUNK):
-        part = queries[a : a + TOPR_CHUNK]
-        _topr(part, codes, r, codes.shape[1] * 64, _scratch_rows(len(part), len(codes)), out_i[a : a + len(part)],
-              out_d[a : a + len(part)])
+    if len(queries):
+        bufs_i = np.empty((len(queries), 4 * r), np.int64)
+        bufs_d = np.empty((len(queries), 4 * r), np.int32)
+        _topr(queries, codes, r, codes.shape[1] * 64, bufs_i, bufs_d, out_i, out_d)
     return out_i, out_d
-
-
-_SCRATCH = threading.local()
-
-
-def _scratch_rows(q: int, n: int) -> np.ndarray:
-    """Return a reused uint16 [q, n] buffer (no page faults on every call; one per Python thread)."""
-    rows = getattr(_SCRATCH, "rows", None)
-    if rows is None or rows.shape[0] < q or rows.shape[1] < n:
-        rows = _SCRATCH.rows = np.empty((q, n), np.uint16)
-    return rows[:q, :n]

@@ -1,9 +1,9 @@
 """``twostage``: an exact scan of short codes, then an exact full-length re-rank of the best R places.
 
 Short code: ``short_bits`` (256 or 512; a multiple of 64) bits chosen from the full code by variance
-rank: over a sample of the codes given to ``build`` (``train_n`` places, evenly spaced), bit b's
-frequency p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in
-ascending bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
+rank: over the codes given to ``build`` (all of them, or ``train_n`` evenly spaced), bit b's frequency
+p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in ascending
+bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
 so places added later get the same short code.
 
 Search of query q (``k`` results, ``R = max(k, rerank)``):
@@ -41,13 +41,30 @@ def _gather_bits(codes, byte_index, shift, out):
             out[i, j] = v
 
 
-def variance_ranked_bits(codes_bits: np.ndarray, short_bits: int, train_n: int) -> np.ndarray:
-    """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)`` over ``train_n`` evenly spaced codes."""
+@njit(cache=True)
+def _byte_counts(codes, rows, counts):
+    """counts[j, v] += number of the given rows whose byte j is v."""
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        for j in range(codes.shape[1]):
+            counts[j, codes[i, j]] += 1
+
+
+def variance_ranked_bits(codes_bits: np.ndarray, short_bits: int, train_n: int | None) -> np.ndarray:
+    """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)``.
+
+    p_b = the fraction of ones of bit b over ``train_n`` evenly spaced codes (None: all of them), counted
+    per byte value (``_byte_counts``); ties to the lower bit.
+    """
     n = len(codes_bits)
-    rows = np.unique(np.linspace(0, n - 1, min(n, int(train_n))).astype(np.int64)) if n else np.zeros(0, np.int64)
-    ones = np.zeros(codes_bits.shape[1] * 8, np.int64)
-    for a in range(0, len(rows), 4096):
-        ones += np.unpackbits(np.asarray(codes_bits[rows[a : a + 4096]]), axis=1, bitorder="little").sum(0, dtype=np.int64)
+    take = n if train_n is None else min(n, int(train_n))
+    rows = np.unique(np.linspace(0, n - 1, take).astype(np.int64)) if n else np.zeros(0, np.int64)
+    counts = np.zeros((codes_bits.shape[1], 256), np.int64)
+    if len(rows):
+        _byte_counts(np.ascontiguousarray(codes_bits) if not codes_bits.flags.c_contiguous else codes_bits,
+                     rows, counts)
+    bit_of_value = (np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1  # [256, 8]
+    ones = (counts @ bit_of_value).reshape(-1)  # [W * 8], bit 8j + b (LSB first)
     p = ones / max(len(rows), 1)
     score = p * (1.0 - p)
     order = np.lexsort((np.arange(len(score)), -score))  # largest variance first, ties to the lower bit
@@ -58,13 +75,15 @@ class TwoStageBackend(LocalBackend):
     """Short-code scan + exact re-rank (see the module docstring)."""
 
     kind = "twostage"
-    DEFAULTS = {"short_bits": 512, "rerank": 1024, "train_n": 65536}
+    DEFAULTS = {"short_bits": 512, "rerank": 1024, "train_n": None}
 
     def __init__(self, n_bits: int, short_bits: int | None = None, rerank: int | None = None,
                  train_n: int | None = None):
         self.n_bits = int(n_bits)
         given = {"short_bits": short_bits, "rerank": rerank, "train_n": train_n}
         self.params = {**self.DEFAULTS, **{k: int(v) for k, v in given.items() if v is not None}}
+        if self.params["train_n"] is not None and self.params["train_n"] < 1:
+            raise HbvprError(f"twostage train_n must be >= 1 (or None: every place), got {train_n}")
         sb = self.params["short_bits"]
         if sb < 64 or sb % 64 or sb > self.n_bits:
             raise HbvprError(f"twostage short_bits must be a multiple of 64 in [64, {self.n_bits}], got {sb}")
