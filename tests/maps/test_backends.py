@@ -267,3 +267,19 @@ def test_a_new_backend_is_one_class_and_one_registry_entry(tmp_path, monkeypatch
     o = Map.open(tmp_path / "a.hbmap")
     assert o.backend.kind == "naive-test" and o.backend.stats()["n"] == 120
     np.testing.assert_array_equal(o.search(q, 3)[0], m.search(q, 3, backend="exact")[0])
+
+
+def test_twostage_learns_its_bits_from_every_segment(tmp_path):
+    first, second = _clustered(300, n_bits=9216, seed=15), _clustered(200, n_bits=9216, seed=16, flip=0.3)
+    m = synthetic_map(0)
+    m.add_codes(first)
+    m.save(tmp_path / "a.hbmap")
+    o = Map.open(tmp_path / "a.hbmap")
+    o.add_codes(second)
+    o.append_to()
+    o = Map.open(tmp_path / "a.hbmap")
+    assert len(o.places.segments) == 2
+    o.build_index("twostage", short_bits=256)
+    both = np.concatenate([first, second])
+    np.testing.assert_array_equal(o.backend.bits, variance_ranked_bits(both, 256, None))
+    np.testing.assert_array_equal(o.search(both[[5, 450]], 2)[0], o.search(both[[5, 450]], 2, backend="exact")[0])

@@ -192,16 +192,19 @@ class Map:
         self.settings_changed = True
 
     def _sync(self, backend):
-        """Add the places the backend lacks; an empty one is built over all places in one call (a copy of
-        the codes only when they lie in several segments), so what it learns (twostage's bits, faiss-ivf's
-        lists) comes from the whole map."""
+        """Add the places the backend lacks. An empty one is built: one reading the map in place (``attach``:
+        exact, twostage, which learns from every segment itself) on the first segment, then the rest added;
+        one keeping its own copy (faiss) over all places in one call (the segments concatenated), so what
+        it learns (faiss-ivf's lists) comes from the whole map."""
         have, n = int(backend.stats()["n"]), len(self)
         if have > n:
             raise HbvprError(f"the map's {backend.kind} backend holds {have} places, more than the map's {n}")
         if have == 0 and n > 0:
             blocks = [block for _, block in self.places.code_blocks()]
-            backend.build(blocks[0] if len(blocks) == 1 else np.concatenate(blocks), np.arange(n, dtype=np.int64))
-            return backend
+            if len(blocks) > 1 and not hasattr(backend, "attach"):
+                blocks = [np.concatenate(blocks)]
+            backend.build(blocks[0], np.arange(len(blocks[0]), dtype=np.int64))
+            have = len(blocks[0])
         for first, block in self.places.code_blocks(have):
             backend.add(block, np.arange(first, first + len(block), dtype=np.int64))
         return backend

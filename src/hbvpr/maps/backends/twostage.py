@@ -1,7 +1,8 @@
 """``twostage``: an exact scan of short codes, then an exact full-length re-rank of the best R places.
 
 Short code: ``short_bits`` (256 or 512; a multiple of 64) bits chosen from the full code by variance
-rank: over the codes given to ``build`` (all of them, or ``train_n`` evenly spaced), bit b's frequency
+rank: over the codes given to ``build``, or the whole attached map (all of them, or ``train_n`` evenly
+spaced), bit b's frequency
 p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in ascending
 bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
 so places added later get the same short code.
@@ -50,22 +51,29 @@ def _byte_counts(codes, rows, counts):
             counts[j, codes[i, j]] += 1
 
 
-def variance_ranked_bits(codes_bits: np.ndarray, short_bits: int, train_n: int | None) -> np.ndarray:
+def variance_ranked_bits(codes_bits, short_bits: int, train_n: int | None) -> np.ndarray:
     """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)``.
 
-    p_b = the fraction of ones of bit b over ``train_n`` evenly spaced codes (None: all of them), counted
-    per byte value (``_byte_counts``); ties to the lower bit.
+    ``codes_bits``: uint8 [n, W] or a list of such blocks (a map's segments). p_b = the fraction of ones of
+    bit b over ``train_n`` evenly spaced codes of each block in proportion (None: all of them), counted per
+    byte value (``_byte_counts``); ties to the lower bit.
     """
-    n = len(codes_bits)
-    take = n if train_n is None else min(n, int(train_n))
-    rows = np.unique(np.linspace(0, n - 1, take).astype(np.int64)) if n else np.zeros(0, np.int64)
-    counts = np.zeros((codes_bits.shape[1], 256), np.int64)
-    if len(rows):
-        _byte_counts(np.ascontiguousarray(codes_bits) if not codes_bits.flags.c_contiguous else codes_bits,
-                     rows, counts)
+    blocks = [codes_bits] if isinstance(codes_bits, np.ndarray) else list(codes_bits)
+    total = sum(len(b) for b in blocks)
+    width = blocks[0].shape[1]
+    counts = np.zeros((width, 256), np.int64)
+    used = 0
+    for block in blocks:
+        n = len(block)
+        take = n if train_n is None else max(1, min(n, round(int(train_n) * n / max(total, 1))))
+        if n == 0:
+            continue
+        rows = np.unique(np.linspace(0, n - 1, take).astype(np.int64))
+        _byte_counts(block if block.flags.c_contiguous else np.ascontiguousarray(block), rows, counts)
+        used += len(rows)
     bit_of_value = (np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1  # [256, 8]
     ones = (counts @ bit_of_value).reshape(-1)  # [W * 8], bit 8j + b (LSB first)
-    p = ones / max(len(rows), 1)
+    p = ones / max(used, 1)
     score = p * (1.0 - p)
     order = np.lexsort((np.arange(len(score)), -score))  # largest variance first, ties to the lower bit
     return np.sort(order[:short_bits]).astype(np.int64)
@@ -114,7 +122,8 @@ class TwoStageBackend(LocalBackend):
         """Learn the bit selection from ``codes_bits`` uint8 [n, n_bits / 8], then index them under ``ids``."""
         t0 = time.perf_counter()
         codes_bits = check_codes(codes_bits, self.n_bits)
-        self.bits = variance_ranked_bits(codes_bits, self.params["short_bits"], self.params["train_n"])
+        learn_from = codes_bits if self._source is None else [blk for _, blk in self._source.code_blocks()]
+        self.bits = variance_ranked_bits(learn_from, self.params["short_bits"], self.params["train_n"])
         self._n = 0
         self.add(codes_bits, ids)
         self.build_s = time.perf_counter() - t0
