@@ -28,9 +28,18 @@ def test_map_search_records(sample_dir, models_dir):
     assert {(r["backend"], r["map_size"], r["threads"]) for r in timed} == {
         (b, n, t) for b in ("map-exact", "map-faiss-hnsw") for n in (200, 3000) for t in (1, 2)}
     for r in timed:
-        assert r["median_ms"] > 0 and r["repeats"] == 3
+        assert r["median_ms"] > 0 and r["repeats"] == 3 and r["batch"] in (1, 64)
         if r["backend"] == "map-faiss-hnsw":
             assert 0.95 <= r["recall_at_1"] <= 1.0
+        else:
+            assert r["recall_at_1"] == 1.0  # exact against itself
+    kinds = {r["backend"] for r in records if "batch" in r}
+    assert kinds == {"map-exact", "map-twostage", "map-faiss-ivf", "map-faiss-hnsw"}  # the default list
+    two = [r for r in records if r["backend"] == "map-twostage"]
+    assert {r["batch"] for r in two} == {1, 64}
+    curve = two[0]["rerank_curve"]
+    assert [c["rerank"] for c in curve] == [64, 256, 1024, 4096]
+    assert curve[-1]["recall_at_1"] == 1.0  # R = 4096 > 3000 places: exact
     (mem,) = [r for r in records if r["backend"] == "map-open"]
     assert mem["map_size"] == 3000 and mem["after_query_rss_mb"] >= mem["opened_rss_mb"] > 0
 
