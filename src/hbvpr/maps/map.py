@@ -13,7 +13,6 @@ Scores are the binary similarity ``1 - 2 * hamming / D`` (``vpr.hamming``). Pers
 
 from __future__ import annotations
 
-import datetime
 import inspect
 from dataclasses import dataclass
 from pathlib import Path
@@ -338,8 +337,3 @@ def _loaded(cls, data: bytes, n_bits: int):
         path = Path(tmp) / "backend"
         path.write_bytes(data)
         return cls.load(path, n_bits)
-
-
-def now_iso() -> str:
-    """Return the current UTC time as ISO 8601 (for the manifest)."""
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")

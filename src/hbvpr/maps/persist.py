@@ -8,6 +8,7 @@ Metadata columns are JSON lists, one value per place (null where a place has non
 
 from __future__ import annotations
 
+import datetime
 import os
 from pathlib import Path
 
@@ -15,10 +16,14 @@ import numpy as np
 
 from ..errors import HbvprError
 from . import store
-from .map import now_iso
 from .segments import Segment
 
 FORMAT_NAME = "hbmap"
+
+
+def now_iso() -> str:
+    """Return the current UTC time as ISO 8601 (for the manifest)."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 def _plain(value):
