@@ -46,14 +46,19 @@ class ExactBackend(LocalBackend):
         """Insert codes uint8 [n, n_bits / 8] under ids int64 [n]."""
         codes_bits = check_codes(codes_bits, self.n_bits)
         ids = check_ids(ids, len(codes_bits))
+        need = self._n + len(codes_bits)
         if self._source is None:
-            self._codes = np.concatenate([self._codes[: self._n], codes_bits])
-            self._ids = np.concatenate([self._ids[: self._n], ids])
-        self._n += len(codes_bits)
+            if need > len(self._codes):  # grow by doubling: adding one place at a time stays O(n) overall
+                cap = max(need, 2 * len(self._codes), 64)
+                codes, all_ids = np.zeros((cap, self.n_bits // 8), np.uint8), np.zeros(cap, np.int64)
+                codes[: self._n], all_ids[: self._n] = self._codes[: self._n], self._ids[: self._n]
+                self._codes, self._ids = codes, all_ids
+            self._codes[self._n : need], self._ids[self._n : need] = codes_bits, ids
+        self._n = need
 
     def _blocks(self):
         if self._source is None:
-            yield self._ids, self._codes[: self._n]
+            yield self._ids[: self._n], self._codes[: self._n]
             return
         for first, block in self._source.code_blocks(0, self._n):
             yield first, block
@@ -88,5 +93,5 @@ class ExactBackend(LocalBackend):
 
     def stats(self) -> dict:
         """Return {"kind", "n", "build_s", "memory_bytes"} (memory: the copy held, 0 when attached)."""
-        held = 0 if self._source is not None else self._codes.nbytes + self._ids.nbytes
+        held = 0 if self._source is not None else self._n * (self.n_bits // 8 + 8)
         return {"kind": self.kind, "n": self._n, "build_s": self.build_s, "memory_bytes": int(held), "params": {}}
