@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..errors import HbvprError
 from ..maps.loop_settings import EXCLUDE_RECENT, STATUS_HELP  # no numpy: cheap at parser build
-from .milvusargs import add_backend_arguments, searched_map
+from .backendargs import add_backend_arguments, backend_name, search_params, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, write_json
 
 
@@ -44,7 +44,7 @@ def add_parser(sub):
                    help="write an HTML report (DIR/index.html, offline): decision timeline, trajectory, loop events "
                         "with thumbnails")
     p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
-    add_backend_arguments(p)
+    add_backend_arguments(p, "exact: whole rows")
     add_source_arguments(p)
     p.set_defaults(func=run)
     return p
@@ -81,7 +81,7 @@ def run(args) -> int:
     _, frames = frames_from_args(args.source, args, "loop")
     frames, thumbs = _report_frames(args, frames)
     config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
-                               contrast=args.contrast)
+                               contrast=args.contrast, backend=backend_name(args), params=search_params(args))
     records = run_records(m, frames, threshold, config)
     events = [rec[1].to_json(m) for rec in records]
     counts = Counter(e["status"] for e in events)

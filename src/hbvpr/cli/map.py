@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..errors import HbvprError
 from ..maps.loop_settings import EXCLUDE_RECENT  # no numpy: cheap at parser build
-from .milvusargs import add_backend_arguments, searched_map
+from .backendargs import add_backend_arguments, backend_kinds, backend_name, search_params, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
 
 
@@ -24,8 +24,8 @@ def add_parser(sub):
     b.add_argument("--model", default="HB12-FN", help="binary network (default HB12-FN) or a .tflite/.hbvpr path")
     b.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns (pose, GPS; see docs)")
     b.add_argument("--float", action="store_true", help="also store the float32 descriptors (36,864 B/place)")
-    b.add_argument("--index", default="exact", choices=["exact", "faiss-hnsw", "faiss-flat"],
-                   help="search index stored with the map (default exact numba search)")
+    b.add_argument("--index", default="exact", choices=backend_kinds(),
+                   help="search backend stored with the map (default exact: no index)")
     b.add_argument("--executor", default="local", choices=["local", "ray"],
                    help="describe locally (default) or with Ray Data (pip install 'hbvpr[distributed]')")
     b.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start a local Ray)")
@@ -67,7 +67,7 @@ def add_parser(sub):
     q.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report (DIR/index.html): top-k places "
                    "per frame, ground truth, similarity matrix")
     _threads(q)
-    add_backend_arguments(q)
+    add_backend_arguments(q, "the map's stored backend, else exact")
     add_source_arguments(q)
     q.set_defaults(func=run_query)
 
@@ -87,7 +87,7 @@ def add_parser(sub):
                    help=f"as hbvpr loop: counts only the traversal's own newest places (default {EXCLUDE_RECENT})")
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     _threads(c)
-    add_backend_arguments(c)
+    add_backend_arguments(c, "exact: whole rows")
     add_source_arguments(c)
     c.set_defaults(func=run_calibrate)
     add_publish_parser(msub)
@@ -256,7 +256,8 @@ def run_query(args) -> int:
 
         frames, report = _query_report(m, args, frames)
         k = max(k, len(m) if len(m) <= MAX_FIGURE_PLACES else args.k)
-    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence):
+    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence, backend_name(args),
+                                                                 search_params(args)):
         correct = None
         if figure is not None:
             correct = figure.add(row, scores, ids)
@@ -349,7 +350,8 @@ def run_calibrate(args) -> int:
     from ..maps.calibrate import CalibrationConfig, calibrate_map
 
     _, frames = frames_from_args(args.source, args, "calibrating")
-    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast)
+    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast,
+                               backend_name(args), search_params(args))
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters,
                            searched=lambda m: searched_map(m, args, growing=True))
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "

@@ -38,21 +38,3 @@ def milvus_backend_from_args(args, n_bits: int, identity: dict | None = None, ma
         raise HbvprError("--nlist is for --milvus-index ivf")
     return MilvusBackend(n_bits, uri=args.milvus_uri, collection=collection, index=index,
                          nlist=DEFAULT_NLIST if nlist is None else nlist, identity=identity)
-
-
-def add_backend_arguments(p) -> None:
-    """Add ``--backend exact|milvus`` and the Milvus options to a searching command's parser."""
-    p.add_argument("--backend", default="exact", choices=["exact", "milvus"],
-                   help="search the map exactly here (default) or in its published Milvus collection")
-    add_milvus_arguments(p)
-
-
-def searched_map(m, args, growing: bool):
-    """Return ``m``, or with ``--backend milvus`` a ``RemoteMapView`` of it over its collection (checked)."""
-    if getattr(args, "backend", "exact") != "milvus":
-        if getattr(args, "milvus_uri", None) or getattr(args, "collection", None):
-            raise HbvprError("--milvus-uri and --collection are for --backend milvus")
-        return m
-    from ..maps.backends.remote_view import RemoteMapView
-
-    return RemoteMapView(m, milvus_backend_from_args(args, m.code_bytes * 8, m.identity), growing=growing)

@@ -46,6 +46,8 @@ class CalibrationConfig:
     exclude_recent: int = EXCLUDE_RECENT
     threads: int = 1
     contrast: int | None = None
+    backend: str | None = None  # candidate search (maps.backends; None = exact whole rows)
+    params: object = None  # maps.backends.SearchParams of the candidate search (None: the backend's defaults)
 
 
 def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
@@ -57,17 +59,15 @@ def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
     replay score.
     """
     from .loop import LoopCloser, candidate_stop
-    from .query import topk_indices
 
     closer = LoopCloser(m, threshold=threshold, exclude_recent=config.exclude_recent, sequence=config.sequence,
-                        contrast=config.contrast)
+                        contrast=config.contrast, backend=config.backend, params=config.params,
+                        candidates=REPLAY_TOP)
     records = []
     for meta, ev in run_stream(closer, frames):
-        lo, stop = closer.last_lo, closer.last_stop
-        cand = closer.last_scores[lo:stop]
-        top = topk_indices(cand, REPLAY_TOP)
+        top_ids, top_scores = closer.last_candidates(REPLAY_TOP)
         stop_all = candidate_stop(len(m) - 1, closer.n_prior, closer.exclude_recent)
-        records.append((meta, ev, stop_all, top + lo, cand[top].astype(np.float64)))
+        records.append((meta, ev, stop_all, top_ids, top_scores.astype(np.float64)))
     return records
 
 

@@ -13,7 +13,7 @@ Scores are the binary similarity ``1 - 2 * hamming / D`` (``vpr.hamming``). Pers
 
 from __future__ import annotations
 
-import datetime
+import inspect
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -164,17 +164,47 @@ class Map:
         elif kind in self._in_memory and not options:
             backend = self._in_memory[kind]
         else:
-            backend = backends.get_backend(kind, self.code_bytes * 8, **options)
-            if hasattr(backend, "attach"):
-                backend.attach(self.places)
+            backend = self._new_backend(kind, options)
             if not options:
                 self._in_memory[kind] = backend
+        if hasattr(backend, "threads"):
+            backend.threads = self.threads
         return self._sync(backend)
 
+    def _new_backend(self, kind: str, options: dict):
+        cls = backends.backend_class(kind)
+        if "threads" in inspect.signature(cls).parameters:
+            options = {"threads": self.threads, **options}
+        backend = backends.get_backend(kind, self.code_bytes * 8, **options)
+        if hasattr(backend, "attach"):
+            backend.attach(self.places)
+        return backend
+
+    def use_backend(self, kind: str, **options):
+        """Make backend ``kind`` with ``options`` (e.g. a remote one's address) for searches by that name."""
+        self._in_memory[kind] = self._new_backend(kind, options)
+        return self.search_backend(kind)
+
+    def forget_backends(self) -> None:
+        """Drop the stored backend and those made in memory (the map then searches exactly)."""
+        self.backend = None
+        self._in_memory.clear()
+        self.settings_changed = True
+
     def _sync(self, backend):
+        """Add the places the backend lacks. An empty one is built: one reading the map in place (``attach``:
+        exact, twostage, which learns from every segment itself) on the first segment, then the rest added;
+        one keeping its own copy (faiss) over all places in one call (the segments concatenated), so what
+        it learns (faiss-ivf's lists) comes from the whole map."""
         have, n = int(backend.stats()["n"]), len(self)
         if have > n:
             raise HbvprError(f"the map's {backend.kind} backend holds {have} places, more than the map's {n}")
+        if have == 0 and n > 0:
+            blocks = [block for _, block in self.places.code_blocks()]
+            if len(blocks) > 1 and not hasattr(backend, "attach"):
+                blocks = [np.concatenate(blocks)]
+            backend.build(blocks[0], np.arange(len(blocks[0]), dtype=np.int64))
+            have = len(blocks[0])
         for first, block in self.places.code_blocks(have):
             backend.add(block, np.arange(first, first + len(block), dtype=np.int64))
         return backend
@@ -244,11 +274,7 @@ class Map:
         else:
             self.backend = None
             self._in_memory.pop(kind, None)
-            backend = backends.get_backend(kind, self.code_bytes * 8, threads=self.threads, **options) \
-                if kind.startswith("faiss") else backends.get_backend(kind, self.code_bytes * 8, **options)
-            if hasattr(backend, "attach"):
-                backend.attach(self.places)
-            self.backend = self._sync(backend)
+            self.backend = self._sync(self._new_backend(kind, options))
         self.settings_changed = True
 
     def index_state(self):
@@ -297,9 +323,11 @@ def _saved_bytes(backend) -> bytes:
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="hbvpr-backend-") as tmp:
-        path = Path(tmp) / "backend"
-        backend.save(path)
-        return path.read_bytes()
+        backend.save(Path(tmp) / "backend")
+        written = list(Path(tmp).iterdir())  # the backend may have added a suffix (numpy's .npz)
+        if len(written) != 1 or not written[0].is_file():
+            raise HbvprError(f"the {backend.kind} backend's save() wrote {len(written)} files, expected one")
+        return written[0].read_bytes()
 
 
 def _loaded(cls, data: bytes, n_bits: int):
@@ -310,8 +338,3 @@ def _loaded(cls, data: bytes, n_bits: int):
         path = Path(tmp) / "backend"
         path.write_bytes(data)
         return cls.load(path, n_bits)
-
-
-def now_iso() -> str:
-    """Return the current UTC time as ISO 8601 (for the manifest)."""
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")

@@ -5,22 +5,27 @@ uint64 words [n, code_bytes / 8]; ``hamming = sum_w popcount(q_w XOR c_w)`` (LLV
 ``S = f32(D - 2 * hamming) / f32(D)`` in [-1, 1] (D = number of bits): exact in float32 (integers below
 2**24), so ranks and scores are those of ``x . y / D`` with x, y in {-1, +1}^D.
 
-Every Hamming distance in hbvpr comes from here: evaluate's binary matching (``vpr.matching``), the map
-backends ``exact`` and ``twostage`` (``maps.backends``), the loop closer's rows.
+Every Hamming distance in hbvpr comes from here: evaluate's binary matching (``vpr.matching``: dense and
+blocked), the map backends ``exact``, ``twostage`` and ``faiss-ivf``'s quantizer (``maps.backends``), the
+loop closer's rows. (faiss's own indexes, ``--matcher faiss-*`` and the faiss backends' list scans, use
+faiss's kernels.)
 
 - :func:`topk`: Q queries at once; places are split into blocks of ``BLOCK_PLACES`` (prange over blocks);
   inside a block the queries go in tiles of 4 against each place, so a place's code is read once per 4
   queries from L1 and the block once per tile from L2: the codes stream from memory once per call, not
   once per query. Each (query, block) keeps its k best (no allocation per place), then the blocks' lists
   are merged. Memory O(Q * n_blocks * k). Order: distance ascending, ties to the lower index.
-- :func:`topr_small`: for short codes and large R (twostage's first stage): each query's distances go
-  into a row and a histogram of distances, the R-th smallest distance t is read off the histogram, and
-  the places with distance < t, then those with distance == t in index order, are taken: O(n) per
-  query whatever R.
+- :func:`topr_small`: for short codes and large R (twostage's first stage): one pass in index order; a
+  place enters a buffer of 4R when its distance is below the R-th smallest kept so far (or fewer than R
+  are kept); a full buffer is cut back to its R best by a histogram of its distances (those below the
+  R-th smallest t, then those at t in index order: ties to the lower index). O(n) per query, no
+  n-long row.
 - :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).
 """
 
 from __future__ import annotations
+
+import contextlib
 
 import numba
 import numpy as np
@@ -28,6 +33,8 @@ from llvmlite import ir
 from numba import config as numba_config
 from numba import njit, prange, types
 from numba.extending import intrinsic
+
+from ..errors import HbvprError
 
 _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
@@ -173,36 +180,58 @@ def _rows(queries, codes, out):
                 out[qi, i] = _dist(q, codes, i)
 
 
+@njit(cache=True)
+def _compact(buf_i, buf_d, m, r, max_d, hist):
+    """Keep the r smallest of buf[:m] by (distance, position), in position order; return (count, threshold)."""
+    for t in range(max_d + 2):
+        hist[t] = 0
+    for j in range(m):
+        hist[buf_d[j]] += 1
+    below = 0
+    t = 0
+    while t <= max_d and below + hist[t] < r:
+        below += hist[t]
+        t += 1
+    ties = r - below
+    out = 0
+    for j in range(m):
+        d = buf_d[j]
+        if d < t or (d == t and ties > 0):
+            if d == t:
+                ties -= 1
+            buf_i[out] = buf_i[j]
+            buf_d[out] = d
+            out += 1
+    return out, (t if out >= r else max_d + 1)
+
+
 @njit(parallel=True, cache=True)
-def _topr(queries, codes, r, max_d, out_i, out_d):
+def _topr(queries, codes, r, max_d, bufs_i, bufs_d, out_i, out_d):
     n = codes.shape[0]
+    cap = bufs_i.shape[1]
     for qi in prange(queries.shape[0]):
         q = queries[qi]
-        row = np.empty(n, np.int32)
+        buf_i = bufs_i[qi]
+        buf_d = bufs_d[qi]
         hist = np.zeros(max_d + 2, np.int64)
+        m = 0
+        thr = max_d + 1  # a place enters when its distance is below the r-th smallest kept so far
         for i in range(n):
             d = _dist(q, codes, i)
-            row[i] = d
-            hist[d] += 1
-        below = 0
-        t = 0
-        while t <= max_d and below + hist[t] < r:
-            below += hist[t]
-            t += 1
-        ties = r - below  # places at distance t taken, in index order
-        j = 0
-        for i in range(n):
-            d = row[i]
-            if d < t or (d == t and ties > 0):
-                if d == t:
-                    ties -= 1
-                out_i[qi, j] = i
-                out_d[qi, j] = d
-                j += 1
-        while j < r:
-            out_i[qi, j] = -1
-            out_d[qi, j] = max_d + 1
-            j += 1
+            if d < thr or m < r:
+                buf_i[m] = i
+                buf_d[m] = d
+                m += 1
+                if m == cap:
+                    m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
+        m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
+        for j in range(r):
+            if j < m:
+                out_i[qi, j] = buf_i[j]
+                out_d[qi, j] = buf_d[j]
+            else:
+                out_i[qi, j] = -1
+                out_d[qi, j] = max_d + 1
 
 
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
@@ -211,6 +240,29 @@ def as_words(codes_bits: np.ndarray) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[None, :]
     return arr.view(np.uint64)
+
+
+def pad_to_words(codes_bits: np.ndarray) -> np.ndarray:
+    """Return uint8 [n, ceil(W / 8) * 8]: packed codes with zero bytes appended (no copy when W % 8 == 0)."""
+    arr = np.asarray(codes_bits, np.uint8)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    extra = -arr.shape[1] % 8
+    return np.pad(arr, ((0, 0), (0, extra))) if extra else arr
+
+
+@contextlib.contextmanager
+def numba_threads(threads: int | None):
+    """Run numba parallel regions inside on ``threads`` threads (None: leave as is)."""
+    if threads is None:
+        yield
+        return
+    previous = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        numba.set_num_threads(previous)
 
 
 def similarity_from_distance(dist: np.ndarray, n_bits: int) -> np.ndarray:
@@ -267,6 +319,10 @@ def topr_small(query_bits: np.ndarray, codes_bits: np.ndarray, r: int) -> tuple[
     r = int(r)
     out_i = np.empty((len(queries), r), np.int64)
     out_d = np.empty((len(queries), r), np.int32)
+    if codes.shape[1] * 64 >= 65535:
+        raise HbvprError(f"topr_small is for short codes (under 65,535 bits), got {codes.shape[1] * 64}")
     if len(queries):
-        _topr(queries, codes, r, codes.shape[1] * 64, out_i, out_d)
+        bufs_i = np.empty((len(queries), 4 * r), np.int64)
+        bufs_d = np.empty((len(queries), 4 * r), np.int32)
+        _topr(queries, codes, r, codes.shape[1] * 64, bufs_i, bufs_d, out_i, out_d)
     return out_i, out_d

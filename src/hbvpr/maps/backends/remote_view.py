@@ -56,14 +56,15 @@ class RemoteMapView:
         """Yield (first_id, codes) of the local places [start, stop)."""
         return self._map.places.code_blocks(start, stop)
 
-    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto"):
+    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto",
+                    params=None):
         """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) among places < stop, as ``Map.search_bits``."""
         query_bits = np.atleast_2d(np.asarray(query_bits, np.uint8))
         stop = len(self) if stop is None else min(int(stop), len(self))
         remote = min(stop, self.n_remote)
         parts_i, parts_d = [], []
         if remote > 0:
-            ids, dist = self.backend.search(query_bits, k, stop=remote if remote < self.n_remote else None)
+            ids, dist = self.backend.search(query_bits, k, params, stop=remote if remote < self.n_remote else None)
             parts_i.append(ids)
             parts_d.append(dist)
         with numba_threads(self._map.threads):

@@ -1,9 +1,10 @@
 """``twostage``: an exact scan of short codes, then an exact full-length re-rank of the best R places.
 
 Short code: ``short_bits`` (256 or 512; a multiple of 64) bits chosen from the full code by variance
-rank: over a sample of the codes given to ``build`` (``train_n`` places, evenly spaced), bit b's
-frequency p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in
-ascending bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
+rank: over the codes given to ``build``, or the whole attached map (all of them, or ``train_n`` evenly
+spaced), bit b's frequency
+p_b of ones; the bits with the largest ``p_b (1 - p_b)`` are kept (ties to the lower bit), in ascending
+bit order. The selection is learned once at build and kept with the backend (``to_bytes``),
 so places added later get the same short code.
 
 Search of query q (``k`` results, ``R = max(k, rerank)``):
@@ -41,14 +42,38 @@ def _gather_bits(codes, byte_index, shift, out):
             out[i, j] = v
 
 
-def variance_ranked_bits(codes_bits: np.ndarray, short_bits: int, train_n: int) -> np.ndarray:
-    """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)`` over ``train_n`` evenly spaced codes."""
-    n = len(codes_bits)
-    rows = np.unique(np.linspace(0, n - 1, min(n, int(train_n))).astype(np.int64)) if n else np.zeros(0, np.int64)
-    ones = np.zeros(codes_bits.shape[1] * 8, np.int64)
-    for a in range(0, len(rows), 4096):
-        ones += np.unpackbits(np.asarray(codes_bits[rows[a : a + 4096]]), axis=1, bitorder="little").sum(0, dtype=np.int64)
-    p = ones / max(len(rows), 1)
+@njit(cache=True)
+def _byte_counts(codes, rows, counts):
+    """counts[j, v] += number of the given rows whose byte j is v."""
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        for j in range(codes.shape[1]):
+            counts[j, codes[i, j]] += 1
+
+
+def variance_ranked_bits(codes_bits, short_bits: int, train_n: int | None) -> np.ndarray:
+    """Return int64 [short_bits] ascending: the bits of largest ``p (1 - p)``.
+
+    ``codes_bits``: uint8 [n, W] or a list of such blocks (a map's segments). p_b = the fraction of ones of
+    bit b over ``train_n`` evenly spaced codes of each block in proportion (None: all of them), counted per
+    byte value (``_byte_counts``); ties to the lower bit.
+    """
+    blocks = [codes_bits] if isinstance(codes_bits, np.ndarray) else list(codes_bits)
+    total = sum(len(b) for b in blocks)
+    width = blocks[0].shape[1]
+    counts = np.zeros((width, 256), np.int64)
+    used = 0
+    for block in blocks:
+        n = len(block)
+        take = n if train_n is None else max(1, min(n, round(int(train_n) * n / max(total, 1))))
+        if n == 0:
+            continue
+        rows = np.unique(np.linspace(0, n - 1, take).astype(np.int64))
+        _byte_counts(block if block.flags.c_contiguous else np.ascontiguousarray(block), rows, counts)
+        used += len(rows)
+    bit_of_value = (np.arange(256)[:, None] >> np.arange(8)[None, :]) & 1  # [256, 8]
+    ones = (counts @ bit_of_value).reshape(-1)  # [W * 8], bit 8j + b (LSB first)
+    p = ones / max(used, 1)
     score = p * (1.0 - p)
     order = np.lexsort((np.arange(len(score)), -score))  # largest variance first, ties to the lower bit
     return np.sort(order[:short_bits]).astype(np.int64)
@@ -58,13 +83,15 @@ class TwoStageBackend(LocalBackend):
     """Short-code scan + exact re-rank (see the module docstring)."""
 
     kind = "twostage"
-    DEFAULTS = {"short_bits": 512, "rerank": 1024, "train_n": 65536}
+    DEFAULTS = {"short_bits": 512, "rerank": 1024, "train_n": None}
 
     def __init__(self, n_bits: int, short_bits: int | None = None, rerank: int | None = None,
                  train_n: int | None = None):
         self.n_bits = int(n_bits)
         given = {"short_bits": short_bits, "rerank": rerank, "train_n": train_n}
         self.params = {**self.DEFAULTS, **{k: int(v) for k, v in given.items() if v is not None}}
+        if self.params["train_n"] is not None and self.params["train_n"] < 1:
+            raise HbvprError(f"twostage train_n must be >= 1 (or None: every place), got {train_n}")
         sb = self.params["short_bits"]
         if sb < 64 or sb % 64 or sb > self.n_bits:
             raise HbvprError(f"twostage short_bits must be a multiple of 64 in [64, {self.n_bits}], got {sb}")
@@ -95,7 +122,8 @@ class TwoStageBackend(LocalBackend):
         """Learn the bit selection from ``codes_bits`` uint8 [n, n_bits / 8], then index them under ``ids``."""
         t0 = time.perf_counter()
         codes_bits = check_codes(codes_bits, self.n_bits)
-        self.bits = variance_ranked_bits(codes_bits, self.params["short_bits"], self.params["train_n"])
+        learn_from = codes_bits if self._source is None else [blk for _, blk in self._source.code_blocks()]
+        self.bits = variance_ranked_bits(learn_from, self.params["short_bits"], self.params["train_n"])
         self._n = 0
         self.add(codes_bits, ids)
         self.build_s = time.perf_counter() - t0
