@@ -284,7 +284,7 @@ def run_query(args) -> int:
 
 def _query_report(m, args, frames):
     """Return (frames holding thumbnails, (QueryReport, ThumbWriter)) for ``map query --report``."""
-    from ..maps.calibrate import PlaceTruth
+    from ..maps.truth import PlaceTruth
     from ..maps.report import QueryReport, report_frames
     from .outputs import prepare_output_dir
 
