@@ -70,4 +70,5 @@ fuzz: $(STAMP)
 	OPENCV_LOG_LEVEL=OFF $(BIN)/python tests/fuzz/atheris_readers.py $(FUZZ_TARGET) $(FUZZ_SECONDS)
 
 clean:
+	@if [ -d .cache/aarch64 ] && [ "$$(id -u)" = 0 ]; then bash tools/aarch64/run.sh unmount; fi  # no mount under rm
 	rm -rf $(VENV) $(LCE_VENV) .cache .import_linter_cache build *.egg-info src/*.egg-info

@@ -27,11 +27,13 @@ VENV=/opt/hbvpr-venv
 log() { echo "[aarch64] $*" >&2; }
 die() { echo "[aarch64] error: $*" >&2; exit 2; }
 
-[ "$(id -u)" = 0 ] || die "needs root (debootstrap, chroot and mounts)"
-for d in "$MODELS/lce" "$GOLDEN"; do [ -d "$d" ] || die "reference material not found: $d"; done
-mkdir -p "$CACHE"
-exec 9>"$CACHE/lock"
-flock -n 9 || die "another make test-aarch64 holds $CACHE/lock"
+unmount_stale() {
+  # mounts left under the cache by a killed run (deepest first); `make clean` calls this before rm -rf
+  local m
+  for m in $(awk -v p="$CACHE/" 'index($2, p) == 1 {print $2}' /proc/mounts | sort -r); do
+    umount -l "$m" || die "cannot unmount $m"
+  done
+}
 
 host_tools() {
   if command -v qemu-aarch64-static >/dev/null && command -v debootstrap >/dev/null \
@@ -66,14 +68,14 @@ bootstrap() {
   [ -e "$ROOT/.hbvpr-debootstrap-done" ] && return
   local partial=$CACHE/root.partial url
   [ -z "$(mounted_under "$partial")" ] || die "something is mounted under $partial; unmount it first"
-  rm -rf "$partial"
+  rm -rf --one-file-system "$partial"
   url=$(mirror)
   log "debootstrap arm64 $SUITE from $url (about 4-6 minutes)"
   debootstrap --arch=arm64 --variant=minbase --include=python3,python3-venv,ca-certificates \
     "$SUITE" "$partial" "$url" >"$CACHE/debootstrap.log" 2>&1 \
     || { tail -n 20 "$CACHE/debootstrap.log" >&2; die "debootstrap failed (log: $CACHE/debootstrap.log)"; }
   [ -z "$(mounted_under "$ROOT")" ] || die "something is mounted under $ROOT; unmount it first"
-  rm -rf "$ROOT"
+  rm -rf --one-file-system "$ROOT"
   mv "$partial" "$ROOT"
   touch "$ROOT/.hbvpr-debootstrap-done"
 }
@@ -123,7 +125,7 @@ venv() {
 
 copy_tree() {
   # a fresh copy each run (no bind mount: nothing of the host is writable from the emulated side)
-  rm -rf "$ROOT/work"
+  rm -rf --one-file-system "$ROOT/work"
   mkdir -p "$ROOT/work/hbvpr" "$ROOT/work/shared"
   cp -a "$REPO/src" "$REPO/tests" "$REPO/pyproject.toml" "$ROOT/work/hbvpr/"
   cp -a "$MODELS" "$ROOT/work/shared/models"
@@ -153,13 +155,24 @@ run_build() {
   return "$rc"
 }
 
-host_tools
-binfmt
-bootstrap
-mount_all
-venv
-copy_tree
-in_root python3 -c 'import platform; assert platform.machine() == "aarch64", platform.machine()'
-failed=0
-for build in $BUILDS; do run_build "$build" || failed=1; done
-exit "$failed"
+main() {
+  [ "$(id -u)" = 0 ] || die "needs root (debootstrap, chroot and mounts)"
+  mkdir -p "$CACHE"
+  exec 9>"$CACHE/lock"
+  flock -n 9 || die "another make test-aarch64 holds $CACHE/lock"
+  unmount_stale
+  [ "${1:-}" = unmount ] && exit 0
+  for d in "$MODELS/lce" "$GOLDEN"; do [ -d "$d" ] || die "reference material not found: $d"; done
+  host_tools
+  binfmt
+  bootstrap
+  mount_all
+  venv
+  copy_tree
+  in_root python3 -c 'import platform; assert platform.machine() == "aarch64", platform.machine()'
+  local failed=0 build
+  for build in $BUILDS; do run_build "$build" || failed=1; done
+  return "$failed"
+}
+
+main "$@"; exit $?  # the whole file is parsed before anything runs: editing it during a run cannot change that run
