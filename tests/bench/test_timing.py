@@ -177,7 +177,9 @@ def test_tiny_run_rows_are_consistent(tiny_run):
     torch_rows = [r for r in data["results"] if r["backend"] == "torch_fp32"]
     assert all("random" in r["weights"] for r in torch_rows)
     assert any("larq_compute_engine" in n for n in data["notes"])  # lce skipped with a note, not failed
-    assert set(data["machine"]["ceilings_gmacs"]) == {"float_mul_add", "float_fma", "binary_popcount", "binary_amx"}
+    assert set(data["machine"]["ceilings_gmacs"]) == {"float_mul_add", "float_fma", "binary_popcount", "binary_amx",
+                                                      "binary_popcount_lanes", "binary_popcount_bytes",
+                                                      "binary_popcount_hs"}
     json.dumps(data, allow_nan=False)
 
 
@@ -299,3 +301,11 @@ def test_engine_settings_share_rounds_except_openmp_ones(monkeypatch):
     assert sorted((r["model"], r["threads"], r["batch"]) for r in res.results if r["model"] == "HB1-FN") == [
         ("HB1-FN", 1, 1), ("HB1-FN", 1, 4), ("HB1-FN", 2, 1), ("HB1-FN", 2, 4)]
     assert RecordingRunner("Y", "torch", []).setting_round(1, 1) is None  # the default: on its own
+
+
+def test_ceiling_warnings_are_printed_apart_from_the_notes():
+    # roofline.ceiling_warnings' lines go into notes (JSON) and stand on their own in the report
+    r = result.BenchmarkResult(machine={}, settings={}, energy={"note": "n/a"})
+    r.notes += ["WARNING: FloppyNet step conv1 at 182.9% of its ceiling float_fma", "a note"]
+    text = report.format_report(r)
+    assert "\nWARNING: FloppyNet step conv1 at 182.9%" in text and "  - a note" in text and "  - WARNING" not in text
