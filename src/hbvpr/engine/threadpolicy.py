@@ -14,9 +14,10 @@ whose first call is not counted, because the first call after a switch pays for 
 spell on one thread the second core is idle and its first split call is slow (measured on this VM:
 ~1.9 ms, then ~0.65 ms, against 0.9 ms on one thread), and after split calls the pool's worker keeps
 spinning at its barrier for a while (libgomp: GOMP_SPINCOUNT, ~300,000 pauses) so a one-thread call
-right after them shares its core's time with that spin when every core is busy. Judged by such a
-call, one thread looked as slow as the split with two spinning processes beside it (Zen 3, 2 cores:
-split 7.6 ms, one thread 3.6 ms, yet the policy kept splitting in 2 of 3 runs). Two split calls in a
+right after them shares its core's time with that spin when every core is busy. That is the likely
+reason (modelled in tests/engine/test_engine_threadpolicy.py, not traced on the machine) why, with
+two spinning processes beside it (Zen 3, 2 cores: split 7.6 ms, one thread 3.6 ms), the policy kept
+splitting in 2 of 3 runs: each one-call probe of one thread came right after a split call. Two split calls in a
 row slower than ``slow_factor`` x the single-thread estimate (or one slower than twice that) switch at
 once; one such call alone is often the shared host's noise. So with a core taken the engine runs at
 one thread's speed except for the rare probe, and with both cores free it splits.
