@@ -5,8 +5,8 @@
 # machine's apt uses) run by qemu-user through binfmt_misc, with a venv of the engine's pins as aarch64
 # wheels (tools/aarch64/requirements.txt). Each run copies src/, tests/ and the reference material
 # (HBVPR_MODELS, HBVPR_GOLDEN, HBVPR_DATA; default ../shared) into the root and runs the golden suite once
-# per build in HBVPR_AARCH64_BUILDS (default: NUMBA_CPU_NAME=cortex-a72, then numba's default build,
-# which under qemu is generic armv8-a), each with its own numba cache kept in the root. Prints pytest's
+# per build in HBVPR_AARCH64_BUILDS (default: NUMBA_CPU_NAME=cortex-a72 and numba's default build, which
+# under qemu is generic armv8-a), side by side, each with its own numba cache kept in the root. Prints pytest's
 # summary line per build; exits non-zero when a build fails. Safe to re-run (a lock, stamps, unmounts on
 # exit). Needs root (debootstrap, chroot, mounts). Emulated wall time is NEVER a speed figure.
 set -euo pipefail
@@ -170,8 +170,11 @@ main() {
   venv
   copy_tree
   in_root python3 -c 'import platform; assert platform.machine() == "aarch64", platform.machine()'
-  local failed=0 build
-  for build in $BUILDS; do run_build "$build" || failed=1; done
+  # the builds run side by side (each is mostly one thread: numba compiling, then a mostly serial suite)
+  local failed=0 build pids=()
+  for build in $BUILDS; do run_build "$build" >"$CACHE/summary-$build.txt" & pids+=($!); done
+  for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
+  for build in $BUILDS; do cat "$CACHE/summary-$build.txt"; done
   return "$failed"
 }
 
