@@ -75,10 +75,12 @@ def test_float_calibration_loops_keep_every_chain_in_registers():
 def test_implausible_ceilings_are_warnings():
     c = {"float_fma": 22.7, "float_mul_add": 44.1, "binary_popcount": 300.0}
     rows = [("FloppyNet", 1, [{"name": "conv1", "fraction": 1.829, "ceiling": "float_fma", "ceiling_gmacs": 22.7},
-                              {"name": "conv3", "fraction": 1.03, "ceiling": "binary_popcount", "ceiling_gmacs": 300.0}]),
+                              {"name": "conv3", "fraction": 1.03, "ceiling": "binary_popcount",
+                               "ceiling_gmacs": 300.0}]),
             ("FloppyNet", 2, [{"name": "conv1", "fraction": 1.6, "ceiling": "float_fma", "ceiling_gmacs": 22.7}])]
     w = ceiling_warnings(c, rows, "avx2")
-    assert len(w) == 2 and "float_fma 22.7" in w[0] and "conv1 at 182.9%" in w[1]  # conv3 within noise; 2 threads not judged
+    # conv3 is within the noise allowance; 2-thread rows are not judged (the ceilings are per thread)
+    assert len(w) == 2 and "float_fma 22.7" in w[0] and "conv1 at 182.9%" in w[1]
     assert ceiling_warnings(c, [], "neon") == []  # no claim about FMA vs mul+add off x86
     assert ceiling_warnings({"float_fma": 48.0, "float_mul_add": 44.0}, rows[1:], "avx2") == []
 

@@ -44,7 +44,8 @@ POPCOUNT_METHODS = ("binary_popcount_lanes", "binary_popcount_bytes", "binary_po
 NOISE = 0.05  # a step may exceed its ceiling by this much (clock and timer noise) before it is a warning
 FMA_ISAS = ("avx512-amx", "avx512", "avx2")  # FMA issues at the rate of a multiply plus an add (2 per cycle)
 
-__all__ = ["FMA_ISAS", "NOISE", "POPCOUNT_METHODS", "calibrate", "ceiling_warnings", "ceilings", "roofline_rows", "step_macs"]
+__all__ = ["FMA_ISAS", "NOISE", "POPCOUNT_METHODS", "calibrate", "ceiling_warnings", "ceilings", "roofline_rows",
+           "step_macs"]
 
 
 @njit(**JIT)
@@ -114,11 +115,12 @@ def calibrate(seconds_each: float = 0.002) -> dict:
     per_lanes = float(int32_chains() * rf.bits)  # binary MACs per step of the int32-lane popcount
     per_block = float(byte_chains() * rf.bits * BYTE_STEPS)  # binary MACs per block of the byte method
     n_float = max(1, int(seconds_each * 1e11 / per_float))  # ~seconds_each at 100 G MAC/s
+    n_mul = max(1, n_float // 2)
     n_lanes = max(1, int(seconds_each * 1e12 / per_lanes))  # ... at 1 T binary MAC/s
     n_block = max(1, int(seconds_each * 1e12 / per_block))
     n_hs = max(1, int(seconds_each * 1e12 / (16 * rf.bits)))
     out = {
-        "float_mul_add": _best_gmacs(lambda: _mul_add_chains(max(1, n_float // 2)), per_float * max(1, n_float // 2)),
+        "float_mul_add": _best_gmacs(lambda: _mul_add_chains(n_mul), per_float * n_mul),
         "float_fma": _best_gmacs(lambda: _fma_chains(n_float), per_float * n_float),
         "binary_popcount_lanes": _best_gmacs(lambda: _popcount_chains(n_lanes), per_lanes * n_lanes),
         "binary_popcount_bytes": _best_gmacs(lambda: _popcount_bytes(n_block), per_block * n_block),

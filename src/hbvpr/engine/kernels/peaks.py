@@ -242,5 +242,5 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
         return int(np.unpackbits(words[: 16 * blocks]).sum())
 
 
-__all__ = ["BYTE_STEPS", "HS_VECTORS", "peak_popcount_hs", "byte_chains", "float_chains", "int32_chains", "peak_chains", "peak_popcount",
-           "peak_popcount_bytes"]
+__all__ = ["BYTE_STEPS", "HS_VECTORS", "byte_chains", "float_chains", "int32_chains", "peak_chains", "peak_popcount",
+           "peak_popcount_bytes", "peak_popcount_hs"]
