@@ -144,10 +144,10 @@ run_build() {
   in_root /usr/bin/env "${cpu[@]}" CI=true PYTHONPATH=/work/hbvpr/src \
     NUMBA_CACHE_DIR=/var/cache/hbvpr/numba-"$build" HBVPR_CACHE=/var/cache/hbvpr/cache \
     HBVPR_MODELS=/work/shared/models HBVPR_GOLDEN=/work/shared/golden HBVPR_DATA=/work/shared/data \
-    sh -c "cd /work/hbvpr && exec python -m pytest -p no:cacheprovider -q -rs $TESTS" >"$log" 2>&1
+    sh -c "cd /work/hbvpr && exec python -m pytest -p no:cacheprovider -o addopts= -q -rs $TESTS" >"$log" 2>&1
   rc=$?
   set -e
-  summary=$(grep -E '[0-9]+ (passed|failed|error|errors|skipped)|no tests ran' "$log" | tail -n1)
+  summary=$(grep -E '[0-9]+ (passed|failed|error|errors|skipped)|no tests ran' "$log" | tail -n1 || true)
   if [ "$rc" = 0 ] && ! grep -q passed <<<"$summary"; then rc=1; fi
   [ "$rc" = 0 ] || tail -n 60 "$log" >&2
   echo "aarch64 (emulated, $build): ${summary:-no summary, see $log} [rc $rc;" \
