@@ -31,7 +31,10 @@ def _small_graph() -> EngineGraph:
 
 
 def _assert_same(a: EngineGraph, b: EngineGraph) -> None:
-    assert (a.name, tuple(a.input_shape), a.metadata) == (b.name, tuple(b.input_shape), b.metadata)
+    """b was written from a: equal, except that the file keeps only the source's name (portable_metadata)."""
+    from hbvpr.formats.hbvpr_file import portable_metadata
+
+    assert (a.name, tuple(a.input_shape), portable_metadata(a.metadata)) == (b.name, tuple(b.input_shape), b.metadata)
     assert len(a.ops) == len(b.ops)
     for x, y in zip(a.ops, b.ops):
         assert (x.kind, x.name, x.stage, x.params) == (y.kind, y.name, y.stage, y.params)
@@ -77,7 +80,9 @@ def test_round_trip_of_authors_model(tmp_path, lce_model_path):
 
     graph = read_tflite(lce_model_path("HB12-FN"))
     path = write_hbvpr(graph, tmp_path / "hb12.hbvpr")
-    _assert_same(graph, read_hbvpr(path))
+    back = read_hbvpr(path)
+    _assert_same(graph, back)
+    assert back.metadata["source"] == "HB12-FN.tflite" and back.metadata["source_sha256"] == graph.metadata["sha256"]
 
 
 def test_layout_is_plain_npz_with_versioned_checksummed_json(written):
