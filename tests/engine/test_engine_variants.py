@@ -30,12 +30,20 @@ def _host_bconv_variants(graph):
     return names
 
 
+def _signed(name, o, k, cin):
+    """A pooled bconv whose multipliers have both signs, +0 and -0 (the AVX2 kernels pool popcounts)."""
+    op = _bconv(name, o, k, cin, random_mb=True)
+    op.arrays["post_multiplier"][:3] = np.array([0.0, -0.0, -1.5], np.float32)
+    op.arrays["post_bias"][:2] = np.array([-0.0, 0.0], np.float32)
+    return op
+
+
 def wide_graph():
     """bconv widths the AVX2 variants block differently: 160 = 128 + 32 channels, 64, 32; partial SAME
     3x3 windows (1-9 cells: groups of 4 padded), a plain stride-2 conv, Cin not a multiple of 32."""
     ops = [Op("conv2d", "conv1", "first", {"stride": [2, 2], "padding": "VALID"},
               {"weights": np.sign(_f(40, 3, 3, 3)).astype(np.float32), "bias": _f(40)}),
-           _pool("pool1"), *_bn("bn2", 40, 0.05), _q("conv2_sign"), _bconv("conv2", 160, 3, 40),
+           _pool("pool1"), *_bn("bn2", 40, 0.05), _q("conv2_sign"), _signed("conv2", 160, 3, 40),
            _pool("pool2", 3, 2, "SAME"), *_bn("bn3", 160, 0.02), _q("conv3_sign"),
            _bconv("conv3", 64, 3, 160, stride=2, random_mb=True, act="RELU"), *_bn("bn4", 64, 0.05), _q("conv4_sign"),
            _bconv("conv4", 32, 1, 64, "VALID", random_mb=True)]
@@ -77,11 +85,14 @@ def test_nibble_words_and_bytes_keep_every_popcount():
     assert np.array_equal(np.bitwise_count(a ^ b).sum(axis=1), want)
     filt = RNG.integers(-2**31, 2**31, (3, 32), dtype=np.int64).astype(np.int32)
     assert split_filter(filt).shape == (6, 32) and np.array_equal(split_filter(filt)[1::2].T, split_nibbles(filt.T)[:, 1::2])
-    fb = nibble_bytes(filt)  # [8T, O]: popcount(x ^ w) = sum over nibbles of TABLES[x nibble, w nibble]
-    x = np.uint32(0x9E3779B9)
-    x_nib = (x >> (4 * np.arange(8, dtype=np.uint32))) & 15
-    got = TABLES[np.tile(x_nib, 3)[:, None], fb].sum(axis=0)
-    assert np.array_equal(got, np.bitwise_count(filt.view(np.uint32) ^ x).sum(axis=0))
+    fb = nibble_bytes(filt, 1)  # [8T, O]: popcount(x ^ w) = sum over nibbles of TABLES[x nibble, w nibble]
+    x = RNG.integers(0, 2**32, 3, dtype=np.uint64).astype(np.uint32)  # one input word per tap
+    xb = x.view(np.uint8)  # the run of 12 bytes: low nibbles first, then high ones (nibble_bytes' order)
+    x_nib = np.concatenate([xb & 15, xb >> 4])
+    got = TABLES[x_nib[:, None], fb].sum(axis=0)
+    assert np.array_equal(got, np.bitwise_count(filt.view(np.uint32) ^ x[:, None]).sum(axis=0))
+    fb3 = nibble_bytes(np.tile(filt, (3, 1)), 3)  # three kernel rows: the same run order per row
+    assert np.array_equal(fb3, np.tile(fb, (3, 1)))
 
 
 def test_default_pick_is_the_best_supported_variant_per_step():
@@ -91,7 +102,7 @@ def test_default_pick_is_the_best_supported_variant_per_step():
     assert kinds["conv2"] == best
     assert kinds["conv1_dw"] == "popc-ge16" and kinds["pool1"] == "generic"
     if build_isa() == "avx2":
-        assert best == "avx2-nibble"
+        assert best == "avx2-table"
     elif build_isa() in ("neon", "generic"):
         assert best == "popcount32"
 

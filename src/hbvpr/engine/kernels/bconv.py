@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .epilogue import finish_row
+from .epilogue import finish_row, transform_q
 from .jit import FLT_LOWEST, JIT, bind, pkernel, popcount
 from .params import EpMode, QMap, out_transform
 
@@ -96,6 +96,32 @@ def _transform_popc(acc, mult, bias, qm, res):
         v = qm.x_lo if v < qm.x_lo else v
         v = qm.x_hi if v > qm.x_hi else v
         res[o] = v * mult[o] + bias[o]
+
+
+@njit(inline="always", **JIT)
+def minmax_quad(acc, first, lo, hi):
+    """lo/hi int32 [O] = per-channel min/max over the 4 rows of acc [4, O] (and their old values unless first).
+
+    The pooled bconv kernels of the AVX2 variants pool popcounts, not floats: the max over a window of
+    T(q) is T(min q) or T(max q) per channel (``params.OutTransform``'s take_min; ``pool_quad_result``).
+    """
+    for o in range(acc.shape[1]):
+        a, b, c, d = np.int32(acc[0, o]), np.int32(acc[1, o]), np.int32(acc[2, o]), np.int32(acc[3, o])
+        top = max(max(a, b), max(c, d))
+        bot = min(min(a, b), min(c, d))
+        if first:
+            hi[o] = top
+            lo[o] = bot
+        else:
+            hi[o] = max(hi[o], top)
+            lo[o] = min(lo[o], bot)
+
+
+@njit(inline="always", **JIT)
+def pool_quad_result(lo, hi, mult, bias, take_min, qm, res):
+    """res[o] = T(lo[o]) where take_min[o] else T(hi[o]): the window's max of the transformed outputs."""
+    for o in range(res.shape[0]):
+        res[o] = transform_q(mult, bias, qm, o, lo[o] if take_min[o] else hi[o])
 
 
 @pkernel

@@ -13,9 +13,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .bconv import _transform_popc
+from .bconv import _transform_popc, minmax_quad, pool_quad_result
 from .epilogue import finish_row
-from .jit import FLT_LOWEST, JIT, bind, pkernel
+from .jit import JIT, bind, pkernel
 from .params import EpMode, QMap, out_transform
 from .popcount_avx2 import LO_MASK, nibble_popc, split_filter
 
@@ -78,7 +78,7 @@ def bconv_pool_nib(xpad, geom, filt_nib, tr, pool, ep):
     n_img = xpad.shape[0]
     n_words, o_ch = filt_nib.shape
     fh, fw = pool.fh, pool.fw
-    mult, bias, _, (x_lo, x_hi, q_scale, q_offset) = tr
+    mult, bias, take_min, (x_lo, x_hi, q_scale, q_offset) = tr
     scale, shift, out, dst, (do_mul, do_add, do_quant, dst_top, dst_left) = ep
     for t in prange(n_img * pool.oh):
         n = t // pool.oh
@@ -87,14 +87,11 @@ def bconv_pool_nib(xpad, geom, filt_nib, tr, pool, ep):
         mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)
         patch = np.empty((PIX, n_words), np.int32)
         acc = np.empty((PIX, o_ch), np.int32)
-        val = np.empty(o_ch, np.float32)
+        lohi = np.empty((2, o_ch), np.int32)
         res_row = np.empty((pool.ow, o_ch), np.float32)
         ys = np.empty(fh * fw + PIX, np.int64)
         xs = np.empty(fh * fw + PIX, np.int64)
         for px in range(pool.ow):
-            res = res_row[px]
-            for o in range(o_ch):
-                res[o] = FLT_LOWEST
             n_cells = 0  # the window's conv pixels inside the conv output
             for fy in range(fh):
                 cy = py * pool.sh + fy - pool.pad_top
@@ -110,11 +107,8 @@ def bconv_pool_nib(xpad, geom, filt_nib, tr, pool, ep):
                     xs[k] = xs[g]
                 _gather_nibbles(xpad, n, ys[g:g + PIX], xs[g:g + PIX], geom.kh, geom.kw, patch)
                 _popc_quad(patch, filt_nib, acc)
-                for k in range(PIX):
-                    _transform_popc(acc[k], mult, bias, qm, val)
-                    for o in range(o_ch):
-                        v = val[o]
-                        res[o] = v if res[o] < v else res[o]
+                minmax_quad(acc, g == 0, lohi[0], lohi[1])
+            pool_quad_result(lohi[0], lohi[1], mult, bias, take_min, qm, res_row[px])
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
 
 

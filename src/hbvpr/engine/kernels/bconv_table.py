@@ -2,10 +2,11 @@
 
 Same inputs, outputs and results as ``bconv.bconv`` / ``bconv.bconv_pool`` except the filter: filt_b
 uint8 [8T, O], one filter nibble per channel and byte (``popcount_avx2.nibble_bytes``). Each output
-pixel's patch is gathered once as 8T table offsets (32 x each input nibble), so every 32 channels of
-one nibble cost one ``vpshufb`` and one byte add (the ``avx2-nibble`` kernels also XOR). Register block:
-2 pixels x 128 channels (8 byte accumulators, 4 filter vectors, 2 tables), then 32 channels at a time
-for the rest. popc[o] = sum over taps of popcount(x XOR w); integer sums, exact in any order. O must be
+pixel's patch is gathered once as its 8T nibbles (uint8; each picks a row of ``TABLES``), so every 32
+channels of one nibble cost one ``vpshufb`` and one byte add (the ``avx2-nibble`` kernels also XOR). Register block:
+4 pixels x 64 channels (8 byte accumulators, 2 filter vectors, 4 tables: 64 filter bytes per 8
+lookups, as avx2-nibble; 2 x 128 channels read twice as many, from L2), then 32 channels at a time for
+the rest. popc[o] = sum over taps of popcount(x XOR w); integer sums, exact in any order. O must be
 a multiple of 32 and 32T < 65536 (16-bit sums; ``variants.py`` checks both).
 """
 
@@ -14,44 +15,47 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .bconv import _transform_popc
+from .bconv import _transform_popc, minmax_quad, pool_quad_result
 from .epilogue import finish_row
-from .jit import FLT_LOWEST, JIT, bind, pkernel
+from .jit import JIT, bind, pkernel
 from .params import EpMode, QMap, out_transform
 from .popcount_avx2 import TABLES, nibble_bytes, table_popc
 
-PIX = 4  # pixels gathered per call (two register blocks of 2)
-WIDE_CH = 128  # channels of the main register block
+PIX = 4  # pixels per register block
+WIDE_CH = 64  # channels of the main register block
 
 
 @njit(**JIT)
-def _gather_offsets(xpad, n, ys, xs, kh, kw, offs):
-    """offs[k, 8t + b] = 32 * nibble b of tap word t of the patch at input corner (ys[k], xs[k]), k < 4."""
+def _gather_nibbles(xpad, n, ys, xs, kh, kw, nibs):
+    """nibs[k] = the input nibbles of the patch at input corner (ys[k], xs[k]), k < 4, in ``nibble_bytes`` order.
+
+    Per kernel row r, its run of R bytes (contiguous in xpad): nibs[k, 2Rr + i] = byte i & 15,
+    nibs[k, 2Rr + R + i] = byte i >> 4.
+    """
     wp, words = xpad.shape[2], xpad.shape[3]
-    run = kw * words  # one kernel row of the patch: contiguous in xpad
-    img = xpad[n].reshape(xpad.shape[1] * wp * words)
+    run = 4 * kw * words
+    img = xpad[n].reshape(xpad.shape[1] * wp * words).view(np.uint8)
     for k in range(PIX):
-        row = offs[k]
+        row = nibs[k]
         for ky in range(kh):
-            src = np.uint64(((ys[k] + ky) * wp + xs[k]) * words)  # >= 0: no wraparound checks
-            dst = np.uint64(8 * ky * run)
-            for j in range(np.uint64(run)):
-                w = np.uint32(img[src + j])
-                for b in range(8):
-                    row[dst + 8 * j + b] = np.int32(((w >> np.uint32(4 * b)) & np.uint32(15)) << np.uint32(5))
+            src = np.uint64(4 * ((ys[k] + ky) * wp + xs[k]) * words)  # >= 0: no wraparound checks
+            dst = np.uint64(2 * ky * run)
+            for i in range(np.uint64(run)):
+                row[dst + i] = img[src + i] & np.uint8(15)
+            for i in range(np.uint64(run)):
+                row[dst + np.uint64(run) + i] = img[src + i] >> np.uint8(4)
 
 
 @njit(**JIT)
-def _popc_quad(offs, tables, filt_b, acc):
+def _popc_quad(nibs, tables, filt_b, acc):
     """acc uint16 [4, O] = popcounts of the 4 gathered patches against every channel."""
     o_ch = filt_b.shape[1]
     c0 = 0
     while c0 + WIDE_CH <= o_ch:
-        table_popc(offs, 0, tables, filt_b, c0, acc, 0, 2, 4)
-        table_popc(offs, 2, tables, filt_b, c0, acc, 2, 2, 4)
+        table_popc(nibs, 0, tables, filt_b, c0, acc, 0, PIX, 2)  # 2 vectors: WIDE_CH
         c0 += WIDE_CH
     while c0 < o_ch:
-        table_popc(offs, 0, tables, filt_b, c0, acc, 0, 4, 1)
+        table_popc(nibs, 0, tables, filt_b, c0, acc, 0, PIX, 1)
         c0 += 32
 
 
@@ -65,7 +69,7 @@ def bconv_tab(xpad, geom, tables, filt_b, tr, out):
         n = t // oh
         oy = t % oh
         qm = QMap(x_lo, x_hi, q_scale, q_offset)  # (numba's parfors: no nested tuple args)
-        offs = np.empty((PIX, n_steps), np.int32)
+        nibs = np.empty((PIX, n_steps), np.uint8)
         acc = np.empty((PIX, o_ch), np.uint16)
         ys = np.empty(PIX, np.int64)
         xs = np.empty(PIX, np.int64)
@@ -73,8 +77,8 @@ def bconv_tab(xpad, geom, tables, filt_b, tr, out):
             for k in range(PIX):
                 ys[k] = oy * geom.stride_h
                 xs[k] = min(ox0 + k, ow - 1) * geom.stride_w  # the row's last block repeats its last pixel
-            _gather_offsets(xpad, n, ys, xs, geom.kh, geom.kw, offs)
-            _popc_quad(offs, tables, filt_b, acc)
+            _gather_nibbles(xpad, n, ys, xs, geom.kh, geom.kw, nibs)
+            _popc_quad(nibs, tables, filt_b, acc)
             for k in range(min(PIX, ow - ox0)):
                 _transform_popc(acc[k], mult, bias, qm, out[n, oy, ox0 + k])
 
@@ -85,23 +89,20 @@ def bconv_pool_tab(xpad, geom, tables, filt_b, tr, pool, ep):
     n_img = xpad.shape[0]
     n_steps, o_ch = filt_b.shape
     fh, fw = pool.fh, pool.fw
-    mult, bias, _, (x_lo, x_hi, q_scale, q_offset) = tr
+    mult, bias, take_min, (x_lo, x_hi, q_scale, q_offset) = tr
     scale, shift, out, dst, (do_mul, do_add, do_quant, dst_top, dst_left) = ep
     for t in prange(n_img * pool.oh):
         n = t // pool.oh
         py = t % pool.oh
         qm = QMap(x_lo, x_hi, q_scale, q_offset)
         mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)
-        offs = np.empty((PIX, n_steps), np.int32)
+        nibs = np.empty((PIX, n_steps), np.uint8)
         acc = np.empty((PIX, o_ch), np.uint16)
-        val = np.empty(o_ch, np.float32)
+        lohi = np.empty((2, o_ch), np.int32)
         res_row = np.empty((pool.ow, o_ch), np.float32)
         ys = np.empty(fh * fw + PIX, np.int64)
         xs = np.empty(fh * fw + PIX, np.int64)
         for px in range(pool.ow):
-            res = res_row[px]
-            for o in range(o_ch):
-                res[o] = FLT_LOWEST
             n_cells = 0  # the window's conv pixels inside the conv output
             for fy in range(fh):
                 cy = py * pool.sh + fy - pool.pad_top
@@ -115,20 +116,17 @@ def bconv_pool_tab(xpad, geom, tables, filt_b, tr, pool, ep):
                 for k in range(n_cells, g + PIX):  # pad the last group with copies of its first pixel
                     ys[k] = ys[g]
                     xs[k] = xs[g]
-                _gather_offsets(xpad, n, ys[g:g + PIX], xs[g:g + PIX], geom.kh, geom.kw, offs)
-                _popc_quad(offs, tables, filt_b, acc)
-                for k in range(PIX):
-                    _transform_popc(acc[k], mult, bias, qm, val)
-                    for o in range(o_ch):
-                        v = val[o]
-                        res[o] = v if res[o] < v else res[o]
+                _gather_nibbles(xpad, n, ys[g:g + PIX], xs[g:g + PIX], geom.kh, geom.kw, nibs)
+                _popc_quad(nibs, tables, filt_b, acc)
+                minmax_quad(acc, g == 0, lohi[0], lohi[1])
+            pool_quad_result(lohi[0], lohi[1], mult, bias, take_min, qm, res_row[px])
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
 
 
 def build(k, job):
     """Return the run() of a ``variants.BConvJob`` on the table-lookup kernels (kernel set k)."""
     tr = out_transform(*job.transform)
-    filt_b = nibble_bytes(job.filt)
+    filt_b = nibble_bytes(job.filt, job.geom.kh)
     if job.pool is None:
         return bind(k.bconv_tab, job.x, job.geom, TABLES, filt_b, tr, job.out)
     return bind(k.bconv_pool_tab, job.x, job.geom, TABLES, filt_b, tr, job.pool, job.ep)

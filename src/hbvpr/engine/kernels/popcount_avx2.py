@@ -60,11 +60,17 @@ def split_filter(filt: np.ndarray) -> np.ndarray:
 TABLES = np.array([[bin(x ^ (i & 15)).count("1") for i in range(32)] for x in range(16)], np.uint8)
 
 
-def nibble_bytes(filt: np.ndarray) -> np.ndarray:
-    """Return uint8 [8T, O] of a tap-major filter int32 [T, O]: row 8t + b holds nibble b ((w >> 4b) & 15) of tap t."""
-    u = np.ascontiguousarray(filt).view(np.uint32)
-    shifts = (4 * np.arange(8, dtype=np.uint32))[None, :, None]
-    return np.ascontiguousarray(((u[:, None, :] >> shifts) & 15).astype(np.uint8).reshape(8 * u.shape[0], u.shape[1]))
+def nibble_bytes(filt: np.ndarray, kh: int) -> np.ndarray:
+    """Return uint8 [8T, O], the filter nibbles of a tap-major filter int32 [T, O] (T = kh runs of R/4 words).
+
+    Per kernel row r (its R = 4T/kh bytes, little-endian words in tap order): rows 2Rr + i hold the low
+    nibble of byte i, rows 2Rr + R + i its high nibble (the order ``bconv_table`` gathers the input in).
+    """
+    u8 = np.ascontiguousarray(filt).view(np.uint32)
+    n_taps, o_ch = u8.shape
+    b = ((u8[:, :, None] >> (8 * np.arange(4, dtype=np.uint32))) & 255).astype(np.uint8)  # [T, O, 4]
+    b = b.transpose(0, 2, 1).reshape(kh, 4 * n_taps // kh, o_ch)  # [kh, R, O]: byte i of the row's run
+    return np.ascontiguousarray(np.concatenate([b & 15, b >> 4], axis=1).reshape(8 * n_taps, o_ch))
 
 
 def _is_i32_2d(t) -> bool:
@@ -152,22 +158,22 @@ def _is_2d(t, dtype) -> bool:
 
 
 @intrinsic
-def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
+def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
     """Set acc[arow0 + p, c0 + 32v + l] to the sum over nibble steps j of popcount(x_j ^ filt_b[j, c0 + 32v + l]).
 
-    x_j, a pixel's j-th input nibble, arrives as offs[prow0 + p, j] = 32 * x_j: the byte offset of row x_j
-    of tables uint8 [16, 32] (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that
-    row by 32 filter nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in
-    the choice of table). offs int32 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
+    x_j = nibs[prow0 + p, j], a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
+    (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that row by 32 filter
+    nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in the choice of
+    table). nibs uint8 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
     p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
     acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
-    if None in (n_pix, n_vec) or not (_is_2d(offs, types.int32) and _is_2d(tables, types.uint8)
+    if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint8) and _is_2d(tables, types.uint8)
                                       and _is_2d(filt_b, types.uint8) and _is_2d(acc, types.uint16)):
         return None
     i64 = types.int64
-    sig = types.none(offs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
+    sig = types.none(nibs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
     v16 = ir.VectorType(ir.IntType(16), 32)
 
     def codegen(context, builder, signature, args):
@@ -200,7 +206,8 @@ def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
                                                    _VB.as_pointer()), align=1) for v in range(n_vec)]
                 out = []
                 for p in range(n_pix):
-                    off = builder.sext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
+                    nib = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
+                    off = builder.shl(nib, const(5))
                     tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
                     out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]])) for v in range(n_vec)]
                 return out
@@ -224,11 +231,11 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = patch[prow0 + p].view(np.uint32)[:, None] ^ filt[:, ch].view(np.uint32)
             acc[arow0 + p, ch] = [sum(bin(int(v)).count("1") for v in col) for col in x.T]
 
-    def table_popc(offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
+    def table_popc(nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
         for p in range(pix):
-            x = (offs[prow0 + p] // 32)[:, None]  # [J, 1] the input nibbles
+            x = nibs[prow0 + p].astype(np.int64)[:, None]  # [J, 1] the input nibbles
             acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
 
 __all__ = ["CHUNK", "LO_MASK", "TABLES", "nibble_popc", "nibble_bytes", "split_filter",

@@ -14,12 +14,12 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
   ``amx.amx_supports``, and only when the plan allows AMX (``use_amx``);
 - ``vpopcntd`` (20): the 32-bit-lane popcount kernels (``bconv.py``) on builds with AVX-512
   VPOPCNTDQ, where LLVM's ctpop is one instruction per 16 lanes;
-- ``avx2-nibble`` (10): nibble-table lookups into byte accumulators (``bconv_avx2.py``,
-  ``popcount_avx2.py``); x86 builds with AVX2 (avx2 and the avx512 ones), O a multiple of 16;
-- ``avx2-table`` (5): the XOR folded into the choice of table, one ``vpshufb`` + one add per 32
-  channels of a nibble (``bconv_table.py``); O a multiple of 32, 32*T < 65536. Fewer instructions than
-  avx2-nibble but the same number of ``vpshufb`` and a 4x larger patch gather: slower on the Zen 3
-  it was measured on, so below it;
+- ``avx2-table`` (15): the XOR folded into the choice of ``vpshufb`` table, one lookup + one byte add
+  per 32 channels of an input nibble (``bconv_table.py``, ``popcount_avx2.table_popc``); x86 builds
+  with AVX2 (avx2 and the avx512 ones), O a multiple of 32, 32*T < 65536 (16-bit sums);
+- ``avx2-nibble`` (10): nibble words XORed, looked up and added into byte accumulators
+  (``bconv_avx2.py``, ``popcount_avx2.nibble_popc``); the same builds, O a multiple of 16. One
+  instruction more per lookup than avx2-table: measured 3-10% slower on Zen 3 (conv2 of HB12-FN);
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
 Ops with one implementation: first_stage ``popc-ge16``, depthwise and conv2d ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
@@ -156,8 +156,8 @@ def _table_ok(job, isa: str) -> bool:
 
 register(Variant("bconv2d", "amx", 30, _amx_ok, amx_step.build))
 register(Variant("bconv2d", "vpopcntd", 20, lambda job, isa: has_vpopcntdq(), bconv.build))
+register(Variant("bconv2d", "avx2-table", 15, _table_ok, bconv_table.build))
 register(Variant("bconv2d", "avx2-nibble", 10, _nibble_ok, bconv_avx2.build))
-register(Variant("bconv2d", "avx2-table", 5, _table_ok, bconv_table.build))
 register(Variant("bconv2d", "popcount32", 0, _always, bconv.build))
 register(Variant("first_stage", "popc-ge16", 0, _always, None))
 register(Variant("depthwise", "simd-regs", 0, _always, None))
