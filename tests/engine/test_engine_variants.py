@@ -98,13 +98,15 @@ def test_nibble_words_and_bytes_keep_every_popcount():
 def test_default_pick_is_the_best_supported_variant_per_step():
     plan = Plan(hb_wide(), 1)
     kinds = {s.name.split("+")[0]: s.variant for s in plan.steps}
-    best = variants.supported("bconv2d", _job_of(plan, "conv2"))[0].name
+    isa = build_isa()
+    best = next(v.name for v in variants.supported("bconv2d", _job_of(plan, "conv2"))
+                if v.preferred is None or isa in v.preferred)
     assert kinds["conv2"] == best
     assert kinds["conv1_dw"] == "popc-ge16" and kinds["pool1"] == "generic"
-    if build_isa() == "avx2":
+    if isa == "avx2":
         assert best == "avx2-table"
-    elif build_isa() in ("neon", "generic"):
-        assert best == "popcount32"
+    elif isa in ("neon", "generic", "avx512"):  # AVX-512 builds keep vpopcntd / popcount32 by default
+        assert best in ("popcount32", "vpopcntd")
 
 
 def _job_of(plan, name):

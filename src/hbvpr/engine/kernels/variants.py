@@ -1,10 +1,12 @@
 """The kernel-variant registry (the shape of LCE's ``KernelType`` registrations): per op, named kernels.
 
 Each op the plan builds (``OPS``) has named implementations, each a ``Variant(op, name, priority,
-supports, build)``: ``supports(job, isa)`` says whether it can run this step on this build
+supports, build, preferred)``: ``supports(job, isa)`` says whether it can run this step on this build
 (``isa.build_isa()``: avx512-amx | avx512 | avx2 | neon | generic), ``priority`` orders the supported
 ones (highest wins), ``build(kernels, job)`` returns the step's run() (None: the op has one
-implementation and the runner builds it). The plan picks per step at build time (``choose``); a
+implementation and the runner builds it), ``preferred`` the builds on which the default pick may be
+this variant (None: every build; the AVX2 kernels also run on AVX-512 builds, when forced or tested,
+but the AVX-512 builds keep their own kernels by default). The plan picks per step at build time (``choose``); a
 forced choice (``EngineModel(..., kernels={"bconv2d": "avx2-nibble"})`` or the environment variable
 ``HBVPR_KERNELS=bconv2d:avx2-nibble,...``) replaces the pick and raises ``HbvprError`` when the name is
 unknown or the variant does not support a step.
@@ -14,10 +16,10 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
   ``amx.amx_supports``, and only when the plan allows AMX (``use_amx``);
 - ``vpopcntd`` (20): the 32-bit-lane popcount kernels (``bconv.py``) on builds with AVX-512
   VPOPCNTDQ, where LLVM's ctpop is one instruction per 16 lanes;
-- ``avx2-table`` (15): the XOR folded into the choice of ``vpshufb`` table, one lookup + one byte add
+- ``avx2-table`` (15, picked by default on avx2 builds only): the XOR folded into the choice of ``vpshufb`` table, one lookup + one byte add
   per 32 channels of an input nibble (``bconv_table.py``, ``popcount_avx2.table_popc``); x86 builds
   with AVX2 (avx2 and the avx512 ones), O a multiple of 32, 32*T < 65536 (16-bit sums);
-- ``avx2-nibble`` (10): nibble words XORed, looked up and added into byte accumulators
+- ``avx2-nibble`` (10, likewise): nibble words XORed, looked up and added into byte accumulators
   (``bconv_avx2.py``, ``popcount_avx2.nibble_popc``); the same builds, O a multiple of 16. One
   instruction more per lookup than avx2-table: measured 3-10% slower on Zen 3 (conv2 of HB12-FN);
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
@@ -71,6 +73,7 @@ class Variant(NamedTuple):
     priority: int
     supports: Callable[[object, str], bool]
     build: Callable | None
+    preferred: tuple | None = None
 
 
 _REGISTRY: dict[str, list[Variant]] = {op: [] for op in OPS}
@@ -133,7 +136,7 @@ def choose(op: str, job=None, forced: dict | None = None, step: str = "") -> Var
             raise HbvprError(f"{op} kernel variant {name!r} does not support step {step or op} on this "
                              f"{isa} build (supported: {', '.join(s.name for s in supported(op, job, isa))})")
         return v
-    return supported(op, job, isa)[0]
+    return next(v for v in supported(op, job, isa) if v.preferred is None or isa in v.preferred)
 
 
 def _always(job, isa: str) -> bool:
@@ -156,8 +159,8 @@ def _table_ok(job, isa: str) -> bool:
 
 register(Variant("bconv2d", "amx", 30, _amx_ok, amx_step.build))
 register(Variant("bconv2d", "vpopcntd", 20, lambda job, isa: has_vpopcntdq(), bconv.build))
-register(Variant("bconv2d", "avx2-table", 15, _table_ok, bconv_table.build))
-register(Variant("bconv2d", "avx2-nibble", 10, _nibble_ok, bconv_avx2.build))
+register(Variant("bconv2d", "avx2-table", 15, _table_ok, bconv_table.build, ("avx2",)))
+register(Variant("bconv2d", "avx2-nibble", 10, _nibble_ok, bconv_avx2.build, ("avx2",)))
 register(Variant("bconv2d", "popcount32", 0, _always, bconv.build))
 register(Variant("first_stage", "popc-ge16", 0, _always, None))
 register(Variant("depthwise", "simd-regs", 0, _always, None))
