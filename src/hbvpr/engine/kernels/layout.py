@@ -44,7 +44,7 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
     16 columns of the stride-4 phase split of an RGB row (64 pixels, 192 floats) in registers: 12 loads,
     a stride-3 then a stride-4 de-interleave by two-source shuffles (LLVM IR shufflevector), 12 stores.
     Only pixels p < n_px (<= 64) are read and only the cells they fill (4j + rx < n_px) are written
-    (masked loads and stores: the row's last block). Each stream's next 16 cells are prefetched for
+    (masked loads and stores for the row's last block; whole blocks use plain ones). Each stream's next 16 cells are prefetched for
     writing (the 12 scattered store streams wait on their cache lines: the stores, not the shuffles,
     bound this split). float32 C arrays; the caller keeps every index in
     range (no bounds checks run inside).
@@ -75,31 +75,46 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
                          ir.Constant(_MASK16, ir.Undefined), [0] * 16)
         n_fl = builder.mul(splat, ir.Constant(_MASK16, [3] * 16))
         zero = ir.Constant(_VF16, [0.0] * 16)
-        v = []
-        for k in range(12):
-            mask = builder.icmp_signed("<", ir.Constant(_MASK16, [16 * k + l for l in range(16)]), n_fl)
-            ptr = builder.bitcast(builder.gep(s_ptr, [ir.Constant(i64, 16 * k)]), vptr)
-            v.append(builder.call(m_load, [ptr, ir.Constant(ir.IntType(32), 4), mask, zero]))
-        chan = {}  # (g, ch): channel ch of pixels 16g .. 16g+15
-        for g in range(4):
-            a, b, c = v[3 * g], v[3 * g + 1], v[3 * g + 2]
+
+        def emit(masked):
+            v = []
+            for k in range(12):
+                ptr = builder.bitcast(builder.gep(s_ptr, [ir.Constant(i64, 16 * k)]), vptr)
+                if masked:
+                    mask = builder.icmp_signed("<", ir.Constant(_MASK16, [16 * k + l for l in range(16)]), n_fl)
+                    v.append(builder.call(m_load, [ptr, ir.Constant(ir.IntType(32), 4), mask, zero]))
+                else:
+                    v.append(builder.load(ptr, align=4))
+            chan = {}  # (g, ch): channel ch of pixels 16g .. 16g+15
+            for g in range(4):
+                a, b, c = v[3 * g], v[3 * g + 1], v[3 * g + 2]
+                for ch in range(3):
+                    idx = [3 * p + ch for p in range(16)]
+                    t = _shuffle(builder, a, b, [i if i < 32 else 0 for i in idx])
+                    chan[g, ch] = _shuffle(builder, t, c, [p if idx[p] < 32 else idx[p] - 16 for p in range(16)])
             for ch in range(3):
-                idx = [3 * p + ch for p in range(16)]
-                t = _shuffle(builder, a, b, [i if i < 32 else 0 for i in idx])
-                chan[g, ch] = _shuffle(builder, t, c, [p if idx[p] < 32 else idx[p] - 16 for p in range(16)])
-        for ch in range(3):
-            for rx in range(4):
-                half = [4 * j + rx for j in range(8)] + [0] * 8
-                lo = _shuffle(builder, chan[0, ch], chan[1, ch], half)
-                hi = _shuffle(builder, chan[2, ch], chan[3, ch], half)
-                row = _shuffle(builder, lo, hi, list(range(8)) + [16 + i for i in range(8)])
-                off = builder.add(builder.mul(_i64(builder, chs), ir.Constant(i64, ch)),
-                                  builder.mul(_i64(builder, rxs), ir.Constant(i64, rx)))
-                mask = builder.icmp_signed("<", ir.Constant(_MASK16, [4 * j + rx for j in range(16)]), splat)
-                ahead = builder.bitcast(builder.gep(d_ptr, [builder.add(off, ir.Constant(i64, 16))]), i8p)
-                builder.call(prefetch, [ahead, one, three, one])  # for writing: the next block's cells
-                ptr = builder.bitcast(builder.gep(d_ptr, [off]), vptr)
-                builder.call(m_store, [row, ptr, ir.Constant(ir.IntType(32), 4), mask])
+                for rx in range(4):
+                    half = [4 * j + rx for j in range(8)] + [0] * 8
+                    lo = _shuffle(builder, chan[0, ch], chan[1, ch], half)
+                    hi = _shuffle(builder, chan[2, ch], chan[3, ch], half)
+                    row = _shuffle(builder, lo, hi, list(range(8)) + [16 + i for i in range(8)])
+                    off = builder.add(builder.mul(_i64(builder, chs), ir.Constant(i64, ch)),
+                                      builder.mul(_i64(builder, rxs), ir.Constant(i64, rx)))
+                    ahead = builder.bitcast(builder.gep(d_ptr, [builder.add(off, ir.Constant(i64, 16))]), i8p)
+                    builder.call(prefetch, [ahead, one, three, one])  # for writing: the next block's cells
+                    ptr = builder.bitcast(builder.gep(d_ptr, [off]), vptr)
+                    if masked:
+                        mask = builder.icmp_signed("<", ir.Constant(_MASK16, [4 * j + rx for j in range(16)]), splat)
+                        builder.call(m_store, [row, ptr, ir.Constant(ir.IntType(32), 4), mask])
+                    else:
+                        builder.store(row, ptr, align=4)
+
+        full = builder.icmp_signed("==", n32, ir.Constant(ir.IntType(32), 64))
+        with builder.if_else(full) as (whole, part):  # whole blocks: plain loads and stores (AVX2 masked
+            with whole:                               # stores are slow on AMD cores); the last: masked
+                emit(False)
+            with part:
+                emit(True)
         return context.get_dummy_value()
 
     return sig, codegen
