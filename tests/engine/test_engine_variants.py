@@ -146,3 +146,17 @@ def test_registry_rejects_duplicates_and_lists_every_op():
         variants.register(variants.Variant("bconv2d", "popcount32", 1, lambda job, isa: True, None))
     prios = [v.priority for v in variants.variants("bconv2d")]
     assert prios == sorted(prios, reverse=True)
+
+
+@pytest.mark.skipif(build_isa() not in ("avx2", "avx512", "avx512-amx"), reason="x86 AVX2 intrinsics")
+def test_peak_table_popc_is_the_lookup_chain_it_claims():
+    import time
+
+    from hbvpr.engine.kernels.popcount_avx2 import peak_table_popc_reference, run_peak_table_popc
+
+    for reps in (0, 1, 7, 300):
+        assert run_peak_table_popc(reps) == peak_table_popc_reference(reps)
+    # register-only: a step costs a few cycles, never a memory access (loose: no timing ratio asserted)
+    t0 = time.perf_counter()
+    run_peak_table_popc(1_000_000)
+    assert time.perf_counter() - t0 < 5.0

@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import numpy as np
 from llvmlite import ir
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
+from .jit import JIT
 from .simd import _counted_loop
 
 LO_MASK = 0x0F0F0F0F
@@ -222,6 +223,66 @@ def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
 
     return sig, codegen
 
+
+PEAK_CHAINS = 8  # byte accumulators of ``peak_table_popc`` (and of the avx2-table register block)
+PEAK_MACS_PER_REP = PEAK_CHAINS * 32 * 4  # 8 lookups of 32 nibbles (4 binary MACs each) per step
+
+
+def _peak_init(k: int) -> list:
+    return [(17 * k + 5 * i) & 0x7F for i in range(32)]
+
+
+@intrinsic
+def peak_table_popc(typingctx, reps):
+    """Run ``PEAK_CHAINS`` byte accumulators a_k += vpshufb(T_(k%4), a_(k+1)%8) for reps steps in registers.
+
+    The avx2-table kernels' instruction mix (one lookup and one byte add per 32 nibbles, nothing to
+    hoist: each lookup indexes by another accumulator), for the binary ceiling of an AVX2 build:
+    ``PEAK_MACS_PER_REP`` binary MACs per step. Returns the first lane of the accumulators' sum (int64).
+    T_j = ``TABLES`` row 4j + 1.
+    """
+    if not isinstance(reps, types.Integer):
+        return None
+    sig = types.int64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
+                                                "llvm.x86.avx2.pshuf.b")
+        tabs = [ir.Constant(_VB, [int(v) for v in TABLES[4 * j + 1]]) for j in range(4)]
+        init = [ir.Constant(_VB, _peak_init(k)) for k in range(PEAK_CHAINS)]
+
+        def step(i, cur):
+            n = len(cur)
+            return [builder.add(cur[k], builder.call(pshufb, [tabs[k % 4], cur[(k + 1) % n]])) for k in range(n)]
+
+        finals = _counted_loop(builder, args[0], init, step, "peak_table_popc")
+        total = finals[0]
+        for f in finals[1:]:
+            total = builder.add(total, f)
+        return builder.zext(builder.extract_element(total, ir.Constant(_I32, 0)), _I64)
+
+    return sig, codegen
+
+
+@njit(**JIT)
+def run_peak_table_popc(reps):
+    """Call ``peak_table_popc(reps)`` (intrinsics run only inside compiled code)."""
+    return peak_table_popc(reps)
+
+
+def peak_table_popc_reference(reps: int) -> int:
+    """``peak_table_popc`` in numpy (vpshufb: byte i -> 0 if idx bit 7, else T[16*(i >= 16) + idx & 15])."""
+    acc = [np.array(_peak_init(k), np.uint8) for k in range(PEAK_CHAINS)]
+    lane = np.arange(32) >= 16
+    for _ in range(reps):
+        looked = []
+        for k in range(PEAK_CHAINS):
+            idx = acc[(k + 1) % PEAK_CHAINS]
+            t = TABLES[4 * (k % 4) + 1][16 * lane + (idx & 15)]
+            looked.append(np.where(idx & 0x80, 0, t).astype(np.uint8))
+        acc = [(a + b).astype(np.uint8) for a, b in zip(acc, looked)]
+    return int(sum(a.astype(np.int64) for a in acc)[0] & 0xFF)
+
 if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISABLE_JIT=1)
 
     def nibble_popc(patch, prow0, filt, c0, acc, arow0, pix, vecs):  # noqa: F811
@@ -231,6 +292,10 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = patch[prow0 + p].view(np.uint32)[:, None] ^ filt[:, ch].view(np.uint32)
             acc[arow0 + p, ch] = [sum(bin(int(v)).count("1") for v in col) for col in x.T]
 
+    def peak_table_popc(reps):  # noqa: F811
+        """Python twin of ``peak_table_popc`` (only for coverage, not a ceiling)."""
+        return peak_table_popc_reference(reps)
+
     def table_popc(nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
@@ -238,5 +303,5 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = nibs[prow0 + p].astype(np.int64)[:, None]  # [J, 1] the input nibbles
             acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "TABLES", "nibble_popc", "nibble_bytes", "split_filter",
-           "split_nibbles", "table_popc"]
+__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "nibble_popc", "nibble_bytes",
+           "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_popc"]
