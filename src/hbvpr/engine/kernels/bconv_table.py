@@ -27,10 +27,10 @@ WIDE_CH = 64  # channels of the main register block
 
 @njit(**JIT)
 def _gather_nibbles(xpad, n, ys, xs, kh, kw, nibs):
-    """nibs[k] = the input nibbles of the patch at input corner (ys[k], xs[k]), k < 4, in ``nibble_bytes`` order.
+    """nibs[k] = 32 x the input nibbles of the patch at input corner (ys[k], xs[k]), k < 4 (``nibble_bytes`` order).
 
-    Per kernel row r, its run of R bytes (contiguous in xpad): nibs[k, 2Rr + i] = byte i & 15,
-    nibs[k, 2Rr + R + i] = byte i >> 4.
+    Per kernel row r, its run of R bytes (contiguous in xpad): nibs[k, 2Rr + i] = 32 * (byte i & 15),
+    nibs[k, 2Rr + R + i] = 32 * (byte i >> 4): the byte offsets of their ``TABLES`` rows.
     """
     wp, words = xpad.shape[2], xpad.shape[3]
     run = 4 * kw * words
@@ -41,9 +41,9 @@ def _gather_nibbles(xpad, n, ys, xs, kh, kw, nibs):
             src = np.uint64(4 * ((ys[k] + ky) * wp + xs[k]) * words)  # >= 0: no wraparound checks
             dst = np.uint64(2 * ky * run)
             for i in range(np.uint64(run)):
-                row[dst + i] = img[src + i] & np.uint8(15)
+                row[dst + i] = np.uint16(img[src + i] & np.uint8(15)) << np.uint16(5)
             for i in range(np.uint64(run)):
-                row[dst + np.uint64(run) + i] = img[src + i] >> np.uint8(4)
+                row[dst + np.uint64(run) + i] = np.uint16(img[src + i] >> np.uint8(4)) << np.uint16(5)
 
 
 @njit(**JIT)
@@ -69,7 +69,7 @@ def bconv_tab(xpad, geom, tables, filt_b, tr, out):
         n = t // oh
         oy = t % oh
         qm = QMap(x_lo, x_hi, q_scale, q_offset)  # (numba's parfors: no nested tuple args)
-        nibs = np.empty((PIX, n_steps), np.uint8)
+        nibs = np.empty((PIX, n_steps), np.uint16)
         acc = np.empty((PIX, o_ch), np.uint16)
         ys = np.empty(PIX, np.int64)
         xs = np.empty(PIX, np.int64)
@@ -96,7 +96,7 @@ def bconv_pool_tab(xpad, geom, tables, filt_b, tr, pool, ep):
         py = t % pool.oh
         qm = QMap(x_lo, x_hi, q_scale, q_offset)
         mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)
-        nibs = np.empty((PIX, n_steps), np.uint8)
+        nibs = np.empty((PIX, n_steps), np.uint16)
         acc = np.empty((PIX, o_ch), np.uint16)
         lohi = np.empty((2, o_ch), np.int32)
         res_row = np.empty((pool.ow, o_ch), np.float32)

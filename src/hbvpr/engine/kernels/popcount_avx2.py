@@ -162,15 +162,15 @@ def _is_2d(t, dtype) -> bool:
 def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
     """Set acc[arow0 + p, c0 + 32v + l] to the sum over nibble steps j of popcount(x_j ^ filt_b[j, c0 + 32v + l]).
 
-    x_j = nibs[prow0 + p, j], a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
+    x_j = nibs[prow0 + p, j] / 32 (nibs holds the byte offset 32 x_j), a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
     (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that row by 32 filter
     nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in the choice of
-    table). nibs uint8 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
+    table). nibs uint16 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
     p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
     acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
-    if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint8) and _is_2d(tables, types.uint8)
+    if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint16) and _is_2d(tables, types.uint8)
                                       and _is_2d(filt_b, types.uint8) and _is_2d(acc, types.uint16)):
         return None
     i64 = types.int64
@@ -207,8 +207,7 @@ def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
                                                    _VB.as_pointer()), align=1) for v in range(n_vec)]
                 out = []
                 for p in range(n_pix):
-                    nib = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
-                    off = builder.shl(nib, const(5))
+                    off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
                     tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
                     out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]])) for v in range(n_vec)]
                 return out
@@ -300,7 +299,7 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
         for p in range(pix):
-            x = nibs[prow0 + p].astype(np.int64)[:, None]  # [J, 1] the input nibbles
+            x = (nibs[prow0 + p].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
             acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
 
 __all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "nibble_popc", "nibble_bytes",
