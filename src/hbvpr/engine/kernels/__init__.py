@@ -5,7 +5,10 @@
 - ``params``: the grouped kernel parameters (named tuples), each documented once;
 - ``layout``: padding copies and the depthwise conv's stride-phase planes;
 - ``depthwise``, ``conv2d``: the float convolutions in TFLite's float32 summation order;
-- ``bconv``: XOR + popcount binary convs (plain, and fused with the following pool);
+- ``bconv``: XOR + popcount binary convs (plain, and fused with the following pool) on 32-bit lanes;
+- ``popcount_avx2``, ``bconv_table``, ``bconv_avx2``: the AVX2 binary convs (vpshufb nibble tables
+  into byte accumulators, LLVM IR register blocks);
+- ``variants``: the kernel-variant registry the plan picks each step's kernel from; ``isa``: the build's ISA;
 - ``first_stage``: HB-DS's depthwise -> sign -> 1x1 binary conv in one kernel, storing the signs that
   pool1 -> bn2 -> sign needs (popcount thresholds);
 - ``epilogue``: the one pool -> [mul] -> [add] -> sign-pack/store tail of every fused kernel, and the
