@@ -6,8 +6,8 @@ supports, build, preferred)``: ``supports(job, isa)`` says whether it can run th
 ones (highest wins), ``build(kernels, job)`` returns the step's run() (None: the op has one
 implementation and the runner builds it), ``preferred`` the builds on which the default pick may be
 this variant (None: every build; the AVX2 kernels also run on AVX-512 builds, when forced or tested,
-but the AVX-512 builds keep their own kernels by default). The plan picks per step at build time (``choose``); a
-forced choice (``EngineModel(..., kernels={"bconv2d": "avx2-nibble"})`` or the environment variable
+but the AVX-512 builds keep their own kernels by default). The plan picks per step at build time
+(``choose``); a forced choice (``EngineModel(..., kernels={"bconv2d": "avx2-nibble"})`` or the environment variable
 ``HBVPR_KERNELS=bconv2d:avx2-nibble,...``) replaces the pick and raises ``HbvprError`` when the name is
 unknown or the variant does not support a step.
 
@@ -16,12 +16,13 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
   ``amx.amx_supports``, and only when the plan allows AMX (``use_amx``);
 - ``vpopcntd`` (20): the 32-bit-lane popcount kernels (``bconv.py``) on builds with AVX-512
   VPOPCNTDQ, where LLVM's ctpop is one instruction per 16 lanes;
-- ``avx2-table`` (15, picked by default on avx2 builds only): the XOR folded into the choice of ``vpshufb`` table, one lookup + one byte add
-  per 32 channels of an input nibble (``bconv_table.py``, ``popcount_avx2.table_popc``); x86 builds
+- ``avx2-table`` (15, the default on avx2 builds only): the XOR folded into the choice of ``vpshufb``
+  table, one lookup + one byte add per 32 channels of an input nibble (``bconv_table.py``, ``popcount_avx2.table_popc``); x86 builds
   with AVX2 (avx2 and the avx512 ones), O a multiple of 32, 32*T < 65536 (16-bit sums);
 - ``avx2-nibble`` (10, likewise): nibble words XORed, looked up and added into byte accumulators
   (``bconv_avx2.py``, ``popcount_avx2.nibble_popc``); the same builds, O a multiple of 16. One
-  instruction more per lookup than avx2-table: measured 3-10% slower on Zen 3 (conv2 of HB12-FN);
+  instruction more per lookup than avx2-table: 4-20% slower on Zen 3 (HB12-FN's conv2, best of 30
+  calls, three times, on a shared machine);
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
 Ops with one implementation: first_stage ``popc-ge16``, depthwise and conv2d ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
@@ -68,6 +69,8 @@ class BConvJob(NamedTuple):
 
 
 class Variant(NamedTuple):
+    """One registered kernel of an op (fields: the module docstring)."""
+
     op: str
     name: str
     priority: int
