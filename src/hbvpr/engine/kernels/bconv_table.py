@@ -2,12 +2,14 @@
 
 Same inputs, outputs and results as ``bconv.bconv`` / ``bconv.bconv_pool`` except the filter: filt_b
 uint8 [8T, O], one filter nibble per channel and byte (``popcount_avx2.nibble_bytes``). Each output
-pixel's patch is gathered once as its 8T nibbles (uint8; each picks a row of ``TABLES``), so every 32
-channels of one nibble cost one ``vpshufb`` and one byte add (the ``avx2-nibble`` kernels also XOR). Register block:
-4 pixels x 64 channels (8 byte accumulators, 2 filter vectors, 4 tables: 64 filter bytes per 8
-lookups, as avx2-nibble; 2 x 128 channels read twice as many, from L2), then 32 channels at a time for
-the rest. popc[o] = sum over taps of popcount(x XOR w); integer sums, exact in any order. O must be
-a multiple of 32 and 32T < 65536 (16-bit sums; ``variants.py`` checks both).
+pixel's patch is gathered once as its 8T nibbles (uint16 32 x nibble: the byte offset of its row of
+``TABLES``), so every 32 channels of one nibble cost one ``vpshufb`` and one byte add (the
+``avx2-nibble`` kernels also XOR). Register block: 4 pixels x 64 channels (8 byte accumulators,
+2 filter vectors, 4 tables: 64 filter bytes per 8 lookups, as avx2-nibble; 2 pixels x 128 channels
+read twice as many, from L2, and ran slower), then 32 channels at a time for the rest. The pooled
+kernel pools the popcounts (``bconv.minmax_quad``) and transforms once per window.
+popc[o] = sum over taps of popcount(x XOR w); integer sums, exact in any order. O must be a multiple of
+32 and 32T < 65536 (16-bit sums; ``variants.py`` checks both).
 """
 
 from __future__ import annotations
