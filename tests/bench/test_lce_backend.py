@@ -75,5 +75,13 @@ def test_failing_lce_is_skipped_with_a_note(fake_lce, tmp_path, monkeypatch):
 
 def test_no_lce_means_a_note(monkeypatch):
     monkeypatch.setattr(runners.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.delenv(runners.LCE_PYTHON_ENV, raising=False)
     made, notes = runners.make_runners(["HB1-FN"], ["lce"], map_size=1, batches=[1])
-    assert made == [] and any("not importable" in n for n in notes)
+    assert made == [] and any("not importable" in n and "HBVPR_LCE_PYTHON is not set" in n for n in notes)
+
+
+def test_a_missing_lce_python_means_a_note(monkeypatch, tmp_path):
+    monkeypatch.setattr(runners.importlib.util, "find_spec", lambda name: None)
+    monkeypatch.setenv(runners.LCE_PYTHON_ENV, str(tmp_path / "no-python"))
+    made, notes = runners.make_runners(["HB1-FN"], ["lce"], map_size=1, batches=[1])
+    assert made == [] and any("no-python is not a file" in n and "skipped" in n for n in notes)

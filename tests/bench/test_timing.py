@@ -163,8 +163,14 @@ def test_tiny_run_rows_are_consistent(tiny_run):
     data = tiny_run.to_json()
     assert set(data) >= {"machine", "results", "cold_start", "ratios", "notes", "energy", "settings"}
     combos = {(r["model"], r["backend"], r["batch"]) for r in data["results"]}
-    assert combos == {(m, b, n) for m in ("HB1-FN", "FloppyNet") for b in ("engine", "torch_fp32") for n in (1, 2)}
+    lce = {(m, "lce", n) for m in ("HB1-FN", "FloppyNet") for n in (1, 2)}
+    assert combos - lce == {(m, b, n) for m in ("HB1-FN", "FloppyNet") for b in ("engine", "torch_fp32") for n in (1, 2)}
+    # lce: timed (in-process or in $HBVPR_LCE_PYTHON's worker) or skipped with a note, not failed
+    assert combos & lce == lce or (not combos & lce and any("larq_compute_engine" in n for n in data["notes"]))
     for r in data["results"]:
+        if r["backend"] == "lce":
+            assert r["lce_process"] in ("in-process", "subprocess") and 0 < r["min_ms"] <= r["median_ms"]
+            continue
         assert set(r) >= {"model", "backend", "threads", "batch", "median_ms", "p90_ms", "images_per_s",
                           "first_stage_ms", "per_layer_ms"}
         assert 0 < r["min_ms"] <= r["median_ms"] <= r["p90_ms"] <= r["p99_ms"]
@@ -182,7 +188,6 @@ def test_tiny_run_rows_are_consistent(tiny_run):
         assert r["energy_mj_per_image"] is None or r["energy_mj_per_image"] > 0
     torch_rows = [r for r in data["results"] if r["backend"] == "torch_fp32"]
     assert all("random" in r["weights"] for r in torch_rows)
-    assert any("larq_compute_engine" in n for n in data["notes"])  # lce skipped with a note, not failed
     assert set(data["machine"]["ceilings_gmacs"]) == {"float_mul_add", "float_fma", "binary_popcount", "binary_amx"}
     json.dumps(data, allow_nan=False)
 

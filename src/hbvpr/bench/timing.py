@@ -43,6 +43,9 @@ class Series:
     layer_samples: list[list[dict]] = field(default_factory=list)
     energy_j: float = 0.0
     energy_s: float = 0.0
+    self_timed: bool = False
+    """True when ``call`` returns its own duration in ms (a worker process's ``perf_counter_ns`` bracket
+    around the work, e.g. LCE in another Python): that is the sample, not the parent's bracket."""
 
     def finished(self, repeats: int, max_seconds: float, min_seconds: float = 0.0) -> bool:
         """True after ``repeats`` calls and ``min_seconds`` of call time, or after ``max_seconds`` of call
@@ -75,7 +78,8 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
     round are fair on a shared machine. Per series: ``warmup`` untimed calls first (stopping after
     ``max_seconds / 2``, at least one), then timed calls until :meth:`Series.finished` (``repeats``
     calls and ``min_seconds`` of call time, or the ``max_seconds`` budget).
-    ``perf_counter_ns`` brackets the call only; ``layer_times()`` is read after it; the energy
+    ``perf_counter_ns`` brackets the call only (a ``self_timed`` series' call returns that bracket,
+    measured in its worker process); ``layer_times()`` is read after it; the energy
     meter, when given, brackets each timed call. Python's garbage collector is paused during the
     rounds (as ``timeit`` does).
     """
@@ -102,13 +106,13 @@ def time_interleaved(series: list[Series], warmup: int, repeats: int, max_second
                     if meter is not None:
                         meter.start()
                     t0 = time.perf_counter_ns()
-                    s.call()
+                    out = s.call()
                     t1 = time.perf_counter_ns()
                     if meter is not None:
                         reading = meter.stop()
                         s.energy_j += reading.energy_j
                         s.energy_s += reading.duration_s
-                    s.samples_ms.append((t1 - t0) / 1e6)
+                    s.samples_ms.append(float(out) if s.self_timed else (t1 - t0) / 1e6)
                     if s.layer_times is not None:
                         lt = s.layer_times()
                         if lt:

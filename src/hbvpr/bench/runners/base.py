@@ -40,6 +40,8 @@ class Runner:
     backend = "?"
     type = "BNN"
     weights = "pretrained"
+    self_timed = False
+    """True when the prepared call returns its own duration in ms (measured in a worker process)."""
 
     def __init__(self, source: str):
         self.source = source

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 from pathlib import Path
 
 import numpy as np
 
 from ...catalog import find_model_file
 from .base import Runner, SkipBackend, engine_input
+from .lce_worker import LCE_FAST_FLAGS, import_lce_interpreter, make_interpreter
 
 __all__ = ["LCE_FAST_FLAGS", "LceRunner", "import_lce_interpreter", "resolve_tflite"]
 
@@ -18,40 +17,6 @@ def resolve_tflite(source: str) -> Path | None:
     """Return the file ``catalog.find_model_file`` finds for a path or name if it is a .tflite, else None."""
     path = find_model_file(source)
     return path if path is not None and path.suffix.lower() == ".tflite" else None
-
-
-def import_lce_interpreter():
-    """Return LCE's ``Interpreter`` class, without TensorFlow when possible; raise ImportError if absent.
-
-    ``larq_compute_engine/__init__.py`` imports its converter, which imports TensorFlow; the
-    interpreter itself needs only its compiled extension. When the normal import fails for that
-    reason, the package is registered without running its ``__init__`` and the interpreter module
-    is imported from it.
-    """
-    import sys
-
-    try:
-        from larq_compute_engine.tflite.python.interpreter import Interpreter
-
-        return Interpreter
-    except ImportError:
-        spec = importlib.util.find_spec("larq_compute_engine")
-        if spec is None or not spec.submodule_search_locations:
-            raise
-    for name in [m for m in sys.modules if m == "larq_compute_engine" or m.startswith("larq_compute_engine.")]:
-        del sys.modules[name]
-    package = importlib.util.module_from_spec(spec)  # not executed: no TensorFlow import
-    sys.modules["larq_compute_engine"] = package
-    try:
-        module = importlib.import_module("larq_compute_engine.tflite.python.interpreter")
-    except ImportError:
-        del sys.modules["larq_compute_engine"]
-        raise
-    return module.Interpreter
-
-
-LCE_FAST_FLAGS = {"use_indirect_bgemm": True, "use_xnnpack": True}
-"""LCE interpreter options that are fastest on x86 (its default binary kernels there are reference ones)."""
 
 
 class LceRunner(Runner):
@@ -68,20 +33,15 @@ class LceRunner(Runner):
         self._flags: dict[int, dict] = {}
 
     def _make(self, threads: int):
-        """Create an interpreter with LCE's fastest x86 options, falling back for older LCE versions."""
-        attempts = [({"num_threads": threads, **LCE_FAST_FLAGS}, dict(LCE_FAST_FLAGS)),
-                    ({"num_threads": threads}, {}), ({}, {})]
-        for kwargs, flags in attempts:
-            try:
-                interpreter = self._interpreter_cls(self._flatbuffer, **kwargs)
-            except TypeError:
-                continue
-            self._flags[threads] = {**flags, "num_threads": kwargs.get("num_threads")}
-            return interpreter
-        raise SkipBackend(f"lce {self.model}: cannot construct LCE's Interpreter")
+        """Create an interpreter with LCE's fastest x86 options (``make_interpreter``)."""
+        try:
+            interpreter, self._flags[threads] = make_interpreter(self._interpreter_cls, self._flatbuffer, threads)
+        except TypeError:
+            raise SkipBackend(f"lce {self.model}: cannot construct LCE's Interpreter") from None
+        return interpreter
 
     def extra_fields(self, threads, batch):
-        return {"lce_flags": dict(self._flags.get(threads, {}))}
+        return {"lce_flags": dict(self._flags.get(threads, {})), "lce_process": "in-process"}
 
     def prepare(self, threads, batch):
         if threads not in self._interpreters:
