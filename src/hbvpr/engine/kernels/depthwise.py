@@ -114,16 +114,20 @@ def depthwise(planes, dw, out):
 
 @njit(**JIT)
 def pack_tile(acc, bits):
-    """Pack the signs of acc float32 [C, T] into bits int32 [ceil(C/32), T] (vectorized across T)."""
+    """Pack the signs of acc float32 [C, T] into bits int32 [ceil(C/32), T] (vectorized across T).
+
+    Branch-free (bits |= [v <= -FLT_MIN] << b): a conditional OR becomes a masked store, slow on AMD.
+    """
     c, tile = acc.shape
     for wd in range(bits.shape[0]):
+        out = bits[wd]
         for li in range(tile):
-            bits[wd, li] = 0
+            out[li] = 0
         for b in range(min(32, c - wd * 32)):
-            bit = np.int32(1) << np.int32(b)
+            sh = np.int32(b)
+            row = acc[wd * 32 + b]
             for li in range(tile):
-                if acc[wd * 32 + b, li] <= -FLT_MIN:
-                    bits[wd, li] |= bit
+                out[li] |= np.int32(row[li] <= -FLT_MIN) << sh
 
 
 @pkernel

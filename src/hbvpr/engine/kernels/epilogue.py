@@ -141,11 +141,17 @@ def pool_ints_row(cells, pitch, row0, pool, py, mult, bias, take_min, qm, lohi, 
 
 
 @njit(inline="always", **JIT)
-def pool_pixel(x, n, oy, ox, pool, res):
-    """Max over one pool window of x float32 [N,H,W,C] into res [C] (std::max from the lowest float)."""
+def pool_pixel(x, n, oy, ox, pool, res, tmp):
+    """Max over one pool window of x float32 [N,H,W,C] into res [C] (std::max from the lowest float).
+
+    Per cell, b[ch] = (a[ch] < v) ? v : a[ch] with a, b alternating between res and the scratch tmp [C]:
+    written back in place, LLVM turns the select into a masked store (``vmaskmovps``, slow on AMD: 4x
+    the time of this on Zen 3).
+    """
     h, w, c = x.shape[1], x.shape[2], x.shape[3]
     for ch in range(c):
         res[ch] = FLT_LOWEST
+    flip = False  # the running max is in tmp
     for fy in range(pool.fh):
         iy = oy * pool.sh + fy - pool.pad_top
         if iy < 0 or iy >= h:
@@ -154,9 +160,16 @@ def pool_pixel(x, n, oy, ox, pool, res):
             ix = ox * pool.sw + fx - pool.pad_left
             if ix < 0 or ix >= w:
                 continue
+            src = x[n, iy, ix]
+            a, b = (tmp, res) if flip else (res, tmp)
             for ch in range(c):
-                v = x[n, iy, ix, ch]
-                res[ch] = v if res[ch] < v else res[ch]
+                v = src[ch]
+                r = a[ch]
+                b[ch] = v if r < v else r
+            flip = not flip
+    if flip:
+        for ch in range(c):
+            res[ch] = tmp[ch]
 
 
 @pkernel
@@ -203,8 +216,9 @@ def max_pool(x, pool, ep):
         oy = t % pool.oh
         mode = EpMode(do_mul, do_add, do_quant, dst_top, dst_left)  # (numba's parfors: no nested tuple args)
         res_row = np.empty((pool.ow, c), np.float32)
+        tmp = np.empty(c, np.float32)
         for ox in range(pool.ow):
-            pool_pixel(x, n, oy, ox, pool, res_row[ox])
+            pool_pixel(x, n, oy, ox, pool, res_row[ox], tmp)
         finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, oy)
 
 
