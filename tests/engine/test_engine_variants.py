@@ -9,7 +9,7 @@ import naive
 from hbvpr.engine import EngineModel
 from hbvpr.engine.kernels import variants
 from hbvpr.engine.kernels.isa import build_isa
-from hbvpr.engine.kernels.popcount_avx2 import TABLES, nibble_bytes, split_filter, split_nibbles
+from hbvpr.engine.kernels.popcount_avx2 import TABLES, block_filter, nibble_bytes, split_filter, split_nibbles
 from hbvpr.engine.runner import Plan
 from hbvpr.errors import HbvprError
 from hbvpr.ir import EngineGraph, Op
@@ -93,6 +93,9 @@ def test_nibble_words_and_bytes_keep_every_popcount():
     assert np.array_equal(got, np.bitwise_count(filt.view(np.uint32) ^ x[:, None]).sum(axis=0))
     fb3 = nibble_bytes(np.tile(filt, (3, 1)), 3)  # three kernel rows: the same run order per row
     assert np.array_equal(fb3, np.tile(fb, (3, 1)))
+    blk = block_filter(np.concatenate([fb, fb3[:24, ::-1], fb], axis=1), 64)  # 96 channels: blocks of 64, padded
+    assert blk.shape == (2, 24, 64) and not blk[1, :, 32:].any()
+    assert np.array_equal(blk[0], np.concatenate([fb, fb3[:24, ::-1]], axis=1)) and np.array_equal(blk[1, :, :32], fb)
 
 
 def test_default_pick_is_the_best_supported_variant_per_step():

@@ -74,6 +74,18 @@ def nibble_bytes(filt: np.ndarray, kh: int) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([b & 15, b >> 4], axis=1).reshape(8 * n_taps, o_ch))
 
 
+def block_filter(filt_b: np.ndarray, width: int) -> np.ndarray:
+    """Return uint8 [ceil(O/width), J, width]: filt_b uint8 [J, O] in blocks of ``width`` channels, zero-padded.
+
+    A register block's pass over the J steps then reads one contiguous run instead of J rows of stride O.
+    """
+    n_steps, o_ch = filt_b.shape
+    n_blk = -(-o_ch // width)
+    padded = np.zeros((n_steps, n_blk * width), np.uint8)
+    padded[:, :o_ch] = filt_b
+    return np.ascontiguousarray(padded.reshape(n_steps, n_blk, width).transpose(1, 0, 2))
+
+
 def _is_i32_2d(t) -> bool:
     return isinstance(t, types.Array) and t.dtype == types.int32 and t.ndim == 2 and t.layout == "C"
 
@@ -165,13 +177,17 @@ def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
     x_j = nibs[prow0 + p, j] / 32 (nibs holds the byte offset 32 x_j), a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
     (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that row by 32 filter
     nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in the choice of
-    table). nibs uint16 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
+    table). filt_b may also be blocked, uint8 [n_blk, J, W] (``block_filter``: channel c at column c % W
+    of block c // W, each block's J rows contiguous; a vecs x 32 run must not cross a block).
+    nibs uint16 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
     p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
     acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
+    blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
+        and filt_b.layout == "C"
     if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint16) and _is_2d(tables, types.uint8)
-                                      and _is_2d(filt_b, types.uint8) and _is_2d(acc, types.uint16)):
+                                      and (blocked or _is_2d(filt_b, types.uint8)) and _is_2d(acc, types.uint16)):
         return None
     i64 = types.int64
     sig = types.none(nibs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
@@ -181,7 +197,13 @@ def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
         o_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 2, 3, 5))
         prow0, ch0, arow0 = args[1], args[4], args[6]
         const = lambda v: ir.Constant(_I64, v)  # noqa: E731
-        n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+        if blocked:  # [n_blk, J, W]: channel c0 is column c0 % W of block c0 // W
+            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
+            f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
+                                 builder.srem(ch0, f_stride))
+        else:
+            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+            f_base = ch0
         o_stride = cgutils.unpack_tuple(builder, o_a.shape, 2)[1]
         a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
         pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
@@ -202,7 +224,7 @@ def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
 
             def step(jj, accs):
                 j = builder.add(j0, jj)
-                f_row = builder.add(builder.mul(j, f_stride), ch0)
+                f_row = builder.add(builder.mul(j, f_stride), f_base)
                 fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
                                                    _VB.as_pointer()), align=1) for v in range(n_vec)]
                 out = []
@@ -298,9 +320,10 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
     def table_popc(nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
+        f = filt_b if filt_b.ndim == 2 else np.concatenate(list(filt_b), axis=1)  # blocked: [J, n_blk * W]
         for p in range(pix):
             x = (nibs[prow0 + p].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
-            acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
+            acc[arow0 + p, ch] = tables[x, f[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "nibble_popc", "nibble_bytes",
+__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "nibble_popc", "nibble_bytes",
            "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_popc"]
