@@ -129,7 +129,8 @@ def _time_round(group: list[Runner], together: list, config: BenchmarkConfig, en
         for runner in list(group):
             try:
                 call = runner.prepare(t, b)
-                prepared.append((runner, t, b, Series(call, runner.layer_times_for(t, b), self_timed=runner.self_timed)))
+                series = Series(call, runner.layer_times_for(t, b), self_timed=runner.self_timed)
+                prepared.append((runner, t, b, series))
             except SkipBackend as skip:
                 result.notes.append(f"{skip} -- skipped")
                 group.remove(runner)

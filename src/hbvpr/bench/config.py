@@ -30,9 +30,9 @@ class BenchmarkConfig:
                          short="-m", action="append", metavar="NAME")
     threads: tuple[int, ...] = option((1,), "thread counts", type=int_list, metavar="N[,N]")
     batches: tuple[int, ...] = option((1,), "batch sizes", flag="--batch", type=int_list, metavar="N[,N]")
-    backends: tuple[str, ...] = option(BACKENDS, "BNN backends: engine,torch_fp32,lce (lce skipped when not "
-                                       "installed)", flag="--backend", type=name_list, metavar="B[,B]",
-                                       default_text="all")
+    backends: tuple[str, ...] = option(BACKENDS, "BNN backends: engine,torch_fp32,lce (lce: in-process, "
+                                       "else under $HBVPR_LCE_PYTHON, else skipped)", flag="--backend",
+                                       type=name_list, metavar="B[,B]", default_text="all")
     repeats: int = option(50, "timed calls per configuration ({max_seconds} caps slow ones)")
     warmup: int = option(3, "untimed warm-up calls")
     max_seconds: float = option(2.0, "stop a configuration's timed loop after this many seconds (min 3 calls)")
