@@ -87,10 +87,11 @@ def _lce_version() -> str:
 
 
 class _Worker:
-    """The worker's state: the interpreter class, and per key an interpreter and its input."""
+    """The worker's state: the interpreter class, interpreters per (model, threads), per key one and its input."""
 
     def __init__(self):
         self.cls = None
+        self.interpreters = {}
         self.loaded = {}
 
     def handle(self, request: dict) -> dict:
@@ -99,10 +100,13 @@ class _Worker:
         if op == "hello":
             self.cls = self.cls or import_lce_interpreter()
             return {"numpy": np.__version__, "lce": _lce_version()}
-        if op == "load":
+        if op == "load":  # one interpreter per model and thread count, as the in-process runner keeps
             self.cls = self.cls or import_lce_interpreter()
-            with open(request["model"], "rb") as f:
-                interpreter, flags = make_interpreter(self.cls, f.read(), int(request["threads"]))
+            made = (request["model"], int(request["threads"]))
+            if made not in self.interpreters:
+                with open(request["model"], "rb") as f:
+                    self.interpreters[made] = make_interpreter(self.cls, f.read(), made[1])
+            interpreter, flags = self.interpreters[made]
             x = np.load(request["input"])
             interpreter.predict(x[:1])
             self.loaded[request["key"]] = (interpreter, x)
