@@ -40,8 +40,12 @@ def test_roofline_rows_join_times_and_ceilings():
 def test_calibration_reports_every_ceiling_and_the_best_popcount_method():
     c = calibrate(seconds_each=0.002)
     assert c["float_mul_add"] > 0 and c["float_fma"] > 0
-    assert all(c[k] > 0 for k in POPCOUNT_METHODS)
-    assert c["binary_popcount"] == max(c[k] for k in POPCOUNT_METHODS)  # the best method, not the kernel's own
+    measured = [k for k in POPCOUNT_METHODS if c[k] is not None]
+    assert all(c[k] > 0 for k in measured)
+    # the table mix is measured on x86 builds with AVX2 only; the other three everywhere
+    assert set(POPCOUNT_METHODS) - set(measured) == (set() if build_isa() in ("avx2", "avx512", "avx512-amx")
+                                                     else {"binary_popcount_table"})
+    assert c["binary_popcount"] == max(c[k] for k in measured)  # the best method, not the kernel's own
     assert c["binary_amx"] is None or c["binary_amx"] > 0
 
 

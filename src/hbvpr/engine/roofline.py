@@ -15,7 +15,8 @@ many native-width chains as fit without spilling, enough to keep every port busy
 (XOR + popcount + add, the best of three methods, each also reported: ``binary_popcount_lanes`` a popcount
 per int32 lane, VPOPCNTD on AVX-512 VPOPCNTDQ; ``binary_popcount_bytes`` per-byte counts summed once per 31
 steps, Mula's vpshufb nibble table + vpsadbw on AVX2, ``cnt`` on NEON; ``binary_popcount_hs`` Harley-Seal
-carry-save adders over L1-resident vectors) and ``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per
+carry-save adders over L1-resident vectors; ``binary_popcount_table`` on x86 builds with AVX2: the
+``avx2-table`` kernels' own lookup mix, ``popcount_avx2.peak_table_popc``, None elsewhere) and ``binary_amx`` (TDPBSSD, 16x16x64 int8 MACs per
 instruction; None without AMX). They are peaks: no memory traffic (Harley-Seal: L1 loads only), so a step's
 fraction of them is how far its arithmetic is from this CPU's limit. ``ceiling_warnings`` names the
 implausible ones (a step above 100% + ``NOISE``; an FMA slower than a multiply plus an add where the
@@ -39,7 +40,7 @@ from .kernels.layout import aligned_zeros
 from .kernels.peaks import (BYTE_STEPS, HS_VECTORS, byte_chains, float_chains, int32_chains, peak_chains,
                             peak_popcount, peak_popcount_bytes, peak_popcount_hs)
 
-POPCOUNT_METHODS = ("binary_popcount_lanes", "binary_popcount_bytes", "binary_popcount_hs")
+POPCOUNT_METHODS = ("binary_popcount_lanes", "binary_popcount_bytes", "binary_popcount_hs", "binary_popcount_table")
 
 NOISE = 0.05  # a step may exceed its ceiling by this much (clock and timer noise) before it is a warning
 FMA_ISAS = ("avx512-amx", "avx512", "avx2")  # FMA issues at the rate of a multiply plus an add (2 per cycle)
@@ -105,6 +106,19 @@ def _best_gmacs(run, macs: float, tries: int = 5) -> float:
     return macs / max(best, 1) if best else float("nan")
 
 
+def _table_ceiling(seconds_each: float) -> float | None:
+    """G MAC/s of the avx2-table lookup mix (``popcount_avx2.peak_table_popc``); None off x86 AVX2 builds."""
+    from .kernels.isa import build_isa
+
+    if build_isa() not in ("avx2", "avx512", "avx512-amx"):
+        return None
+    from .kernels.popcount_avx2 import PEAK_MACS_PER_REP, run_peak_table_popc
+
+    run_peak_table_popc(1)
+    n = max(1, int(seconds_each * 1e12 / PEAK_MACS_PER_REP))
+    return _best_gmacs(lambda: run_peak_table_popc(n), float(PEAK_MACS_PER_REP) * n)
+
+
 def calibrate(seconds_each: float = 0.002) -> dict:
     """Return this CPU's single-thread ceilings in G MAC/s (see module docstring), measured now."""
     rf = register_file()
@@ -125,9 +139,10 @@ def calibrate(seconds_each: float = 0.002) -> dict:
         "binary_popcount_lanes": _best_gmacs(lambda: _popcount_chains(n_lanes), per_lanes * n_lanes),
         "binary_popcount_bytes": _best_gmacs(lambda: _popcount_bytes(n_block), per_block * n_block),
         "binary_popcount_hs": _best_gmacs(lambda: _popcount_hs(words, n_hs), 16.0 * rf.bits * n_hs),
+        "binary_popcount_table": _table_ceiling(seconds_each),
         "binary_amx": None,
     }
-    out["binary_popcount"] = max(out[k] for k in POPCOUNT_METHODS)
+    out["binary_popcount"] = max(out[k] for k in POPCOUNT_METHODS if out[k] is not None)
     if amx.amx_available():
         a = amx.aligned_zeros((2048,), np.int8)
         b = amx.aligned_zeros((2048,), np.int8)

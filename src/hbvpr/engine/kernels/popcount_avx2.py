@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import numpy as np
 from llvmlite import ir
-from numba import types
+from numba import njit, types
 from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
+from .jit import JIT
 from .simd import _counted_loop
 
 LO_MASK = 0x0F0F0F0F
@@ -60,11 +61,29 @@ def split_filter(filt: np.ndarray) -> np.ndarray:
 TABLES = np.array([[bin(x ^ (i & 15)).count("1") for i in range(32)] for x in range(16)], np.uint8)
 
 
-def nibble_bytes(filt: np.ndarray) -> np.ndarray:
-    """Return uint8 [8T, O] of a tap-major filter int32 [T, O]: row 8t + b holds nibble b ((w >> 4b) & 15) of tap t."""
-    u = np.ascontiguousarray(filt).view(np.uint32)
-    shifts = (4 * np.arange(8, dtype=np.uint32))[None, :, None]
-    return np.ascontiguousarray(((u[:, None, :] >> shifts) & 15).astype(np.uint8).reshape(8 * u.shape[0], u.shape[1]))
+def nibble_bytes(filt: np.ndarray, kh: int) -> np.ndarray:
+    """Return uint8 [8T, O], the filter nibbles of a tap-major filter int32 [T, O] (T = kh runs of R/4 words).
+
+    Per kernel row r (its R = 4T/kh bytes, little-endian words in tap order): rows 2Rr + i hold the low
+    nibble of byte i, rows 2Rr + R + i its high nibble (the order ``bconv_table`` gathers the input in).
+    """
+    u8 = np.ascontiguousarray(filt).view(np.uint32)
+    n_taps, o_ch = u8.shape
+    b = ((u8[:, :, None] >> (8 * np.arange(4, dtype=np.uint32))) & 255).astype(np.uint8)  # [T, O, 4]
+    b = b.transpose(0, 2, 1).reshape(kh, 4 * n_taps // kh, o_ch)  # [kh, R, O]: byte i of the row's run
+    return np.ascontiguousarray(np.concatenate([b & 15, b >> 4], axis=1).reshape(8 * n_taps, o_ch))
+
+
+def block_filter(filt_b: np.ndarray, width: int) -> np.ndarray:
+    """Return uint8 [ceil(O/width), J, width]: filt_b uint8 [J, O] in blocks of ``width`` channels, zero-padded.
+
+    A register block's pass over the J steps then reads one contiguous run instead of J rows of stride O.
+    """
+    n_steps, o_ch = filt_b.shape
+    n_blk = -(-o_ch // width)
+    padded = np.zeros((n_steps, n_blk * width), np.uint8)
+    padded[:, :o_ch] = filt_b
+    return np.ascontiguousarray(padded.reshape(n_steps, n_blk, width).transpose(1, 0, 2))
 
 
 def _is_i32_2d(t) -> bool:
@@ -152,29 +171,39 @@ def _is_2d(t, dtype) -> bool:
 
 
 @intrinsic
-def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
+def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
     """Set acc[arow0 + p, c0 + 32v + l] to the sum over nibble steps j of popcount(x_j ^ filt_b[j, c0 + 32v + l]).
 
-    x_j, a pixel's j-th input nibble, arrives as offs[prow0 + p, j] = 32 * x_j: the byte offset of row x_j
-    of tables uint8 [16, 32] (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that
-    row by 32 filter nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in
-    the choice of table). offs int32 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
+    x_j = nibs[prow0 + p, j] / 32 (nibs holds the byte offset 32 x_j), a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
+    (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that row by 32 filter
+    nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in the choice of
+    table). filt_b may also be blocked, uint8 [n_blk, J, W] (``block_filter``: channel c at column c % W
+    of block c // W, each block's J rows contiguous; a vecs x 32 run must not cross a block).
+    nibs uint16 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
     p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
     acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
-    if None in (n_pix, n_vec) or not (_is_2d(offs, types.int32) and _is_2d(tables, types.uint8)
-                                      and _is_2d(filt_b, types.uint8) and _is_2d(acc, types.uint16)):
+    blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
+        and filt_b.layout == "C"
+    if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint16) and _is_2d(tables, types.uint8)
+                                      and (blocked or _is_2d(filt_b, types.uint8)) and _is_2d(acc, types.uint16)):
         return None
     i64 = types.int64
-    sig = types.none(offs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
+    sig = types.none(nibs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
     v16 = ir.VectorType(ir.IntType(16), 32)
 
     def codegen(context, builder, signature, args):
         o_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 2, 3, 5))
         prow0, ch0, arow0 = args[1], args[4], args[6]
         const = lambda v: ir.Constant(_I64, v)  # noqa: E731
-        n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+        if blocked:  # [n_blk, J, W]: channel c0 is column c0 % W of block c0 // W
+            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
+            f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
+                                 builder.srem(ch0, f_stride))
+        else:
+            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+            f_base = ch0
         o_stride = cgutils.unpack_tuple(builder, o_a.shape, 2)[1]
         a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
         pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
@@ -195,12 +224,12 @@ def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
 
             def step(jj, accs):
                 j = builder.add(j0, jj)
-                f_row = builder.add(builder.mul(j, f_stride), ch0)
+                f_row = builder.add(builder.mul(j, f_stride), f_base)
                 fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
                                                    _VB.as_pointer()), align=1) for v in range(n_vec)]
                 out = []
                 for p in range(n_pix):
-                    off = builder.sext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
+                    off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
                     tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
                     out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]])) for v in range(n_vec)]
                 return out
@@ -215,6 +244,66 @@ def table_popc(typingctx, offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs
 
     return sig, codegen
 
+
+PEAK_CHAINS = 8  # byte accumulators of ``peak_table_popc`` (and of the avx2-table register block)
+PEAK_MACS_PER_REP = PEAK_CHAINS * 32 * 4  # 8 lookups of 32 nibbles (4 binary MACs each) per step
+
+
+def _peak_init(k: int) -> list:
+    return [(17 * k + 5 * i) & 0x7F for i in range(32)]
+
+
+@intrinsic
+def peak_table_popc(typingctx, reps):
+    """Run ``PEAK_CHAINS`` byte accumulators a_k += vpshufb(T_(k%4), a_(k+1)%8) for reps steps in registers.
+
+    The avx2-table kernels' instruction mix (one lookup and one byte add per 32 nibbles, nothing to
+    hoist: each lookup indexes by another accumulator), for the binary ceiling of an AVX2 build:
+    ``PEAK_MACS_PER_REP`` binary MACs per step. Returns the first lane of the accumulators' sum (int64).
+    T_j = ``TABLES`` row 4j + 1.
+    """
+    if not isinstance(reps, types.Integer):
+        return None
+    sig = types.int64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
+                                                "llvm.x86.avx2.pshuf.b")
+        tabs = [ir.Constant(_VB, [int(v) for v in TABLES[4 * j + 1]]) for j in range(4)]
+        init = [ir.Constant(_VB, _peak_init(k)) for k in range(PEAK_CHAINS)]
+
+        def step(i, cur):
+            n = len(cur)
+            return [builder.add(cur[k], builder.call(pshufb, [tabs[k % 4], cur[(k + 1) % n]])) for k in range(n)]
+
+        finals = _counted_loop(builder, args[0], init, step, "peak_table_popc")
+        total = finals[0]
+        for f in finals[1:]:
+            total = builder.add(total, f)
+        return builder.zext(builder.extract_element(total, ir.Constant(_I32, 0)), _I64)
+
+    return sig, codegen
+
+
+@njit(**JIT)
+def run_peak_table_popc(reps):
+    """Call ``peak_table_popc(reps)`` (intrinsics run only inside compiled code)."""
+    return peak_table_popc(reps)
+
+
+def peak_table_popc_reference(reps: int) -> int:
+    """``peak_table_popc`` in numpy (vpshufb: byte i -> 0 if idx bit 7, else T[16*(i >= 16) + idx & 15])."""
+    acc = [np.array(_peak_init(k), np.uint8) for k in range(PEAK_CHAINS)]
+    lane = np.arange(32) >= 16
+    for _ in range(reps):
+        looked = []
+        for k in range(PEAK_CHAINS):
+            idx = acc[(k + 1) % PEAK_CHAINS]
+            t = TABLES[4 * (k % 4) + 1][16 * lane + (idx & 15)]
+            looked.append(np.where(idx & 0x80, 0, t).astype(np.uint8))
+        acc = [(a + b).astype(np.uint8) for a, b in zip(acc, looked)]
+    return int(sum(a.astype(np.int64) for a in acc)[0] & 0xFF)
+
 if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISABLE_JIT=1)
 
     def nibble_popc(patch, prow0, filt, c0, acc, arow0, pix, vecs):  # noqa: F811
@@ -224,12 +313,17 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = patch[prow0 + p].view(np.uint32)[:, None] ^ filt[:, ch].view(np.uint32)
             acc[arow0 + p, ch] = [sum(bin(int(v)).count("1") for v in col) for col in x.T]
 
-    def table_popc(offs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
+    def peak_table_popc(reps):  # noqa: F811
+        """Python twin of ``peak_table_popc`` (only for coverage, not a ceiling)."""
+        return peak_table_popc_reference(reps)
+
+    def table_popc(nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
+        f = filt_b if filt_b.ndim == 2 else np.concatenate(list(filt_b), axis=1)  # blocked: [J, n_blk * W]
         for p in range(pix):
-            x = (offs[prow0 + p] // 32)[:, None]  # [J, 1] the input nibbles
-            acc[arow0 + p, ch] = tables[x, filt_b[:, ch].astype(np.int64)].sum(axis=0)
+            x = (nibs[prow0 + p].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
+            acc[arow0 + p, ch] = tables[x, f[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "TABLES", "nibble_popc", "nibble_bytes", "split_filter",
-           "split_nibbles", "table_popc"]
+__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "nibble_popc", "nibble_bytes",
+           "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_popc"]
