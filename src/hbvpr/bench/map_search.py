@@ -117,6 +117,7 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
     import cv2
 
     from ..maps.loop import LoopCloser
+    from ..maps.loop_settings import EXCLUDE_RECENT
     from ..maps.map import Map
     from ..vpr.images import list_images, read_rgb
 
@@ -129,7 +130,7 @@ def loop_step_records(model: str, ref: np.ndarray, size: int, repeats: int, log=
     _set_codes(m, padded_codes(ref, size))
     out = []
     for sequence in (1, 20):
-        closer = LoopCloser(m, threshold=0.9, exclude_recent=50, sequence=sequence, add=False)
+        closer = LoopCloser(m, threshold=0.9, exclude_recent=EXCLUDE_RECENT, sequence=sequence, add=False)
         for _ in range(3):
             closer.step(frame)
         times = []

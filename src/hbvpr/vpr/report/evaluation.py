@@ -49,7 +49,7 @@ def _f(v, spec: str) -> str:
 
 def write_evaluate_report(out_dir, results: list[dict]) -> Path:
     """Write the report of evaluation results that carry ``report`` (popped from each); return index.html."""
-    from ..evaluate import result_label
+    from ..results import result_label
 
     runs, table = [], []
     for r in results:
