@@ -53,7 +53,9 @@ def test_every_local_backend_follows_the_protocol(kind):
     assert set(b.stats()) >= {"kind", "n", "build_s", "memory_bytes"}
 
 
-@pytest.mark.parametrize("kind, options", [("exact", {}), ("twostage", {"rerank": 10_000}), ("faiss-flat", {}),
+@pytest.mark.parametrize("kind, options", [("exact", {}), ("twostage", {"rerank": 10_000}),
+                                           ("twostage", {"rerank": 10_000, "short_bits": 256, "head_bits": 64}),
+                                           ("faiss-flat", {}),
                                            ("faiss-ivf", {"nlist": 8, "nprobe": 8})])
 def test_exact_backends_equal_the_reference_with_ties_and_padding(kind, options):
     codes = _clustered(600)
@@ -93,7 +95,7 @@ def test_twostage_rerank_depth_and_bit_selection():
     codes = _clustered(800, seed=4)
     b = _make("twostage", short_bits=64, rerank=5)
     b.build(codes, np.arange(800))
-    assert len(b.bits) == 64 and np.all(np.diff(b.bits) > 0)
+    assert len(set(b.bits.tolist())) == 64 and b.params["head_bits"] == 64  # no tail: one short stage
     bits = np.unpackbits(codes, axis=1, bitorder="little")
     short = np.packbits(bits[:, b.bits], axis=1, bitorder="little")
     np.testing.assert_array_equal(b.short_codes(codes), short)
@@ -106,6 +108,26 @@ def test_twostage_rerank_depth_and_bit_selection():
         cand = np.lexsort((np.arange(800), d_short[r]))[:3]
         assert set(few_i[r]) == set(cand)
         assert list(few_d[r]) == sorted(few_d[r])
+
+
+def test_twostage_cascade_keeps_the_best_short_among_the_best_heads():
+    codes = _clustered(900, seed=12)
+    b = _make("twostage", short_bits=256, head_bits=64, candidates=50, rerank=7)
+    b.build(codes, np.arange(900) + 1000)
+    short = b.short_codes(codes)
+    q = codes[[4, 450]] ^ np.packbits(np.random.default_rng(13).random((2, N_BITS)) < 0.05, axis=1)
+    qs = b.short_codes(q)
+    d_head = np.unpackbits(qs[:, None, :8] ^ short[None, :, :8], axis=2).sum(2)
+    d_short = np.unpackbits(qs[:, None, :] ^ short[None], axis=2).sum(2)
+    got_i, got_d = b.search(q, 7)
+    for r in range(2):
+        heads = np.lexsort((np.arange(900), d_head[r]))[:50]
+        best = heads[np.lexsort((heads, d_short[r][heads]))[:7]]
+        assert set(got_i[r] - 1000) == set(best)
+    wider = b.search(q, 3, SearchParams(candidates=900, rerank=900))  # C = R = n: exact
+    np.testing.assert_array_equal(wider[0], _naive(q, codes, np.arange(900) + 1000, 3, N_BITS)[0])
+    with pytest.raises(HbvprError, match="candidates must be"):
+        b.search(q, 3, SearchParams(candidates=0))
 
 
 def test_variance_ranked_bits_picks_the_varying_bits():
@@ -187,6 +209,8 @@ def test_bad_requests_are_clear_errors(monkeypatch):
         get_backend("gone", 512)
     with pytest.raises(HbvprError, match="short_bits"):
         get_backend("twostage", 512, short_bits=100)
+    with pytest.raises(HbvprError, match="head_bits"):
+        get_backend("twostage", 512, short_bits=128, head_bits=192)
     b = _make("exact")
     with pytest.raises(HbvprError, match=r"uint8 \[n, 64\]"):
         b.build(np.zeros((3, 10), np.uint8), np.arange(3))

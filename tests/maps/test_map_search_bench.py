@@ -38,8 +38,10 @@ def test_map_search_records(sample_dir, models_dir):
     two = [r for r in records if r["backend"] == "map-twostage"]
     assert {r["batch"] for r in two} == {1, 64}
     curve = two[0]["rerank_curve"]
-    assert [c["rerank"] for c in curve] == [64, 256, 1024, 4096]
-    assert curve[-1]["recall_at_1"] == 1.0  # R = 4096 > 3000 places: exact
+    assert [c["rerank"] for c in curve] == [16, 64, 256, 1024, 4096]
+    assert curve[-1]["recall_at_1"] == 1.0  # R = 4096 > 3000 places: C = R = n, exact
+    assert [c["candidates"] for c in two[0]["candidates_curve"]] == [2048, 4096, 8192, 16384, 32768]
+    assert all(0 <= c["recall_at_1"] <= 1 and c["median_ms"] > 0 for c in two[0]["candidates_curve"])
     (mem,) = [r for r in records if r["backend"] == "map-open"]
     assert mem["map_size"] == 3000 and mem["after_query_rss_mb"] >= mem["opened_rss_mb"] > 0
 

@@ -1,4 +1,4 @@
-"""The one Hamming kernel (vpr/hamming.py) against the slow reference: rows, top-k, top-R, padding."""
+"""The one Hamming kernel (vpr/hamming.py, hamming_topr.py) against the slow reference: rows, top-k, top-R, padding."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import pytest
 from naive import hamming as naive_hamming
 
 from hbvpr.errors import HbvprError
-from hbvpr.vpr import hamming
+from hbvpr.vpr import hamming, hamming_topr
 
 
 def _codes(n, n_bytes, seed):
@@ -30,19 +30,37 @@ def test_rows_and_topk_equal_the_reference(n_q):
     np.testing.assert_array_equal(d, np.take_along_axis(ref, order, 1))
 
 
-def test_topr_small_takes_the_r_nearest_in_index_order():
-    codes = _codes(500, 64, 7)
-    q = codes[[0, 250]]
+def test_topr_columns_takes_the_r_nearest_in_index_order():
+    codes = _codes(5000, 64, 7)  # several scan blocks, buffer cuts
+    q = codes[[0, 2500]]
     ref = naive_hamming(q, codes)
-    idx, dist = hamming.topr_small(q, codes, 40)
-    for r in range(2):
-        want = np.sort(np.lexsort((np.arange(500), ref[r]))[:40])
-        np.testing.assert_array_equal(idx[r], want)
-        np.testing.assert_array_equal(dist[r], ref[r][want])
-    idx, dist = hamming.topr_small(q, codes[:5], 8)  # R > n: padded
+    cols = hamming_topr.columns(codes)
+    assert cols.shape == (8, 5000) and cols[3, 17] == codes[17].view(np.uint64)[3]
+    for r_keep in (1, 40, 700):
+        idx, dist = hamming_topr.topr_columns(q.view(np.uint64), cols, 5000, r_keep)
+        for r in range(2):
+            want = np.sort(np.lexsort((np.arange(5000), ref[r]))[:r_keep])
+            np.testing.assert_array_equal(idx[r], want)
+            np.testing.assert_array_equal(dist[r], ref[r][want])
+    idx, dist = hamming_topr.topr_columns(q.view(np.uint64), cols, 5, 8)  # R > n: padded
     assert idx[:, 5:].tolist() == [[-1] * 3] * 2 and (dist[:, 5:] == 64 * 8 + 1).all()
+    np.testing.assert_array_equal(idx[:, :5], [list(range(5))] * 2)
+    three = hamming_topr.columns(codes[:, :24])  # 3 words: the single-word path
+    idx, dist = hamming_topr.topr_columns(q[:, :24].view(np.uint64), three, 5000, 30)
+    np.testing.assert_array_equal(dist[0], naive_hamming(q[:1, :24], codes[:, :24])[0][idx[0]])
     with pytest.raises(HbvprError, match="short codes"):
-        hamming.topr_small(q[:, :8].repeat(1100, axis=1), codes[:, :8].repeat(1100, axis=1), 3)
+        wide = np.zeros((1100, 2), np.uint64)
+        hamming_topr.topr_columns(np.zeros((1, 1100), np.uint64), wide, 2, 1)
+
+
+def test_hamming_at_and_smallest_r():
+    codes = _codes(300, 96, 8)
+    pos = np.array([299, 3, 150, 3, 0])
+    np.testing.assert_array_equal(hamming_topr.hamming_at(codes[5], codes, pos), naive_hamming(codes[5:6], codes)[0][pos])
+    got = hamming_topr.smallest_r(np.array([2, 5, 9, 11, 20]), np.array([7, 3, 7, 1, 7]), 3, 768)
+    assert got.tolist() == [2, 5, 11]  # 1 and 3, then the lower position of the 7s; positions kept in order
+    with pytest.raises(HbvprError, match="positions"):
+        hamming_topr.hamming_at(codes[5], codes, np.array([300]))
 
 
 def test_odd_code_sizes_are_padded_with_zero_bytes():

@@ -12,8 +12,9 @@ one thread). Records are named
 ``map-<backend>`` with ``map_size``, ``threads``, ``batch``, ``build_s``, ``recall_at_1`` (the fraction of
 queries whose top-1 has the exact top-1's Hamming distance: ties count as found), ``memory_mb`` (what
 the backend holds beyond the map's own codes, its ``stats()``) and ``rss_mb`` (the process's resident
-memory after building). ``map-twostage`` also carries ``rerank_curve``: recall@1 and median ms at
-batch 1 for several re-rank depths R. Without ``--map-backends`` the default list is run, leaving out
+memory after building). ``map-twostage`` also carries ``rerank_curve`` and ``candidates_curve``:
+recall@1 and median ms at batch 1 for several re-rank depths R (at the default C) and head-scan depths C
+(at the default R). Without ``--map-backends`` the default list is run, leaving out
 builds estimated (``BUILD_S_PER_PLACE``) to take over ``MAX_DEFAULT_BUILD_S`` (logged as skipped).
 ``opened_rss_mb`` (largest size only): the resident memory of a fresh process after ``Map.open`` of the
 saved map and one exact query, against ``codes_mb`` = N x 1,152 bytes (memory-mapped codes).
@@ -169,7 +170,8 @@ DEFAULT_BACKENDS = ("exact", "twostage", "faiss-ivf", "faiss-hnsw")
 BUILD_S_PER_PLACE = {"faiss-hnsw": 1.1e-3, "faiss-ivf": 1e-4, "twostage": 5e-6, "exact": 0.0}  # 1 thread, here
 MAX_DEFAULT_BUILD_S = 600.0
 BATCH = 64
-RERANK_CURVE = (64, 256, 1024, 4096)
+RERANK_CURVE = (16, 64, 256, 1024, 4096)  # twostage R at the default C
+CANDIDATES_CURVE = (2048, 4096, 8192, 16384, 32768)  # twostage C at the default R
 
 
 def default_backends(size: int, log=None) -> list[str]:
@@ -243,21 +245,26 @@ def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threa
                     f"(CPU {out[-1]['median_cpu_ms']:.3f} ms), recall@1 {recall:.3f}, build {build_s:.1f} s")
     if kind == "twostage":
         m.threads = int(threads[0])
-        curve = [_curve_point(m, qry, exact_dist, r, repeats) for r in RERANK_CURVE]
+        curves = {"rerank_curve": [_curve_point(m, qry, exact_dist, repeats, rerank=r) for r in RERANK_CURVE],
+                  "candidates_curve": [_curve_point(m, qry, exact_dist, repeats, candidates=c)
+                                       for c in CANDIDATES_CURVE]}
         for rec in out:
-            rec["rerank_curve"] = curve
+            rec.update(curves)
         if log:
-            log("map-twostage rerank curve: " + ", ".join(f"R={c['rerank']} recall {c['recall_at_1']:.3f} "
-                                                         f"{c['median_ms']:.2f} ms" for c in curve))
+            for name, curve in curves.items():
+                key = name.split("_")[0]
+                log(f"map-twostage {key} curve: " + ", ".join(
+                    f"{key[0].upper()}={c[key]} recall {c['recall_at_1']:.3f} {c['median_ms']:.2f} ms" for c in curve))
     return out
 
 
-def _curve_point(m, qry, exact_dist, rerank: int, repeats: int) -> dict:
+def _curve_point(m, qry, exact_dist, repeats: int, **depth) -> dict:
+    """Return {depth name: value, "recall_at_1", "median_ms", "median_cpu_ms"} at batch 1 for one twostage depth."""
     from ..maps.backends import SearchParams
 
-    params = SearchParams(rerank=rerank)
+    params = SearchParams(**depth)
     times, cpu = _time_single(m, "twostage", qry, repeats, params)
-    return {"rerank": rerank, "recall_at_1": _recall(m, "twostage", qry, exact_dist, params),
+    return {**depth, "recall_at_1": _recall(m, "twostage", qry, exact_dist, params),
             "median_ms": float(np.median(times)), "median_cpu_ms": float(np.median(cpu))}
 
 
@@ -316,10 +323,11 @@ def format_records(records: list[dict]) -> str:
                      f"{r['median_ms']:>10.3f} {r['p90_ms']:>9.3f} {r['median_cpu_ms']:>8.3f} {r['recall_at_1']:>8.3f} "
                      f"{r['build_s']:>8.1f} "
                      f"{r['memory_mb']:>9.1f}")
-        for c in r.get("rerank_curve", []) if r["batch"] == 1 and r["threads"] == min(
-                x["threads"] for x in records if x["backend"] == r["backend"]) else []:
-            lines.append(f"{'  R=' + str(c['rerank']):16s} {'':>9s} {'':>7s} {1:>5d} {c['median_ms']:>10.3f} "
-                         f"{'':>9s} {c['median_cpu_ms']:>8.3f} {c['recall_at_1']:>8.3f}")
+        first = r["batch"] == 1 and r["threads"] == min(x["threads"] for x in records if x["backend"] == r["backend"])
+        for key, curve in (("rerank", r.get("rerank_curve", [])), ("candidates", r.get("candidates_curve", []))):
+            for c in curve if first else []:
+                lines.append(f"{'  ' + key[0].upper() + '=' + str(c[key]):16s} {'':>9s} {'':>7s} {1:>5d} "
+                             f"{c['median_ms']:>10.3f} {'':>9s} {c['median_cpu_ms']:>8.3f} {c['recall_at_1']:>8.3f}")
     return "\n".join(lines)
 
 

@@ -166,7 +166,7 @@ def run_info(args) -> int:
 
 
 def add_backend_arguments(p, default: str) -> None:
-    """Add ``--backend NAME`` and the per-call search parameters ``--ef``, ``--nprobe``, ``--rerank``."""
+    """Add ``--backend NAME`` and the per-call search parameters ``--ef``, ``--nprobe``, ``--rerank``, ``--candidates``."""
     from ..maps.backends import BACKENDS
 
     p.add_argument("--backend", choices=list(BACKENDS), default=None, metavar="NAME",
@@ -175,17 +175,20 @@ def add_backend_arguments(p, default: str) -> None:
     p.add_argument("--ef", type=int, default=None, metavar="N", help="faiss-hnsw: search breadth per query")
     p.add_argument("--nprobe", type=int, default=None, metavar="N", help="faiss-ivf: lists visited per query")
     p.add_argument("--rerank", type=int, default=None, metavar="R", help="twostage: places re-ranked exactly")
+    p.add_argument("--candidates", type=int, default=None, metavar="C",
+                   help="twostage: places kept by the first (head) scan")
 
 
 def search_params(args):
     """Return the ``SearchParams`` of ``add_backend_arguments``' flags; HbvprError for values < 1."""
     from ..maps.backends import SearchParams
 
-    for name in ("ef", "nprobe", "rerank"):
+    for name in ("ef", "nprobe", "rerank", "candidates"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             raise HbvprError(f"--{name} must be >= 1, got {value}")
-    return SearchParams(ef=args.ef, nprobe=args.nprobe, rerank=args.rerank)
+    return SearchParams(ef=args.ef, nprobe=args.nprobe, rerank=args.rerank,
+                        candidates=getattr(args, "candidates", None))
 
 
 def run_query(args) -> int:

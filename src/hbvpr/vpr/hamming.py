@@ -15,11 +15,8 @@ faiss's kernels.)
   queries from L1 and the block once per tile from L2: the codes stream from memory once per call, not
   once per query. Each (query, block) keeps its k best (no allocation per place), then the blocks' lists
   are merged. Memory O(Q * n_blocks * k). Order: distance ascending, ties to the lower index.
-- :func:`topr_small`: for short codes and large R (twostage's first stage): one pass in index order; a
-  place enters a buffer of 4R when its distance is below the R-th smallest kept so far (or fewer than R
-  are kept); a full buffer is cut back to its R best by a histogram of its distances (those below the
-  R-th smallest t, then those at t in index order: ties to the lower index). O(n) per query, no
-  n-long row.
+- top-R selection over short codes (twostage's stages) is in :mod:`hbvpr.vpr.hamming_topr` (same
+  popcount).
 - :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).
 """
 
@@ -33,8 +30,6 @@ from llvmlite import ir
 from numba import config as numba_config
 from numba import njit, prange, types
 from numba.extending import intrinsic
-
-from ..errors import HbvprError
 
 _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
@@ -180,60 +175,6 @@ def _rows(queries, codes, out):
                 out[qi, i] = _dist(q, codes, i)
 
 
-@njit(cache=True)
-def _compact(buf_i, buf_d, m, r, max_d, hist):
-    """Keep the r smallest of buf[:m] by (distance, position), in position order; return (count, threshold)."""
-    for t in range(max_d + 2):
-        hist[t] = 0
-    for j in range(m):
-        hist[buf_d[j]] += 1
-    below = 0
-    t = 0
-    while t <= max_d and below + hist[t] < r:
-        below += hist[t]
-        t += 1
-    ties = r - below
-    out = 0
-    for j in range(m):
-        d = buf_d[j]
-        if d < t or (d == t and ties > 0):
-            if d == t:
-                ties -= 1
-            buf_i[out] = buf_i[j]
-            buf_d[out] = d
-            out += 1
-    return out, (t if out >= r else max_d + 1)
-
-
-@njit(parallel=True, cache=True)
-def _topr(queries, codes, r, max_d, bufs_i, bufs_d, out_i, out_d):
-    n = codes.shape[0]
-    cap = bufs_i.shape[1]
-    for qi in prange(queries.shape[0]):
-        q = queries[qi]
-        buf_i = bufs_i[qi]
-        buf_d = bufs_d[qi]
-        hist = np.zeros(max_d + 2, np.int64)
-        m = 0
-        thr = max_d + 1  # a place enters when its distance is below the r-th smallest kept so far
-        for i in range(n):
-            d = _dist(q, codes, i)
-            if d < thr or m < r:
-                buf_i[m] = i
-                buf_d[m] = d
-                m += 1
-                if m == cap:
-                    m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
-        m, thr = _compact(buf_i, buf_d, m, r, max_d, hist)
-        for j in range(r):
-            if j < m:
-                out_i[qi, j] = buf_i[j]
-                out_d[qi, j] = buf_d[j]
-            else:
-                out_i[qi, j] = -1
-                out_d[qi, j] = max_d + 1
-
-
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
     """Return uint64 words [n, code_bytes / 8] viewing packed codes uint8 [n, code_bytes] (no copy if possible)."""
     arr = np.ascontiguousarray(np.asarray(codes_bits, dtype=np.uint8))
@@ -307,22 +248,3 @@ def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BL
     out_i = out_i.reshape(len(queries), -1)
     order = np.argsort(out_d, axis=1, kind="stable")[:, :k_eff]  # chunks in index order: stable = ties by index
     return np.take_along_axis(out_d, order, 1), np.take_along_axis(out_i, order, 1)
-
-
-def topr_small(query_bits: np.ndarray, codes_bits: np.ndarray, r: int) -> tuple[np.ndarray, np.ndarray]:
-    """Return (index int64 [Q, R], dist int32 [Q, R]): the R nearest codes per query in index order.
-
-    The set is that of :func:`topk` (distance, then lower index); within it places are in index order.
-    Missing places (R > n) are index -1, distance ``W * 8 + 1``. Histogram selection (module docstring).
-    """
-    queries, codes = as_words(query_bits), as_words(codes_bits)
-    r = int(r)
-    out_i = np.empty((len(queries), r), np.int64)
-    out_d = np.empty((len(queries), r), np.int32)
-    if codes.shape[1] * 64 >= 65535:
-        raise HbvprError(f"topr_small is for short codes (under 65,535 bits), got {codes.shape[1] * 64}")
-    if len(queries):
-        bufs_i = np.empty((len(queries), 4 * r), np.int64)
-        bufs_d = np.empty((len(queries), 4 * r), np.int32)
-        _topr(queries, codes, r, codes.shape[1] * 64, bufs_i, bufs_d, out_i, out_d)
-    return out_i, out_d

@@ -26,6 +26,7 @@ class SearchParams:
     ef: int | None = None  # HNSW search breadth (candidate list size)
     nprobe: int | None = None  # IVF lists visited per query
     rerank: int | None = None  # twostage: candidates re-ranked exactly at full length
+    candidates: int | None = None  # twostage: places kept by the head scan (stage 1)
 
 
 @runtime_checkable
