@@ -15,6 +15,11 @@ faiss's kernels.)
   queries from L1 and the block once per tile from L2: the codes stream from memory once per call, not
   once per query. Each (query, block) keeps its k best (no allocation per place), then the blocks' lists
   are merged. Memory O(Q * n_blocks * k). Order: distance ascending, ties to the lower index.
+  Early abandoning (exact): a place's partial distances are compared with the tile's k-th best after
+  ``ABANDON_FIRST_WORDS`` words and then every ``ABANDON_STEP_WORDS`` (a query outside a tile: every
+  ``ABANDON_WORDS_ONE``); when every query of the tile
+  already has a partial distance >= its k-th best, the place cannot enter any list and the rest of its
+  code is skipped. The word loops vectorize (LLVM lowers ctpop on AVX2 to nibble-table ``vpshufb``).
 - top-R selection over short codes (twostage's stages) is in :mod:`hbvpr.vpr.hamming_topr` (same
   popcount).
 - :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).
@@ -35,7 +40,9 @@ _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
 QUERY_TILE = 4
 TOPK_CHUNKS = 64  # top-k: at most this many runs of places (one per thread), each with its own k best
-ABANDON_WORDS = 48  # top-k: a place's partial distance is checked against the k-th best every 3,072 bits
+ABANDON_FIRST_WORDS = 40  # top-k: a place's partial distance is checked against the k-th best after 2,560 bits,
+ABANDON_STEP_WORDS = 16  # then every 1,024 bits (multiples of 8 words: two AVX2 vectors, the loops vectorize)
+ABANDON_WORDS_ONE = 48  # a query outside a tile: checked every 3,072 bits (memory-bound: fewer checks are faster)
 
 
 @intrinsic
@@ -76,9 +83,10 @@ def _dist4(queries, t, codes, i, th0, th1, th2, th3):
     d2 = 0
     d3 = 0
     n_w = codes.shape[1]
-    full = n_w - n_w % ABANDON_WORDS
-    for a in range(0, full, ABANDON_WORDS):
-        for w in range(a, a + ABANDON_WORDS):
+    a = 0
+    e = ABANDON_FIRST_WORDS
+    while e <= n_w:
+        for w in range(a, e):
             c = codes[i, w]
             d0 += _popcount64(queries[t, w] ^ c)
             d1 += _popcount64(queries[t + 1, w] ^ c)
@@ -86,7 +94,9 @@ def _dist4(queries, t, codes, i, th0, th1, th2, th3):
             d3 += _popcount64(queries[t + 3, w] ^ c)
         if d0 >= th0 and d1 >= th1 and d2 >= th2 and d3 >= th3:
             return d0, d1, d2, d3  # no query of the tile can take this place: its partial distances lose
-    for w in range(full, n_w):
+        a = e
+        e += ABANDON_STEP_WORDS
+    for w in range(a, n_w):
         c = codes[i, w]
         d0 += _popcount64(queries[t, w] ^ c)
         d1 += _popcount64(queries[t + 1, w] ^ c)
@@ -99,9 +109,9 @@ def _dist4(queries, t, codes, i, th0, th1, th2, th3):
 def _dist_below(q, codes, i, th):
     d = 0
     n_w = codes.shape[1]
-    full = n_w - n_w % ABANDON_WORDS
-    for a in range(0, full, ABANDON_WORDS):
-        for w in range(a, a + ABANDON_WORDS):
+    full = n_w - n_w % ABANDON_WORDS_ONE
+    for a in range(0, full, ABANDON_WORDS_ONE):
+        for w in range(a, a + ABANDON_WORDS_ONE):
             d += _popcount64(q[w] ^ codes[i, w])
         if d >= th:
             return d
