@@ -1,7 +1,7 @@
 """Search-backend options of the commands that search a map (``map query``, ``map calibrate``, ``loop``).
 
 ``--backend NAME`` takes any name of the registry (``maps.backends.BACKENDS``, the one list of index kinds)
-and the per-call search parameters ``--ef``, ``--nprobe``, ``--rerank``; ``--backend milvus`` also takes
+and the per-call search parameters ``--ef``, ``--nprobe``, ``--rerank``, ``--candidates``; ``--backend milvus`` also takes
 the Milvus options (``milvusargs``) and searches the map's published collection through a
 ``RemoteMapView``.
 """
@@ -28,6 +28,8 @@ def add_backend_arguments(p, default: str) -> None:
     p.add_argument("--ef", type=int, default=None, metavar="N", help="faiss-hnsw: search breadth per query")
     p.add_argument("--nprobe", type=int, default=None, metavar="N", help="faiss-ivf: lists visited per query")
     p.add_argument("--rerank", type=int, default=None, metavar="R", help="twostage: places re-ranked exactly")
+    p.add_argument("--candidates", type=int, default=None, metavar="C",
+                   help="twostage: places kept by the first (head) scan")
     add_milvus_arguments(p)
 
 
@@ -35,11 +37,11 @@ def search_params(args):
     """Return the ``SearchParams`` of ``add_backend_arguments``' flags; HbvprError for values < 1."""
     from ..maps.backends import SearchParams
 
-    for name in ("ef", "nprobe", "rerank"):
+    for name in ("ef", "nprobe", "rerank", "candidates"):
         value = getattr(args, name, None)
         if value is not None and value < 1:
             raise HbvprError(f"--{name} must be >= 1, got {value}")
-    return SearchParams(ef=args.ef, nprobe=args.nprobe, rerank=args.rerank)
+    return SearchParams(ef=args.ef, nprobe=args.nprobe, rerank=args.rerank, candidates=args.candidates)
 
 
 def backend_name(args) -> str | None:
