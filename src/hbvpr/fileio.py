@@ -254,3 +254,15 @@ def csv_records(path: str | os.PathLike, what: str) -> Iterator[tuple[int, list[
         raise HbvprError(f"{what} {path} is not a text CSV file") from None
     except csv.Error as exc:
         raise HbvprError(f"{what} {path} is not a readable CSV file: {exc}") from None
+
+
+def make_folder(path, what: str) -> Path:
+    """Create folder ``path`` (and parents) and return it; HbvprError naming ``what`` if it cannot be made."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise HbvprError(f"{what} {str(out)!r} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise HbvprError(f"cannot create {what} {str(out)!r}: {exc.strerror or exc}") from None
+    return out

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import HbvprError
-from ..fileio import save_figure
+from ..fileio import make_folder, save_figure
 from .metrics import PrCurve
 
 
@@ -64,12 +64,7 @@ def pyplot(needed_by: str = "--plot"):
 
 def plot_dir(out_dir) -> Path:
     """Create the figure folder ``out_dir`` (and parents); HbvprError if it cannot be made."""
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HbvprError(f"cannot create plot folder {out_dir}: {exc.strerror or exc}") from None
-    return out_dir
+    return make_folder(out_dir, "plot folder")
 
 
 def safe_name(name: str) -> str:

@@ -13,8 +13,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
-from ...errors import HbvprError
-from ...fileio import write_bytes
+from ...fileio import make_folder, write_bytes
 from .svg import esc
 
 PAGE_SIZE = 200  # rows a page: measured, a 500-row page took 2-3x as long to lay out and show
@@ -23,14 +22,7 @@ ASSETS = ("report.css", "report.js")
 
 def prepare_dir(out_dir) -> Path:
     """Create the report folder (and parents); HbvprError naming ``--report`` if it cannot be made."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise HbvprError(f"--report {str(out)!r} exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise HbvprError(f"cannot create --report folder {str(out)!r}: {exc.strerror or exc}") from None
-    return out
+    return make_folder(out_dir, "--report folder")
 
 
 def data_script(data: dict) -> str:
