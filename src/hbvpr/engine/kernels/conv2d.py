@@ -12,16 +12,19 @@ weight vectors (each serves 8 pixels) and broadcasts 8 inputs (each serves 3 vec
 taps of pixel ox are the KW*I contiguous floats of input row oy*sh + ky at ox*sw*I, whatever the
 stride. Measured on FloppyNet (1 thread): 8 x 3 beat 4 x 6, 6 x 4, 10 x 2 and 12 x 2, and summing all
 kernel rows in one block beat one block per kernel row (weights in L1, sums stored between rows).
-On AVX2 (16 ymm registers, a 16-lane value in two) the block is 6 pixels x 1 vector.
+On AVX2 (16 ymm registers, a 16-lane value in two) the block is 6 pixels x 1 vector. A row's last
+ow % PIX pixels run as one block of that many pixels (``_taps_rest``), not as a full block of clamped
+copies: FloppyNet's 55 pixels were 10 blocks of 6 (60 sums per channel), now 9 x 6 + 1 (conv1 2.81 ->
+2.54 ms on Zen 3, 1 thread, A/B in one sitting on a shared machine).
 Output channels are padded to whole blocks (``padded_channels``; zero weights, never stored).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import prange
+from numba import literal_unroll, njit, prange
 
-from .jit import pkernel
+from .jit import JIT, pkernel
 from .simd import LANES, WIDE, conv_taps
 
 # Register block (``simd.conv_taps``), sized by the register file (``isa.register_file``): pix x vecs sums +
@@ -30,6 +33,7 @@ from .simd import LANES, WIDE, conv_taps
 PIX = 8 if WIDE else 6  # output pixels per register block
 VECS = 3 if WIDE else 1  # 16-lane vectors of output channels per block
 BLOCK_CH = VECS * LANES  # output channels per block (48; 16 on AVX2)
+_REST = tuple(range(1, PIX))  # the sizes of a row's last, smaller block
 
 
 def products_exact(weights: np.ndarray) -> bool:
@@ -41,6 +45,17 @@ def products_exact(weights: np.ndarray) -> bool:
 def padded_channels(o: int) -> int:
     """Output channels rounded up to whole register blocks (``BLOCK_CH``: 48, or 16 on AVX2)."""
     return -(-o // BLOCK_CH) * BLOCK_CH
+
+
+@njit(**JIT)
+def _taps_rest(img, bases, row_stride, kh, w_flat, kk, c0, acc, ox0, fused, n_pix):
+    """``simd.conv_taps`` for a block of n_pix < ``PIX`` pixels (literal sizes; FloppyNet's 55 = 9 x 6 + 1 on AVX2)."""
+    for p in literal_unroll(_REST):
+        if p == n_pix:
+            if fused:
+                conv_taps(img, bases, row_stride, kh, w_flat, kk, c0, acc, ox0, 1, p, VECS)
+            else:
+                conv_taps(img, bases, row_stride, kh, w_flat, kk, c0, acc, ox0, 0, p, VECS)
 
 
 @pkernel
@@ -70,8 +85,11 @@ def conv2d(xpad, weights_t, bias, stride_h, stride_w, fused, out):
             # whose extra pixels have their own accumulator rows); kernel row ky adds ky*Wp*I
             for p in range(PIX):
                 bases[p] = row0 + min(ox0 + p, ow - 1) * pix_stride
+            n_pix = min(PIX, ow - ox0)
             for c0 in range(0, o_pad, BLOCK_CH):
-                if fused:
+                if n_pix < PIX:  # the row's last pixels: a smaller block, no sums for pixels past the row
+                    _taps_rest(img, bases, wp * ci, kh, w_flat, kk, c0, acc, ox0, fused, n_pix)
+                elif fused:
                     conv_taps(img, bases, wp * ci, kh, w_flat, kk, c0, acc, ox0, 1, PIX, VECS)
                 else:
                     conv_taps(img, bases, wp * ci, kh, w_flat, kk, c0, acc, ox0, 0, PIX, VECS)

@@ -171,78 +171,114 @@ def _is_2d(t, dtype) -> bool:
 
 
 @intrinsic
-def table_popc(typingctx, nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):
-    """Set acc[arow0 + p, c0 + 32v + l] to the sum over nibble steps j of popcount(x_j ^ filt_b[j, c0 + 32v + l]).
+def table_popc(typingctx, nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs):
+    """Set acc[p, c0 + 32v + l] to the sum over patch steps j of popcount(x_pj ^ filt_b[j, c0 + 32v + l]).
 
-    x_j = nibs[prow0 + p, j] / 32 (nibs holds the byte offset 32 x_j), a pixel's j-th input nibble, picks row x_j of tables uint8 [16, 32]
-    (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), so one ``vpshufb`` of that row by 32 filter
-    nibbles (filt_b uint8 [J, O], one channel per byte) is 32 popcounts (the XOR is in the choice of
-    table). filt_b may also be blocked, uint8 [n_blk, J, W] (``block_filter``: channel c at column c % W
-    of block c // W, each block's J rows contiguous; a vecs x 32 run must not cross a block).
-    nibs uint16 [rows, J], acc uint16 [rows, O] (every sum < 65536), all C arrays;
-    p < ``pix``, v < ``vecs`` (literal ints); the pix x vecs byte sums stay in registers and are added to
-    acc (zero-extended to 16 bits) once per ``CHUNK`` steps.
+    A patch is ``rows`` = (row_stride, n_rows, row_steps): step j = r*row_steps + i of pixel p reads
+    32 x_pj = nibs[bases[p] + r*row_stride + i] (nibs uint16 [*], a ``nibble_image``: each value the byte
+    offset of its row of ``TABLES``), so one ``vpshufb`` of table row x_pj by 32 filter nibbles (filt_b
+    uint8 [J, O], one channel per byte, J = n_rows*row_steps) is 32 popcounts (the XOR is in the choice
+    of table). filt_b may also be blocked, uint8 [n_blk, J, W] (``block_filter``: channel c at column
+    c % W of block c // W, each block's J rows contiguous; a vecs x 32 run must not cross a block).
+    tables uint8 [16, 32] (tables[x, i] = popcount(x ^ (i & 15)), ``TABLES``), acc uint16 [>= pix, O]
+    (every sum < 65536), bases int64 [>= pix], all C arrays; p < ``pix``, v < ``vecs`` (literal ints).
+    The pix x vecs byte sums stay in registers and are added to acc (zero-extended to 16 bits) once per
+    run of at most ``CHUNK`` steps (each kernel row split into equal runs).
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
     blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
         and filt_b.layout == "C"
-    if None in (n_pix, n_vec) or not (_is_2d(nibs, types.uint16) and _is_2d(tables, types.uint8)
-                                      and (blocked or _is_2d(filt_b, types.uint8)) and _is_2d(acc, types.uint16)):
+    flat = isinstance(nibs, types.Array) and nibs.ndim == 1 and nibs.dtype == types.uint16 and nibs.layout == "C"
+    geom = isinstance(rows, types.UniTuple) and len(rows) == 3 and isinstance(rows.dtype, types.Integer)
+    if None in (n_pix, n_vec) or not (flat and geom and _is_2d(tables, types.uint8) and _is_2d(acc, types.uint16)
+                                      and (blocked or _is_2d(filt_b, types.uint8))
+                                      and isinstance(bases, types.Array) and bases.dtype == types.int64):
         return None
     i64 = types.int64
-    sig = types.none(nibs, i64, tables, filt_b, i64, acc, i64, pix, vecs)
+    sig = types.none(nibs, bases, rows, tables, filt_b, i64, acc, pix, vecs)
     v16 = ir.VectorType(ir.IntType(16), 32)
 
     def codegen(context, builder, signature, args):
-        o_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 2, 3, 5))
-        prow0, ch0, arow0 = args[1], args[4], args[6]
+        o_a, b_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k])
+                                   for k in (0, 1, 3, 4, 6))
+        row_stride, n_rows, row_steps = (builder.sext(v, _I64) if v.type != _I64 else v
+                                         for v in cgutils.unpack_tuple(builder, args[2], 3))
+        ch0 = args[5]
         const = lambda v: ir.Constant(_I64, v)  # noqa: E731
         if blocked:  # [n_blk, J, W]: channel c0 is column c0 % W of block c0 // W
             n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
             f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
                                  builder.srem(ch0, f_stride))
         else:
-            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)
+            f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)[1]
             f_base = ch0
-        o_stride = cgutils.unpack_tuple(builder, o_a.shape, 2)[1]
         a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
         pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
                                                 "llvm.x86.avx2.pshuf.b")
-        rows = [builder.mul(builder.add(prow0, const(p)), o_stride) for p in range(n_pix)]
-        acc_ptrs = [builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(builder.add(arow0, const(p)), a_stride),
+        bases = [builder.load(builder.gep(b_a.data, [const(p)])) for p in range(n_pix)]
+        acc_ptrs = [builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(const(p), a_stride),
                                                                        builder.add(ch0, const(32 * v)))]),
                                     v16.as_pointer()) for p in range(n_pix) for v in range(n_vec)]
         for ptr in acc_ptrs:
             builder.store(ir.Constant(v16, [0] * 32), ptr, align=2)
-        n_chunks = builder.sdiv(builder.add(n_steps, const(CHUNK - 1)), const(CHUNK))
+        n_runs = builder.sdiv(builder.add(row_steps, const(CHUNK - 1)), const(CHUNK))
+        run_len = builder.sdiv(builder.add(row_steps, builder.sub(n_runs, const(1))), n_runs)
         zero_b = ir.Constant(_VB, [0] * 32)
 
-        def chunk(ci, _):
-            j0 = builder.mul(ci, const(CHUNK))
-            left = builder.sub(n_steps, j0)
-            n = builder.select(builder.icmp_signed("<", left, const(CHUNK)), left, const(CHUNK))
+        def row(r, _):
+            x_row = [builder.add(base, builder.mul(r, row_stride)) for base in bases]
+            j_row = builder.mul(r, row_steps)
 
-            def step(jj, accs):
-                j = builder.add(j0, jj)
-                f_row = builder.add(builder.mul(j, f_stride), f_base)
-                fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
-                                                   _VB.as_pointer()), align=1) for v in range(n_vec)]
-                out = []
-                for p in range(n_pix):
-                    off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(rows[p], j)])), _I64)
-                    tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
-                    out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]])) for v in range(n_vec)]
-                return out
+            def run(ci, _):
+                i0 = builder.mul(ci, run_len)
+                left = builder.sub(row_steps, i0)
+                n = builder.select(builder.icmp_signed("<", left, run_len), left, run_len)
 
-            sums = _counted_loop(builder, n, [zero_b] * (n_pix * n_vec), step, "table_steps")
-            for ptr, s in zip(acc_ptrs, sums):
-                builder.store(builder.add(builder.load(ptr, align=2), builder.zext(s, v16)), ptr, align=2)
+                def step(ii, accs):
+                    i = builder.add(i0, ii)
+                    f_row = builder.add(builder.mul(builder.add(j_row, i), f_stride), f_base)
+                    fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
+                                                       _VB.as_pointer()), align=1) for v in range(n_vec)]
+                    out = []
+                    for p in range(n_pix):
+                        off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(x_row[p], i)])), _I64)
+                        tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
+                        out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]]))
+                                for v in range(n_vec)]
+                    return out
+
+                sums = _counted_loop(builder, n, [zero_b] * (n_pix * n_vec), step, "table_steps")
+                for ptr, s in zip(acc_ptrs, sums):
+                    builder.store(builder.add(builder.load(ptr, align=2), builder.zext(s, v16)), ptr, align=2)
+                return []
+
+            _counted_loop(builder, n_runs, [], run, "table_runs")
             return []
 
-        _counted_loop(builder, n_chunks, [], chunk, "table_chunks")
+        _counted_loop(builder, n_rows, [], row, "table_rows")
         return context.get_dummy_value()
 
     return sig, codegen
+
+
+@njit(**JIT)
+def nibble_image(xpad, n, out):
+    """Write image n's nibble image: out uint16 [Hp*Wp*8*words], pixel q's 8*words values at 8*words*q.
+
+    xpad int32 [N, Hp, Wp, words]; for byte i < 4*words of pixel q (little-endian words):
+    out[8wq + i] = 32 * (byte & 15), out[8wq + 4w + i] = 32 * (byte >> 4) (``TABLES`` row offsets), the
+    order of ``nibble_bytes(filt, kh*kw)``: a kernel row of kw pixels is one run of kw*8*words steps.
+    """
+    n_pix = xpad.shape[1] * xpad.shape[2]
+    nb = 4 * xpad.shape[3]
+    img = xpad[n].reshape(n_pix * xpad.shape[3]).view(np.uint8)
+    for q in range(n_pix):
+        src = q * nb
+        dst = 2 * src
+        for i in range(nb):
+            b = img[src + i]
+            out[dst + i] = np.uint16(b & np.uint8(15)) << np.uint16(5)
+            out[dst + nb + i] = np.uint16(b >> np.uint8(4)) << np.uint16(5)
 
 
 PEAK_CHAINS = 8  # byte accumulators of ``peak_table_popc`` (and of the avx2-table register block)
@@ -317,13 +353,15 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
         """Python twin of ``peak_table_popc`` (only for coverage, not a ceiling)."""
         return peak_table_popc_reference(reps)
 
-    def table_popc(nibs, prow0, tables, filt_b, c0, acc, arow0, pix, vecs):  # noqa: F811
+    def table_popc(nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
         f = filt_b if filt_b.ndim == 2 else np.concatenate(list(filt_b), axis=1)  # blocked: [J, n_blk * W]
+        row_stride, n_rows, row_steps = rows
         for p in range(pix):
-            x = (nibs[prow0 + p].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
-            acc[arow0 + p, ch] = tables[x, f[:, ch].astype(np.int64)].sum(axis=0)
+            idx = [bases[p] + r * row_stride + i for r in range(n_rows) for i in range(row_steps)]
+            x = (nibs[idx].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
+            acc[p, ch] = tables[x, f[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "nibble_popc", "nibble_bytes",
+__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "nibble_image", "nibble_popc", "nibble_bytes",
            "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_popc"]
