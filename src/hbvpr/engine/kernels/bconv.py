@@ -104,17 +104,19 @@ def minmax_quad(acc, first, lo, hi):
 
     The pooled bconv kernels of the AVX2 variants pool popcounts, not floats: the max over a window of
     T(q) is T(min q) or T(max q) per channel (``params.OutTransform``'s take_min; ``pool_quad_result``).
+    The rows are taken as 1-D views and the ``first`` branch sits outside the channel loops, so both
+    loops vectorize (written as one loop over acc[k, o] with the branch inside it took 0.1 ms of
+    HB12-FN's 1 ms conv2 on Zen 3; this form 0.01 ms).
     """
-    for o in range(acc.shape[1]):
-        a, b, c, d = np.int32(acc[0, o]), np.int32(acc[1, o]), np.int32(acc[2, o]), np.int32(acc[3, o])
-        top = max(max(a, b), max(c, d))
-        bot = min(min(a, b), min(c, d))
-        if first:
-            hi[o] = top
-            lo[o] = bot
-        else:
-            hi[o] = max(hi[o], top)
-            lo[o] = min(lo[o], bot)
+    a0, a1, a2, a3 = acc[0], acc[1], acc[2], acc[3]
+    if first:
+        for o in range(acc.shape[1]):
+            hi[o] = np.int32(max(max(a0[o], a1[o]), max(a2[o], a3[o])))
+            lo[o] = np.int32(min(min(a0[o], a1[o]), min(a2[o], a3[o])))
+    else:
+        for o in range(acc.shape[1]):
+            hi[o] = max(hi[o], np.int32(max(max(a0[o], a1[o]), max(a2[o], a3[o]))))
+            lo[o] = min(lo[o], np.int32(min(min(a0[o], a1[o]), min(a2[o], a3[o]))))
 
 
 @njit(inline="always", **JIT)

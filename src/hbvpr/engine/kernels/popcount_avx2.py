@@ -268,17 +268,22 @@ def nibble_image(xpad, n, out):
     xpad int32 [N, Hp, Wp, words]; for byte i < 4*words of pixel q (little-endian words):
     out[8wq + i] = 32 * (byte & 15), out[8wq + 4w + i] = 32 * (byte >> 4) (``TABLES`` row offsets), the
     order of ``nibble_bytes(filt, kh*kw)``: a kernel row of kw pixels is one run of kw*8*words steps.
+    Each word's 4 bytes are spread to 16-bit lanes of a uint64 (two shift-or-mask steps), then masked.
     """
+    words = xpad.shape[3]
     n_pix = xpad.shape[1] * xpad.shape[2]
-    nb = 4 * xpad.shape[3]
-    img = xpad[n].reshape(n_pix * xpad.shape[3]).view(np.uint8)
-    for q in range(n_pix):
-        src = q * nb
-        dst = 2 * src
-        for i in range(nb):
-            b = img[src + i]
-            out[dst + i] = np.uint16(b & np.uint8(15)) << np.uint16(5)
-            out[dst + nb + i] = np.uint16(b >> np.uint8(4)) << np.uint16(5)
+    src = xpad[n].reshape(n_pix * words)
+    dst = out.view(np.uint64)  # 4 values per uint64: pixel q's lows at 2wq .. 2wq+w-1, highs after them
+    m16, m8, nib = np.uint64(0x0000FFFF0000FFFF), np.uint64(0x00FF00FF00FF00FF), np.uint64(0x000F000F000F000F)
+    s4, s5, s8, s16 = np.uint64(4), np.uint64(5), np.uint64(8), np.uint64(16)
+    w = np.uint64(words)
+    for q in range(np.uint64(n_pix)):
+        for j in range(w):
+            v = np.uint64(np.uint32(src[q * w + j]))
+            v = (v | (v << s16)) & m16
+            v = (v | (v << s8)) & m8  # byte b of the word in bits 16b .. 16b+7
+            dst[2 * w * q + j] = (v & nib) << s5
+            dst[2 * w * q + w + j] = ((v >> s4) & nib) << s5
 
 
 PEAK_CHAINS = 8  # byte accumulators of ``peak_table_popc`` (and of the avx2-table register block)
