@@ -189,7 +189,7 @@ def table_popc(typingctx, nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs)
     blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
         and filt_b.layout == "C"
     flat = isinstance(nibs, types.Array) and nibs.ndim == 1 and nibs.dtype == types.uint16 and nibs.layout == "C"
-    geom = isinstance(rows, types.UniTuple) and len(rows) == 3 and isinstance(rows.dtype, types.Integer)
+    geom = isinstance(rows, types.BaseTuple) and len(rows) == 3 and all(isinstance(t, types.Integer) for t in rows)
     if None in (n_pix, n_vec) or not (flat and geom and _is_2d(tables, types.uint8) and _is_2d(acc, types.uint16)
                                       and (blocked or _is_2d(filt_b, types.uint8))
                                       and isinstance(bases, types.Array) and bases.dtype == types.int64):
