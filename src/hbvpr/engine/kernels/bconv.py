@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .epilogue import finish_row, transform_q
+from .epilogue import finish_row, pick, transform_q
 from .jit import FLT_LOWEST, JIT, bind, pkernel, popcount
 from .params import EpMode, QMap, out_transform
 
@@ -121,9 +121,9 @@ def minmax_quad(acc, first, lo, hi):
 
 @njit(inline="always", **JIT)
 def pool_quad_result(lo, hi, mult, bias, take_min, qm, res):
-    """res[o] = T(lo[o]) where take_min[o] else T(hi[o]): the window's max of the transformed outputs."""
+    """res[o] = T(lo[o]) where take_min[o] (-1) else T(hi[o]): the window's max of the transformed outputs."""
     for o in range(res.shape[0]):
-        res[o] = transform_q(mult, bias, qm, o, lo[o] if take_min[o] else hi[o])
+        res[o] = transform_q(mult, bias, qm, o, pick(lo[o], hi[o], take_min[o]))
 
 
 @pkernel

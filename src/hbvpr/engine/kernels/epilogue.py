@@ -14,6 +14,7 @@ from numba import njit, prange
 
 from .jit import FLT_LOWEST, FLT_MIN, JIT, ftz, pkernel
 from .params import EpMode
+from .simd import sign_mask32
 
 
 @njit(inline="always", **JIT)
@@ -34,9 +35,12 @@ def scale_shift_pixel(res, c, scale, shift, do_mul, do_add):
 @njit(inline="always", **JIT)
 def pack_pixel(res, c, dst, n, y, x):
     """Sign-pack res[:c] into dst int32 [n, y, x, :]: bit b of word w is 1 iff res[32w+b] <= -FLT_MIN."""
-    for wd in range(dst.shape[3]):
+    full = c // 32
+    for wd in range(full):  # whole words: vector compares and mask moves
+        dst[n, y, x, wd] = sign_mask32(res, wd * 32)
+    for wd in range(full, dst.shape[3]):  # the last, partial word (and zero words past c)
         u = np.uint32(0)
-        for b in range(min(32, c - wd * 32)):  # branch-free: LLVM turns it into a vector compare + reduce
+        for b in range(max(0, c - wd * 32)):
             u |= np.uint32(res[wd * 32 + b] <= -FLT_MIN) << np.uint32(b)
         dst[n, y, x, wd] = np.int32(u)
 
@@ -61,6 +65,12 @@ def finish_row(res_row, ow, scale, shift, out, dst, mode, n, y):
             src = res_row[x]
             for o in range(c):
                 row[o] = src[o]
+
+
+@njit(inline="always", **JIT)
+def pick(lo, hi, mask):
+    """Return lo where mask is -1, hi where it is 0 (int32; the ``OutTransform.take_min`` mask), branch-free."""
+    return (lo & mask) | (hi & ~mask)
 
 
 @njit(inline="always", **JIT)
@@ -103,7 +113,7 @@ def _ints_2x2(cells, pitch, row0, y0, x0, mult, bias, take_min, qm, res):
         a, b, d, e = np.int32(r00[o]), np.int32(r01[o]), np.int32(r10[o]), np.int32(r11[o])
         top = max(max(a, b), max(d, e))
         bot = min(min(a, b), min(d, e))
-        res[o] = transform_q(mult, bias, qm, o, bot if take_min[o] else top)
+        res[o] = transform_q(mult, bias, qm, o, pick(bot, top, take_min[o]))
 
 
 @njit(inline="always", **JIT)
@@ -113,7 +123,7 @@ def _ints_window(cells, pitch, row0, y0, x0, pool, mult, bias, take_min, qm, loh
     hi = lohi[1]
     window_min_max(cells, pitch, row0, y0, x0, pool.fh, pool.fw, pool.in_h, pool.in_w, lo, hi)
     for o in range(res.shape[0]):
-        res[o] = transform_q(mult, bias, qm, o, lo[o] if take_min[o] else hi[o])
+        res[o] = transform_q(mult, bias, qm, o, pick(lo[o], hi[o], take_min[o]))
 
 
 @njit(inline="always", **JIT)

@@ -9,7 +9,8 @@ Every kernel of this package takes its parameters as these groups, documented he
   x = clamp(q.scale*q + q.offset, q.x_lo, q.x_hi); y = f32(f32(x) * mult[o] + bias[o]) with
   mult' = f32(-m), bias' = f32(b + K*m) (``ops.bconv_output_transform``); ``q`` is a ``QMap(x_lo, x_hi,
   scale, offset)``. y is monotone in q per channel, so max-pooling y equals T(min q) where
-  ``take_min[o]`` and T(max q) elsewhere (take_min = (mult' < 0) != (q.scale < 0); rounding keeps order).
+  ``take_min[o]`` and T(max q) elsewhere (take_min = (mult' < 0) != (q.scale < 0); rounding keeps order),
+  held as an int32 mask (-1 or 0) so the choice is ``pick(lo, hi, take_min[o])``, a vectorizable AND/OR.
 - ``Pool(fh, fw, sh, sw, pad_top, pad_left, in_h, in_w, oh, ow)``: a max-pool window over an in_h x in_w
   input giving oh x ow pixels; window (py, px) covers rows py*sh - pad_top + [0, fh) and columns
   px*sw - pad_left + [0, fw), cells outside the input excluded.
@@ -118,7 +119,7 @@ def out_transform(mult: np.ndarray, bias: np.ndarray, x_lo: int, x_hi: int, q_sc
     q_scale 2, offset 0: q is popc; 1, 0: q is a stored clamp(2*popc); -1, K: q is an AMX dot = K - 2*popc.
     """
     mult = np.ascontiguousarray(mult, np.float32)
-    take_min = np.ascontiguousarray((mult < 0) != (q_scale < 0))
+    take_min = np.ascontiguousarray(-((mult < 0) != (q_scale < 0)).astype(np.int32))  # -1: min, 0: max
     return OutTransform(mult, np.ascontiguousarray(bias, np.float32), take_min,
                         QMap(np.float32(x_lo), np.float32(x_hi), np.float32(q_scale), np.float32(q_offset)))
 

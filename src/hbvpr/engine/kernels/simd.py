@@ -287,6 +287,28 @@ def ge_mask16(typingctx, a, ao, r, ro):
 
 
 @intrinsic
+def sign_mask32(typingctx, a, ao):
+    """Return the 32 sign bits (int32) of a.flat[ao+i], i < 32: bit i = [a.flat[ao+i] <= -FLT_MIN] (NaN: 0).
+
+    a float32 C array of any rank, ao an integer flat offset (the caller keeps ao + 32 <= a.size). One
+    vector compare and mask move per 8 lanes (a scalar loop of shifts and ORs is ~50 cycles per word).
+    """
+    if not (isinstance(a, types.Array) and a.layout == "C" and a.dtype == types.float32 and isinstance(ao, types.Integer)):
+        return None
+    sig = types.int32(a, ao)
+    v32 = ir.VectorType(_F32, 32)
+
+    def codegen(context, builder, signature, args):
+        arr = context.make_array(signature.args[0])(context, builder, args[0])
+        ptr = builder.gep(arr.data, [_offset(builder, args[1])])
+        v = builder.load(builder.bitcast(ptr, v32.as_pointer()), align=4)
+        lim = ir.Constant(v32, [float(-np.finfo(np.float32).tiny)] * 32)
+        return builder.bitcast(builder.fcmp_ordered("<=", v, lim), _I32)
+
+    return sig, codegen
+
+
+@intrinsic
 def popc_ge_words(typingctx, f, r, ro, b, out, do, words):
     """out.flat[do + w] = the 32 bits [popcount32(b ^ f.flat[32w + i]) >= r.flat[ro + 32w + i]], w < words (literal).
 
@@ -362,9 +384,14 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
             m = int(popc_ge_mask16(f, 32 * w, r, ro + 32 * w, b)) | (int(popc_ge_mask16(f, 32 * w + 16, r, ro + 32 * w + 16, b)) << 16)
             out.reshape(-1)[do + w] = np.uint32(m).view(np.int32)
 
+    def sign_mask32(a, ao):  # noqa: F811
+        """Return the int32 mask of a.flat[ao+i] <= -FLT_MIN, i < 32."""
+        v = a.ravel()[ao:ao + 32]
+        return np.uint32(sum(1 << i for i in range(32) if v[i] <= -np.finfo(np.float32).tiny)).view(np.int32)
+
     def ge_mask16(a, ao, r, ro):  # noqa: F811
         """Return the 16-bit mask of a.flat[ao+i] >= r.flat[ro+i]."""
         return np.int32(sum(1 << i for i in range(16) if a.ravel()[ao + i] >= r.ravel()[ro + i]))
 
 
-__all__ = ["LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "popc_ge_mask16", "popc_ge_words"]
+__all__ = ["LANES", "WIDE", "conv_taps", "dw_taps", "ge_mask16", "popc_ge_mask16", "popc_ge_words", "sign_mask32"]
