@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from hbvpr.engine.kernels import variants
+from hbvpr.engine.kernels.isa import build_isa
 from hbvpr.engine.kernels.amx import amx_available
 from hbvpr.errors import HbvprError
 from hbvpr.formats import load_model
@@ -44,16 +45,21 @@ def test_forward_is_bit_exact_batched_and_single_1_and_2_threads(name, use_amx, 
     assert np.all(out % 2 == 0) and np.abs(out).max() <= 2304
 
 
-@pytest.mark.parametrize("variant", [v.name for v in variants.variants("bconv2d")])
+_STEP_KIND = {"bconv2d": "bconv2d", "first_stage": "depthwise_conv2d+quantize+bconv2d"}
+
+
+@pytest.mark.parametrize("op,variant", [(op, v.name) for op in _STEP_KIND for v in variants.variants(op)])
 @pytest.mark.parametrize("name", MODELS)
-def test_every_bconv_variant_the_host_supports_is_bit_exact(name, variant, lce_model_path, golden, inputs):
+def test_every_variant_the_host_supports_is_bit_exact(name, op, variant, lce_model_path, golden, inputs):
     try:
-        model = load_model(lce_model_path(name), kernels={"bconv2d": variant})
+        model = load_model(lce_model_path(name), kernels={op: variant})
     except HbvprError as err:
-        pytest.skip(f"{variant} does not run on this build: {err}")
+        pytest.skip(f"{op}:{variant} does not run on this build: {err}")
     assert np.array_equal(model.forward(inputs), golden[name])
     assert np.array_equal(model.forward(inputs[3:4]), golden[name][3:4])
-    used = {t["variant"] for t in model.layer_times() if t["kind"].startswith("bconv2d")}
+    used = {t["variant"] for t in model.layer_times() if t["kind"].startswith(_STEP_KIND[op])}
+    if op == "first_stage" and not used:
+        pytest.skip(f"{name} has no HB-DS first stage")
     assert used == {variant}
 
 
@@ -103,7 +109,8 @@ def test_layer_times_cover_both_stages(lce_model_path, inputs):
     assert all(set(t) == {"name", "kind", "stage", "variant", "ms"} and t["ms"] >= 0 for t in times)
     registered = {v.name for op in variants.OPS for v in variants.variants(op)}
     assert all(t["variant"] in registered for t in times)
-    assert times[0]["variant"] == "popc-ge16" and times[1]["variant"] == "generic"
+    assert times[0]["variant"] == ("avx2-table" if build_isa() == "avx2" else "popc-ge16")
+    assert times[1]["variant"] == "generic"
     names = "+".join(t["name"] for t in times).split("+")
     assert names == [op.name for op in model.graph.ops]
     assert model.first_stage_ms == pytest.approx(sum(t["ms"] for t in times if t["stage"] == "first"))

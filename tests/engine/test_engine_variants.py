@@ -76,6 +76,56 @@ def test_every_supported_bconv_variant_equals_naive(make):
             assert steps and all(t["variant"] == name for t in steps)
 
 
+@pytest.mark.parametrize("d,c2", [(12, 96), (8, 64), (1, 32), (3, 40), (24, 96)])
+def test_every_supported_first_stage_variant_equals_naive(d, c2):
+    """HB-DS first stages: 36 channels (one word + a 4-bit table word), 24 (one word), 3 (a table word alone),
+    72 (three words), 40 outputs (not a multiple of 32): the last three only popc-ge16."""
+    graph = hb_like(d=d, c2=c2, size=63)
+    x = RNG.random((2, *graph.input_shape), dtype=np.float32)
+    ref = naive.run_graph(graph, x)[-1]
+    ran = []
+    for v in variants.variants("first_stage"):
+        try:
+            model = EngineModel(graph, kernels={"first_stage": v.name})
+        except HbvprError:
+            continue
+        for threads in (1, 2):
+            model.threads = threads
+            assert np.array_equal(model.forward(x), ref), (v.name, threads)
+            assert model.layer_times()[0]["variant"] == v.name
+        ran.append(v.name)
+    assert "popc-ge16" in ran
+    words = -(-3 * d // 32)
+    summed = words - 1 if 3 * d - 32 * (words - 1) <= 4 else words  # a <= 4-bit last word is a table row
+    table_ok = build_isa() in ("avx2", "avx512", "avx512-amx") and summed == 1 and c2 % 32 == 0
+    assert ("avx2-table" in ran) == table_ok
+
+
+def test_table_ge_words_is_the_popcount_compare_it_claims():
+    from hbvpr.engine.kernels.first_stage import sign_tables
+    from hbvpr.engine.kernels.popcount_avx2 import table_ge_words
+    if build_isa() not in ("avx2", "avx512", "avx512-amx"):
+        pytest.skip("vpshufb needs an x86 AVX2 build")
+    from numba import njit
+
+    @njit
+    def run(tabs, ro, b, out):
+        table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b, out, 0, 3)
+
+    filt = RNG.integers(-2**31, 2**31, (1, 96), dtype=np.int64).astype(np.int32)
+    thr = RNG.integers(-3, 36, (2, 96)).astype(np.int32)
+    tabs = sign_tables(filt, thr)
+    for b in [0, -1, 0x12345678, *RNG.integers(-2**31, 2**31, 20)]:
+        word = np.array([int(b) & 0xFFFFFFFF], np.uint32)
+        pc = np.bitwise_count(filt[0].view(np.uint32) ^ word[0]).astype(np.int64)
+        for r in (0, 1):
+            out = np.zeros(3, np.int32)
+            run(tabs, r * 96, word.view(np.int32)[0], out)
+            want = pc >= thr[r]  # thresholds below 0 and above 32 included
+            bits = np.unpackbits(out.view(np.uint8), bitorder="little").astype(bool)
+            assert np.array_equal(bits, want), (b, r)
+
+
 def test_nibble_words_and_bytes_keep_every_popcount():
     words = RNG.integers(-2**31, 2**31, (5, 7), dtype=np.int64).astype(np.int32)
     other = RNG.integers(-2**31, 2**31, (5, 7), dtype=np.int64).astype(np.int32)
@@ -105,7 +155,7 @@ def test_default_pick_is_the_best_supported_variant_per_step():
     best = next(v.name for v in variants.supported("bconv2d", _job_of(plan, "conv2"))
                 if v.preferred is None or isa in v.preferred)
     assert kinds["conv2"] == best
-    assert kinds["conv1_dw"] == "popc-ge16" and kinds["pool1"] == "generic"
+    assert kinds["conv1_dw"] == ("avx2-table" if isa == "avx2" else "popc-ge16") and kinds["pool1"] == "generic"
     if isa == "avx2":
         assert best == "avx2-table"
     elif isa in ("neon", "generic", "avx512"):  # AVX-512 builds keep vpopcntd / popcount32 by default

@@ -12,7 +12,7 @@ import numpy as np
 from .kernels import variants
 from .kernels.conv2d import products_exact
 from .kernels.first_stage import sign_thresholds, tile_split
-from .kernels.jit import bind as _bind, bind_src as _bind_src
+from .kernels.jit import bind as _bind
 from .kernels.params import BConvGeom, Depthwise
 from .ops import bconv_filter_t, bconv_output_transform, conv_weights_t, pad_amounts, plane_geometry, pool_params
 from .packing import packed_words
@@ -105,7 +105,6 @@ class FloatSteps:
         The pool -> [mul] -> [add] -> quantize that follows (``_pools_to_bits``) is folded into per-channel
         popcount thresholds (``first_stage.sign_thresholds``); the pool step ORs the stored signs.
         """
-        k = self.kernels
         op = self.ops[i]
         filt = bconv_filter_t(b.arrays["filter_bits"])
         m2, b2, lo, hi = bconv_output_transform(b.arrays["post_multiplier"], b.arrays["post_bias"],
@@ -124,8 +123,8 @@ class FloatSteps:
             planes = np.zeros((*planes.shape[:4], need), np.float32)
         src = self._source(cur)
 
-        self._add([op, *self.ops[i + 1:i + 3]],
-                  _bind_src(k.depthwise_bconv1x1, src, pt, pl, dw, oh, filt2, thr, planes, signs), "first_stage")
+        job = variants.FirstStageJob(src, pt, pl, dw, oh, filt2, thr, planes, signs)
+        self._add([op, *self.ops[i + 1:i + 3]], None, "first_stage", job)
         out = PlanTensor(signs, oh, ow, filt.shape[1])
         out.signs_inv = inv  # pre-pool signs (see kernels/first_stage.py): the pool ORs and XORs inv
         return i + 3, out

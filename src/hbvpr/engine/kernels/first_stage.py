@@ -21,7 +21,8 @@ from .depthwise import DW_TILE, dw_any_tile, pack_tile
 from .epilogue import transform_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import split_row
-from .params import QMap
+from .params import QMap, SignTables
+from .popcount_avx2 import TABLES, filter_nibbles, table_ge_words
 from .simd import ge_mask16, popc_ge_mask16, popc_ge_words
 
 TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
@@ -99,6 +100,22 @@ def sign_thresholds(filt: np.ndarray, channels: int, mult, bias, x_lo: int, x_hi
     return to_i32(filt2), np.ascontiguousarray(thr, np.int32), to_i32(inv)
 
 
+def sign_tables(filt: np.ndarray, thr: np.ndarray) -> SignTables:
+    """Return the ``SignTables`` of ``sign_thresholds``' filt' int32 [words, O] and thr int32 [R, O] (one summed word).
+
+    thr8 = clip(thr, 0, 33) - 1 (int8): for a popcount p of one 32-bit word, p >= thr iff p > thr8.
+    """
+    thr8 = np.ascontiguousarray(np.clip(thr, 0, 33) - 1, np.int8)
+    return SignTables(TABLES, filter_nibbles(filt[0]), thr8)
+
+
+def table_signs_ok(filt: np.ndarray, thr: np.ndarray) -> bool:
+    """True if ``sign_tables`` can run this first stage: one summed word, O a multiple of 32, at most 4 words out."""
+    words, o_ch = filt.shape
+    n_sum = words - 1 if thr.shape[0] > 1 else words
+    return n_sum == 1 and o_ch % 32 == 0 and o_ch // 32 <= 4
+
+
 def _popcount64(a: np.ndarray) -> np.ndarray:
     a = a.astype(np.uint64)
     return np.array([bin(int(v)).count("1") for v in a.ravel()], np.int64).reshape(a.shape)
@@ -148,8 +165,21 @@ def _pixel_signs_sum(bits, li, n_sum, filt, thr, ri, popc, out, d):
             out[d + o // 32] |= np.int32(1) << np.int32(o % 32)
 
 
+@njit(inline="always", **JIT)
+def _table_pixel(tabs, b0, ro, out, d, wo):
+    """``popcount_avx2.table_ge_words`` for wo (1-4, literal) words of one pixel."""
+    if wo == 3:
+        table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b0, out, d, 3)
+    elif wo == 1:
+        table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b0, out, d, 1)
+    elif wo == 2:
+        table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b0, out, d, 2)
+    else:
+        table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b0, out, d, 4)
+
+
 @njit(**JIT)
-def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
+def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n, tabs):
     """dst[n, oy, ox, :] = packed c of each conv pixel of a tile (flat positions l0 + li, li < bits.shape[1]).
 
     bit o = [sum_w popcount(bits[w, li] ^ filt[w, o]) >= thr] (``sign_thresholds``; the last word looked up
@@ -168,7 +198,12 @@ def tile_signs(bits, l0, row_len, filt, thr, popc, dst, n):
         a = max(l0, oy * row_len)
         b = min(end, oy * row_len + uw)
         d = (oy * uw + a - oy * row_len) * wo
-        if n_sum == 1 and table and wo == 3 and filt.shape[1] == 96:  # HB12: 96 outputs of 36 channels
+        if tabs is not None:
+            o_ch = filt.shape[1]
+            for li in range(a - l0, b - l0):
+                _table_pixel(tabs, bits[0, li], (bits[words - 1, li] if table else 0) * o_ch, out, d, wo)
+                d += wo
+        elif n_sum == 1 and table and wo == 3 and filt.shape[1] == 96:  # HB12: 96 outputs of 36 channels
             for li in range(a - l0, b - l0):  # (word 0 popcounts, word 1 through the table), one block
                 popc_ge_words(filt, thr, bits[words - 1, li] * 96, bits[0, li], out, d, 3)
                 d += wo
@@ -200,7 +235,7 @@ def tile_split(n_pos):
 
 
 @pkernel
-def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
+def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst, tabs):
     """Depthwise conv -> sign-pack -> 1x1 binary conv -> pre-pool signs c into dst int32 [N, UH, UW, ceil(O/32)].
 
     x float32 [N,H,W,C] (padded by pad_top/pad_left virtually), ``Depthwise`` dw (oh output rows), planes
@@ -209,7 +244,8 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
     ``dw_any_tile`` on it. Only
     the UH x UW conv pixels the pool reads are stored (dst's shape). filt', thr from ``sign_thresholds``
     (table form when thr has more than one row): bit o of dst[n, oy, ox] is
-    c = [sum_w popcount(bits_w XOR filt'[w, o]) >= thr] (see the module docstring).
+    c = [sum_w popcount(bits_w XOR filt'[w, o]) >= thr] (see the module docstring); tabs: None or the
+    avx2-table variant's ``SignTables`` (``tile_signs``).
     """
     n_img, h = x.shape[0], x.shape[1]
     cm = dw.weights.shape[2]
@@ -229,4 +265,4 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst):
         popc = np.empty(filt.shape[1], np.int32)
         dw_any_tile(planes, n, l0, dw, acc)
         pack_tile(acc, bits)
-        tile_signs(bits, l0, row_len, filt, thr, popc, dst, n)
+        tile_signs(bits, l0, row_len, filt, thr, popc, dst, n, tabs)

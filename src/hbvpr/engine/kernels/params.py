@@ -19,6 +19,9 @@ Every kernel of this package takes its parameters as these groups, documented he
   v = ftz(v+shift) if do_add (two roundings, never an FMA); then sign-packed into dst int32
   [N, *, *, words] at (y + dst_top, x + dst_left) if do_quant (bit = v <= -FLT_MIN), else stored into
   out float32 [N, OH, OW, C].
+- ``SignTables(tables, fnib, thr8)``: the HB-DS first stage's 1x1 binary conv on nibble lookups
+  (``first_stage.sign_tables``): ``popcount_avx2.TABLES``, the filter word's nibbles uint8 [8, O] and
+  the thresholds minus one as int8 [R, O] (bit o = [popcount > thr8]).
 - ``Depthwise(weights, bias, stride_h, stride_w, mult, row_len)``: a depthwise conv, weights float32
   [KH, KW, C*M], bias [C*M], depth multiplier ``mult``, ``row_len`` the phase planes' row length
   (``layout.phase_planes``).
@@ -102,6 +105,12 @@ class Depthwise(NamedTuple):
     stride_w: int
     mult: int
     row_len: int
+
+
+class SignTables(NamedTuple):
+    tables: np.ndarray
+    fnib: np.ndarray
+    thr8: np.ndarray
 
 
 class AmxConv(NamedTuple):

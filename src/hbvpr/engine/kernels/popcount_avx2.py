@@ -286,6 +286,56 @@ def nibble_image(xpad, n, out):
             dst[2 * w * q + w + j] = ((v >> s4) & nib) << s5
 
 
+@intrinsic
+def table_ge_words(typingctx, tables, fnib, thr8, ro, b, out, do, words):
+    """out.flat[do + w] = the 32 bits [popcount32(b ^ f_(32w+i)) > thr8.flat[ro + 32w + i]], w < words (literal).
+
+    The popcount of a 32-bit word is the sum of its 8 nibbles' table lookups: nibble k of b picks row
+    (b >> 4k) & 15 of tables uint8 [16, 32] (``TABLES``), one ``vpshufb`` by fnib uint8 [8, 32*words]
+    (fnib[k, o] = nibble k of channel o's filter word) gives 32 channels' nibble popcounts, summed in
+    bytes (<= 32); the compare with thr8 int8 (a threshold minus one, ``first_stage.byte_thresholds``)
+    is one signed byte compare and mask move per 32 channels. All arrays C-contiguous; ro/do integer flat
+    offsets; b an integer (its low 32 bits).
+    """
+    n_words = _literal_int(words)
+    if not (n_words and _is_2d(tables, types.uint8) and _is_2d(fnib, types.uint8)
+            and isinstance(thr8, types.Array) and thr8.dtype == types.int8 and thr8.layout == "C"
+            and isinstance(out, types.Array) and out.dtype == types.int32 and out.layout == "C"
+            and all(isinstance(v, types.Integer) for v in (ro, b, do))):
+        return None
+    sig = types.void(tables, fnib, thr8, ro, b, out, do, words)
+
+    def codegen(context, builder, signature, args):
+        t_a, f_a, r_a, o_a = (context.make_array(signature.args[k])(context, builder, args[k]) for k in (0, 1, 2, 5))
+        ro_, bb, do_ = (builder.sext(v, _I64) if v.type.width < 64 else v for v in (args[3], args[4], args[6]))
+        b32 = builder.trunc(bb, _I32) if bb.type.width > 32 else bb
+        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
+        f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)[1]
+        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
+                                                "llvm.x86.avx2.pshuf.b")
+        vec = lambda base, at: builder.load(builder.bitcast(builder.gep(base, [at]), _VB.as_pointer()), align=1)  # noqa: E731
+        sums = [ir.Constant(_VB, [0] * 32)] * n_words
+        for k in range(8):
+            nib = builder.and_(builder.lshr(b32, ir.Constant(_I32, 4 * k)), ir.Constant(_I32, 15))
+            tab = vec(t_a.data, builder.mul(builder.zext(nib, _I64), const(32)))
+            row = builder.mul(const(k), f_stride)
+            sums = [builder.add(sums[w], builder.call(pshufb, [tab, vec(f_a.data, builder.add(row, const(32 * w)))]))
+                    for w in range(n_words)]
+        for w in range(n_words):
+            thr = vec(r_a.data, builder.add(ro_, const(32 * w)))
+            mask = builder.bitcast(builder.icmp_signed(">", sums[w], thr), _I32)
+            builder.store(mask, builder.gep(o_a.data, [builder.add(do_, const(w))]))
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+def filter_nibbles(filt_word: np.ndarray) -> np.ndarray:
+    """Return uint8 [8, O]: nibble k of each channel's filter word (int32 [O]), for ``table_ge_words``."""
+    u = np.ascontiguousarray(filt_word).view(np.uint32)
+    return np.ascontiguousarray(((u[None, :] >> (4 * np.arange(8, dtype=np.uint32))[:, None]) & 15).astype(np.uint8))
+
+
 PEAK_CHAINS = 8  # byte accumulators of ``peak_table_popc`` (and of the avx2-table register block)
 PEAK_MACS_PER_REP = PEAK_CHAINS * 32 * 4  # 8 lookups of 32 nibbles (4 binary MACs each) per step
 
@@ -358,6 +408,16 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
         """Python twin of ``peak_table_popc`` (only for coverage, not a ceiling)."""
         return peak_table_popc_reference(reps)
 
+    def table_ge_words(tables, fnib, thr8, ro, b, out, do, words):  # noqa: F811
+        """Python twin of the ``table_ge_words`` intrinsic."""
+        x = np.uint32(np.int64(b) & 0xFFFFFFFF)
+        nibs = [(int(x) >> (4 * k)) & 15 for k in range(8)]
+        o_ch = 32 * words
+        pc = sum(tables[nibs[k], fnib[k, :o_ch].astype(np.int64)].astype(np.int64) for k in range(8))
+        hit = pc > thr8.ravel()[ro:ro + o_ch].astype(np.int64)
+        for w in range(words):
+            out.reshape(-1)[do + w] = np.uint32(sum(1 << i for i in range(32) if hit[32 * w + i])).view(np.int32)
+
     def table_popc(nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs):  # noqa: F811
         """Python twin of the ``table_popc`` intrinsic."""
         ch = slice(c0, c0 + 32 * vecs)
@@ -368,5 +428,5 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
             x = (nibs[idx].astype(np.int64) // 32)[:, None]  # [J, 1] the input nibbles
             acc[p, ch] = tables[x, f[:, ch].astype(np.int64)].sum(axis=0)
 
-__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "nibble_image", "nibble_popc", "nibble_bytes",
-           "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_popc"]
+__all__ = ["CHUNK", "LO_MASK", "PEAK_CHAINS", "PEAK_MACS_PER_REP", "TABLES", "block_filter", "filter_nibbles", "nibble_image", "nibble_popc", "nibble_bytes",
+           "peak_table_popc", "peak_table_popc_reference", "run_peak_table_popc", "split_filter", "split_nibbles", "table_ge_words", "table_popc"]

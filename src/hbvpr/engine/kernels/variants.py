@@ -24,7 +24,12 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
   instruction more per lookup than avx2-table: 4-20% slower on Zen 3 (HB12-FN's conv2, best of 30
   calls, three times, on a shared machine);
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
-Ops with one implementation: first_stage ``popc-ge16``, depthwise and conv2d ``simd-regs``
+first_stage (the HB-DS depthwise -> sign -> 1x1 bconv tile kernel, ``first_stage.py``; ``FirstStageJob``):
+- ``avx2-table`` (10, the default on avx2 builds only): the 1x1 conv's popcounts as 8 nibble lookups
+  per 32 channels and one byte compare (``popcount_avx2.table_ge_words``); x86 AVX2 builds, one summed
+  word (HB-DS's 3d <= 36 channels with a <= 4-bit last word, or <= 32 channels), O a multiple of 32;
+- ``popc-ge16`` (0): 32-bit-lane popcounts and 16-lane compare masks (``simd.popc_ge_words``) anywhere.
+Ops with one implementation: depthwise and conv2d ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
 """
 
@@ -36,7 +41,8 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ...errors import HbvprError
-from . import bconv, bconv_avx2, bconv_table
+from . import bconv, bconv_avx2, bconv_table, first_stage
+from .jit import bind_src
 from .amx import amx_supports
 from .amx import step as amx_step
 from .isa import build_isa, has_vpopcntdq
@@ -66,6 +72,31 @@ class BConvJob(NamedTuple):
     ep: Epilogue | None
     out: np.ndarray | None
     use_amx: bool
+
+
+class FirstStageJob(NamedTuple):
+    """The HB-DS first stage as its variants see it: ``first_stage.depthwise_bconv1x1``'s arguments.
+
+    src() returns the graph input; filt/thr from ``first_stage.sign_thresholds``; planes and dst the
+    plan's buffers.
+    """
+
+    src: Callable
+    pad_top: int
+    pad_left: int
+    dw: object
+    oh: int
+    filt: np.ndarray
+    thr: np.ndarray
+    planes: np.ndarray
+    dst: np.ndarray
+
+
+def _first_stage_build(tabs_of):
+    def build(k, job):
+        return bind_src(k.depthwise_bconv1x1, job.src, job.pad_top, job.pad_left, job.dw, job.oh, job.filt, job.thr,
+                        job.planes, job.dst, tabs_of(job))
+    return build
 
 
 class Variant(NamedTuple):
@@ -165,11 +196,14 @@ register(Variant("bconv2d", "vpopcntd", 20, lambda job, isa: has_vpopcntdq(), bc
 register(Variant("bconv2d", "avx2-table", 15, _table_ok, bconv_table.build, ("avx2",)))
 register(Variant("bconv2d", "avx2-nibble", 10, _nibble_ok, bconv_avx2.build, ("avx2",)))
 register(Variant("bconv2d", "popcount32", 0, _always, bconv.build))
-register(Variant("first_stage", "popc-ge16", 0, _always, None))
+register(Variant("first_stage", "avx2-table", 10,
+                 lambda job, isa: isa in _X86_AVX2 and first_stage.table_signs_ok(job.filt, job.thr),
+                 _first_stage_build(lambda job: first_stage.sign_tables(job.filt, job.thr)), ("avx2",)))
+register(Variant("first_stage", "popc-ge16", 0, _always, _first_stage_build(lambda job: None)))
 register(Variant("depthwise", "simd-regs", 0, _always, None))
 register(Variant("conv2d", "simd-regs", 0, _always, None))
 register(Variant("pool", "generic", 0, _always, None))
 register(Variant("elementwise", "generic", 0, _always, None))
 
-__all__ = ["ENV", "OPS", "BConvJob", "Variant", "choose", "forced_from_env", "parse_forced", "register", "supported",
+__all__ = ["ENV", "OPS", "BConvJob", "FirstStageJob", "Variant", "choose", "forced_from_env", "parse_forced", "register", "supported",
            "variants"]
