@@ -9,7 +9,8 @@ import naive
 from hbvpr.engine import EngineModel
 from hbvpr.engine.kernels import variants
 from hbvpr.engine.kernels.isa import build_isa
-from hbvpr.engine.kernels.popcount_avx2 import TABLES, block_filter, nibble_bytes, split_filter, split_nibbles
+from hbvpr.engine.kernels.popcount_avx2 import split_filter, split_nibbles
+from hbvpr.engine.kernels.popcount_table import TABLES, block_filter, nibble_bytes
 from hbvpr.engine.runner import Plan
 from hbvpr.errors import HbvprError
 from hbvpr.ir import EngineGraph, Op
@@ -103,7 +104,7 @@ def test_every_supported_first_stage_variant_equals_naive(d, c2):
 
 def test_table_ge_words_is_the_popcount_compare_it_claims():
     from hbvpr.engine.kernels.first_stage import sign_tables
-    from hbvpr.engine.kernels.popcount_avx2 import table_ge_words
+    from hbvpr.engine.kernels.popcount_table import table_ge_words
     if build_isa() not in ("avx2", "avx512", "avx512-amx"):
         pytest.skip("vpshufb needs an x86 AVX2 build")
     from numba import njit

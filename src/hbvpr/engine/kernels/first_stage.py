@@ -22,7 +22,7 @@ from .epilogue import transform_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import split_row
 from .params import QMap, SignTables
-from .popcount_avx2 import TABLES, filter_nibbles, table_ge_words
+from .popcount_table import TABLES, filter_nibbles, table_ge_words
 from .simd import ge_mask16, popc_ge_mask16, popc_ge_words
 
 TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
@@ -167,7 +167,7 @@ def _pixel_signs_sum(bits, li, n_sum, filt, thr, ri, popc, out, d):
 
 @njit(inline="always", **JIT)
 def _table_pixel(tabs, b0, ro, out, d, wo):
-    """``popcount_avx2.table_ge_words`` for wo (1-4, literal) words of one pixel."""
+    """``popcount_table.table_ge_words`` for wo (1-4, literal) words of one pixel."""
     if wo == 3:
         table_ge_words(tabs.tables, tabs.fnib, tabs.thr8, ro, b0, out, d, 3)
     elif wo == 1:

@@ -19,8 +19,11 @@ Every kernel of this package takes its parameters as these groups, documented he
   v = ftz(v+shift) if do_add (two roundings, never an FMA); then sign-packed into dst int32
   [N, *, *, words] at (y + dst_top, x + dst_left) if do_quant (bit = v <= -FLT_MIN), else stored into
   out float32 [N, OH, OW, C].
+- ``NibbleBufs(nibs, pairs, tables, tables2)``: the avx2-table binary convs' scratch and tables
+  (``bconv_table.py``): uint16 [N, Hp*Wp*8*words] nibble and pair images, ``popcount_table.TABLES`` and
+  ``TABLES2``.
 - ``SignTables(tables, fnib, thr8)``: the HB-DS first stage's 1x1 binary conv on nibble lookups
-  (``first_stage.sign_tables``): ``popcount_avx2.TABLES``, the filter word's nibbles uint8 [8, O] and
+  (``first_stage.sign_tables``): ``popcount_table.TABLES``, the filter word's nibbles uint8 [8, O] and
   the thresholds minus one as int8 [R, O] (bit o = [popcount > thr8]).
 - ``Depthwise(weights, bias, stride_h, stride_w, mult, row_len)``: a depthwise conv, weights float32
   [KH, KW, C*M], bias [C*M], depth multiplier ``mult``, ``row_len`` the phase planes' row length
@@ -105,6 +108,13 @@ class Depthwise(NamedTuple):
     stride_w: int
     mult: int
     row_len: int
+
+
+class NibbleBufs(NamedTuple):
+    nibs: np.ndarray
+    pairs: np.ndarray
+    tables: np.ndarray
+    tables2: np.ndarray
 
 
 class SignTables(NamedTuple):

@@ -17,7 +17,7 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
 - ``vpopcntd`` (20): the 32-bit-lane popcount kernels (``bconv.py``) on builds with AVX-512
   VPOPCNTDQ, where LLVM's ctpop is one instruction per 16 lanes;
 - ``avx2-table`` (15, the default on avx2 builds only): the XOR folded into the choice of ``vpshufb``
-  table, one lookup + one byte add per 32 channels of an input nibble (``bconv_table.py``, ``popcount_avx2.table_popc``); x86 builds
+  table, one lookup + one byte add per 32 channels of an input nibble (``bconv_table.py``, ``popcount_table.table_popc``/``pair_popc``); x86 builds
   with AVX2 (avx2 and the avx512 ones), O a multiple of 32, 32*T < 65536 (16-bit sums);
 - ``avx2-nibble`` (10, likewise): nibble words XORed, looked up and added into byte accumulators
   (``bconv_avx2.py``, ``popcount_avx2.nibble_popc``); the same builds, O a multiple of 16. One
@@ -26,7 +26,7 @@ bconv2d (plain, or fused with its max-pool and tail; ``BConvJob``):
 - ``popcount32`` (0): ``bconv.py`` anywhere (the reference every build has).
 first_stage (the HB-DS depthwise -> sign -> 1x1 bconv tile kernel, ``first_stage.py``; ``FirstStageJob``):
 - ``avx2-table`` (10, the default on avx2 builds only): the 1x1 conv's popcounts as 8 nibble lookups
-  per 32 channels and one byte compare (``popcount_avx2.table_ge_words``); x86 AVX2 builds, one summed
+  per 32 channels and one byte compare (``popcount_table.table_ge_words``); x86 AVX2 builds, one summed
   word (HB-DS's 3d <= 36 channels with a <= 4-bit last word, or <= 32 channels), O a multiple of 32;
 - ``popc-ge16`` (0): 32-bit-lane popcounts and 16-lane compare masks (``simd.popc_ge_words``) anywhere.
 Ops with one implementation: depthwise and conv2d ``simd-regs``
