@@ -200,10 +200,13 @@ def pair_image(nibs, step, out):
     pixel (the next output pixel's patch in the same row); the last ``step`` values pair with zero.
     """
     n = nibs.shape[0]
-    for i in range(n - step):
-        out[i] = np.uint16(16) * nibs[i] + nibs[i + step]
-    for i in range(max(0, n - step), n):
-        out[i] = np.uint16(16) * nibs[i]
+    m = max(0, n - step)
+    four = np.uint16(4)
+    ahead = nibs[step:]  # a view: one unit-stride read stream (vectorizes; an i + step index did not)
+    for i in range(m):
+        out[i] = (nibs[i] << four) | ahead[i]  # 32a << 4 | 32b = 32 (16a + b): nibble values are multiples of 32
+    for i in range(m, n):
+        out[i] = nibs[i] << four
 
 
 @intrinsic
