@@ -112,7 +112,7 @@ def hb_table():
 
 
 def hb12_like():
-    """HB12's channel counts (36 -> 96): the first stage's one-block pixel path (simd.popc_ge_words)."""
+    """HB12's channel counts (36 -> 96): the first stage's one-block pixel path (masks.popc_ge_words)."""
     return hb_like(d=12, c2=96)
 
 

@@ -4,7 +4,7 @@ import numpy as np
 from numba import njit
 
 from hbvpr.engine.kernels.first_stage import sign_thresholds
-from hbvpr.engine.kernels.simd import ge_mask16, popc_ge_mask16, popc_ge_words
+from hbvpr.engine.kernels.masks import ge_mask16, popc_ge_mask16, popc_ge_words
 
 RNG = np.random.default_rng(7)
 

@@ -14,7 +14,7 @@ from numba import njit, prange
 
 from .jit import FLT_LOWEST, FLT_MIN, JIT, ftz, pkernel
 from .params import EpMode
-from .simd import sign_mask32
+from .masks import sign_mask32
 
 
 @njit(inline="always", **JIT)

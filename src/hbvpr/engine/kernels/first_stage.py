@@ -23,7 +23,7 @@ from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import split_row
 from .params import QMap, SignTables
 from .popcount_table import TABLES, filter_nibbles, table_ge_words
-from .simd import ge_mask16, popc_ge_mask16, popc_ge_words
+from .masks import ge_mask16, popc_ge_mask16, popc_ge_words
 
 TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
 

@@ -28,7 +28,7 @@ first_stage (the HB-DS depthwise -> sign -> 1x1 bconv tile kernel, ``first_stage
 - ``avx2-table`` (10, the default on avx2 builds only): the 1x1 conv's popcounts as 8 nibble lookups
   per 32 channels and one byte compare (``popcount_table.table_ge_words``); x86 AVX2 builds, one summed
   word (HB-DS's 3d <= 36 channels with a <= 4-bit last word, or <= 32 channels), O a multiple of 32;
-- ``popc-ge16`` (0): 32-bit-lane popcounts and 16-lane compare masks (``simd.popc_ge_words``) anywhere.
+- ``popc-ge16`` (0): 32-bit-lane popcounts and 16-lane compare masks (``masks.popc_ge_words``) anywhere.
 Ops with one implementation: depthwise and conv2d ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
 """
