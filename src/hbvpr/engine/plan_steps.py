@@ -10,7 +10,6 @@ from __future__ import annotations
 import numpy as np
 
 from .kernels import variants
-from .kernels.conv2d import products_exact
 from .kernels.first_stage import sign_thresholds, tile_split
 from .kernels.jit import bind as _bind
 from .kernels.params import BConvGeom, Depthwise
@@ -130,7 +129,6 @@ class FloatSteps:
         return i + 3, out
 
     def _conv2d(self, i: int, cur: PlanTensor):
-        k = self.kernels
         op = self.ops[i]
         wts = op.arrays["weights"]
         o, kh, kw, _ = wts.shape
@@ -144,14 +142,6 @@ class FloatSteps:
         out = self._float_buffer(oh, ow, o)
         d = out.array
 
-        fused = products_exact(wts)  # one FMA per tap: the same bits for these weights (kernels/conv2d.py)
-        conv = k.conv2d
-
-        def run():
-            if padded:
-                k.pad_nhwc(src(), pt, pl, xpad)
-                conv(xpad, wt, bias, sh, sw, fused, d)
-            else:
-                conv(src(), wt, bias, sh, sw, fused, d)
-        self._add([op], run, "conv2d")
+        job = variants.Conv2dJob(src, xpad, pt, pl, wts, wt, bias, (sh, sw), d)
+        self._add([op], None, "conv2d", job)
         return i + 1, out

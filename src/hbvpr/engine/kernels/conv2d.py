@@ -96,3 +96,19 @@ def conv2d(xpad, weights_t, bias, stride_h, stride_w, fused, out):
         for ox in range(ow):  # plain indices: a view per pixel costs more than its 96 adds
             for o in range(o_ch):
                 out[n, oy, ox, o] = acc[ox, o] + bias[o]
+
+
+
+def build(k, job):
+    """Return the run() of a ``variants.Conv2dJob``: one FMA per tap for ``products_exact`` weights."""
+    fused = products_exact(job.weights)
+    conv, pad = k.conv2d, k.pad_nhwc
+    (sh, sw), wt, bias, out, xpad, src = job.stride, job.weights_t, job.bias, job.out, job.xpad, job.src
+
+    def run():
+        if xpad is not None:
+            pad(src(), job.pad_top, job.pad_left, xpad)
+            conv(xpad, wt, bias, sh, sw, fused, out)
+        else:
+            conv(src(), wt, bias, sh, sw, fused, out)
+    return run

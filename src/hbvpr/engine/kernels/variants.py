@@ -29,7 +29,9 @@ first_stage (the HB-DS depthwise -> sign -> 1x1 bconv tile kernel, ``first_stage
   per 32 channels and one byte compare (``popcount_table.table_ge_words``); x86 AVX2 builds, one summed
   word (HB-DS's 3d <= 36 channels with a <= 4-bit last word, or <= 32 channels), O a multiple of 32;
 - ``popc-ge16`` (0): 32-bit-lane popcounts and 16-lane compare masks (``masks.popc_ge_words``) anywhere.
-Ops with one implementation: depthwise and conv2d ``simd-regs``
+conv2d (a float conv, ``conv2d.py``, built from a ``Conv2dJob``): ``simd-regs`` (register blocks of FMAs
+for +-1/0 weights, or multiplies and adds), anywhere.
+Ops with one implementation: depthwise ``simd-regs``
 (``simd.py``'s register blocks), pool and elementwise ``generic``.
 """
 
@@ -41,7 +43,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from ...errors import HbvprError
-from . import bconv, bconv_avx2, bconv_table, first_stage
+from . import bconv, bconv_avx2, bconv_table, conv2d, first_stage
 from .jit import bind_src
 from .amx import amx_supports
 from .amx import step as amx_step
@@ -90,6 +92,25 @@ class FirstStageJob(NamedTuple):
     thr: np.ndarray
     planes: np.ndarray
     dst: np.ndarray
+
+
+class Conv2dJob(NamedTuple):
+    """A float conv step as its variants see it (``conv2d.build``).
+
+    src() returns the input; xpad the zero-padded copy's buffer (None: no padding) at (pad_top, pad_left);
+    weights float32 [O, KH, KW, I] as in the file, weights_t their ``ops.conv_weights_t`` form; out the
+    step's float32 [N, OH, OW, O] buffer.
+    """
+
+    src: Callable
+    xpad: np.ndarray | None
+    pad_top: int
+    pad_left: int
+    weights: np.ndarray
+    weights_t: np.ndarray
+    bias: np.ndarray
+    stride: tuple
+    out: np.ndarray
 
 
 def _first_stage_build(tabs_of):
@@ -201,9 +222,9 @@ register(Variant("first_stage", "avx2-table", 10,
                  _first_stage_build(lambda job: first_stage.sign_tables(job.filt, job.thr)), ("avx2",)))
 register(Variant("first_stage", "popc-ge16", 0, _always, _first_stage_build(lambda job: None)))
 register(Variant("depthwise", "simd-regs", 0, _always, None))
-register(Variant("conv2d", "simd-regs", 0, _always, None))
+register(Variant("conv2d", "simd-regs", 0, _always, conv2d.build))
 register(Variant("pool", "generic", 0, _always, None))
 register(Variant("elementwise", "generic", 0, _always, None))
 
-__all__ = ["ENV", "OPS", "BConvJob", "FirstStageJob", "Variant", "choose", "forced_from_env", "parse_forced", "register", "supported",
+__all__ = ["ENV", "OPS", "BConvJob", "Conv2dJob", "FirstStageJob", "Variant", "choose", "forced_from_env", "parse_forced", "register", "supported",
            "variants"]
