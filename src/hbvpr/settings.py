@@ -4,7 +4,8 @@ metadata, updates.
 A settings field is declared once, with its default and its help text, by :func:`option`; the CLI
 generates its options from these fields (``hbvpr.cli._options``), so defaults and their help text live
 in one place. Metadata keys (all optional besides ``help``): ``flag`` (default ``--field-name``),
-``short``, ``metavar``, ``type`` (argparse type; default: the default value's type), ``choices``,
+``short``, ``metavar``, ``type`` (argparse type; default: the default value's type), ``choices`` (or a function
+returning them when the parser is built, for a registry that can grow),
 ``action`` (``"append"``, ``"store_true"`` or ``"boolean_optional"`` for ``--flag``/``--no-flag``; booleans
 default to ``store_true``), ``negate`` (the flag
 sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``cli``

@@ -66,17 +66,22 @@ def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
         for key in ("metavar", "choices"):
             if key in meta:
                 kwargs[key] = meta[key]
+        if callable(kwargs.get("choices")):  # a registry read when the parser is built (e.g. backend names)
+            kwargs["choices"] = list(kwargs["choices"]())
     return kwargs
 
 
-def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = ()) -> dict:
+def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = (),
+                       only: tuple[str, ...] | None = None) -> dict:
     """Add one option per CLI field of ``config_cls`` to ``parser``; return the argument groups by title.
 
-    Fields with a ``group`` go into an argument group of that title (created in first-use order).
+    ``exclude``: fields left out; ``only``: just these fields. Fields with a ``group`` go into an argument
+    group of that title (created in first-use order).
     """
     groups: dict[str, argparse._ArgumentGroup] = {}
     fields = [f for f in dataclasses.fields(config_cls)
-              if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude]
+              if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude
+              and (only is None or f.name in only)]
     flags = {f.name: flag_of(f) for f in fields}
     for field in fields:
         meta = field.metadata

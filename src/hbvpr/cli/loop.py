@@ -7,7 +7,9 @@ from collections import Counter
 from pathlib import Path
 
 from ..errors import HbvprError
-from ..maps.loop_settings import EXCLUDE_RECENT, STATUS_HELP  # no numpy: cheap at parser build
+from ..maps.config import LoopConfig, MapBuildConfig  # no numpy: cheap at parser build
+from ..maps.loop_settings import STATUS_HELP
+from ._options import add_config_options, config_from_args
 from .backendargs import add_backend_arguments, backend_name, search_params, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, write_json
 
@@ -20,15 +22,7 @@ def add_parser(sub):
                                    f"place whatever its status. Statuses: {statuses}.")
     p.add_argument("source", metavar="SOURCE")
     p.add_argument("--map", type=Path, metavar="MAP", help="prior map to start from (default: an empty map)")
-    p.add_argument("--model", default=None, help="network for a new map (default HB12-FN; with --map: checked)")
-    p.add_argument("--threshold", type=float, metavar="T", help="decision threshold (default: the map's calibrated one)")
-    p.add_argument("--exclude-recent", type=int, default=EXCLUDE_RECENT, metavar="N",
-                   help=f"the newest N places this run added are never loop candidates (a prior --map's places "
-                        f"always are; default {EXCLUDE_RECENT})")
-    p.add_argument("--sequence", type=int, default=1, metavar="L",
-                   help="causal sequence score of the last L frames (default 1: single images)")
-    p.add_argument("--contrast", type=int, default=None, metavar="R",
-                   help="local contrast normalisation over R places (default 10 with --sequence > 1; 0 = none)")
+    add_config_options(p, LoopConfig)  # threshold, model, sequence, contrast, exclude_recent, threads
     g = p.add_mutually_exclusive_group()
     g.add_argument("--tolerance", type=int, metavar="N",
                    help="also report precision/recall of the loop events (correct: frame numbers within N)")
@@ -43,7 +37,6 @@ def add_parser(sub):
     p.add_argument("--report", type=Path, metavar="DIR",
                    help="write an HTML report (DIR/index.html, offline): decision timeline, trajectory, loop events "
                         "with thumbnails")
-    p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
     add_backend_arguments(p, "exact: whole rows")
     add_source_arguments(p)
     p.set_defaults(func=run)
@@ -51,43 +44,41 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ..maps.calibrate import CalibrationConfig, run_records
+    from ..maps.calibrate import run_records
     from ..maps.truth import PlaceTruth, precision_recall, score_run
-    from ..maps.loop import default_contrast
     from ..maps.map import Map
 
+    config = config_from_args(LoopConfig, args, backend=backend_name(args), params=search_params(args)).check()
     if args.map is not None:
-        m = Map.open(args.map, threads=args.threads)
-        if args.model:
+        m = Map.open(args.map, threads=config.threads)
+        if config.model:
             from ..maps.describe import check_identity, load_describer
 
-            check_identity(m.identity, load_describer(args.model, args.threads), args.map)
+            check_identity(m.identity, load_describer(config.model, config.threads), args.map)
     else:
-        m = Map.create(args.model or "HB12-FN", threads=args.threads)
+        m = Map.create(config.model or MapBuildConfig.model, threads=config.threads)
     if args.backend == "milvus" and args.map is None:
         raise HbvprError("--backend milvus needs --map MAP: the published map the collection holds")
     m = searched_map(m, args, growing=True)
-    threshold = args.threshold if args.threshold is not None else m.threshold
+    threshold = config.threshold if config.threshold is not None else m.threshold
     if threshold is None:
         raise HbvprError("no threshold: give --threshold T or a --map calibrated with hbvpr map calibrate")
     cal = m.calibration or {}
-    if args.threshold is None and cal:
-        wanted = {"sequence": args.sequence, "contrast": default_contrast(args.sequence, args.contrast),
-                  "exclude_recent": args.exclude_recent}
-        differ = [f"--{k.replace('_', '-')} {cal.get(k)}" for k, v in wanted.items() if cal.get(k, v) != v]
+    if config.threshold is None and cal:
+        wanted = {"sequence": config.sequence, "contrast": config.contrast_window,
+                  "exclude_recent": config.exclude_recent}
+        differ = [f"{args.config_flags[k]} {cal.get(k)}" for k, v in wanted.items() if cal.get(k, v) != v]
         if differ:
             raise HbvprError(f"the map's threshold was calibrated with {', '.join(differ)}: run with those "
                              "settings or give --threshold")
     _, frames = frames_from_args(args.source, args, "loop")
     frames, thumbs = _report_frames(args, frames)
-    config = CalibrationConfig(sequence=args.sequence, exclude_recent=args.exclude_recent, threads=args.threads,
-                               contrast=args.contrast, backend=backend_name(args), params=search_params(args))
     records = run_records(m, frames, threshold, config)
     events = [rec[1].to_json(m) for rec in records]
     counts = Counter(e["status"] for e in events)
-    summary = {"frames": len(events), "threshold": threshold, "sequence": args.sequence,
-               "contrast": default_contrast(args.sequence, args.contrast),
-               "exclude_recent": args.exclude_recent, "statuses": dict(counts)}
+    summary = {"frames": len(events), "threshold": threshold, "sequence": config.sequence,
+               "contrast": config.contrast_window, "exclude_recent": config.exclude_recent,
+               "statuses": dict(counts)}
     scored = None
     if args.tolerance is not None or args.gt_meters is not None:
         scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records)

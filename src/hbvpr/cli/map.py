@@ -6,9 +6,9 @@ import json
 import sys
 from pathlib import Path
 
-from ..errors import HbvprError
-from ..maps.loop_settings import EXCLUDE_RECENT  # no numpy: cheap at parser build
-from .backendargs import add_backend_arguments, backend_kinds, backend_name, search_params, searched_map
+from ..maps.config import CalibrationConfig, MapBuildConfig, MapQueryConfig  # no numpy: cheap at parser build
+from ._options import add_config_options, config_from_args
+from .backendargs import add_backend_arguments, backend_name, search_params, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
 
 
@@ -21,15 +21,8 @@ def add_parser(sub):
     b = msub.add_parser("build", help="describe a source's frames into a new map")
     b.add_argument("source", metavar="SOURCE")
     b.add_argument("-o", "--output", type=Path, required=True, metavar="MAP", help="the .hbmap file to write")
-    b.add_argument("--model", default="HB12-FN", help="binary network (default HB12-FN) or a .tflite/.hbvpr path")
+    add_config_options(b, MapBuildConfig)  # model, --float, index, executor, ray_address, threads
     b.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns (pose, GPS; see docs)")
-    b.add_argument("--float", action="store_true", help="also store the float32 descriptors (36,864 B/place)")
-    b.add_argument("--index", default="exact", choices=backend_kinds(),
-                   help="search backend stored with the map (default exact: no index)")
-    b.add_argument("--executor", default="local", choices=["local", "ray"],
-                   help="describe locally (default) or with Ray Data (pip install 'hbvpr[distributed]')")
-    b.add_argument("--ray-address", metavar="ADDR", help="Ray cluster address (default: start a local Ray)")
-    _threads(b)
     add_source_arguments(b)
     b.set_defaults(func=run_build)
 
@@ -37,7 +30,7 @@ def add_parser(sub):
     a.add_argument("map", type=Path, metavar="MAP")
     a.add_argument("source", metavar="SOURCE")
     a.add_argument("--meta", type=Path, metavar="CSV", help="per-frame metadata columns")
-    a.add_argument("--model", help="must be the map's model (checked)")
+    _model_check(a)
     _threads(a)
     add_source_arguments(a)
     a.set_defaults(func=run_add)
@@ -53,9 +46,8 @@ def add_parser(sub):
     q = msub.add_parser("query", help="top-k places for each frame of a source")
     q.add_argument("map", type=Path, metavar="MAP")
     q.add_argument("source", metavar="SOURCE")
-    q.add_argument("--k", type=int, default=5, help="places per frame (default 5)")
-    q.add_argument("--sequence", type=int, default=1, metavar="L", help="causal sequence score of the last L frames")
-    q.add_argument("--model", help="must be the map's model (checked)")
+    add_config_options(q, MapQueryConfig)  # k, sequence, threads
+    _model_check(q)
     q.add_argument("--json", type=Path, metavar="FILE", help='write {"queries": [...]}')
     q.add_argument("--plot", type=Path, metavar="DIR",
                    help="write similarity_*.png: queries x places, best match marked (maps up to 50,000 places)")
@@ -66,12 +58,14 @@ def add_parser(sub):
                     help="ground truth for the figure and a top-1 line: positions within D metres")
     q.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report (DIR/index.html): top-k places "
                    "per frame, ground truth, similarity matrix")
-    _threads(q)
     add_backend_arguments(q, "the map's stored backend, else exact")
     add_source_arguments(q)
     q.set_defaults(func=run_query)
 
-    c = msub.add_parser("calibrate", help="choose the loop-closure threshold on a calibration traversal")
+    c = msub.add_parser("calibrate", help="choose the loop-closure threshold on a calibration traversal",
+                        description="Run a calibration traversal as hbvpr loop will run (give the same "
+                                    "--sequence, --contrast and --exclude-recent), score it against ground truth, "
+                                    "and store the threshold reaching --precision in the map.")
     c.add_argument("map", type=Path, metavar="MAP")
     c.add_argument("source", metavar="SOURCE")
     g = c.add_mutually_exclusive_group(required=True)
@@ -79,14 +73,8 @@ def add_parser(sub):
     g.add_argument("--tolerance", type=int, metavar="N", help="correct when frame numbers differ by <= N")
     g.add_argument("--gt-meters", type=float, metavar="D",
                    help="correct when positions (x, y metadata or a bag's --positions-topic) are within D metres")
-    c.add_argument("--precision", type=float, default=1.0, help="target precision (default 1.0)")
-    c.add_argument("--sequence", type=int, default=1, metavar="L", help="as hbvpr loop will run (default 1)")
-    c.add_argument("--contrast", type=int, default=None, metavar="R",
-                   help="as hbvpr loop (default 10 with --sequence > 1; 0 = none)")
-    c.add_argument("--exclude-recent", type=int, default=EXCLUDE_RECENT, metavar="N",
-                   help=f"as hbvpr loop: counts only the traversal's own newest places (default {EXCLUDE_RECENT})")
+    add_config_options(c, CalibrationConfig)  # precision, and the run as hbvpr loop will make it
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
-    _threads(c)
     add_backend_arguments(c, "exact: whole rows")
     add_source_arguments(c)
     c.set_defaults(func=run_calibrate)
@@ -136,25 +124,32 @@ def run_publish(args) -> int:
 
 
 def _threads(p) -> None:
-    p.add_argument("--threads", type=int, default=1, metavar="N", help="engine and search threads (default 1)")
+    """Add ``--threads`` (``MapBuildConfig.threads``: the one declaration) to ``map add``."""
+    add_config_options(p, MapBuildConfig, only=("threads",))
 
 
-def _open(path: Path, args, verify=None):
+def _model_check(p) -> None:
+    """Add ``--model``: the network a command on an existing map checks the map's model against."""
+    p.add_argument("--model", help="must be the map's model (checked)")
+
+
+def _open(path: Path, args, threads: int):
+    """Open map ``path`` with ``threads``; with ``--model``, check that it is the map's model."""
     from ..maps.map import Map
 
-    m = Map.open(path, threads=args.threads, verify=verify)
-    model = getattr(args, "model", None)
-    if model:
+    m = Map.open(path, threads=threads)
+    if args.model:
         from ..maps.describe import check_identity, load_describer
 
-        check_identity(m.identity, load_describer(model, args.threads), path)
+        check_identity(m.identity, load_describer(args.model, threads), path)
     return m
 
 
 def run_build(args) -> int:
     from ..maps.map import Map
 
-    if args.executor == "ray":
+    config = config_from_args(MapBuildConfig, args)
+    if config.executor == "ray":
         from ..maps.distributed import build_with_ray, source_paths
 
         source = open_source_from_args(args.source, args)
@@ -166,21 +161,21 @@ def run_build(args) -> int:
             table = MetaTable(args.meta)
             metas = [{**row, **table.row_for(row, i)} for i, row in enumerate(metas)]
             table.finish(len(metas))
-        m = build_with_ray(args.model, paths, metas, threads=args.threads, float_descriptors=args.float,
-                           address=args.ray_address)
+        m = build_with_ray(config.model, paths, metas, threads=config.threads,
+                           float_descriptors=config.float_descriptors, address=config.ray_address)
     else:
-        m = Map.create(args.model, threads=args.threads, float_descriptors=args.float)
+        m = Map.create(config.model, threads=config.threads, float_descriptors=config.float_descriptors)
         source, frames = frames_from_args(args.source, args, "describing", args.meta)
         m.add(frames)
-    if args.index != "exact":
-        m.build_index(args.index)
+    if config.index != "exact":
+        m.build_index(config.index)
     m.save(args.output)
     print(f"map {args.output}: {len(m)} places from {source.label} ({m.identity['name']}, {m.code_bytes} B/place)")
     return 0
 
 
 def run_add(args) -> int:
-    m = _open(args.map, args)
+    m = _open(args.map, args, config_from_args(MapBuildConfig, args).threads)
     before = len(m)
     source, frames = frames_from_args(args.source, args, "describing", args.meta)
     m.add(frames)
@@ -241,29 +236,28 @@ def run_repair(args) -> int:
 def run_query(args) -> int:
     from ..maps.query import query_stream
 
-    if args.k < 1:
-        raise HbvprError(f"--k must be >= 1, got {args.k}")
-    if args.sequence < 1:
-        raise HbvprError(f"--sequence must be >= 1, got {args.sequence}")
-    m = searched_map(_open(args.map, args), args, growing=False)
+    config = config_from_args(MapQueryConfig, args).check()
+    m = searched_map(_open(args.map, args, config.threads), args, growing=False)
     source, frames = frames_from_args(args.source, args, "querying")
-    figure = _QueryFigure(m, args) if (args.plot or args.tolerance is not None or args.gt_meters is not None) else None
+    want = config.k
+    figure = _QueryFigure(m, args, want) if (args.plot or args.tolerance is not None or args.gt_meters is not None) \
+        else None
     out = []
-    k = figure.k if figure is not None else args.k
+    k = figure.k if figure is not None else want
     report = None
     if args.report is not None:
         from ..maps.figures import MAX_FIGURE_PLACES
 
-        frames, report = _query_report(m, args, frames)
-        k = max(k, len(m) if len(m) <= MAX_FIGURE_PLACES else args.k)
-    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, args.sequence, backend_name(args),
+        frames, report = _query_report(m, args, frames, want)
+        k = max(k, len(m) if len(m) <= MAX_FIGURE_PLACES else want)
+    for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, config.sequence, backend_name(args),
                                                                  search_params(args)):
         correct = None
         if figure is not None:
             correct = figure.add(row, scores, ids)
         if report is not None:
             report[0].add(row, scores, ids)
-        scores, ids = scores[: args.k], ids[: args.k]
+        scores, ids = scores[:want], ids[:want]
         hits = [{"id": int(i), "score": float(s), **m.meta(int(i))} for s, i in zip(scores, ids)]
         out.append({**row, "hits": hits, "describe_ms": round(describe_ms, 4), "search_ms": round(search_ms, 4)})
         if correct is not None:
@@ -277,12 +271,12 @@ def run_query(args) -> int:
     if report is not None:
         print(f"wrote {report[0].write(args.report, args.map, source.label, report[1])}", file=sys.stderr)
     if args.json:
-        write_json(args.json, {"map": str(args.map), "k": args.k, "sequence": args.sequence, "queries": out})
+        write_json(args.json, {"map": str(args.map), "k": want, "sequence": config.sequence, "queries": out})
         print(f"{len(out)} queries -> {args.json}", file=sys.stderr)
     return 0
 
 
-def _query_report(m, args, frames):
+def _query_report(m, args, frames, k: int):
     """Return (frames holding thumbnails, (QueryReport, ThumbWriter)) for ``map query --report``."""
     from ..maps.truth import PlaceTruth
     from ..maps.report import QueryReport, report_frames
@@ -292,13 +286,13 @@ def _query_report(m, args, frames):
     truth = None if args.tolerance is None and args.gt_meters is None else \
         PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters)
     frames, thumbs = report_frames(frames, args.report)
-    return frames, (QueryReport(m, truth, args.k), thumbs)
+    return frames, (QueryReport(m, truth, k), thumbs)
 
 
 class _QueryFigure:
     """Collect whole score rows and ground truth of a map query for ``--plot`` and the top-1 line."""
 
-    def __init__(self, m, args):
+    def __init__(self, m, args, k: int):
         from ..maps.truth import PlaceTruth
         from ..maps.figures import MAX_FIGURE_PLACES
 
@@ -309,7 +303,7 @@ class _QueryFigure:
         if args.plot and not self.whole:
             print(f"hbvpr: warning: no similarity figure for a map of {len(m)} places (at most {MAX_FIGURE_PLACES})",
                   file=sys.stderr)
-        self.k = len(m) if self.whole else args.k
+        self.k = len(m) if self.whole else k
         self.rows, self.gt, self.top_ok, self.metas = [], [], [], []
 
     def add(self, meta: dict, scores, ids) -> bool | None:
@@ -347,11 +341,10 @@ class _QueryFigure:
 
 
 def run_calibrate(args) -> int:
-    from ..maps.calibrate import CalibrationConfig, calibrate_map
+    from ..maps.calibrate import calibrate_map
 
+    config = config_from_args(CalibrationConfig, args, backend=backend_name(args), params=search_params(args)).check()
     _, frames = frames_from_args(args.source, args, "calibrating")
-    config = CalibrationConfig(args.precision, args.sequence, args.exclude_recent, args.threads, args.contrast,
-                               backend_name(args), search_params(args))
     result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters,
                            searched=lambda m: searched_map(m, args, growing=True))
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "

@@ -9,13 +9,14 @@ stores the chosen threshold with its PR point in the map file.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
+from .config import CalibrationConfig, LoopRunConfig
 from .describe import iter_described
-from .loop_settings import EXCLUDE_RECENT
 from .truth import choose_threshold, score_run, truth_for
+
+__all__ = ["CalibrationConfig", "calibrate_map", "run_records", "run_stream"]  # CalibrationConfig: maps.config
 
 
 def run_stream(closer, frames, progress: bool = False):
@@ -37,20 +38,7 @@ def run_stream(closer, frames, progress: bool = False):
 REPLAY_TOP = 64  # candidates kept per frame for the replay score
 
 
-@dataclass(frozen=True)
-class CalibrationConfig:
-    """How ``hbvpr loop`` will run (``sequence``, ``exclude_recent``) and the target ``precision``."""
-
-    precision: float = 1.0
-    sequence: int = 1
-    exclude_recent: int = EXCLUDE_RECENT
-    threads: int = 1
-    contrast: int | None = None
-    backend: str | None = None  # candidate search (maps.backends; None = exact whole rows)
-    params: object = None  # maps.backends.SearchParams of the candidate search (None: the backend's defaults)
-
-
-def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
+def run_records(m, frames, threshold: float, config: LoopRunConfig):
     """Return [(frame_meta, Event, candidate stop, top ids, top scores)] of a LoopCloser run.
 
     The frames are added to ``m`` (in memory); ``candidate stop``: the frame's candidates are the places
@@ -75,7 +63,8 @@ def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | 
                   meters: float | None = None, searched=None) -> dict:
     """Run a calibration traversal like ``hbvpr loop``, choose the threshold, store it in the map file.
 
-    Returns the chosen PR point plus the run settings. The traversal's frames are not kept in the map.
+    ``config``: the run's settings (``maps.config.CalibrationConfig``). Returns the chosen PR point plus the run
+    settings. The traversal's frames are not kept in the map.
     ``searched``: None, or a function of the opened map returning what the run searches instead (e.g. a
     ``backends.remote_view.RemoteMapView`` of it).
     """
@@ -88,10 +77,8 @@ def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | 
     truth = truth_for(m, records, tolerance, gt_file, n_places, meters)
     scored = score_run(m, truth, records)
     result = choose_threshold(scored, config.precision)
-    from .loop import default_contrast
-
     result.update({"target_precision": config.precision, "sequence": config.sequence,
-                   "contrast": default_contrast(config.sequence, config.contrast),
+                   "contrast": config.contrast_window,
                    "exclude_recent": config.exclude_recent, "tolerance": tolerance, "gt_meters": meters,
                    "gt": str(gt_file) if gt_file else None})
     stored = Map.open(map_path, threads=config.threads)

@@ -36,7 +36,9 @@ Hamming kernel (the sequence score and the contrast need whole rows). With anoth
 frame's ``candidates + exclude_recent`` nearest places come from ``Map.search``: that list holds the best
 place below ``n - exclude_recent`` and, when one reaches the threshold, the best recent one, so an exact
 backend gives the same events as the whole row (an approximate one may miss places).
-``contrast`` default: 10 (SeqSLAM's R) with ``sequence > 1``, none with ``sequence = 1``; 0 = none.
+``contrast`` default: 10 (SeqSLAM's R, ``config.CONTRAST_WITH_SEQUENCE``) with ``sequence > 1``, none with
+``sequence = 1``; 0 = none. The defaults of ``exclude_recent``, ``sequence`` and ``contrast`` are the fields of
+``config.LoopRunConfig``; a bad value raises ``ConfigError`` naming the field.
 """
 
 from __future__ import annotations
@@ -46,12 +48,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..vpr.describers.base import input_shape
 from .describe import frame_meta, pack_codes, as_rgb, describe_batch
 from . import search
 
-from .loop_settings import EXCLUDE_RECENT
+from .config import LoopRunConfig, check_contrast
 from ..vpr.hamming import similarity_from_distance
 
 
@@ -93,21 +95,19 @@ class LoopCloser:
     ``sequence``: length L of the causal sequence score.
     """
 
-    def __init__(self, m, threshold: float | None = None, exclude_recent: int = EXCLUDE_RECENT, sequence: int = 1,
-                 add: bool = True, contrast: int | None = None, backend: str | None = None, params=None,
+    def __init__(self, m, threshold: float | None = None, exclude_recent: int = LoopRunConfig.exclude_recent,
+                 sequence: int = LoopRunConfig.sequence, add: bool = True,
+                 contrast: int | None = LoopRunConfig.contrast, backend: str | None = None, params=None,
                  candidates: int = 64):
         if threshold is None:
             threshold = m.threshold
         if threshold is None:
-            raise HbvprError("no loop-closure threshold: give --threshold or calibrate the map first "
-                             "(hbvpr map calibrate)")
-        if not isinstance(exclude_recent, (int, np.integer)) or exclude_recent < 0:
-            raise HbvprError(f"--exclude-recent must be an integer >= 0, got {exclude_recent!r}")
-        if not isinstance(sequence, (int, np.integer)) or sequence < 1:
-            raise HbvprError(f"--sequence must be an integer >= 1, got {sequence!r}")
+            raise ConfigError("no loop-closure threshold: give threshold or calibrate the map first "
+                              "(hbvpr map calibrate)", "threshold")
+        run = LoopRunConfig(sequence=sequence, contrast=contrast, exclude_recent=exclude_recent).check()
         self.map, self.threshold = m, float(threshold)
         self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)
-        self.contrast = default_contrast(self.sequence, contrast)
+        self.contrast = run.contrast_window
         self.n_prior = len(m)  # places of a prior map: never "recent"
         self.backend = None if backend in (None, "exact") else str(backend)
         if self.backend is not None and (self.sequence > 1 or self.contrast is not None):
@@ -246,13 +246,7 @@ class LoopCloser:
         self._seen = 0
 
 
-def default_contrast(sequence: int, contrast: int | None) -> int | None:
-    """Return the contrast window: None -> 10 with sequence > 1 (else none); 0 -> none; else R (>= 2)."""
-    if contrast is None:
-        return 10 if sequence > 1 else None
-    if not isinstance(contrast, (int, np.integer)) or contrast < 0 or contrast == 1:
-        raise HbvprError(f"--contrast must be 0 (none) or an integer >= 2, got {contrast!r}")
-    return int(contrast) or None
+default_contrast = check_contrast  # the contrast window of (sequence, contrast): config.check_contrast
 
 
 def contrast_row(single: np.ndarray, contrast: int | None) -> np.ndarray:
