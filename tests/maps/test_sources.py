@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hbvpr.errors import HbvprError
+from hbvpr.errors import ConfigError, HbvprError
 from hbvpr.vpr.sources import SourceOptions, iter_frames, open_source
 
 
@@ -82,8 +82,9 @@ def test_errors(tmp_path):
         open_source(str(tmp_path / "*.png"))
     with pytest.raises(HbvprError, match="source not found"):
         open_source(tmp_path / "missing")
-    with pytest.raises(HbvprError, match="--every"):
+    with pytest.raises(ConfigError, match="every must be an integer >= 1, got 0") as err:  # named by its field
         open_source(tmp_path, SourceOptions(every=0))
+    assert err.value.fields == ("every",)
     _images(tmp_path / "f", n=2)
     with pytest.raises(HbvprError, match="select no frames"):
         open_source(tmp_path / "f", SourceOptions(start=5))

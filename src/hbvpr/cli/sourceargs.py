@@ -6,34 +6,23 @@ import json
 from pathlib import Path
 
 from ..errors import HbvprError
+from ._options import add_config_options, config_from_args
 
 
 def add_source_arguments(p) -> None:
-    """Add ``--every``, ``--start``, ``--stop``, ``--topic``, ``--positions-topic``, ``--skip-bad-images``,
-    ``--quiet`` to a parser."""
-    g = p.add_argument_group("source (a folder, a glob, a .txt list of image paths, a video file, or a ROS bag)")
-    g.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame (default 1)")
-    g.add_argument("--start", type=float, default=None, metavar="T",
-                   help="first frame: seconds for a video or bag, 0-based position for image lists")
-    g.add_argument("--stop", type=float, default=None, metavar="T",
-                   help="end (exclusive): seconds for a video or bag, position for image lists")
-    g.add_argument("--topic", metavar="TOPIC",
-                   help="ROS bag: the image topic (sensor_msgs/Image or CompressedImage; hbvpr bag info lists them)")
-    g.add_argument("--positions-topic", metavar="TOPIC",
-                   help="ROS bag: odometry/pose/NavSatFix topic; positions (metres) become each frame's x, y")
-    g.add_argument("--skip-bad-images", action="store_true",
-                   help="skip image files and video frames that do not decode (a warning each) instead of failing")
-    g.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    """Add the fields of ``SourceOptions`` (``--every``, ``--start``, ``--stop``, ``--topic``, ``--positions-topic``,
+    ``--skip-bad-images``) and ``--quiet`` to a parser."""
+    from ..vpr.sources.base import SOURCE_GROUP, SourceOptions
+
+    groups = add_config_options(p, SourceOptions)
+    groups[SOURCE_GROUP].add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
 def open_source_from_args(spec, args):
-    """Open SOURCE with the selection options of ``args``."""
+    """Open SOURCE with the selection options of ``args`` (a progress bar unless ``--quiet``)."""
     from ..vpr.sources import SourceOptions, open_source
 
-    return open_source(spec, SourceOptions(every=args.every, start=args.start, stop=args.stop,
-                                           progress=not args.quiet, topic=args.topic,
-                                           positions_topic=args.positions_topic,
-                                           skip_bad_images=args.skip_bad_images))
+    return open_source(spec, config_from_args(SourceOptions, args, progress=not args.quiet))
 
 
 def frames_from_args(spec, args, what: str, meta_csv: Path | None = None):

@@ -17,6 +17,7 @@ import os
 import numpy as np
 
 from ..errors import HbvprError
+from .config import MapBuildConfig
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'hbvpr[distributed]' (or pip install 'ray[data]')"
 ENV_VARS = ("HBVPR_MODELS", "HBVPR_DATA", "HBVPR_CACHE", "NUMBA_CACHE_DIR", "PYTHONPATH")
@@ -61,8 +62,8 @@ def source_paths(source) -> list:
     return [str(p) for p in source.paths]
 
 
-def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = 1,
-                   float_descriptors: bool = False, address: str | None = None, num_cpus: int | None = None,
+def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = MapBuildConfig.threads,
+                   float_descriptors: bool = MapBuildConfig.float_descriptors, address: str | None = None, num_cpus: int | None = None,
                    batch_size: int = 16):
     """Return a Map of the images at ``paths`` (metadata rows ``metas``, default ``{"path"}``) described by Ray."""
     from .map import Map

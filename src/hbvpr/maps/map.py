@@ -23,6 +23,7 @@ from ..errors import HbvprError
 from ..vpr.hamming import similarity_from_distance
 from . import backends
 from .backends.base import SearchParams
+from .config import MapBuildConfig
 from ..vpr.describers.base import descriptor_dim
 from .describe import check_identity, identity_of, iter_described, load_describer
 from .segments import SegmentStore
@@ -61,15 +62,16 @@ class Map:
 
     # -- construction ---------------------------------------------------------------------------------
     @classmethod
-    def create(cls, model: str = "HB12-FN", threads: int = 1, float_descriptors: bool = False) -> "Map":
-        """Return an empty map for ``model`` (a BNN name or model file)."""
+    def create(cls, model: str = MapBuildConfig.model, threads: int = MapBuildConfig.threads,
+               float_descriptors: bool = MapBuildConfig.float_descriptors) -> "Map":
+        """Return an empty map for ``model`` (a BNN name or model file; defaults: ``config.MapBuildConfig``)."""
         describer = load_describer(model, threads)
         n_bits = descriptor_dim(describer)
         return cls(identity_of(describer), n_bits, threads=threads, float_descriptors=float_descriptors,
                    describer=describer)
 
     @classmethod
-    def open(cls, path, threads: int = 1, verify: bool | None = None) -> "Map":
+    def open(cls, path, threads: int = MapBuildConfig.threads, verify: bool | None = None) -> "Map":
         """Open a ``.hbmap`` file (codes memory-mapped; see ``store`` for what ``verify`` checks)."""
         from .persist import open_map
 

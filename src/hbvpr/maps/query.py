@@ -15,16 +15,19 @@ import numpy as np
 
 from . import search
 from ..vpr.hamming import similarity_from_distance
+from .config import MapQueryConfig
 from .describe import iter_described
 
 
-def query_stream(m, frames, k: int = 5, sequence: int = 1, backend: str | None = None, params=None):
+def query_stream(m, frames, k: int = MapQueryConfig.k, sequence: int = MapQueryConfig.sequence,
+                 backend: str | None = None, params=None):
     """Yield (frame_meta, scores float32 [k'], ids int64 [k'], describe_ms, search_ms) per frame, in order.
 
     ``backend``/``params``: ``Map.search_backend`` / ``SearchParams`` of the single-image search (the
     sequence score needs whole rows: exact only).
     ``search_ms`` excludes the one-off warm-up (kernel compile/load), which runs before the first frame's search.
     """
+    MapQueryConfig(k=k, sequence=sequence).check()  # ConfigError naming k or sequence
     online = None
     if sequence > 1 and backend not in (None, "auto", "exact"):
         from ..errors import HbvprError

@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
+from .config import CalibrationConfig
 
 _DIGITS = re.compile(r"(\d+)")
 _NO_KEY = -(2**62)
@@ -214,10 +215,10 @@ def precision_recall(s: Scored, threshold: float, replay: bool = False) -> dict:
     return out
 
 
-def choose_threshold(s: Scored, target_precision: float = 1.0) -> dict:
+def choose_threshold(s: Scored, target_precision: float = CalibrationConfig.precision) -> dict:
     """Return the PR point with the highest recall at precision >= target (see the module docstring)."""
     if not 0.0 < target_precision <= 1.0:
-        raise HbvprError(f"--precision must be in (0, 1], got {target_precision}")
+        raise ConfigError(f"precision must be in (0, 1], got {target_precision}", "precision")
     valid = np.isfinite(s.score)
     if not valid.any() or not s.has_match.any():
         raise HbvprError("calibration needs frames with a correct place in the map (check the ground truth)")

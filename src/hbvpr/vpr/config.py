@@ -16,6 +16,7 @@ from ..errors import ConfigError, HbvprError
 from ..settings import option
 from .matching import MATCHERS
 from .metrics import RECALL_DENOMINATORS
+from .sources.base import SourceOptions
 
 __all__ = ["EvaluateConfig", "check_run_settings"]
 
@@ -57,8 +58,8 @@ class EvaluateConfig:
     positions_topic: str | None = option(
         None, "with ROS bags as {ref} and {query}: odometry/pose/NavSatFix topic; with {gt_meters}, the ground "
         "truth from these positions", metavar="TOPIC", group=_SOURCE)
-    every: int = option(1, "with a ROS bag or video as {ref}/{query}: keep every N-th frame", metavar="N",
-                        group=_SOURCE)
+    every: int = option(SourceOptions.every, "with a ROS bag or video as {ref}/{query}: keep every N-th frame",
+                        metavar="N", group=_SOURCE)
     vprbench: Path | None = option(None, "VPR-Bench dataset folder (ref/, query/, ground_truth_new.npy)",
                                    type=Path, metavar="DIR", group=_SOURCE)
     similarity: Path | None = option(None, "precomputed scores [n_query, n_ref], higher = more similar (needs {gt})",

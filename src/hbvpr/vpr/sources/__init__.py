@@ -13,7 +13,7 @@ import warnings
 from importlib import import_module
 from pathlib import Path
 
-from ...errors import HbvprError
+from ...errors import ConfigError, HbvprError
 from .base import Frame, Source, SourceOptions, expected_length
 
 SOURCE_MODULES = ["hbvpr.vpr.sources.rosbag", "hbvpr.vpr.sources.video", "hbvpr.vpr.sources.files"]
@@ -29,7 +29,8 @@ def open_source(spec, options: SourceOptions | None = None) -> Source:
         module = import_module(name)
         if module.accepts(spec):
             if name != "hbvpr.vpr.sources.rosbag" and (options.topic or options.positions_topic):
-                raise HbvprError(f"--topic/--positions-topic apply to ROS bags only, and {spec} is not one")
+                raise ConfigError(f"topic/positions_topic apply to ROS bags only, and {spec} is not one",
+                                  "topic", "positions_topic")
             return module.open(spec, options)
     if not Path(spec).exists():
         raise HbvprError(f"source not found: {spec}")

@@ -13,7 +13,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from ...errors import HbvprError
+from ...errors import ConfigError
+from ...settings import option
 
 
 @dataclass
@@ -42,41 +43,50 @@ class Frame:
         return f"{self.video}#{self.frame_index}"
 
 
+SOURCE_GROUP = "source (a folder, a glob, a .txt list of image paths, a video file, or a ROS bag)"
+
+
 @dataclass(frozen=True)
 class SourceOptions:
-    """Frame selection shared by every source type.
+    """Frame selection shared by every source type (the CLI's source options are these fields).
 
     ``every``: keep every N-th frame (N >= 1) of the range; ``start``/``stop``: the range, in seconds of the
     source's time for timed sources (video, bag) and as 0-based positions (stop exclusive) for image lists;
-    None = from the beginning / to the end. ``progress``: show a progress bar on long work. ROS bags only:
+    None = from the beginning / to the end. ``progress``: show a progress bar on long work (library only: the
+    CLI shows one unless ``--quiet``). ROS bags only:
     ``topic`` the image topic (required for a bag), ``positions_topic`` an odometry/pose/NavSatFix topic whose
     positions (metres) are interpolated to each frame and stored as its ``x``, ``y`` metadata.
     ``skip_bad_images``: an image file or video frame that does not decode is skipped with a warning
-    instead of ending the stream with an error.
+    instead of ending the stream with an error. :meth:`check` raises ``ConfigError`` naming the field.
     """
 
-    every: int = 1
-    start: float | None = None
-    stop: float | None = None
-    progress: bool = False
-    topic: str | None = None
-    positions_topic: str | None = None
-    skip_bad_images: bool = False
+    every: int = option(1, "keep every N-th frame", metavar="N", group=SOURCE_GROUP)
+    start: float | None = option(None, "first frame: seconds for a video or bag, 0-based position for image lists",
+                                 type=float, metavar="T", group=SOURCE_GROUP)
+    stop: float | None = option(None, "end (exclusive): seconds for a video or bag, position for image lists",
+                                type=float, metavar="T", group=SOURCE_GROUP)
+    progress: bool = option(False, "show a progress bar", cli=False)
+    topic: str | None = option(None, "ROS bag: the image topic (sensor_msgs/Image or CompressedImage; hbvpr bag "
+                               "info lists them)", metavar="TOPIC", group=SOURCE_GROUP)
+    positions_topic: str | None = option(None, "ROS bag: odometry/pose/NavSatFix topic; positions (metres) become "
+                                         "each frame's x, y", metavar="TOPIC", group=SOURCE_GROUP)
+    skip_bad_images: bool = option(False, "skip image files and video frames that do not decode (a warning each) "
+                                   "instead of failing", group=SOURCE_GROUP)
 
     def check(self) -> "SourceOptions":
-        """Return self; HbvprError for a bad --every/--start/--stop."""
-        if not isinstance(self.every, (int, np.integer)) or self.every < 1:
-            raise HbvprError(f"--every must be an integer >= 1, got {self.every!r}")
+        """Return self; ConfigError naming the field for a bad every/start/stop/topic/positions_topic."""
+        if isinstance(self.every, bool) or not isinstance(self.every, (int, np.integer)) or self.every < 1:
+            raise ConfigError(f"every must be an integer >= 1, got {self.every!r}", "every")
         for name in ("start", "stop"):
             value = getattr(self, name)
             if value is not None and not (np.isfinite(value) and value >= 0):
-                raise HbvprError(f"--{name} must be a number >= 0, got {value!r}")
+                raise ConfigError(f"{name} must be a number >= 0, got {value!r}", name)
         if self.start is not None and self.stop is not None and self.stop <= self.start:
-            raise HbvprError(f"--stop ({self.stop}) must be greater than --start ({self.start})")
+            raise ConfigError(f"stop ({self.stop}) must be greater than start ({self.start})", "stop", "start")
         for name in ("topic", "positions_topic"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, str) or not value.strip()):
-                raise HbvprError(f"--{name.replace('_', '-')} must be a topic name, got {value!r}")
+                raise ConfigError(f"{name} must be a topic name, got {value!r}", name)
         return self
 
 

@@ -17,7 +17,7 @@ import warnings
 from pathlib import Path
 from typing import Iterator
 
-from ...errors import HbvprError
+from ...errors import ConfigError, HbvprError
 from .base import Frame, SourceOptions
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv")
@@ -73,8 +73,8 @@ class VideoSource:
                         ts = i / self.fps if self.fps > 0 else None
                         yield Frame(rgb, index, video=str(self.path), frame_index=i, timestamp_s=ts)
                     elif not self.options.skip_bad_images:
-                        raise HbvprError(f"cannot decode frame {i} of video {self.path} (use --skip-bad-images "
-                                         "to skip such frames)")
+                        raise ConfigError(f"cannot decode frame {i} of video {self.path} (use skip_bad_images "
+                                          "to skip such frames)", "skip_bad_images")
                     else:
                         warnings.warn(f"hbvpr: skipping frame {i} of video {self.path}: it does not decode",
                                       stacklevel=2)
