@@ -13,7 +13,8 @@ import dataclasses
 import re
 import sys
 
-__all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_of", "log_to_stderr"]
+__all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_of", "library_default",
+           "log_to_stderr"]
 
 
 def flag_of(field: dataclasses.Field) -> str:
@@ -121,6 +122,13 @@ def add_config_parser(sub, name: str, config_cls, *, help: str, description: str
     parser = sub.add_parser(name, help=help, description=description)
     add_config_options(parser, config_cls)
     return parser
+
+
+def library_default(function, name: str):
+    """Return the default of parameter ``name`` of a library ``function`` (shown in help: declared there only)."""
+    import inspect
+
+    return inspect.signature(function).parameters[name].default
 
 
 def log_to_stderr(line: str) -> None:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from ..bench.config import BenchmarkConfig
 from ..fileio import write_json
-from ._options import add_config_parser, config_from_args, log_to_stderr
+from ._options import add_config_parser, config_from_args, library_default, log_to_stderr
 
 
 def add_parser(sub):
@@ -29,9 +29,11 @@ def add_parser(sub):
     p.add_argument("--map-search", type=_sizes, default=None, metavar="N[,N]",
                    help="instead: time map search (per backend, --map-backends) on maps of "
                         "N places (real descriptors padded with random codes); e.g. 10000,1000000")
+    from ..bench.map_search import DEFAULT_BACKENDS, MAX_DEFAULT_BUILD_S
+
     p.add_argument("--map-backends", type=_names, default=None, metavar="NAME[,NAME]",
-                   help="with --map-search: the search backends to time (default: exact,twostage,faiss-ivf,"
-                        "faiss-hnsw, leaving out builds over 10 minutes)")
+                   help=f"with --map-search: the search backends to time (default: {','.join(DEFAULT_BACKENDS)}, "
+                        f"leaving out builds over {MAX_DEFAULT_BUILD_S / 60:g} minutes)")
     p.set_defaults(func=run)
     return p
 
@@ -65,11 +67,11 @@ def run_map_search(args) -> int:
     from ..bench.map_search import format_records, run_map_search as run_search
     from ..settings import split_list
 
-    models = [str(m) for m in split_list(getattr(args, "models", None) or ())] or ["HB12-FN"]
+    models = [str(m) for m in split_list(getattr(args, "models", None) or ())]
     given = {int(t) for t in (getattr(args, "threads", None) or ())}
-    threads = sorted(given) if args.map_backends else sorted({1, 2} | given)
-    records = run_search(args.map_search, model=models[0], threads=threads, backends=args.map_backends,
-                         log=log_to_stderr)
+    threads = sorted(given) if args.map_backends else sorted(set(library_default(run_search, "threads")) | given)
+    model = {"model": models[0]} if models else {}  # else run_map_search's default model
+    records = run_search(args.map_search, threads=threads, backends=args.map_backends, log=log_to_stderr, **model)
     print(format_records(records))
     if args.json is not None:
         write_json(args.json, {"map_search": records})

@@ -13,12 +13,28 @@ mirror ``$HBVPR_MIRROR``), sha256-checked (``hbvpr.downloads``); ``--no-fetch`` 
 
 from __future__ import annotations
 
-import argparse
+from dataclasses import dataclass
 
 from ..catalog import paper_model_names
+from ..settings import option, split_list
 from ..vpr.describers.registry import demo_methods
+from ._options import add_config_options, config_from_args
 
 DEMO_METHODS, NEEDS_WEIGHTS = demo_methods()  # from the one method table (``MethodSpec.demo``, kind CNN)
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """``hbvpr demo``: the dataset, the methods (default: the table's demo methods) and what to run."""
+
+    dataset: str = option("nordland_sample", "built-in dataset")
+    methods: tuple = option((), "methods, repeatable or comma-separated", flag="--method", short="-m",
+                            action="append", metavar="NAME", aliases=("--methods",),
+                            default_text=",".join(DEMO_METHODS))
+    complexity_only: bool = option(False, "print only the complexity table")
+    fetch: bool = option(True, "do not download missing model files or nordland_sample", flag="--no-fetch",
+                         negate=True, default_text="fetch them, sha256-checked, from the authors' repositories "
+                                                   "or $HBVPR_MIRROR")
 
 
 def add_parser(sub):
@@ -27,14 +43,7 @@ def add_parser(sub):
                                    "nordland_sample; sha256-checked), evaluate the paper's BNNs and trainless "
                                    "baselines on nordland_sample (paper Table I layout), then print the "
                                    "first-stage complexity of the seven networks (paper Table II).")
-    p.add_argument("--dataset", default="nordland_sample", help="built-in dataset (default: nordland_sample)")
-    p.add_argument("--method", "-m", action="append", metavar="NAME",
-                   help=f"methods, repeatable or comma-separated (default: {','.join(DEMO_METHODS)})")
-    p.add_argument("--methods", dest="method", action="append", help=argparse.SUPPRESS)  # old spelling
-    p.add_argument("--complexity-only", action="store_true", help="print only the complexity table")
-    p.add_argument("--no-fetch", action="store_true",
-                   help="do not download missing model files or nordland_sample (default: fetch them, "
-                        "sha256-checked, from the authors' repositories or $HBVPR_MIRROR)")
+    add_config_options(p, DemoConfig)
     p.set_defaults(func=run)
     return p
 
@@ -62,14 +71,15 @@ def run(args) -> int:
     from ..models.complexity import complexity_of, format_summary_table
 
     print("hbvpr demo: HB-DS binary networks for visual place recognition (Ferrarini et al., IROS 2022)\n")
-    if not args.complexity_only:
+    config = config_from_args(DemoConfig, args)
+    if not config.complexity_only:
         from ..vpr.evaluate import evaluate
         from .evaluate import format_table
 
-        methods = [m.strip() for group in (args.method or DEMO_METHODS) for m in group.split(",") if m.strip()]
-        if not args.no_fetch:
-            fetch_missing(methods, args.dataset)
-        results = evaluate(methods, args.dataset, progress=False)
+        methods = [str(m) for m in split_list(config.methods or DEMO_METHODS)]
+        if config.fetch:
+            fetch_missing(methods, config.dataset)
+        results = evaluate(methods, config.dataset, progress=False)
         print("Place recognition (paper Table I layout; T_i = median descriptor time per image, batch 1):")
         print(format_table(results))
         print(f"(not run: {', '.join(NEEDS_WEIGHTS)} need pretrained weights: "

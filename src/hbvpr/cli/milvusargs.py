@@ -17,24 +17,35 @@ def add_milvus_arguments(p, publishing: bool = False) -> None:
     g.add_argument("--collection", metavar="NAME",
                    help="the map's collection" + (" (default: the map file's stem)" if publishing else ""))
     if publishing:
-        g.add_argument("--milvus-index", default="flat", choices=["flat", "ivf"],
-                       help="flat = BIN_FLAT, exact (default); ivf = BIN_IVF_FLAT with --nlist lists")
-        g.add_argument("--nlist", type=int, default=None, metavar="N", help="BIN_IVF_FLAT lists (default 1024)")
+        defaults = _publish_defaults()
+        g.add_argument("--milvus-index", choices=list(defaults["index_types"]),
+                       help=f"flat = BIN_FLAT, exact; ivf = BIN_IVF_FLAT with --nlist lists (default: "
+                            f"{defaults['index']})")
+        g.add_argument("--nlist", type=int, metavar="N", help=f"BIN_IVF_FLAT lists (default: {defaults['nlist']})")
         g.add_argument("--replace", action="store_true", help="overwrite an existing collection of that name")
+
+
+def _publish_defaults() -> dict:
+    """Return the index kinds and the ``index``/``nlist`` defaults of ``MilvusBackend`` (its signature: one place)."""
+    import inspect
+
+    from ..maps.backends.milvus import INDEX_TYPES, MilvusBackend
+
+    params = inspect.signature(MilvusBackend).parameters
+    return {"index_types": INDEX_TYPES, "index": params["index"].default, "nlist": params["nlist"].default}
 
 
 def milvus_backend_from_args(args, n_bits: int, identity: dict | None = None, map_path=None):
     """Return a ``MilvusBackend`` for the parsed options (checked against ``identity`` when searching)."""
-    from ..maps.backends.milvus import DEFAULT_NLIST, MilvusBackend, collection_for
+    from ..maps.backends.milvus import MilvusBackend, collection_for
 
     if not getattr(args, "milvus_uri", None):
         raise HbvprError("--backend milvus needs --milvus-uri URI and --collection NAME")
     collection = args.collection or (collection_for(map_path) if map_path is not None else None)
     if collection is None:
         raise HbvprError("--backend milvus needs --collection NAME (the name given to hbvpr map publish)")
-    index = getattr(args, "milvus_index", "flat")
-    nlist = getattr(args, "nlist", None)
-    if nlist is not None and index != "ivf":
+    given = {name: value for name, value in (("index", getattr(args, "milvus_index", None)),
+                                             ("nlist", getattr(args, "nlist", None))) if value is not None}
+    if "nlist" in given and given.get("index") != "ivf":
         raise HbvprError("--nlist is for --milvus-index ivf")
-    return MilvusBackend(n_bits, uri=args.milvus_uri, collection=collection, index=index,
-                         nlist=DEFAULT_NLIST if nlist is None else nlist, identity=identity)
+    return MilvusBackend(n_bits, uri=args.milvus_uri, collection=collection, identity=identity, **given)
