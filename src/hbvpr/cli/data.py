@@ -18,7 +18,7 @@ def add_parser(sub):
                             description="Download nordland_sample (86 summer + 33 winter frames) from "
                                         "bferrarini/Half-Binary-Depthwise-Separable-Module into $HBVPR_DATA, "
                                         "verifying each file's sha256.")
-    add_fetch_arguments(fetch, "default: nordland_sample")
+    add_fetch_arguments(fetch, f"default: {','.join(downloads.FETCHABLE_DATASETS)}")
     fetch.set_defaults(func=run_fetch)
     p.set_defaults(func=run_list)
     return p

@@ -63,8 +63,8 @@ def source_paths(source) -> list:
 
 
 def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = MapBuildConfig.threads,
-                   float_descriptors: bool = MapBuildConfig.float_descriptors, address: str | None = None, num_cpus: int | None = None,
-                   batch_size: int = 16):
+                   float_descriptors: bool = MapBuildConfig.float_descriptors, address: str | None = None,
+                   num_cpus: int | None = None, batch_size: int = 16):
     """Return a Map of the images at ``paths`` (metadata rows ``metas``, default ``{"path"}``) described by Ray."""
     from .map import Map
 

@@ -23,7 +23,7 @@ from ..errors import HbvprError
 from ..vpr.hamming import similarity_from_distance
 from . import backends
 from .backends.base import SearchParams
-from .config import MapBuildConfig
+from .config import MapBuildConfig, MapQueryConfig
 from ..vpr.describers.base import descriptor_dim
 from .describe import check_identity, identity_of, iter_described, load_describer
 from .segments import SegmentStore
@@ -211,8 +211,8 @@ class Map:
             backend.add(block, np.arange(first, first + len(block), dtype=np.int64))
         return backend
 
-    def search(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str | None = None,
-               params: SearchParams | None = None):
+    def search(self, query_bits: np.ndarray, k: int = MapQueryConfig.k, stop: int | None = None,
+               backend: str | None = None, params: SearchParams | None = None):
         """Return (ids int64 [n_q, k], hamming int64 [n_q, k]) of packed queries uint8 [n_q, W].
 
         Ordered by (hamming asc, id asc); missing places: id -1, hamming ``n_bits + 1`` (``backends.base``).
@@ -233,8 +233,8 @@ class Map:
             ids, dist = order_results(np.where(keep, ids, -1), dist, int(k), self.code_bytes * 8)
         return ids, dist
 
-    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto",
-                    params: SearchParams | None = None):
+    def search_bits(self, query_bits: np.ndarray, k: int = MapQueryConfig.k, stop: int | None = None,
+                    backend: str = "auto", params: SearchParams | None = None):
         """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) of packed queries uint8 [n_q, W].
 
         k' = min(k, candidates): the places ``search`` found (no padding); ``score = 1 - 2 hamming / D``.
@@ -256,7 +256,7 @@ class Map:
                 hamming_row(query_bits, block, out[first : first + len(block)])
         return out
 
-    def query(self, image, k: int = 5, backend: str | None = None) -> list[Match]:
+    def query(self, image, k: int = MapQueryConfig.k, backend: str | None = None) -> list[Match]:
         """Return the k best places for one image (path, RGB uint8 array or Frame), best first."""
         codes, _, _ = next(iter(self.describe([image])))
         scores, ids = self.search_bits(codes, k, backend=backend)

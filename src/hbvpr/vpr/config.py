@@ -14,8 +14,8 @@ from typing import Any
 
 from ..errors import ConfigError, HbvprError
 from ..settings import option
-from .matching import MATCHERS
-from .metrics import RECALL_DENOMINATORS
+from .matching import DEFAULT_MATCHER, MATCHERS
+from .metrics import DEFAULT_RECALL_DENOMINATOR, RECALL_DENOMINATORS
 from .sources.base import SourceOptions
 
 __all__ = ["EvaluateConfig", "check_run_settings"]
@@ -66,10 +66,10 @@ class EvaluateConfig:
                                      type=Path, metavar="S.npy", group=_SOURCE)
     binary: bool = option(False, "match sign bits by Hamming similarity (1,152 bytes per 9216-D descriptor)",
                           group=_MATCH)
-    matcher: str = option("auto", "auto: dense matrix for small maps, blocked top-k for large ones",
+    matcher: str = option(DEFAULT_MATCHER, "auto: dense matrix for small maps, blocked top-k for large ones",
                           choices=MATCHERS, group=_MATCH)
     recall_denominator: str = option(
-        "correct", "PR recall over correct best matches (VPR-Bench) or over queries with a match",
+        DEFAULT_RECALL_DENOMINATOR, "PR recall over correct best matches (VPR-Bench) or over queries with a match",
         choices=RECALL_DENOMINATORS, group=_MATCH)
     threads: int | None = option(None, "decode and engine threads of the extraction (throughput)", type=int,
                                  metavar="N", default_text="all CPUs", group=_RUN)

@@ -39,7 +39,7 @@ import numpy as np
 from ..errors import HbvprError
 from ..util import usable_cpus
 from .cache import CacheEntry, DescriptorCache
-from .config import check_run_settings
+from .config import EvaluateConfig, check_run_settings
 from .describers import base
 from .images import BadImageError, opencv_single_threaded, read_rgb
 
@@ -243,7 +243,7 @@ def _extract_replicas(workers: list, files: list[Path], *, batch_size: int, skip
     return (out if not bad else out[keep]), keep, bad
 
 
-def extract(describer, files: list[Path], *, batch_size: int = 32, threads: int | None = None,
+def extract(describer, files: list[Path], *, batch_size: int = EvaluateConfig.batch_size, threads: int | None = None,
             skip_bad_images: bool = False, cache: DescriptorCache | None = None, progress: bool = True,
             label: str = "", store_in_background: bool = False, key: str | None = None) -> Extraction:
     """Return the descriptors [n_kept, D] of ``files`` (cache first; computed and stored on a miss).

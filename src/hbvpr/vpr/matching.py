@@ -32,6 +32,7 @@ from ..util import l2_normalize_rows, usable_cpus
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
 DEFAULT_TOPK = 20
 MATCHERS = ("auto", "dense", "blocked", "faiss-flat", "faiss-hnsw")
+DEFAULT_MATCHER = "auto"  # match()'s and EvaluateConfig.matcher's default
 PARALLEL_MIN_ROWS = 256  # dense matching splits the query rows over threads in bands of at least this
 
 
@@ -292,7 +293,7 @@ def dense_similarity(sim: _Similarity, threads: int | None = None) -> np.ndarray
 
 
 def match(query, ref, *, metric: str | Callable = "cosine", n_bits: int | None = None,
-          matcher: str = "auto", k: int = DEFAULT_TOPK, block_rows: int = 1024, block_cols: int = 4096,
+          matcher: str = DEFAULT_MATCHER, k: int = DEFAULT_TOPK, block_rows: int = 1024, block_cols: int = 4096,
           threads: int | None = None) -> Matches:
     """Match query descriptors [n_q, D] against ref descriptors [n_r, D]; return :class:`Matches`.
 

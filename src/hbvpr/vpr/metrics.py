@@ -32,6 +32,7 @@ from ..errors import HbvprError
 
 RECALL_NS = (1, 5, 10, 20)
 RECALL_DENOMINATORS = ("correct", "queries")
+DEFAULT_RECALL_DENOMINATOR = "correct"  # pr_curve's, compute_metrics' and EvaluateConfig's default
 
 
 @dataclass
@@ -67,7 +68,8 @@ class VprMetrics:
                 "auc": self.auc, "recall_at": dict(self.recall_at), "precision_at": dict(self.precision_at)}
 
 
-def pr_curve(best_score: np.ndarray, correct: np.ndarray, *, recall_denominator: str = "correct",
+def pr_curve(best_score: np.ndarray, correct: np.ndarray, *,
+             recall_denominator: str = DEFAULT_RECALL_DENOMINATOR,
              n_with_match: int | None = None) -> PrCurve:
     """Return the single-best-match PR curve over distinct best scores (ties enter together).
 
@@ -174,7 +176,7 @@ def first_correct_rank_topk(topk_index: np.ndarray, gt, best_correct: np.ndarray
 
 def compute_metrics(best_index: np.ndarray, best_score: np.ndarray, gt, *, similarity: np.ndarray | None = None,
                     topk_index: np.ndarray | None = None, recall_ns=RECALL_NS,
-                    recall_denominator: str = "correct") -> VprMetrics:
+                    recall_denominator: str = DEFAULT_RECALL_DENOMINATOR) -> VprMetrics:
     """Return all metrics from best matches (and ``similarity`` or ``topk_index`` for Recall@N).
 
     ``best_index`` int [n_query], ``best_score`` float [n_query], ``gt`` a GroundTruth [n_query, n_ref];

@@ -48,9 +48,12 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import HbvprError
+from .config import EvaluateConfig
 from .matching import Matches, TileMatches
 
 SEQUENCE_MODES = ("causal", "centred")
+DEFAULT_MODE = EvaluateConfig.sequence_mode  # the settings' defaults (vpr/config.py): declared there once
+DEFAULT_VELOCITIES = EvaluateConfig.velocities
 _MODE_ALIASES = {"causal": "causal", "centred": "centred", "centered": "centred"}
 VELOCITY_EPS = 1e-9
 
@@ -60,9 +63,9 @@ class SequenceConfig:
     """A validated sequence step: ``length`` frames, ``mode``, ``contrast`` window R (or None), ``velocities``."""
 
     length: int
-    mode: str = "causal"
+    mode: str = DEFAULT_MODE
     contrast: int | None = None
-    velocities: tuple[float, ...] = (1.0,)
+    velocities: tuple[float, ...] = DEFAULT_VELOCITIES
 
     @property
     def anchor(self) -> int:
@@ -88,7 +91,7 @@ def _is_int(x) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
-def sequence_config(length, *, mode: str = "causal", contrast=None, velocities=(1.0,),
+def sequence_config(length, *, mode: str = DEFAULT_MODE, contrast=None, velocities=DEFAULT_VELOCITIES,
                     n_ref: int | None = None) -> SequenceConfig:
     """Return a validated :class:`SequenceConfig`; raise HbvprError naming the bad argument.
 
@@ -263,7 +266,8 @@ def _normalised(s: np.ndarray, cfg: SequenceConfig) -> np.ndarray:
     return contrast_normalise(s, cfg.contrast)
 
 
-def sequence_similarity(S, length, *, mode: str = "causal", contrast=None, velocities=(1.0,)) -> np.ndarray:
+def sequence_similarity(S, length, *, mode: str = DEFAULT_MODE, contrast=None,
+                        velocities=DEFAULT_VELOCITIES) -> np.ndarray:
     """Return float32 [n_query, n_ref] sequence scores S_seq of a similarity S [n_query, n_ref].
 
     Higher = more similar; formula, contrast normalisation and edge handling in the module docstring.
@@ -294,7 +298,7 @@ class OnlineSequence:
     same rows, same order), so an online loop closer and the offline evaluation agree exactly.
     """
 
-    def __init__(self, n_ref: int, length: int, *, contrast=None, velocities=(1.0,)):
+    def __init__(self, n_ref: int, length: int, *, contrast=None, velocities=DEFAULT_VELOCITIES):
         if not _is_int(n_ref) or int(n_ref) < 1:
             raise HbvprError(f"online sequence: n_ref must be an integer >= 1, got {n_ref!r}")
         self.config = sequence_config(length, mode="causal", contrast=contrast, velocities=velocities,
