@@ -16,6 +16,7 @@ from ..errors import ConfigError, HbvprError
 from ..settings import option
 from .matching import DEFAULT_MATCHER, MATCHERS
 from .metrics import DEFAULT_RECALL_DENOMINATOR, RECALL_DENOMINATORS
+from .sequence_settings import DEFAULT_MODE, DEFAULT_VELOCITIES
 from .sources.base import SourceOptions
 
 __all__ = ["EvaluateConfig", "check_run_settings"]
@@ -98,12 +99,12 @@ class EvaluateConfig:
         None, "score each query by the mean similarity along a trajectory of L frames (SeqSLAM-style; "
         "hbvpr.vpr.sequence), for every method; 1 = single-image scores. Query and reference lists must be "
         "in traversal order", metavar="L", group=_SEQ)
-    sequence_mode: str = option("causal", "causal (frames q-L+1..q only, usable online) or centred (a window "
+    sequence_mode: str = option(DEFAULT_MODE, "causal (frames q-L+1..q only, usable online) or centred (a window "
                                 "around q, offline)", metavar="MODE", group=_SEQ)
     contrast: Any = option(None, "SeqSLAM's local contrast normalisation of each query row over R references "
                            "before the sequence sum", metavar="R", group=_SEQ)
-    velocities: Any = option((1.0,), "relative speeds searched, comma-separated, e.g. 0.8,0.9,1.0,1.1,1.2",
-                             type=str, metavar="V,...", default_text="1.0", group=_SEQ)
+    velocities: Any = option(DEFAULT_VELOCITIES, "relative speeds searched, comma-separated, e.g. "
+                             "0.8,0.9,1.0,1.1,1.2", type=str, metavar="V,...", group=_SEQ)
     plot_dir: Path | None = option(None, "write PR curves (one PNG per dataset)", flag="--plot", type=Path,
                                    metavar="DIR", group=_OUT)
     save_similarity: Path | None = option(

@@ -48,12 +48,9 @@ import numpy as np
 from numba import njit, prange
 
 from ..errors import HbvprError
-from .config import EvaluateConfig
 from .matching import Matches, TileMatches
+from .sequence_settings import DEFAULT_MODE, DEFAULT_VELOCITIES, SEQUENCE_MODES
 
-SEQUENCE_MODES = ("causal", "centred")
-DEFAULT_MODE = EvaluateConfig.sequence_mode  # the settings' defaults (vpr/config.py): declared there once
-DEFAULT_VELOCITIES = EvaluateConfig.velocities
 _MODE_ALIASES = {"causal": "causal", "centred": "centred", "centered": "centred"}
 VELOCITY_EPS = 1e-9
 
