@@ -3,7 +3,8 @@
 One place for each setting: its default and help text are the dataclass field's (``action="boolean_optional"``
 gives ``--flag``/``--no-flag``, ``positional``/``required`` a required argument); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
 given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
-is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
+is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags, and so are the
+``config_classes`` the options came from (``tests/test_settings_once.py`` checks each option against its field).
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: 
         if meta.get("aliases"):  # old spellings, accepted but not shown (one release)
             target.add_argument(*meta["aliases"], **{**kwargs, "help": argparse.SUPPRESS})
     known = parser.get_default("config_flags") or {}
-    parser.set_defaults(config_flags={**known, **flags})
+    classes = parser.get_default("config_classes") or ()
+    parser.set_defaults(config_flags={**known, **flags}, config_classes=(*classes, config_cls))
     return groups
 
 

@@ -45,8 +45,9 @@ class Map:
     in the file at ``path``), ``settings_changed`` (threshold or backend changed since the last write).
     """
 
-    def __init__(self, identity: dict, n_bits: int, *, threads: int = 1, float_descriptors: bool = False,
-                 describer=None, path: Path | None = None):
+    def __init__(self, identity: dict, n_bits: int, *, threads: int = MapBuildConfig.threads,
+                 float_descriptors: bool = MapBuildConfig.float_descriptors, describer=None,
+                 path: Path | None = None):
         self.identity, self.n_bits, self.threads = identity, int(n_bits), int(threads)
         self.code_bytes = -(-self.n_bits // 64) * 8
         self.float_descriptors = bool(float_descriptors)

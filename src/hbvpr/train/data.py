@@ -38,6 +38,7 @@ from torch.utils.data import Dataset
 from ..errors import HbvprError
 from ..imagefile import BadImageError, read_image
 from .augment import AugmentSettings, augment_image, sample_transform
+from .config import TrainConfig
 
 INPUT_SIZE = 227
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -211,7 +212,7 @@ class PlacesDataset(Dataset):
     before each epoch so the per-sample random transforms change between epochs (deterministically).
     """
 
-    def __init__(self, images: ImageList, *, augment: AugmentSettings | None, seed: int = 0):
+    def __init__(self, images: ImageList, *, augment: AugmentSettings | None, seed: int = TrainConfig.seed):
         self.images = images
         self.augment = augment
         self.seed = int(seed)

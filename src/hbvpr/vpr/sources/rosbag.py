@@ -31,6 +31,7 @@ import numpy as np
 
 from ...errors import HbvprError
 from ...imagefile import BadImageError, decode_image
+from .base import SourceOptions
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -197,7 +198,7 @@ def image_to_rgb(msg, where: str) -> np.ndarray:
                          f"({exc.reason})") from None
 
 
-def read_frames(path, topic: str, *, every: int = 1, start_s: float | None = None,
+def read_frames(path, topic: str, *, every: int = SourceOptions.every, start_s: float | None = None,
                 stop_s: float | None = None) -> Iterator[BagFrame]:
     """Yield every ``every``-th image of ``topic`` whose bag time lies in ``[start_s, stop_s)``.
 
