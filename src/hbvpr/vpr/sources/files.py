@@ -18,7 +18,7 @@ import warnings
 from pathlib import Path
 from typing import Iterator
 
-from ...errors import HbvprError
+from ...errors import ConfigError, HbvprError
 from ..images import IMAGE_EXTENSIONS, BadImageError, list_images, natural_key, read_rgb
 from .base import Frame, SourceOptions, select_positions
 
@@ -35,7 +35,8 @@ class FileSource:
         self.all_paths = list(paths)
         self.positions = select_positions(len(self.all_paths), options)
         if len(self.positions) == 0:
-            raise HbvprError(f"source {label}: --start/--stop/--every select no frames of {len(paths)}")
+            raise ConfigError(f"source {label}: start/stop/every select no frames of {len(paths)}", "start", "stop",
+                              "every")
         self.label = label
         self.skip_bad_images, self.skipped = options.skip_bad_images, []
 

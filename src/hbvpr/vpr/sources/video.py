@@ -45,9 +45,10 @@ class VideoSource:
         if not ok:
             raise HbvprError(f"cannot open video {path} (not a video, or a codec OpenCV cannot read)")
         if (options.start is not None or options.stop is not None) and not (self.fps > 0):
-            raise HbvprError(f"video {path} has no frame rate: --start/--stop (seconds) cannot be applied")
-        self.first = 0 if options.start is None else _frame_at(options.start, self.fps, "--start", path)
-        self.end = None if options.stop is None else _frame_at(options.stop, self.fps, "--stop", path)
+            raise ConfigError(f"video {path} has no frame rate: start/stop (seconds) cannot be applied", "start",
+                              "stop")
+        self.first = 0 if options.start is None else _frame_at(options.start, self.fps, "start", path)
+        self.end = None if options.stop is None else _frame_at(options.stop, self.fps, "stop", path)
 
     def __len__(self) -> int:
         """Return the number of frames expected from the container's frame count (may be approximate)."""
@@ -98,12 +99,13 @@ def _quiet_cv2():
 _MAX_FRAME = 1 << 53  # frame indices are exact in float64 up to here (at 25 fps: 11 million years)
 
 
-def _frame_at(seconds: float, fps: float, flag: str, path) -> int:
-    """Return the first frame index at or after ``seconds`` (``ceil(seconds * fps)``); HbvprError past ``_MAX_FRAME``."""
+def _frame_at(seconds: float, fps: float, name: str, path) -> int:
+    """Return the first frame index at or after ``seconds`` (``ceil(seconds * fps)``); ConfigError naming field
+    ``name`` past ``_MAX_FRAME``."""
     frames = seconds * fps - 1e-9
     if not frames < _MAX_FRAME:  # 1e308 * fps is inf, which no integer holds
-        raise HbvprError(f"{flag} {seconds:g} s is out of range for video {path} (at most {_MAX_FRAME / fps:.3g} s "
-                         f"at {fps:g} fps)")
+        raise ConfigError(f"{name} {seconds:g} s is out of range for video {path} (at most {_MAX_FRAME / fps:.3g} "
+                          f"s at {fps:g} fps)", name)
     return int(math.ceil(frames))
 
 
