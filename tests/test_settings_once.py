@@ -173,6 +173,17 @@ def test_library_errors_name_fields_and_the_cli_shows_flags(capsys):
         LoopRunConfig(sequence=3, contrast=1).check()
     with pytest.raises(ConfigError, match=r"^k must be an integer >= 1, got 0$"):
         MapQueryConfig(k=0).check()
+    flags = {"topic": "--topic", "start": "--start", "stop": "--stop", "threshold": "--threshold"}
+    from hbvpr.vpr.sources import SourceOptions
+
+    _Map.threshold = None
+    for make, shown in [(lambda: SourceOptions(topic=" ").check(), "--topic must be a non-empty name, got ' '"),
+                        (lambda: SourceOptions(start=5, stop=2).check(), "--stop (2) must be greater than --start (5)"),
+                        (lambda: LoopCloser(_Map()), "give --threshold: the map holds no calibrated one (hbvpr map "
+                                                     "calibrate)")]:
+        with pytest.raises(ConfigError) as err:
+            make()
+        assert err.value.render(flags) == shown  # each field word once: the flag replaces only the setting
     # the same errors on the command line, before any model or source is opened
     assert main(["loop", "nowhere", "--exclude-recent", "-1", "--threshold", "0.5"]) == 2
     assert "hbvpr: error: --exclude-recent must be an integer >= 0, got -1" in capsys.readouterr().err

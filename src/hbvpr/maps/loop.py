@@ -102,8 +102,7 @@ class LoopCloser:
         if threshold is None:
             threshold = m.threshold
         if threshold is None:
-            raise ConfigError("no loop-closure threshold: give threshold or calibrate the map first "
-                              "(hbvpr map calibrate)", "threshold")
+            raise ConfigError("give threshold: the map holds no calibrated one (hbvpr map calibrate)", "threshold")
         run = LoopRunConfig(sequence=sequence, contrast=contrast, exclude_recent=exclude_recent).check()
         self.map, self.threshold = m, float(threshold)
         self.exclude_recent, self.sequence, self.add = int(exclude_recent), int(sequence), bool(add)

@@ -86,7 +86,7 @@ class SourceOptions:
         for name in ("topic", "positions_topic"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, str) or not value.strip()):
-                raise ConfigError(f"{name} must be a topic name, got {value!r}", name)
+                raise ConfigError(f"{name} must be a non-empty name, got {value!r}", name)
         return self
 
 
