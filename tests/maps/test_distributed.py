@@ -46,5 +46,6 @@ def test_ray_needs_image_files(tmp_path):
     for _ in range(3):
         writer.write(np.zeros((32, 32, 3), np.uint8))
     writer.release()
-    with pytest.raises(HbvprError, match="use the local executor for videos"):
+    with pytest.raises(HbvprError, match=r"executor ray reads image files .*use the local one for videos") as err:
         distributed.source_paths(open_source(video))
+    assert err.value.render({"executor": "--executor"}).startswith("--executor ray reads image files")

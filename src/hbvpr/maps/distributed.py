@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from .config import MapBuildConfig
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'hbvpr[distributed]' (or pip install 'ray[data]')"
@@ -57,8 +57,8 @@ def _ray():
 def source_paths(source) -> list:
     """Return the image paths of a file source (not decoded here); HbvprError for other sources."""
     if not hasattr(source, "paths"):
-        raise HbvprError(f"--executor ray reads image files on the workers; {source.label} is not a list of "
-                         "image files (use the local executor for videos)")
+        raise ConfigError(f"executor ray reads image files on the workers; {source.label} is not a list of "
+                          "image files (use the local one for videos)", "executor")
     return [str(p) for p in source.paths]
 
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..imagefile import BadImageError, read_image
 from .augment import AugmentSettings, augment_image, sample_transform
 from .config import TrainConfig
@@ -244,7 +244,7 @@ def check_batch(batch, images: ImageList, *, skip_bad_images: bool):
     if bool(bad.any()):
         names = [str(images.paths[int(i)]) for i in idx[bad]]
         if not skip_bad_images:
-            raise HbvprError(f"cannot decode image {names[0]} (remove it or pass --skip-bad-images)")
+            raise ConfigError(f"cannot decode image {names[0]} (remove it or set skip_bad_images)", "skip_bad_images")
         for name in names:
             warnings.warn(f"skipping undecodable image {name}", stacklevel=2)
         keep = ~bad

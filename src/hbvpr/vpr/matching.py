@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..util import l2_normalize_rows, usable_cpus
 
 DENSE_LIMIT_ELEMENTS = 1 << 25  # dense matrix kept up to 32 M entries (128 MB float32)
@@ -309,7 +309,7 @@ def match(query, ref, *, metric: str | Callable = "cosine", n_bits: int | None =
     t0 = time.perf_counter()
     if matcher.startswith("faiss"):
         if callable(metric):
-            raise HbvprError("faiss cannot run a describer's own similarity (use --matcher auto)")
+            raise ConfigError("faiss cannot run a describer's own similarity (use matcher auto)", "matcher")
         out = _faiss_match(query, ref, binary=metric == "hamming", n_bits=n_bits, hnsw=matcher == "faiss-hnsw", k=k)
     else:
         sim = _Similarity(query, ref, metric, n_bits)

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from .matching import Matches, TileMatches
 from .sequence_settings import DEFAULT_MODE, DEFAULT_VELOCITIES, SEQUENCE_MODES
 
@@ -384,6 +384,7 @@ def check_route_order(gt, *, max_velocity: float = 1.0, what: str = "ground trut
     limit = math.ceil(2 * max_velocity) + 1
     median = float(np.median(steps))
     if median > limit:
-        raise HbvprError(f"--sequence needs query and reference lists in traversal order along a route, but the "
-                         f"{what}'s correct references jump by a median of {median:g} references between "
-                         f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})")
+        raise ConfigError(f"sequence needs query and reference lists in traversal order along a route, but the "
+                          f"{what}'s correct references jump by a median of {median:g} references between "
+                          f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})",
+                          "sequence")

@@ -124,8 +124,9 @@ def test_one_image_topic_needs_no_topic_option(tmp_path):
     src = open_source(str(path), SourceOptions())
     assert src.options.topic == "/camera/image_raw" and len(list(src)) == 3
     two = _two_image_topics(tmp_path / "two")
-    with pytest.raises(HbvprError, match=r"give the image topic with --topic \(its image topics: /left, /right;"):
+    with pytest.raises(HbvprError, match=r"name its images with topic \(its image topics: /left, /right;") as err:
         open_source(str(two), SourceOptions())
+    assert "name its images with --topic (its image topics: /left, /right;" in err.value.render({"topic": "--topic"})
     assert len(list(open_source(str(two), SourceOptions(topic="/right")))) == 2
 
 

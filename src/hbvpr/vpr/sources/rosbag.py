@@ -29,7 +29,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ...errors import HbvprError
+from ...errors import ConfigError, HbvprError
 from ...imagefile import BadImageError, decode_image
 from .base import SourceOptions
 
@@ -313,14 +313,15 @@ class BagSource:
 
 
 def _only_image_topic(path: Path) -> str:
-    """Return the recording's one image topic; HbvprError naming them when there are none or several."""
+    """Return the recording's one image topic; ConfigError (field ``topic``) naming them when there are none or
+    several."""
     with _Bag(path) as bag:
         topics = sorted({c.topic for c in bag.reader.connections if c.msgtype in IMAGE_TYPES})
     if len(topics) == 1:
         return topics[0]
-    found = f"its image topics: {', '.join(topics)}" if topics else "it has no image topic"
-    raise HbvprError(f"{path} is a ROS bag: give the image topic with --topic ({found}; hbvpr bag info {path} "
-                     "lists every topic)")
+    found = f"its image topics: {', '.join(topics)}" if topics else "it records no images"
+    raise ConfigError(f"{path} is a ROS bag: name its images with topic ({found}; hbvpr bag info {path} lists "
+                      "them all)", "topic")
 
 
 def accepts(spec: str) -> bool:
