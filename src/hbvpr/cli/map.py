@@ -43,6 +43,15 @@ def add_parser(sub):
     i.set_defaults(func=run_info)
 
     _add_repair(msub)
+    _add_query(msub)
+    _add_calibrate(msub)
+    add_publish_parser(msub)
+    p.set_defaults(func=lambda args: p.error("choose an action"))
+    return p
+
+
+def _add_query(msub) -> None:
+    """Add ``map query``: top-k places per frame (``MapQueryConfig``), figures, report, ground truth."""
     q = msub.add_parser("query", help="top-k places for each frame of a source")
     q.add_argument("map", type=Path, metavar="MAP")
     q.add_argument("source", metavar="SOURCE")
@@ -62,6 +71,9 @@ def add_parser(sub):
     add_source_arguments(q)
     q.set_defaults(func=run_query)
 
+
+def _add_calibrate(msub) -> None:
+    """Add ``map calibrate``: the loop threshold from a traversal with ground truth (``CalibrationConfig``)."""
     c = msub.add_parser("calibrate", help="choose the loop-closure threshold on a calibration traversal",
                         description="Run a calibration traversal as hbvpr loop will run (give the same "
                                     "--sequence, --contrast and --exclude-recent), score it against ground truth, "
@@ -78,9 +90,6 @@ def add_parser(sub):
     add_backend_arguments(c, "exact: whole rows")
     add_source_arguments(c)
     c.set_defaults(func=run_calibrate)
-    add_publish_parser(msub)
-    p.set_defaults(func=lambda args: p.error("choose an action"))
-    return p
 
 
 def _add_repair(msub) -> None:
