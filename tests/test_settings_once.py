@@ -70,18 +70,23 @@ def _shown(value) -> str:
     return ",".join(map(str, value)) if isinstance(value, (tuple, list)) else str(value)
 
 
-def _minimal_argv(parser) -> list[str]:
-    """Return the shortest command line the parser accepts: "1" for each positional and required option."""
-    argv = []
+def _minimal_argv(parser) -> tuple[list[str], set[str]]:
+    """Return the shortest command line the parser accepts ("1" for each positional and required option) and
+    the dests it sets."""
+    argv, dests = [], set()
     for action in parser._actions:
         if not action.option_strings and not isinstance(action, argparse._SubParsersAction) and action.nargs != "*":
             argv.append("1")
         elif action.option_strings and action.required:
             argv += [action.option_strings[0], "1"] if action.nargs != 0 else [action.option_strings[0]]
+        else:
+            continue
+        dests.add(action.dest)
     for group in parser._mutually_exclusive_groups:
         if group.required:
             argv += [group._group_actions[0].option_strings[0], "1"]
-    return argv
+            dests.add(group._group_actions[0].dest)
+    return argv, dests
 
 
 PARSERS = list(_parsers())
@@ -92,9 +97,9 @@ def test_the_walk_sees_the_commands_this_test_is_about():
     assert {"loop", "map build", "map add", "map query", "map calibrate", "map publish", "bag info", "evaluate",
             "benchmark", "study", "train", "export", "demo"} <= names
     derived = {" ".join(words): {c.__name__ for c in p.get_default("config_classes") or ()} for words, p in PARSERS}
-    assert derived["loop"] == {"LoopConfig", "SourceOptions"}
-    assert derived["map calibrate"] == {"CalibrationConfig", "SourceOptions"}
-    assert derived["map query"] == {"MapQueryConfig", "SourceOptions"}
+    assert derived["loop"] == {"LoopConfig", "TruthConfig", "SourceOptions"}
+    assert derived["map calibrate"] == {"CalibrationConfig", "TruthConfig", "SourceOptions"}
+    assert derived["map query"] == {"MapQueryConfig", "TruthConfig", "SourceOptions"}
     assert derived["map build"] == {"MapBuildConfig", "SourceOptions"}
 
 
@@ -127,9 +132,9 @@ def test_every_option_default_is_a_fields_or_none(words, parser):
 @pytest.mark.parametrize("words,parser", [(w, p) for w, p in PARSERS if p.get_default("config_classes")],
                          ids=[" ".join(w) for w, p in PARSERS if p.get_default("config_classes")])
 def test_nothing_given_is_the_dataclass_default(words, parser):
-    args = parser.parse_args(_minimal_argv(parser))
+    argv, given = _minimal_argv(parser)
+    args = parser.parse_args(argv)
     for cls in args.config_classes:
-        given = {f.name for f in dataclasses.fields(cls) if f.metadata.get("positional") or f.metadata.get("required")}
         config = config_from_args(cls, args)
         for f in dataclasses.fields(cls):
             if f.name not in given and f.default is not dataclasses.MISSING:
@@ -192,6 +197,18 @@ def test_library_errors_name_fields_and_the_cli_shows_flags(capsys):
     assert main(["map", "calibrate", "none.hbmap", "nowhere", "--tolerance", "1", "--sequence", "2",
                  "--contrast", "1"]) == 2
     assert "hbvpr: error: --contrast must be 0 (none) or an integer >= 2, got 1" in capsys.readouterr().err
+    assert main(["loop", "nowhere", "--tolerance", "-1", "--threshold", "0.5"]) == 2
+    assert "hbvpr: error: --tolerance must be an integer >= 0, got -1" in capsys.readouterr().err
+    from hbvpr.maps.config import TruthConfig
+    from hbvpr.maps.truth import PlaceTruth
+
+    with pytest.raises(ConfigError, match=r"^gt_meters must be a distance >= 0, got -2.0$"):
+        PlaceTruth(meters=-2.0)  # PlaceTruth's meters is TruthConfig.gt_meters
+    with pytest.raises(ConfigError) as err:
+        PlaceTruth()
+    assert err.value.render({"tolerance": "--tolerance", "gt_meters": "--gt-meters", "gt": "--gt"}) == \
+        "ground truth needs --tolerance, --gt-meters or --gt"
+    assert not TruthConfig().given and TruthConfig(gt=Path("g.npy")).check().given
 
 
 # ---- 2. the literals, read from the source ----

@@ -8,7 +8,8 @@ in one place. Metadata keys (all optional besides ``help``): ``flag`` (default `
 returning them when the parser is built, for a registry that can grow),
 ``action`` (``"append"``, ``"store_true"`` or ``"boolean_optional"`` for ``--flag``/``--no-flag``; booleans
 default to ``store_true``), ``negate`` (the flag
-sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``cli``
+sets the field to False, e.g. ``--no-cache`` for ``use_cache``), ``group`` (help section), ``exclusive``
+(a key: the fields sharing it form one mutually exclusive group), ``cli``
 (False: library only), ``positional`` (a positional argument, named by its ``metavar``), ``required``, ``aliases`` (old flag spellings: accepted, hidden from ``--help``) and
 ``default_text`` (the "(default: ...)" wording when the value is not telling).
 """

@@ -74,23 +74,30 @@ def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
 
 
 def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = (),
-                       only: tuple[str, ...] | None = None) -> dict:
+                       only: tuple[str, ...] | None = None, title: str | None = None,
+                       choose_one: bool = False) -> dict:
     """Add one option per CLI field of ``config_cls`` to ``parser``; return the argument groups by title.
 
-    ``exclude``: fields left out; ``only``: just these fields. Fields with a ``group`` go into an argument
-    group of that title (created in first-use order).
+    ``exclude``: fields left out; ``only``: just these fields. Fields with a ``group`` (or every field, given
+    ``title``) go into an argument group of that title (created in first-use order); fields with the same
+    ``exclusive`` key into one mutually exclusive group, which must be given when ``choose_one``.
     """
     groups: dict[str, argparse._ArgumentGroup] = {}
+    exclusive: dict[str, argparse._MutuallyExclusiveGroup] = {}
     fields = [f for f in dataclasses.fields(config_cls)
               if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude
               and (only is None or f.name in only)]
     flags = {f.name: flag_of(f) for f in fields}
     for field in fields:
         meta = field.metadata
-        title = meta.get("group")
-        if title is not None and title not in groups:
-            groups[title] = parser.add_argument_group(title)
-        target = parser if title is None else groups[title]
+        section = title or meta.get("group")
+        if section is not None and section not in groups:
+            groups[section] = parser.add_argument_group(section)
+        target = parser if section is None else groups[section]
+        if meta.get("exclusive") is not None:
+            if meta["exclusive"] not in exclusive:
+                exclusive[meta["exclusive"]] = target.add_mutually_exclusive_group(required=choose_one)
+            target = exclusive[meta["exclusive"]]
         names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
         kwargs = _argparse_kwargs(field, flags)
         if meta.get("positional"):  # a required positional argument (no dest keyword: its name is the dest)

@@ -7,7 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 from ..errors import HbvprError
-from ..maps.config import LoopConfig, MapBuildConfig  # no numpy: cheap at parser build
+from ..maps.config import LoopConfig, MapBuildConfig, TruthConfig  # no numpy: cheap at parser build
 from ..maps.loop_settings import STATUS_HELP
 from ._options import add_config_options, config_from_args
 from .backendargs import add_backend_arguments, backend_name, search_params, searched_map
@@ -23,12 +23,8 @@ def add_parser(sub):
     p.add_argument("source", metavar="SOURCE")
     p.add_argument("--map", type=Path, metavar="MAP", help="prior map to start from (default: an empty map)")
     add_config_options(p, LoopConfig)  # threshold, model, sequence, contrast, exclude_recent, threads
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--tolerance", type=int, metavar="N",
-                   help="also report precision/recall of the loop events (correct: frame numbers within N)")
-    g.add_argument("--gt-meters", type=float, metavar="D",
-                   help="also report precision/recall (correct: positions within D metres, e.g. a bag's "
-                        "--positions-topic)")
+    add_config_options(p, TruthConfig, exclude=("gt",),
+                       title="ground truth: also report precision/recall of the loop events (one of)")
     p.add_argument("--save", type=Path, metavar="MAP", help="write the grown map here afterwards")
     p.add_argument("--plot", type=Path, metavar="DIR",
                    help="write loop_events_*.png (score per frame, decisions, threshold) and, when frames carry "
@@ -49,6 +45,7 @@ def run(args) -> int:
     from ..maps.map import Map
 
     config = config_from_args(LoopConfig, args, backend=backend_name(args), params=search_params(args)).check()
+    truth = config_from_args(TruthConfig, args).check()
     if args.map is not None:
         m = Map.open(args.map, threads=config.threads)
         if config.model:
@@ -80,8 +77,8 @@ def run(args) -> int:
                "contrast": config.contrast_window, "exclude_recent": config.exclude_recent,
                "statuses": dict(counts)}
     scored = None
-    if args.tolerance is not None or args.gt_meters is not None:
-        scored = score_run(m, PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters), records)
+    if truth.given:
+        scored = score_run(m, PlaceTruth(tolerance=truth.tolerance, meters=truth.gt_meters), records)
         summary["accuracy"] = precision_recall(scored, threshold)
     if args.plot:
         from ..maps.figures import loop_figures

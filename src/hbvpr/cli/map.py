@@ -6,7 +6,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..maps.config import CalibrationConfig, MapBuildConfig, MapQueryConfig  # no numpy: cheap at parser build
+from ..maps.config import CalibrationConfig, MapBuildConfig, MapQueryConfig, TruthConfig  # no numpy
 from ._options import add_config_options, config_from_args
 from .backendargs import add_backend_arguments, backend_name, search_params, searched_map
 from .sourceargs import add_source_arguments, frames_from_args, open_source_from_args, write_json
@@ -60,11 +60,8 @@ def _add_query(msub) -> None:
     q.add_argument("--json", type=Path, metavar="FILE", help='write {"queries": [...]}')
     q.add_argument("--plot", type=Path, metavar="DIR",
                    help="write similarity_*.png: queries x places, best match marked (maps up to 50,000 places)")
-    qg = q.add_mutually_exclusive_group()
-    qg.add_argument("--tolerance", type=int, metavar="N",
-                    help="ground truth for the figure and a top-1 line: frame numbers within N")
-    qg.add_argument("--gt-meters", type=float, metavar="D",
-                    help="ground truth for the figure and a top-1 line: positions within D metres")
+    add_config_options(q, TruthConfig, exclude=("gt",), title="ground truth for the figure and a top-1 line "
+                                                              "(one of)")
     q.add_argument("--report", type=Path, metavar="DIR", help="write an HTML report (DIR/index.html): top-k places "
                    "per frame, ground truth, similarity matrix")
     add_backend_arguments(q, "the map's stored backend, else exact")
@@ -80,11 +77,7 @@ def _add_calibrate(msub) -> None:
                                     "and store the threshold reaching --precision in the map.")
     c.add_argument("map", type=Path, metavar="MAP")
     c.add_argument("source", metavar="SOURCE")
-    g = c.add_mutually_exclusive_group(required=True)
-    g.add_argument("--gt", type=Path, metavar="FILE", help="ground truth frames x map places (formats of evaluate --gt)")
-    g.add_argument("--tolerance", type=int, metavar="N", help="correct when frame numbers differ by <= N")
-    g.add_argument("--gt-meters", type=float, metavar="D",
-                   help="correct when positions (x, y metadata or a bag's --positions-topic) are within D metres")
+    add_config_options(c, TruthConfig, title="ground truth (one of, required)", choose_one=True)
     add_config_options(c, CalibrationConfig)  # precision, and the run as hbvpr loop will make it
     c.add_argument("--json", type=Path, metavar="FILE", help='write {"threshold", "precision", "recall", ...}')
     add_backend_arguments(c, "exact: whole rows")
@@ -246,18 +239,18 @@ def run_query(args) -> int:
     from ..maps.query import query_stream
 
     config = config_from_args(MapQueryConfig, args).check()
+    truth = _place_truth(args)
     m = searched_map(_open(args.map, args, config.threads), args, growing=False)
     source, frames = frames_from_args(args.source, args, "querying")
     want = config.k
-    figure = _QueryFigure(m, args, want) if (args.plot or args.tolerance is not None or args.gt_meters is not None) \
-        else None
+    figure = _QueryFigure(m, args, want, truth) if (args.plot or truth is not None) else None
     out = []
     k = figure.k if figure is not None else want
     report = None
     if args.report is not None:
         from ..maps.figures import MAX_FIGURE_PLACES
 
-        frames, report = _query_report(m, args, frames, want)
+        frames, report = _query_report(m, args, frames, want, truth)
         k = max(k, len(m) if len(m) <= MAX_FIGURE_PLACES else want)
     for row, scores, ids, describe_ms, search_ms in query_stream(m, frames, k, config.sequence, backend_name(args),
                                                                  search_params(args)):
@@ -285,15 +278,22 @@ def run_query(args) -> int:
     return 0
 
 
-def _query_report(m, args, frames, k: int):
-    """Return (frames holding thumbnails, (QueryReport, ThumbWriter)) for ``map query --report``."""
+def _place_truth(args):
+    """Return the ``PlaceTruth`` of the ground-truth options (``TruthConfig``), or None when none is given."""
+    truth = config_from_args(TruthConfig, args).check()
+    if not truth.given:
+        return None
     from ..maps.truth import PlaceTruth
+
+    return PlaceTruth(tolerance=truth.tolerance, meters=truth.gt_meters)
+
+
+def _query_report(m, args, frames, k: int, truth):
+    """Return (frames holding thumbnails, (QueryReport, ThumbWriter)) for ``map query --report``."""
     from ..maps.report import QueryReport, report_frames
     from .outputs import prepare_output_dir
 
     prepare_output_dir(args.report, "--report")
-    truth = None if args.tolerance is None and args.gt_meters is None else \
-        PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters)
     frames, thumbs = report_frames(frames, args.report)
     return frames, (QueryReport(m, truth, k), thumbs)
 
@@ -301,13 +301,10 @@ def _query_report(m, args, frames, k: int):
 class _QueryFigure:
     """Collect whole score rows and ground truth of a map query for ``--plot`` and the top-1 line."""
 
-    def __init__(self, m, args, k: int):
-        from ..maps.truth import PlaceTruth
+    def __init__(self, m, args, k: int, truth):
         from ..maps.figures import MAX_FIGURE_PLACES
 
-        self.m, self.args = m, args
-        self.truth = None if args.tolerance is None and args.gt_meters is None else \
-            PlaceTruth(tolerance=args.tolerance, meters=args.gt_meters)
+        self.m, self.args, self.truth = m, args, truth
         self.whole = bool(args.plot) and len(m) <= MAX_FIGURE_PLACES
         if args.plot and not self.whole:
             print(f"hbvpr: warning: no similarity figure for a map of {len(m)} places (at most {MAX_FIGURE_PLACES})",
@@ -354,7 +351,7 @@ def run_calibrate(args) -> int:
 
     config = config_from_args(CalibrationConfig, args, backend=backend_name(args), params=search_params(args)).check()
     _, frames = frames_from_args(args.source, args, "calibrating")
-    result = calibrate_map(args.map, frames, config, tolerance=args.tolerance, gt_file=args.gt, meters=args.gt_meters,
+    result = calibrate_map(args.map, frames, config, config_from_args(TruthConfig, args),
                            searched=lambda m: searched_map(m, args, growing=True))
     print(f"threshold {result['threshold']:.6f}: precision {result['precision']:.4f}, recall {result['recall']:.4f} "
           f"({result['correct']} correct of {result['loops']} loops + {result['replay_false_loops']} replayed false "

@@ -12,7 +12,8 @@ import time
 
 import numpy as np
 
-from .config import CalibrationConfig, LoopRunConfig
+from ..errors import ConfigError
+from .config import CalibrationConfig, LoopRunConfig, TruthConfig
 from .describe import iter_described
 from .truth import choose_threshold, score_run, truth_for
 
@@ -59,28 +60,30 @@ def run_records(m, frames, threshold: float, config: LoopRunConfig):
     return records
 
 
-def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | None = None, gt_file=None,
-                  meters: float | None = None, searched=None) -> dict:
+def calibrate_map(map_path, frames, config: CalibrationConfig, truth: TruthConfig, searched=None) -> dict:
     """Run a calibration traversal like ``hbvpr loop``, choose the threshold, store it in the map file.
 
-    ``config``: the run's settings (``maps.config.CalibrationConfig``). Returns the chosen PR point plus the run
-    settings. The traversal's frames are not kept in the map.
+    ``config``: the run's settings (``maps.config.CalibrationConfig``), ``truth`` its ground truth (one rule of
+    ``maps.config.TruthConfig``). Returns the chosen PR point plus the run settings. The traversal's frames are
+    not kept in the map.
     ``searched``: None, or a function of the opened map returning what the run searches instead (e.g. a
     ``backends.remote_view.RemoteMapView`` of it).
     """
     from .map import Map
 
+    if not truth.check().given:
+        raise ConfigError("calibration needs ground truth: tolerance, gt_meters or gt", "tolerance", "gt_meters",
+                          "gt")
     m = Map.open(map_path, threads=config.threads)
     m = m if searched is None else searched(m)
     n_places = len(m)
     records = run_records(m, frames, float("inf"), config)
-    truth = truth_for(m, records, tolerance, gt_file, n_places, meters)
-    scored = score_run(m, truth, records)
+    scored = score_run(m, truth_for(m, records, truth.tolerance, truth.gt, n_places, truth.gt_meters), records)
     result = choose_threshold(scored, config.precision)
     result.update({"target_precision": config.precision, "sequence": config.sequence,
                    "contrast": config.contrast_window,
-                   "exclude_recent": config.exclude_recent, "tolerance": tolerance, "gt_meters": meters,
-                   "gt": str(gt_file) if gt_file else None})
+                   "exclude_recent": config.exclude_recent, "tolerance": truth.tolerance,
+                   "gt_meters": truth.gt_meters, "gt": str(truth.gt) if truth.gt else None})
     stored = Map.open(map_path, threads=config.threads)
     stored.set_threshold(result["threshold"], result)
     stored.append_to(map_path)

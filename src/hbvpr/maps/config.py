@@ -12,13 +12,15 @@ options (``cli/backendargs.py``). numpy-free, so building the parser stays cheap
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 from ..errors import ConfigError
 from ..settings import option
 
 __all__ = ["CONTRAST_WITH_SEQUENCE", "CalibrationConfig", "LoopConfig", "LoopRunConfig", "MapBuildConfig",
-           "MapQueryConfig", "backend_names", "check_contrast", "check_int"]
+           "MapQueryConfig", "TruthConfig", "backend_names", "check_contrast", "check_int"]
 
 CONTRAST_WITH_SEQUENCE = 10  # SeqSLAM's R: the contrast window when a sequence score is asked for without one
 
@@ -131,3 +133,32 @@ class MapQueryConfig:
         check_int("k", self.k, 1)
         check_int("sequence", self.sequence, 1)
         return self
+
+
+_TRUTH = "ground truth"  # the mutually exclusive choice of one rule
+
+
+@dataclass(frozen=True)
+class TruthConfig:
+    """The ground truth of a run, by one rule (``maps.truth.PlaceTruth``; its ``meters`` is ``gt_meters``)."""
+
+    tolerance: int | None = option(None, "correct when frame numbers differ by <= N", type=int, metavar="N",
+                                   exclusive=_TRUTH)
+    gt_meters: float | None = option(
+        None, "correct when positions (x, y metadata or a bag's --positions-topic) are within D metres",
+        type=float, metavar="D", exclusive=_TRUTH)
+    gt: Path | None = option(None, "a ground-truth file of frames x map places (the formats of evaluate --gt)",
+                             type=Path, metavar="FILE", exclusive=_TRUTH)
+
+    def check(self) -> "TruthConfig":
+        """Return self; ConfigError naming ``tolerance`` or ``gt_meters`` for a negative (or non-finite) value."""
+        if self.tolerance is not None:
+            check_int("tolerance", self.tolerance, 0)
+        if self.gt_meters is not None and not (math.isfinite(self.gt_meters) and self.gt_meters >= 0):
+            raise ConfigError(f"gt_meters must be a distance >= 0, got {self.gt_meters}", "gt_meters")
+        return self
+
+    @property
+    def given(self) -> bool:
+        """Return True when some rule is set."""
+        return self.tolerance is not None or self.gt_meters is not None or self.gt is not None

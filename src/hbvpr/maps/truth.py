@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, HbvprError
-from .config import CalibrationConfig
+from .config import CalibrationConfig, TruthConfig
 
 _DIGITS = re.compile(r"(\d+)")
 _NO_KEY = -(2**62)
@@ -96,11 +96,8 @@ class PlaceTruth:
 
     def __init__(self, tolerance: int | None = None, matrix=None, meters: float | None = None):
         if tolerance is None and matrix is None and meters is None:
-            raise HbvprError("ground truth needs --tolerance N, --gt-meters D or --gt FILE")
-        if tolerance is not None and tolerance < 0:
-            raise HbvprError(f"--tolerance must be >= 0, got {tolerance}")
-        if meters is not None and not (np.isfinite(meters) and meters >= 0):
-            raise HbvprError(f"--gt-meters must be a distance >= 0, got {meters}")
+            raise ConfigError("ground truth needs tolerance, gt_meters or gt", "tolerance", "gt_meters", "gt")
+        TruthConfig(tolerance=tolerance, gt_meters=meters).check()  # ConfigError naming the field
         self.tolerance, self.matrix, self.meters = tolerance, matrix, meters
         self._place_keys: list = []
         self._schemes: dict[str, int] = {}
