@@ -8,7 +8,8 @@
 - ``loop.LoopCloser``: one call per frame -> Event(status, id, score, latency_ms);
 - ``truth``: ground truth of queries and loop runs (frame numbers, positions, files) and run scoring;
 - ``calibrate``: replaying a traversal and storing the chosen threshold; ``query``: stream queries;
-- ``loop_settings``: the loop statuses and the ``exclude_recent`` default;
+- ``config``: the settings of loop, calibrate, map build/query and ground truth (numpy-free; the CLI's
+  options are generated from them); ``loop_settings``: the loop statuses;
 - ``meta``: pose/GPS columns from CSV; ``distributed``: Ray Data map building.
 
 Submodules are imported on use (``import hbvpr.maps`` loads neither numba nor faiss nor Ray).
