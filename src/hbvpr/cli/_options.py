@@ -3,7 +3,8 @@
 One place for each setting: its default and help text are the dataclass field's (``action="boolean_optional"``
 gives ``--flag``/``--no-flag``, ``positional``/``required`` a required argument); the help shows the default as ``(default: X)`` and other settings named ``{field}`` in a help text as their flags. Every generated option has ``default=None`` on the command line, so "not
 given" keeps the dataclass default (or a value from a file/checkpoint). ``config_flags`` (field -> flag)
-is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags.
+is stored in the parsed namespace, so ``hbvpr.cli.main`` shows a ConfigError with the flags, and so are the
+``config_classes`` the options came from (``tests/test_settings_once.py`` checks each option against its field).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import dataclasses
 import re
 import sys
 
-__all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_of", "log_to_stderr"]
+__all__ = ["add_config_options", "add_config_parser", "config_from_args", "flag_of", "library_default",
+           "log_to_stderr"]
 
 
 def flag_of(field: dataclasses.Field) -> str:
@@ -66,24 +68,36 @@ def _argparse_kwargs(field: dataclasses.Field, flags: dict[str, str]) -> dict:
         for key in ("metavar", "choices"):
             if key in meta:
                 kwargs[key] = meta[key]
+        if callable(kwargs.get("choices")):  # a registry read when the parser is built (e.g. backend names)
+            kwargs["choices"] = list(kwargs["choices"]())
     return kwargs
 
 
-def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = ()) -> dict:
+def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: tuple[str, ...] = (),
+                       only: tuple[str, ...] | None = None, title: str | None = None,
+                       choose_one: bool = False) -> dict:
     """Add one option per CLI field of ``config_cls`` to ``parser``; return the argument groups by title.
 
-    Fields with a ``group`` go into an argument group of that title (created in first-use order).
+    ``exclude``: fields left out; ``only``: just these fields. Fields with a ``group`` (or every field, given
+    ``title``) go into an argument group of that title (created in first-use order); fields with the same
+    ``exclusive`` key into one mutually exclusive group, which must be given when ``choose_one``.
     """
     groups: dict[str, argparse._ArgumentGroup] = {}
+    exclusive: dict[str, argparse._MutuallyExclusiveGroup] = {}
     fields = [f for f in dataclasses.fields(config_cls)
-              if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude]
+              if "help" in f.metadata and f.metadata.get("cli") is not False and f.name not in exclude
+              and (only is None or f.name in only)]
     flags = {f.name: flag_of(f) for f in fields}
     for field in fields:
         meta = field.metadata
-        title = meta.get("group")
-        if title is not None and title not in groups:
-            groups[title] = parser.add_argument_group(title)
-        target = parser if title is None else groups[title]
+        section = title or meta.get("group")
+        if section is not None and section not in groups:
+            groups[section] = parser.add_argument_group(section)
+        target = parser if section is None else groups[section]
+        if meta.get("exclusive") is not None:
+            if meta["exclusive"] not in exclusive:
+                exclusive[meta["exclusive"]] = target.add_mutually_exclusive_group(required=choose_one)
+            target = exclusive[meta["exclusive"]]
         names = [flags[field.name]] + ([meta["short"]] if "short" in meta else [])
         kwargs = _argparse_kwargs(field, flags)
         if meta.get("positional"):  # a required positional argument (no dest keyword: its name is the dest)
@@ -95,7 +109,8 @@ def add_config_options(parser: argparse.ArgumentParser, config_cls, *, exclude: 
         if meta.get("aliases"):  # old spellings, accepted but not shown (one release)
             target.add_argument(*meta["aliases"], **{**kwargs, "help": argparse.SUPPRESS})
     known = parser.get_default("config_flags") or {}
-    parser.set_defaults(config_flags={**known, **flags})
+    classes = parser.get_default("config_classes") or ()
+    parser.set_defaults(config_flags={**known, **flags}, config_classes=(*classes, config_cls))
     return groups
 
 
@@ -116,6 +131,13 @@ def add_config_parser(sub, name: str, config_cls, *, help: str, description: str
     parser = sub.add_parser(name, help=help, description=description)
     add_config_options(parser, config_cls)
     return parser
+
+
+def library_default(function, name: str):
+    """Return the default of parameter ``name`` of a library ``function`` (shown in help: declared there only)."""
+    import inspect
+
+    return inspect.signature(function).parameters[name].default
 
 
 def log_to_stderr(line: str) -> None:

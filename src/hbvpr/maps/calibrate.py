@@ -9,13 +9,15 @@ stores the chosen threshold with its PR point in the map file.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ConfigError
+from .config import CalibrationConfig, LoopRunConfig, TruthConfig
 from .describe import iter_described
-from .loop_settings import EXCLUDE_RECENT
 from .truth import choose_threshold, score_run, truth_for
+
+__all__ = ["CalibrationConfig", "calibrate_map", "run_records", "run_stream"]  # CalibrationConfig: maps.config
 
 
 def run_stream(closer, frames, progress: bool = False):
@@ -37,20 +39,7 @@ def run_stream(closer, frames, progress: bool = False):
 REPLAY_TOP = 64  # candidates kept per frame for the replay score
 
 
-@dataclass(frozen=True)
-class CalibrationConfig:
-    """How ``hbvpr loop`` will run (``sequence``, ``exclude_recent``) and the target ``precision``."""
-
-    precision: float = 1.0
-    sequence: int = 1
-    exclude_recent: int = EXCLUDE_RECENT
-    threads: int = 1
-    contrast: int | None = None
-    backend: str | None = None  # candidate search (maps.backends; None = exact whole rows)
-    params: object = None  # maps.backends.SearchParams of the candidate search (None: the backend's defaults)
-
-
-def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
+def run_records(m, frames, threshold: float, config: LoopRunConfig):
     """Return [(frame_meta, Event, candidate stop, top ids, top scores)] of a LoopCloser run.
 
     The frames are added to ``m`` (in memory); ``candidate stop``: the frame's candidates are the places
@@ -71,29 +60,30 @@ def run_records(m, frames, threshold: float, config: "CalibrationConfig"):
     return records
 
 
-def calibrate_map(map_path, frames, config: CalibrationConfig, tolerance: int | None = None, gt_file=None,
-                  meters: float | None = None, searched=None) -> dict:
+def calibrate_map(map_path, frames, config: CalibrationConfig, truth: TruthConfig, searched=None) -> dict:
     """Run a calibration traversal like ``hbvpr loop``, choose the threshold, store it in the map file.
 
-    Returns the chosen PR point plus the run settings. The traversal's frames are not kept in the map.
+    ``config``: the run's settings (``maps.config.CalibrationConfig``), ``truth`` its ground truth (one rule of
+    ``maps.config.TruthConfig``). Returns the chosen PR point plus the run settings. The traversal's frames are
+    not kept in the map.
     ``searched``: None, or a function of the opened map returning what the run searches instead (e.g. a
     ``backends.remote_view.RemoteMapView`` of it).
     """
     from .map import Map
 
+    if not truth.check().given:
+        raise ConfigError("calibration needs ground truth: tolerance, gt_meters or gt", "tolerance", "gt_meters",
+                          "gt")
     m = Map.open(map_path, threads=config.threads)
     m = m if searched is None else searched(m)
     n_places = len(m)
     records = run_records(m, frames, float("inf"), config)
-    truth = truth_for(m, records, tolerance, gt_file, n_places, meters)
-    scored = score_run(m, truth, records)
+    scored = score_run(m, truth_for(m, records, truth.tolerance, truth.gt, n_places, truth.gt_meters), records)
     result = choose_threshold(scored, config.precision)
-    from .loop import default_contrast
-
     result.update({"target_precision": config.precision, "sequence": config.sequence,
-                   "contrast": default_contrast(config.sequence, config.contrast),
-                   "exclude_recent": config.exclude_recent, "tolerance": tolerance, "gt_meters": meters,
-                   "gt": str(gt_file) if gt_file else None})
+                   "contrast": config.contrast_window,
+                   "exclude_recent": config.exclude_recent, "tolerance": truth.tolerance,
+                   "gt_meters": truth.gt_meters, "gt": str(truth.gt) if truth.gt else None})
     stored = Map.open(map_path, threads=config.threads)
     stored.set_threshold(result["threshold"], result)
     stored.append_to(map_path)

@@ -16,7 +16,8 @@ import os
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
+from .config import MapBuildConfig
 
 INSTALL_HINT = "--executor ray needs Ray: pip install 'hbvpr[distributed]' (or pip install 'ray[data]')"
 ENV_VARS = ("HBVPR_MODELS", "HBVPR_DATA", "HBVPR_CACHE", "NUMBA_CACHE_DIR", "PYTHONPATH")
@@ -56,14 +57,14 @@ def _ray():
 def source_paths(source) -> list:
     """Return the image paths of a file source (not decoded here); HbvprError for other sources."""
     if not hasattr(source, "paths"):
-        raise HbvprError(f"--executor ray reads image files on the workers; {source.label} is not a list of "
-                         "image files (use the local executor for videos)")
+        raise ConfigError(f"executor ray reads image files on the workers; {source.label} is not a list of "
+                          "image files (use the local one for videos)", "executor")
     return [str(p) for p in source.paths]
 
 
-def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = 1,
-                   float_descriptors: bool = False, address: str | None = None, num_cpus: int | None = None,
-                   batch_size: int = 16):
+def build_with_ray(model: str, paths: list, metas: list | None = None, *, threads: int = MapBuildConfig.threads,
+                   float_descriptors: bool = MapBuildConfig.float_descriptors, address: str | None = None,
+                   num_cpus: int | None = None, batch_size: int = 16):
     """Return a Map of the images at ``paths`` (metadata rows ``metas``, default ``{"path"}``) described by Ray."""
     from .map import Map
 

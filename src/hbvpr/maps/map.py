@@ -23,6 +23,7 @@ from ..errors import HbvprError
 from ..vpr.hamming import similarity_from_distance
 from . import backends
 from .backends.base import SearchParams
+from .config import MapBuildConfig, MapQueryConfig
 from ..vpr.describers.base import descriptor_dim
 from .describe import check_identity, identity_of, iter_described, load_describer
 from .segments import SegmentStore
@@ -44,8 +45,9 @@ class Map:
     in the file at ``path``), ``settings_changed`` (threshold or backend changed since the last write).
     """
 
-    def __init__(self, identity: dict, n_bits: int, *, threads: int = 1, float_descriptors: bool = False,
-                 describer=None, path: Path | None = None):
+    def __init__(self, identity: dict, n_bits: int, *, threads: int = MapBuildConfig.threads,
+                 float_descriptors: bool = MapBuildConfig.float_descriptors, describer=None,
+                 path: Path | None = None):
         self.identity, self.n_bits, self.threads = identity, int(n_bits), int(threads)
         self.code_bytes = -(-self.n_bits // 64) * 8
         self.float_descriptors = bool(float_descriptors)
@@ -61,15 +63,16 @@ class Map:
 
     # -- construction ---------------------------------------------------------------------------------
     @classmethod
-    def create(cls, model: str = "HB12-FN", threads: int = 1, float_descriptors: bool = False) -> "Map":
-        """Return an empty map for ``model`` (a BNN name or model file)."""
+    def create(cls, model: str = MapBuildConfig.model, threads: int = MapBuildConfig.threads,
+               float_descriptors: bool = MapBuildConfig.float_descriptors) -> "Map":
+        """Return an empty map for ``model`` (a BNN name or model file; defaults: ``config.MapBuildConfig``)."""
         describer = load_describer(model, threads)
         n_bits = descriptor_dim(describer)
         return cls(identity_of(describer), n_bits, threads=threads, float_descriptors=float_descriptors,
                    describer=describer)
 
     @classmethod
-    def open(cls, path, threads: int = 1, verify: bool | None = None) -> "Map":
+    def open(cls, path, threads: int = MapBuildConfig.threads, verify: bool | None = None) -> "Map":
         """Open a ``.hbmap`` file (codes memory-mapped; see ``store`` for what ``verify`` checks)."""
         from .persist import open_map
 
@@ -209,8 +212,8 @@ class Map:
             backend.add(block, np.arange(first, first + len(block), dtype=np.int64))
         return backend
 
-    def search(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str | None = None,
-               params: SearchParams | None = None):
+    def search(self, query_bits: np.ndarray, k: int = MapQueryConfig.k, stop: int | None = None,
+               backend: str | None = None, params: SearchParams | None = None):
         """Return (ids int64 [n_q, k], hamming int64 [n_q, k]) of packed queries uint8 [n_q, W].
 
         Ordered by (hamming asc, id asc); missing places: id -1, hamming ``n_bits + 1`` (``backends.base``).
@@ -231,8 +234,8 @@ class Map:
             ids, dist = order_results(np.where(keep, ids, -1), dist, int(k), self.code_bytes * 8)
         return ids, dist
 
-    def search_bits(self, query_bits: np.ndarray, k: int = 5, stop: int | None = None, backend: str = "auto",
-                    params: SearchParams | None = None):
+    def search_bits(self, query_bits: np.ndarray, k: int = MapQueryConfig.k, stop: int | None = None,
+                    backend: str = "auto", params: SearchParams | None = None):
         """Return (scores float32 [n_q, k'], ids int64 [n_q, k']) of packed queries uint8 [n_q, W].
 
         k' = min(k, candidates): the places ``search`` found (no padding); ``score = 1 - 2 hamming / D``.
@@ -254,7 +257,7 @@ class Map:
                 hamming_row(query_bits, block, out[first : first + len(block)])
         return out
 
-    def query(self, image, k: int = 5, backend: str | None = None) -> list[Match]:
+    def query(self, image, k: int = MapQueryConfig.k, backend: str | None = None) -> list[Match]:
         """Return the k best places for one image (path, RGB uint8 array or Frame), best first."""
         codes, _, _ = next(iter(self.describe([image])))
         scores, ids = self.search_bits(codes, k, backend=backend)

@@ -38,7 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
+from .config import CalibrationConfig, TruthConfig
 
 _DIGITS = re.compile(r"(\d+)")
 _NO_KEY = -(2**62)
@@ -95,11 +96,8 @@ class PlaceTruth:
 
     def __init__(self, tolerance: int | None = None, matrix=None, meters: float | None = None):
         if tolerance is None and matrix is None and meters is None:
-            raise HbvprError("ground truth needs --tolerance N, --gt-meters D or --gt FILE")
-        if tolerance is not None and tolerance < 0:
-            raise HbvprError(f"--tolerance must be >= 0, got {tolerance}")
-        if meters is not None and not (np.isfinite(meters) and meters >= 0):
-            raise HbvprError(f"--gt-meters must be a distance >= 0, got {meters}")
+            raise ConfigError("ground truth needs tolerance, gt_meters or gt", "tolerance", "gt_meters", "gt")
+        TruthConfig(tolerance=tolerance, gt_meters=meters).check()  # ConfigError naming the field
         self.tolerance, self.matrix, self.meters = tolerance, matrix, meters
         self._place_keys: list = []
         self._schemes: dict[str, int] = {}
@@ -214,10 +212,10 @@ def precision_recall(s: Scored, threshold: float, replay: bool = False) -> dict:
     return out
 
 
-def choose_threshold(s: Scored, target_precision: float = 1.0) -> dict:
+def choose_threshold(s: Scored, target_precision: float = CalibrationConfig.precision) -> dict:
     """Return the PR point with the highest recall at precision >= target (see the module docstring)."""
     if not 0.0 < target_precision <= 1.0:
-        raise HbvprError(f"--precision must be in (0, 1], got {target_precision}")
+        raise ConfigError(f"precision must be in (0, 1], got {target_precision}", "precision")
     valid = np.isfinite(s.score)
     if not valid.any() or not s.has_match.any():
         raise HbvprError("calibration needs frames with a correct place in the map (check the ground truth)")

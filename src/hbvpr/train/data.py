@@ -35,9 +35,10 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from ..imagefile import BadImageError, read_image
 from .augment import AugmentSettings, augment_image, sample_transform
+from .config import TrainConfig
 
 INPUT_SIZE = 227
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".ppm", ".pgm")
@@ -211,7 +212,7 @@ class PlacesDataset(Dataset):
     before each epoch so the per-sample random transforms change between epochs (deterministically).
     """
 
-    def __init__(self, images: ImageList, *, augment: AugmentSettings | None, seed: int = 0):
+    def __init__(self, images: ImageList, *, augment: AugmentSettings | None, seed: int = TrainConfig.seed):
         self.images = images
         self.augment = augment
         self.seed = int(seed)
@@ -243,7 +244,7 @@ def check_batch(batch, images: ImageList, *, skip_bad_images: bool):
     if bool(bad.any()):
         names = [str(images.paths[int(i)]) for i in idx[bad]]
         if not skip_bad_images:
-            raise HbvprError(f"cannot decode image {names[0]} (remove it or pass --skip-bad-images)")
+            raise ConfigError(f"cannot decode image {names[0]} (remove it or set skip_bad_images)", "skip_bad_images")
         for name in names:
             warnings.warn(f"skipping undecodable image {name}", stacklevel=2)
         keep = ~bad

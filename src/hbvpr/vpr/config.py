@@ -14,8 +14,10 @@ from typing import Any
 
 from ..errors import ConfigError, HbvprError
 from ..settings import option
-from .matching import MATCHERS
-from .metrics import RECALL_DENOMINATORS
+from .matching import DEFAULT_MATCHER, MATCHERS
+from .metrics import DEFAULT_RECALL_DENOMINATOR, RECALL_DENOMINATORS
+from .sequence_settings import DEFAULT_MODE, DEFAULT_VELOCITIES
+from .sources.base import SourceOptions
 
 __all__ = ["EvaluateConfig", "check_run_settings"]
 
@@ -57,18 +59,18 @@ class EvaluateConfig:
     positions_topic: str | None = option(
         None, "with ROS bags as {ref} and {query}: odometry/pose/NavSatFix topic; with {gt_meters}, the ground "
         "truth from these positions", metavar="TOPIC", group=_SOURCE)
-    every: int = option(1, "with a ROS bag or video as {ref}/{query}: keep every N-th frame", metavar="N",
-                        group=_SOURCE)
+    every: int = option(SourceOptions.every, "with a ROS bag or video as {ref}/{query}: keep every N-th frame",
+                        metavar="N", group=_SOURCE)
     vprbench: Path | None = option(None, "VPR-Bench dataset folder (ref/, query/, ground_truth_new.npy)",
                                    type=Path, metavar="DIR", group=_SOURCE)
     similarity: Path | None = option(None, "precomputed scores [n_query, n_ref], higher = more similar (needs {gt})",
                                      type=Path, metavar="S.npy", group=_SOURCE)
     binary: bool = option(False, "match sign bits by Hamming similarity (1,152 bytes per 9216-D descriptor)",
                           group=_MATCH)
-    matcher: str = option("auto", "auto: dense matrix for small maps, blocked top-k for large ones",
+    matcher: str = option(DEFAULT_MATCHER, "auto: dense matrix for small maps, blocked top-k for large ones",
                           choices=MATCHERS, group=_MATCH)
     recall_denominator: str = option(
-        "correct", "PR recall over correct best matches (VPR-Bench) or over queries with a match",
+        DEFAULT_RECALL_DENOMINATOR, "PR recall over correct best matches (VPR-Bench) or over queries with a match",
         choices=RECALL_DENOMINATORS, group=_MATCH)
     threads: int | None = option(None, "decode and engine threads of the extraction (throughput)", type=int,
                                  metavar="N", default_text="all CPUs", group=_RUN)
@@ -97,12 +99,12 @@ class EvaluateConfig:
         None, "score each query by the mean similarity along a trajectory of L frames (SeqSLAM-style; "
         "hbvpr.vpr.sequence), for every method; 1 = single-image scores. Query and reference lists must be "
         "in traversal order", metavar="L", group=_SEQ)
-    sequence_mode: str = option("causal", "causal (frames q-L+1..q only, usable online) or centred (a window "
+    sequence_mode: str = option(DEFAULT_MODE, "causal (frames q-L+1..q only, usable online) or centred (a window "
                                 "around q, offline)", metavar="MODE", group=_SEQ)
     contrast: Any = option(None, "SeqSLAM's local contrast normalisation of each query row over R references "
                            "before the sequence sum", metavar="R", group=_SEQ)
-    velocities: Any = option((1.0,), "relative speeds searched, comma-separated, e.g. 0.8,0.9,1.0,1.1,1.2",
-                             type=str, metavar="V,...", default_text="1.0", group=_SEQ)
+    velocities: Any = option(DEFAULT_VELOCITIES, "relative speeds searched, comma-separated, e.g. "
+                             "0.8,0.9,1.0,1.1,1.2", type=str, metavar="V,...", group=_SEQ)
     plot_dir: Path | None = option(None, "write PR curves (one PNG per dataset)", flag="--plot", type=Path,
                                    metavar="DIR", group=_OUT)
     save_similarity: Path | None = option(

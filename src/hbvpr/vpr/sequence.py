@@ -47,10 +47,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from ..errors import HbvprError
+from ..errors import ConfigError, HbvprError
 from .matching import Matches, TileMatches
+from .sequence_settings import DEFAULT_MODE, DEFAULT_VELOCITIES, SEQUENCE_MODES
 
-SEQUENCE_MODES = ("causal", "centred")
 _MODE_ALIASES = {"causal": "causal", "centred": "centred", "centered": "centred"}
 VELOCITY_EPS = 1e-9
 
@@ -60,9 +60,9 @@ class SequenceConfig:
     """A validated sequence step: ``length`` frames, ``mode``, ``contrast`` window R (or None), ``velocities``."""
 
     length: int
-    mode: str = "causal"
+    mode: str = DEFAULT_MODE
     contrast: int | None = None
-    velocities: tuple[float, ...] = (1.0,)
+    velocities: tuple[float, ...] = DEFAULT_VELOCITIES
 
     @property
     def anchor(self) -> int:
@@ -88,7 +88,7 @@ def _is_int(x) -> bool:
     return isinstance(x, (int, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
-def sequence_config(length, *, mode: str = "causal", contrast=None, velocities=(1.0,),
+def sequence_config(length, *, mode: str = DEFAULT_MODE, contrast=None, velocities=DEFAULT_VELOCITIES,
                     n_ref: int | None = None) -> SequenceConfig:
     """Return a validated :class:`SequenceConfig`; raise HbvprError naming the bad argument.
 
@@ -263,7 +263,8 @@ def _normalised(s: np.ndarray, cfg: SequenceConfig) -> np.ndarray:
     return contrast_normalise(s, cfg.contrast)
 
 
-def sequence_similarity(S, length, *, mode: str = "causal", contrast=None, velocities=(1.0,)) -> np.ndarray:
+def sequence_similarity(S, length, *, mode: str = DEFAULT_MODE, contrast=None,
+                        velocities=DEFAULT_VELOCITIES) -> np.ndarray:
     """Return float32 [n_query, n_ref] sequence scores S_seq of a similarity S [n_query, n_ref].
 
     Higher = more similar; formula, contrast normalisation and edge handling in the module docstring.
@@ -294,7 +295,7 @@ class OnlineSequence:
     same rows, same order), so an online loop closer and the offline evaluation agree exactly.
     """
 
-    def __init__(self, n_ref: int, length: int, *, contrast=None, velocities=(1.0,)):
+    def __init__(self, n_ref: int, length: int, *, contrast=None, velocities=DEFAULT_VELOCITIES):
         if not _is_int(n_ref) or int(n_ref) < 1:
             raise HbvprError(f"online sequence: n_ref must be an integer >= 1, got {n_ref!r}")
         self.config = sequence_config(length, mode="causal", contrast=contrast, velocities=velocities,
@@ -383,6 +384,7 @@ def check_route_order(gt, *, max_velocity: float = 1.0, what: str = "ground trut
     limit = math.ceil(2 * max_velocity) + 1
     median = float(np.median(steps))
     if median > limit:
-        raise HbvprError(f"--sequence needs query and reference lists in traversal order along a route, but the "
-                         f"{what}'s correct references jump by a median of {median:g} references between "
-                         f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})")
+        raise ConfigError(f"sequence needs query and reference lists in traversal order along a route, but the "
+                          f"{what}'s correct references jump by a median of {median:g} references between "
+                          f"consecutive queries (at most {limit} expected for velocities up to {max_velocity:g})",
+                          "sequence")
