@@ -71,6 +71,106 @@ def _is_2d(t, dtype) -> bool:
     return isinstance(t, types.Array) and t.dtype == dtype and t.ndim == 2 and t.layout == "C"
 
 
+def _lookup_args_ok(nibs, bases, rows, tables, filt_b, acc, blocked_only: bool) -> bool:
+    """The argument types ``table_popc`` and ``pair_popc`` take (their docstrings)."""
+    blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
+        and filt_b.layout == "C"
+    flat = isinstance(nibs, types.Array) and nibs.ndim == 1 and nibs.dtype == types.uint16 and nibs.layout == "C"
+    geom = isinstance(rows, types.BaseTuple) and len(rows) == 3 and all(isinstance(t, types.Integer) for t in rows)
+    return (flat and geom and _is_2d(tables, types.uint8) and _is_2d(acc, types.uint16)
+            and (blocked or (not blocked_only and _is_2d(filt_b, types.uint8)))
+            and isinstance(bases, types.Array) and bases.dtype == types.int64)
+
+
+def _lookup_codegen(n_grp, n_vec, paired: bool, name: str):
+    """Return the codegen of ``table_popc`` (paired False) or ``pair_popc`` (True) for literal sizes.
+
+    Walks a patch's kernel rows, each in runs of at most ``CHUNK`` steps (equal runs); per step, the
+    filter vectors (32 channels, or 16 broadcast to both lanes when paired) are looked up in each
+    group's table row (a pixel's ``TABLES`` row, or a pair's ``TABLES2`` row), byte sums in registers,
+    widened into acc uint16 after each run (paired: lanes 0-15 to row 2g, 16-31 to row 2g + 1).
+    """
+    width = 16 if paired else 32  # channels per filter vector
+    v16 = ir.VectorType(ir.IntType(16), width)
+
+    def codegen(context, builder, signature, args):
+        o_a, b_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k])
+                                   for k in (0, 1, 3, 4, 6))
+        row_stride, n_rows, row_steps = (builder.sext(v, _I64) if v.type != _I64 else v
+                                         for v in cgutils.unpack_tuple(builder, args[2], 3))
+        ch0 = args[5]
+        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
+        if signature.args[4].ndim == 3:  # blocked [n_blk, J, W]: channel c0 is column c0 % W of block c0 // W
+            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
+            f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
+                                 builder.srem(ch0, f_stride))
+        else:
+            f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)[1]
+            f_base = ch0
+        a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
+        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
+                                                "llvm.x86.avx2.pshuf.b")
+        bases = [builder.load(builder.gep(b_a.data, [const(g)])) for g in range(n_grp)]
+        rows_of = (lambda g: (2 * g, 2 * g + 1)) if paired else (lambda g: (g,))  # noqa: E731
+        acc_ptrs = [[builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(const(r), a_stride),
+                                                                        builder.add(ch0, const(width * v)))]),
+                                     v16.as_pointer()) for r in rows_of(g)] for g in range(n_grp) for v in range(n_vec)]
+        for ptrs in acc_ptrs:
+            for ptr in ptrs:
+                builder.store(ir.Constant(v16, [0] * width), ptr, align=2)
+        n_runs = builder.sdiv(builder.add(row_steps, const(CHUNK - 1)), const(CHUNK))
+        run_len = builder.sdiv(builder.add(row_steps, builder.sub(n_runs, const(1))), n_runs)
+        zero_b = ir.Constant(_VB, [0] * 32)
+        dup = ir.Constant(ir.VectorType(_I32, 32), list(range(16)) * 2)
+        halves = [ir.Constant(ir.VectorType(_I32, 16), list(range(16 * h, 16 * h + 16))) for h in range(2)]
+
+        def filter_vec(f_row, v):
+            at = builder.gep(f_a.data, [builder.add(f_row, const(width * v))])
+            if not paired:
+                return builder.load(builder.bitcast(at, _VB.as_pointer()), align=1)
+            f16 = builder.load(builder.bitcast(at, _VB16.as_pointer()), align=1)
+            return builder.shuffle_vector(f16, f16, dup)  # both lanes: vbroadcasti128
+
+        def flush(ptrs, s):
+            parts = [builder.shuffle_vector(s, s, h) for h in halves] if paired else [s]
+            for ptr, part in zip(ptrs, parts):
+                builder.store(builder.add(builder.load(ptr, align=2), builder.zext(part, v16)), ptr, align=2)
+
+        def row(r, _):
+            x_row = [builder.add(base, builder.mul(r, row_stride)) for base in bases]
+            j_row = builder.mul(r, row_steps)
+
+            def run(ci, _):
+                i0 = builder.mul(ci, run_len)
+                left = builder.sub(row_steps, i0)
+                n = builder.select(builder.icmp_signed("<", left, run_len), left, run_len)
+
+                def step(ii, accs):
+                    i = builder.add(i0, ii)
+                    f_row = builder.add(builder.mul(builder.add(j_row, i), f_stride), f_base)
+                    fv = [filter_vec(f_row, v) for v in range(n_vec)]
+                    out = []
+                    for g in range(n_grp):
+                        off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(x_row[g], i)])), _I64)
+                        tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
+                        out += [builder.add(accs[g * n_vec + v], builder.call(pshufb, [tab, fv[v]]))
+                                for v in range(n_vec)]
+                    return out
+
+                sums = _counted_loop(builder, n, [zero_b] * (n_grp * n_vec), step, name + "_steps")
+                for ptrs, s in zip(acc_ptrs, sums):
+                    flush(ptrs, s)
+                return []
+
+            _counted_loop(builder, n_runs, [], run, name + "_runs")
+            return []
+
+        _counted_loop(builder, n_rows, [], row, name + "_rows")
+        return context.get_dummy_value()
+
+    return codegen
+
+
 @intrinsic
 def table_popc(typingctx, nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs):
     """Set acc[p, c0 + 32v + l] to the sum over patch steps j of popcount(x_pj ^ filt_b[j, c0 + 32v + l]).
@@ -87,79 +187,10 @@ def table_popc(typingctx, nibs, bases, rows, tables, filt_b, c0, acc, pix, vecs)
     run of at most ``CHUNK`` steps (each kernel row split into equal runs).
     """
     n_pix, n_vec = _literal_int(pix), _literal_int(vecs)
-    blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
-        and filt_b.layout == "C"
-    flat = isinstance(nibs, types.Array) and nibs.ndim == 1 and nibs.dtype == types.uint16 and nibs.layout == "C"
-    geom = isinstance(rows, types.BaseTuple) and len(rows) == 3 and all(isinstance(t, types.Integer) for t in rows)
-    if None in (n_pix, n_vec) or not (flat and geom and _is_2d(tables, types.uint8) and _is_2d(acc, types.uint16)
-                                      and (blocked or _is_2d(filt_b, types.uint8))
-                                      and isinstance(bases, types.Array) and bases.dtype == types.int64):
+    if None in (n_pix, n_vec) or not _lookup_args_ok(nibs, bases, rows, tables, filt_b, acc, False):
         return None
-    i64 = types.int64
-    sig = types.none(nibs, bases, rows, tables, filt_b, i64, acc, pix, vecs)
-    v16 = ir.VectorType(ir.IntType(16), 32)
-
-    def codegen(context, builder, signature, args):
-        o_a, b_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k])
-                                   for k in (0, 1, 3, 4, 6))
-        row_stride, n_rows, row_steps = (builder.sext(v, _I64) if v.type != _I64 else v
-                                         for v in cgutils.unpack_tuple(builder, args[2], 3))
-        ch0 = args[5]
-        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
-        if blocked:  # [n_blk, J, W]: channel c0 is column c0 % W of block c0 // W
-            n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
-            f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
-                                 builder.srem(ch0, f_stride))
-        else:
-            f_stride = cgutils.unpack_tuple(builder, f_a.shape, 2)[1]
-            f_base = ch0
-        a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
-        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
-                                                "llvm.x86.avx2.pshuf.b")
-        bases = [builder.load(builder.gep(b_a.data, [const(p)])) for p in range(n_pix)]
-        acc_ptrs = [builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(const(p), a_stride),
-                                                                       builder.add(ch0, const(32 * v)))]),
-                                    v16.as_pointer()) for p in range(n_pix) for v in range(n_vec)]
-        for ptr in acc_ptrs:
-            builder.store(ir.Constant(v16, [0] * 32), ptr, align=2)
-        n_runs = builder.sdiv(builder.add(row_steps, const(CHUNK - 1)), const(CHUNK))
-        run_len = builder.sdiv(builder.add(row_steps, builder.sub(n_runs, const(1))), n_runs)
-        zero_b = ir.Constant(_VB, [0] * 32)
-
-        def row(r, _):
-            x_row = [builder.add(base, builder.mul(r, row_stride)) for base in bases]
-            j_row = builder.mul(r, row_steps)
-
-            def run(ci, _):
-                i0 = builder.mul(ci, run_len)
-                left = builder.sub(row_steps, i0)
-                n = builder.select(builder.icmp_signed("<", left, run_len), left, run_len)
-
-                def step(ii, accs):
-                    i = builder.add(i0, ii)
-                    f_row = builder.add(builder.mul(builder.add(j_row, i), f_stride), f_base)
-                    fv = [builder.load(builder.bitcast(builder.gep(f_a.data, [builder.add(f_row, const(32 * v))]),
-                                                       _VB.as_pointer()), align=1) for v in range(n_vec)]
-                    out = []
-                    for p in range(n_pix):
-                        off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(x_row[p], i)])), _I64)
-                        tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
-                        out += [builder.add(accs[p * n_vec + v], builder.call(pshufb, [tab, fv[v]]))
-                                for v in range(n_vec)]
-                    return out
-
-                sums = _counted_loop(builder, n, [zero_b] * (n_pix * n_vec), step, "table_steps")
-                for ptr, s in zip(acc_ptrs, sums):
-                    builder.store(builder.add(builder.load(ptr, align=2), builder.zext(s, v16)), ptr, align=2)
-                return []
-
-            _counted_loop(builder, n_runs, [], run, "table_runs")
-            return []
-
-        _counted_loop(builder, n_rows, [], row, "table_rows")
-        return context.get_dummy_value()
-
-    return sig, codegen
+    sig = types.none(nibs, bases, rows, tables, filt_b, types.int64, acc, pix, vecs)
+    return sig, _lookup_codegen(n_pix, n_vec, False, "table")
 
 
 @njit(**JIT)
@@ -220,83 +251,10 @@ def pair_popc(typingctx, pnibs, bases, rows, tables2, filt_b, c0, acc, pairs, ve
     (literal ints; a vecs x 16 run must not cross a block); acc uint16 [>= 2*pairs, O].
     """
     n_pair, n_vec = _literal_int(pairs), _literal_int(vecs)
-    blocked = isinstance(filt_b, types.Array) and filt_b.ndim == 3 and filt_b.dtype == types.uint8 \
-        and filt_b.layout == "C"
-    flat = isinstance(pnibs, types.Array) and pnibs.ndim == 1 and pnibs.dtype == types.uint16 and pnibs.layout == "C"
-    geom = isinstance(rows, types.BaseTuple) and len(rows) == 3 and all(isinstance(t, types.Integer) for t in rows)
-    if None in (n_pair, n_vec) or not (flat and geom and blocked and _is_2d(tables2, types.uint8)
-                                       and _is_2d(acc, types.uint16)
-                                       and isinstance(bases, types.Array) and bases.dtype == types.int64):
+    if None in (n_pair, n_vec) or not _lookup_args_ok(pnibs, bases, rows, tables2, filt_b, acc, True):
         return None
-    i64 = types.int64
-    sig = types.none(pnibs, bases, rows, tables2, filt_b, i64, acc, pairs, vecs)
-    v16 = ir.VectorType(ir.IntType(16), 16)
-
-    def codegen(context, builder, signature, args):
-        o_a, b_a, t_a, f_a, a_a = (context.make_array(signature.args[k])(context, builder, args[k])
-                                   for k in (0, 1, 3, 4, 6))
-        row_stride, n_rows, row_steps = (builder.sext(v, _I64) if v.type != _I64 else v
-                                         for v in cgutils.unpack_tuple(builder, args[2], 3))
-        ch0 = args[5]
-        const = lambda v: ir.Constant(_I64, v)  # noqa: E731
-        n_steps, f_stride = cgutils.unpack_tuple(builder, f_a.shape, 3)[1:]
-        f_base = builder.add(builder.mul(builder.sdiv(ch0, f_stride), builder.mul(n_steps, f_stride)),
-                             builder.srem(ch0, f_stride))
-        a_stride = cgutils.unpack_tuple(builder, a_a.shape, 2)[1]
-        pshufb = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VB, [_VB, _VB]),
-                                                "llvm.x86.avx2.pshuf.b")
-        bases = [builder.load(builder.gep(b_a.data, [const(q)])) for q in range(n_pair)]
-        acc_ptrs = [[builder.bitcast(builder.gep(a_a.data, [builder.add(builder.mul(const(2 * q + h), a_stride),
-                                                                        builder.add(ch0, const(16 * v)))]),
-                                     v16.as_pointer()) for h in range(2)] for q in range(n_pair) for v in range(n_vec)]
-        for pp in acc_ptrs:
-            for ptr in pp:
-                builder.store(ir.Constant(v16, [0] * 16), ptr, align=2)
-        n_runs = builder.sdiv(builder.add(row_steps, const(CHUNK - 1)), const(CHUNK))
-        run_len = builder.sdiv(builder.add(row_steps, builder.sub(n_runs, const(1))), n_runs)
-        zero_b = ir.Constant(_VB, [0] * 32)
-        dup = ir.Constant(ir.VectorType(_I32, 32), list(range(16)) * 2)
-        halves = [ir.Constant(ir.VectorType(_I32, 16), list(range(16 * h, 16 * h + 16))) for h in range(2)]
-
-        def row(r, _):
-            x_row = [builder.add(base, builder.mul(r, row_stride)) for base in bases]
-            j_row = builder.mul(r, row_steps)
-
-            def run(ci, _):
-                i0 = builder.mul(ci, run_len)
-                left = builder.sub(row_steps, i0)
-                n = builder.select(builder.icmp_signed("<", left, run_len), left, run_len)
-
-                def step(ii, accs):
-                    i = builder.add(i0, ii)
-                    f_row = builder.add(builder.mul(builder.add(j_row, i), f_stride), f_base)
-                    fv = []
-                    for v in range(n_vec):
-                        at = builder.gep(f_a.data, [builder.add(f_row, const(16 * v))])
-                        f16 = builder.load(builder.bitcast(at, _VB16.as_pointer()), align=1)
-                        fv.append(builder.shuffle_vector(f16, f16, dup))  # both lanes: vbroadcasti128
-                    out = []
-                    for q in range(n_pair):
-                        off = builder.zext(builder.load(builder.gep(o_a.data, [builder.add(x_row[q], i)])), _I64)
-                        tab = builder.load(builder.bitcast(builder.gep(t_a.data, [off]), _VB.as_pointer()), align=1)
-                        out += [builder.add(accs[q * n_vec + v], builder.call(pshufb, [tab, fv[v]]))
-                                for v in range(n_vec)]
-                    return out
-
-                sums = _counted_loop(builder, n, [zero_b] * (n_pair * n_vec), step, "pair_steps")
-                for pp, s in zip(acc_ptrs, sums):
-                    for h, ptr in enumerate(pp):
-                        half = builder.shuffle_vector(s, s, halves[h])
-                        builder.store(builder.add(builder.load(ptr, align=2), builder.zext(half, v16)), ptr, align=2)
-                return []
-
-            _counted_loop(builder, n_runs, [], run, "pair_runs")
-            return []
-
-        _counted_loop(builder, n_rows, [], row, "pair_rows")
-        return context.get_dummy_value()
-
-    return sig, codegen
+    sig = types.none(pnibs, bases, rows, tables2, filt_b, types.int64, acc, pairs, vecs)
+    return sig, _lookup_codegen(n_pair, n_vec, True, "pair")
 
 
 @intrinsic
