@@ -36,12 +36,19 @@ from numba import config as numba_config
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
+from ..engine.kernels.isa import build_isa
+from ..errors import HbvprError
+from .hamming_nibble import MAX_RUN, split_queries, tile_hamming
+
 _NEVER = 2147483647  # a threshold no distance reaches: no early abandoning
 BLOCK_PLACES = 256  # 256 x 1,152 bytes = 288 KiB: a block of 9,216-bit codes stays in a 512 KiB L2
 QUERY_TILE = 4
 TOPK_CHUNKS = 64  # top-k: at most this many runs of places (one per thread), each with its own k best
 ABANDON_FIRST_WORDS = 40  # top-k: a place's partial distance is checked against the k-th best after 2,560 bits,
 ABANDON_STEP_WORDS = 16  # then every 1,024 bits (multiples of 8 words: two AVX2 vectors, the loops vectorize)
+NIBBLE_TILE = 8  # queries per register block of the AVX2 kernel (8 byte accumulators + 6 fit in 16 ymm)
+NIBBLE_MARGIN = 16  # nibble kernel: first check after the vector where uniform codes pass the worst k-th best + 1/16
+NIBBLE_STEP_VECS = 4  # then every 4 x 256 bits
 ABANDON_WORDS_ONE = 48  # a query outside a tile: checked every 3,072 bits (memory-bound: fewer checks are faster)
 
 
@@ -121,16 +128,37 @@ def _dist_below(q, codes, i, th):
 
 
 @njit(cache=True, inline="always")
-def _insert(dd, ii, d, i):
-    k = dd.shape[0]
-    if d < dd[k - 1]:
+def _insert(out_d, out_i, q, ch, d, i):
+    """Insert distance d of place i into query q's sorted k best of run ch (no array views: no refcounts)."""
+    k = out_d.shape[2]
+    if d < out_d[q, ch, k - 1]:
         j = k - 1
-        while j > 0 and dd[j - 1] > d:
-            dd[j] = dd[j - 1]
-            ii[j] = ii[j - 1]
+        while j > 0 and out_d[q, ch, j - 1] > d:
+            out_d[q, ch, j] = out_d[q, ch, j - 1]
+            out_i[q, ch, j] = out_i[q, ch, j - 1]
             j -= 1
-        dd[j] = d
-        ii[j] = i
+        out_d[q, ch, j] = d
+        out_i[q, ch, j] = i
+
+
+@njit(cache=True, inline="always")
+def _topk_rest(queries, codes, a, e, t, ch, out_d, out_i):
+    """Scan places [a, e) for queries t.. (tiles of 4, then one by one) into run ch's k best."""
+    n_q = queries.shape[0]
+    k = out_d.shape[2]
+    while t + QUERY_TILE <= n_q:
+        for i in range(a, e):
+            d0, d1, d2, d3 = _dist4(queries, t, codes, i, out_d[t, ch, k - 1], out_d[t + 1, ch, k - 1],
+                                    out_d[t + 2, ch, k - 1], out_d[t + 3, ch, k - 1])
+            _insert(out_d, out_i, t, ch, d0, i)
+            _insert(out_d, out_i, t + 1, ch, d1, i)
+            _insert(out_d, out_i, t + 2, ch, d2, i)
+            _insert(out_d, out_i, t + 3, ch, d3, i)
+        t += QUERY_TILE
+    for qi in range(t, n_q):
+        q = queries[qi]
+        for i in range(a, e):
+            _insert(out_d, out_i, qi, ch, _dist_below(q, codes, i, out_d[qi, ch, k - 1]), i)
 
 
 @njit(parallel=True, cache=True)
@@ -146,20 +174,7 @@ def _topk_chunks(queries, codes, block, out_d, out_i):
                 out_i[qi, ch, j] = -1
         for a in range(n * ch // n_chunks, n * (ch + 1) // n_chunks, block):
             e = min(n * (ch + 1) // n_chunks, a + block)
-            t = 0
-            while t + QUERY_TILE <= n_q:
-                for i in range(a, e):
-                    d0, d1, d2, d3 = _dist4(queries, t, codes, i, out_d[t, ch, k - 1], out_d[t + 1, ch, k - 1],
-                                            out_d[t + 2, ch, k - 1], out_d[t + 3, ch, k - 1])
-                    _insert(out_d[t, ch], out_i[t, ch], d0, i)
-                    _insert(out_d[t + 1, ch], out_i[t + 1, ch], d1, i)
-                    _insert(out_d[t + 2, ch], out_i[t + 2, ch], d2, i)
-                    _insert(out_d[t + 3, ch], out_i[t + 3, ch], d3, i)
-                t += QUERY_TILE
-            for qi in range(t, n_q):
-                q = queries[qi]
-                for i in range(a, e):
-                    _insert(out_d[qi, ch], out_i[qi, ch], _dist_below(q, codes, i, out_d[qi, ch, k - 1]), i)
+            _topk_rest(queries, codes, a, e, 0, ch, out_d, out_i)
 
 
 @njit(parallel=True, cache=True)
@@ -183,6 +198,79 @@ def _rows(queries, codes, out):
             q = queries[qi]
             for i in range(a, e):
                 out[qi, i] = _dist(q, codes, i)
+
+
+@njit(cache=True, inline="always")
+def _tile8_loses(sums, out_d, t, ch, k):
+    """True when every query of the tile has a partial distance >= its k-th best (the place cannot enter)."""
+    for j in range(NIBBLE_TILE):
+        if sums[j] < out_d[t + j, ch, k - 1]:
+            return False
+    return True
+
+
+@njit(cache=True, inline="always")
+def _first_check(out_d, t, ch, k, n_vec):
+    """Return the vector after which a tile's partial distances are first checked (see ``NIBBLE_MARGIN``)."""
+    worst = 0
+    for j in range(NIBBLE_TILE):
+        worst = max(worst, out_d[t + j, ch, k - 1])
+    if worst == _NEVER:
+        return n_vec  # a list is not full yet: nothing can be abandoned
+    return min(n_vec, max(1, (worst + worst // NIBBLE_MARGIN) // 128 + 1))
+
+
+@njit(parallel=True, cache=True)
+def _topk_chunks_nibble(queries, qsplit, codes, block, out_d, out_i):
+    """``_topk_chunks`` with tiles of 8 queries by ``tile_hamming`` (AVX2 nibble lookups)."""
+    n = codes.shape[0]
+    n_q = queries.shape[0]
+    n_chunks = out_d.shape[1]
+    k = out_d.shape[2]
+    n_w = codes.shape[1]
+    n_vec = n_w // 4  # words from 4 n_vec on are not in qsplit: scalar popcounts
+    for ch in prange(n_chunks):
+        for qi in range(n_q):
+            for j in range(k):
+                out_d[qi, ch, j] = 2147483647
+                out_i[qi, ch, j] = -1
+        sums = np.zeros(NIBBLE_TILE, np.int64)
+        for a in range(n * ch // n_chunks, n * (ch + 1) // n_chunks, block):
+            e = min(n * (ch + 1) // n_chunks, a + block)
+            t = 0
+            while t + NIBBLE_TILE <= n_q:
+                first = _first_check(out_d, t, ch, k, n_vec)  # thresholds only fall: a stale one checks later
+                for i in range(a, e):
+                    for j in range(NIBBLE_TILE):
+                        sums[j] = 0
+                    lost = False
+                    v = 0
+                    check = first
+                    while v < n_vec:
+                        end = min(n_vec, check, v + MAX_RUN)
+                        tile_hamming(qsplit, t, codes, i, v, end, sums, 8)
+                        v = end
+                        if v == check:
+                            check += NIBBLE_STEP_VECS
+                            if v < n_vec and _tile8_loses(sums, out_d, t, ch, k):
+                                lost = True  # its partial distances lose: skip the rest of its code
+                                break
+                    if not lost:
+                        for w in range(4 * n_vec, n_w):
+                            c = codes[i, w]
+                            for j in range(NIBBLE_TILE):
+                                sums[j] += _popcount64(queries[t + j, w] ^ c)
+                    for j in range(NIBBLE_TILE):
+                        _insert(out_d, out_i, t + j, ch, sums[j], i)
+                t += NIBBLE_TILE
+            _topk_rest(queries, codes, a, e, t, ch, out_d, out_i)
+
+
+def topk_kernel(n_queries: int, n_words: int) -> str:
+    """Return the kernel ``topk`` picks by default: "nibble" (AVX2 builds, >= 8 queries, >= 4 words) or "generic"."""
+    if n_queries >= NIBBLE_TILE and n_words >= 4 and not numba_config.DISABLE_JIT and build_isa() == "avx2":
+        return "nibble"
+    return "generic"
 
 
 def as_words(codes_bits: np.ndarray) -> np.ndarray:
@@ -239,11 +327,13 @@ def hamming_row(query_bits: np.ndarray, codes_bits: np.ndarray, out: np.ndarray 
     return out
 
 
-def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BLOCK_PLACES):
+def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BLOCK_PLACES,
+         kernel: str | None = None):
     """Return (dist int32 [Q, k'], index int64 [Q, k']) of the k nearest codes, k' = min(k, n).
 
     ``query_bits`` uint8 [Q, W], ``codes_bits`` uint8 [n, W]; ordered by distance ascending, ties by
-    index ascending (blocked, see the module docstring).
+    index ascending (blocked, see the module docstring). ``kernel``: "generic", "nibble" (AVX2 builds
+    only) or None (``topk_kernel``); every kernel gives the same result.
     """
     queries, codes = as_words(query_bits), as_words(codes_bits)
     n = len(codes)
@@ -253,7 +343,15 @@ def topk(query_bits: np.ndarray, codes_bits: np.ndarray, k: int, block: int = BL
     n_chunks = max(1, min(TOPK_CHUNKS, numba.get_num_threads(), n // max(int(block), 4 * k_eff)))
     out_d = np.empty((len(queries), n_chunks, k_eff), np.int32)
     out_i = np.empty((len(queries), n_chunks, k_eff), np.int64)
-    _topk_chunks(queries, codes, int(block), out_d, out_i)
+    kernel = topk_kernel(len(queries), codes.shape[1]) if kernel is None else kernel
+    if kernel == "nibble":
+        if build_isa() not in ("avx2", "avx512", "avx512-amx") and not numba_config.DISABLE_JIT:
+            raise HbvprError(f"hamming.topk: the nibble kernel needs an AVX2 build, this one is {build_isa()}")
+        _topk_chunks_nibble(queries, split_queries(queries), codes, int(block), out_d, out_i)
+    elif kernel == "generic":
+        _topk_chunks(queries, codes, int(block), out_d, out_i)
+    else:
+        raise HbvprError(f"hamming.topk: unknown kernel {kernel!r} (generic, nibble)")
     out_d = out_d.reshape(len(queries), -1)
     out_i = out_i.reshape(len(queries), -1)
     order = np.argsort(out_d, axis=1, kind="stable")[:, :k_eff]  # chunks in index order: stable = ties by index
