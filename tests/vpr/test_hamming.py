@@ -1,4 +1,4 @@
-"""The one Hamming kernel (vpr/hamming.py, hamming_topr.py) against the slow reference: rows, top-k, top-R, padding."""
+"""The one Hamming kernel (vpr/hamming.py, hamming_nibble.py, hamming_topr.py) against the slow reference: rows, top-k, top-R, padding."""
 
 from __future__ import annotations
 
@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from naive import hamming as naive_hamming
 
+from hbvpr.engine.kernels.isa import build_isa
 from hbvpr.errors import HbvprError
-from hbvpr.vpr import hamming, hamming_topr
+from hbvpr.vpr import hamming, hamming_nibble, hamming_topr
 
 
 def _codes(n, n_bytes, seed):
@@ -69,3 +70,74 @@ def test_odd_code_sizes_are_padded_with_zero_bytes():
     pa, pb = hamming.pad_to_words(a), hamming.pad_to_words(b)
     assert pa.shape == (1, 8) and hamming.hamming_rows(pa, pb).tolist() == [[5]]
     assert hamming.similarity_from_distance(np.array([5]), 24)[0] == np.float32(14) / np.float32(24)
+
+
+def _near_far(q, n, rng):
+    """Codes around queries q uint8 [Q, W]: near copies, copies far in the first half only, and random codes."""
+    n_q, n_bytes = q.shape
+    codes = rng.integers(0, 256, (n, n_bytes), dtype=np.uint8)
+    for j in range(0, n, 7):  # near copies of a query (low k-th best: early checks abandon the random codes)
+        flip = rng.random(n_bytes * 8) < rng.uniform(0.05, 0.4)
+        codes[j] = q[j % n_q] ^ np.packbits(flip, bitorder="little")
+    for j in range(3, n, 11):  # a query's code with a random first half: far at the first checks, near at the end
+        codes[j] = q[j % n_q]
+        codes[j, : n_bytes // 2] = rng.integers(0, 256, n_bytes // 2, dtype=np.uint8)
+    codes[n // 2 :: 13] = codes[n // 2]  # exact ties: the lower index first
+    return codes
+
+
+def _reference_topk(q, codes, k):
+    ref = naive_hamming(q, codes)
+    order = np.lexsort((np.broadcast_to(np.arange(len(codes)), ref.shape), ref), axis=1)[:, :k]
+    return np.take_along_axis(ref, order, 1), order
+
+
+NIBBLE_OK = build_isa() in ("avx2", "avx512", "avx512-amx")
+
+
+@pytest.mark.parametrize("kernel", ["generic", pytest.param("nibble", marks=pytest.mark.skipif(
+    not NIBBLE_OK, reason="the nibble kernel needs an x86 AVX2 build"))])
+@pytest.mark.parametrize("n_q, k, n_bytes", [(8, 1, 1152), (9, 5, 1152), (13, 3, 1160), (16, 40, 1152),
+                                             (64, 1, 1152), (20, 2, 40), (8, 7, 24)])
+def test_batched_topk_equals_the_reference(kernel, n_q, k, n_bytes):
+    """Tiles of 8 (+ 4 + single), tail words (1160 bytes: 145 words; 40: 5), codes shorter than a vector (24)."""
+    rng = np.random.default_rng(n_q * 1000 + n_bytes)
+    q = rng.integers(0, 256, (n_q, n_bytes), dtype=np.uint8)
+    codes = _near_far(q, 1500, rng)
+    want_d, want_i = _reference_topk(q, codes, k)
+    d, i = hamming.topk(q, codes, k, block=64, kernel=kernel)
+    np.testing.assert_array_equal(i, want_i)
+    np.testing.assert_array_equal(d, want_d)
+    assert d.dtype == np.int32 and i.dtype == np.int64
+
+
+@pytest.mark.skipif(not NIBBLE_OK, reason="the nibble kernel needs an x86 AVX2 build")
+def test_nibble_kernel_threads_duplicates_and_k_over_n():
+    rng = np.random.default_rng(5)
+    q = rng.integers(0, 256, (24, 1152), dtype=np.uint8)
+    codes = _near_far(q, 3000, rng)
+    codes[100] = q[3]  # distance 0: every later check of query 3 sits at a threshold of 0
+    q[10] = q[11]  # two equal queries in one tile
+    with hamming.numba_threads(2):  # several runs of places (one per thread), merged in index order
+        d, i = hamming.topk(q, codes, 9, kernel="nibble")
+    want_d, want_i = _reference_topk(q, codes, 9)
+    np.testing.assert_array_equal(i, want_i)
+    np.testing.assert_array_equal(d, want_d)
+    assert d[3, 0] == 0 and i[3, 0] == 100
+    d, i = hamming.topk(q[:8], codes[:5], 9, kernel="nibble")  # k > n: k' = n
+    assert d.shape == (8, 5) and sorted(i[0].tolist()) == list(range(5))
+
+
+def test_topk_kernel_choice_and_bad_kernel():
+    assert hamming.topk_kernel(1, 144) == "generic"  # one query: memory-bound, the generic scan
+    assert hamming.topk_kernel(64, 144) == ("nibble" if build_isa() == "avx2" else "generic")
+    assert hamming.topk_kernel(64, 3) == "generic"
+    with pytest.raises(HbvprError, match="unknown kernel"):
+        hamming.topk(np.zeros((1, 8), np.uint8), np.zeros((2, 8), np.uint8), 1, kernel="fast")
+
+
+def test_split_queries_nibbles():
+    words = np.array([[0x0123456789ABCDEF, 1, 2, 0xF0, 7]], np.uint64)
+    s = hamming_nibble.split_queries(words)
+    assert s.shape == (1, 8)  # the fifth word is left to the scalar tail
+    assert s[0, 0] == 0x01030507090B0D0F and s[0, 4] == 0x00020406080A0C0E and s[0, 7] == 0x0F
