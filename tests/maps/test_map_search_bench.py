@@ -60,3 +60,46 @@ def test_opening_does_not_read_the_codes(tmp_path):
     assert mem["after_query_rss_mb"] - mem["rss_before_mb"] > 50, mem  # the probe sees reads: a query reads all
     verified = opened_rss_mb(tmp_path / "big.hbmap", m.codes([5])[0], verify=True)
     assert verified["opened_rss_mb"] - verified["rss_before_mb"] < 10, verified  # checksums unmap what they read
+
+
+def test_disk_map_equals_the_padded_map_and_is_memory_mapped(tmp_path):
+    import mmap
+
+    import numpy as np
+
+    from hbvpr.bench.map_search import disk_map
+
+    rng = np.random.default_rng(1)
+    real = rng.integers(0, 256, (7, 1152), dtype=np.uint8)
+    m = disk_map(real, 5000, tmp_path)
+    assert len(m) == 5000 and m.path == tmp_path / "padded.hbmap"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["padded.hbmap"]  # the scratch codes are gone
+    (first, block), = list(m.places.code_blocks(0, 5000))
+    owner = block
+    while isinstance(owner, np.ndarray) and owner.base is not None:
+        owner = owner.base
+    assert isinstance(owner, mmap.mmap)  # the codes are read from the file, not held in memory
+    ids = np.array([0, 6, 7, 4999])
+    np.testing.assert_array_equal(m.codes(ids), padded_map(real, 5000).codes(ids))
+
+
+def test_large_maps_are_benchmarked_from_disk(tmp_path, monkeypatch):
+    """Above DISK_MAP_PLACES the map is searched memory-mapped; records say so and carry resident memory."""
+    import numpy as np
+
+    from hbvpr.bench import map_search
+
+    rng = np.random.default_rng(2)
+    real = rng.integers(0, 256, (40, 1152), dtype=np.uint8)
+    qry = real[:5] ^ np.packbits(rng.random((5, 9216)) < 0.1, axis=1)
+    monkeypatch.setattr(map_search, "real_codes", lambda *a, **k: (real, qry, "synthetic"))
+    monkeypatch.setattr(map_search, "loop_step_records", lambda *a, **k: [])
+    monkeypatch.setattr(map_search, "DISK_MAP_PLACES", 2000)
+    records = map_search.run_map_search([1000, 3000], threads=(1,), repeats=2, backends=["exact"])
+    timed = {(r["map_size"], r["batch"]): r for r in records if r["backend"] == "map-exact"}
+    assert set(timed) == {(1000, 1), (1000, 64), (3000, 1), (3000, 64)}
+    assert not timed[1000, 1]["on_disk"] and timed[3000, 1]["on_disk"]
+    for r in timed.values():
+        assert r["recall_at_1"] == 1.0 and r["rss_anon_mb"] > 0 and r["rss_file_mb"] >= 0
+    (opened,) = [r for r in records if r["backend"] == "map-open"]
+    assert opened["map_size"] == 3000 and opened["after_query_rss_mb"] > opened["opened_rss_mb"] > 0

@@ -11,13 +11,17 @@ time, ``median_cpu_ms`` the process's CPU time (all threads; on a shared machine
 one thread). Records are named
 ``map-<backend>`` with ``map_size``, ``threads``, ``batch``, ``build_s``, ``recall_at_1`` (the fraction of
 queries whose top-1 has the exact top-1's Hamming distance: ties count as found), ``memory_mb`` (what
-the backend holds beyond the map's own codes, its ``stats()``) and ``rss_mb`` (the process's resident
-memory after building). ``map-twostage`` also carries ``rerank_curve`` and ``candidates_curve``:
+the backend holds beyond the map's own codes, its ``stats()``), ``rss_mb`` (the process's resident
+memory after building) with its parts ``rss_anon_mb`` (the process's own memory) and ``rss_file_mb``
+(pages of memory-mapped files), and ``on_disk``: maps of more than ``DISK_MAP_PLACES`` places are
+written to a temporary ``.hbmap`` (``disk_map``: generated through a memory-mapped scratch file) and
+searched from it memory-mapped, as a map opened with ``Map.open`` is (10,000,000 places: 11.5 GB of
+codes on disk, twice that free space needed while it is written; only the page cache holds them). ``map-twostage`` also carries ``rerank_curve`` and ``candidates_curve``:
 recall@1 and median ms at batch 1 for several re-rank depths R (at the default C) and head-scan depths C
 (at the default R). Without ``--map-backends`` the default list is run, leaving out
 builds estimated (``BUILD_S_PER_PLACE``) to take over ``MAX_DEFAULT_BUILD_S`` (logged as skipped).
 ``opened_rss_mb`` (largest size only): the resident memory of a fresh process after ``Map.open`` of the
-saved map and one exact query, against ``codes_mb`` = N x 1,152 bytes (memory-mapped codes).
+saved map (an on-disk map's own file) and one exact query, against ``codes_mb`` = N x 1,152 bytes (memory-mapped codes).
 ``loop-step`` (sizes up to 100,000): ``LoopCloser.step`` on a decoded 640x480 frame at 1 thread
 (describe + search + decision), ``--sequence`` 1 and 20.
 """
@@ -59,20 +63,44 @@ def real_codes(model: str, log=None, dataset: str | None = None) -> tuple[np.nda
     raise HbvprError(f"--map-search needs real descriptors: none of {', '.join(REAL_DATASETS)} under {data_dir()}")
 
 
+BENCHMARK_IDENTITY = {"model": "benchmark", "weights_sha256": None, "preprocess": None, "descriptor": None,
+                      "name": "benchmark"}
+DISK_MAP_PLACES = 2_000_000  # larger maps are written to a temporary .hbmap and searched memory-mapped
+
+
 def padded_map(real: np.ndarray, size: int, seed: int = 0):
     """Return a Map of ``size`` places: ``real`` codes first, then uniformly random codes."""
     from ..maps.map import Map
 
-    m = Map({"model": "benchmark", "weights_sha256": None, "preprocess": None, "descriptor": None,
-             "name": "benchmark"}, real.shape[1] * 8)
+    m = Map(dict(BENCHMARK_IDENTITY), real.shape[1] * 8)
     _set_codes(m, padded_codes(real, size, seed))
     return m
 
 
-def padded_codes(real: np.ndarray, size: int, seed: int = 0) -> np.ndarray:
-    """Return uint8 [size, W]: ``real`` codes first, then uniformly random codes (seeded)."""
+def disk_map(real: np.ndarray, size: int, folder: Path, seed: int = 0):
+    """Return ``padded_map(real, size, seed)`` written to ``folder/padded.hbmap`` and opened (codes memory-mapped).
+
+    The codes are generated into a memory-mapped scratch file (deleted after the save), so neither step
+    holds them in the process's own memory: at 10,000,000 places (11.5 GB) only the page cache does.
+    """
+    from ..maps.map import Map
+
+    scratch = folder / "codes.raw"
+    codes = np.memmap(scratch, np.uint8, "w+", shape=(size, real.shape[1]))
+    padded_codes(real, size, seed, out=codes)
+    codes.flush()
+    m = Map(dict(BENCHMARK_IDENTITY), real.shape[1] * 8)
+    _set_codes(m, codes)
+    m.save(folder / "padded.hbmap")
+    del m, codes
+    scratch.unlink()
+    return Map.open(folder / "padded.hbmap")
+
+
+def padded_codes(real: np.ndarray, size: int, seed: int = 0, out: np.ndarray | None = None) -> np.ndarray:
+    """Return uint8 [size, W]: ``real`` codes first, then uniformly random codes (seeded), in ``out`` if given."""
     rng = np.random.default_rng(seed)
-    codes = np.empty((size, real.shape[1]), np.uint8)
+    codes = np.empty((size, real.shape[1]), np.uint8) if out is None else out
     n_real = min(size, len(real))
     codes[:n_real] = real[:n_real]
     for a in range(n_real, size, 1 << 16):
@@ -88,11 +116,12 @@ def _set_codes(m, codes: np.ndarray) -> None:
     m.places.append_segment(Segment(0, codes, meta_loader=dict))
 
 
-def _rss_mb() -> float:
+def _rss_mb(field: str = "VmRSS") -> float:
+    """Return a resident-memory field of /proc/self/status in MiB: VmRSS (all), RssAnon (own), RssFile (mapped files)."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) / 1024
     except OSError:
         pass
@@ -233,7 +262,7 @@ def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threa
     build_s, build_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     recall = _recall(m, kind, qry, exact_dist)
     extra = {"build_s": build_s, "build_cpu_s": build_cpu_s, "recall_at_1": recall, "memory_mb": backend.stats()["memory_bytes"] / 2**20,
-             "rss_mb": _rss_mb(), "params": backend.stats().get("params", {}), **common}
+             "rss_mb": _rss_mb(), "rss_anon_mb": _rss_mb("RssAnon"), "rss_file_mb": _rss_mb("RssFile"), "params": backend.stats().get("params", {}), **common}
     out = []
     for t in threads:
         m.threads = int(t)
@@ -279,26 +308,35 @@ def run_map_search(sizes, model: str = "HB12-FN", threads=(1, 2), repeats: int =
     threads = sorted({int(t) for t in threads})
     records = []
     for size in sorted(int(s) for s in sizes):
-        m = padded_map(ref, size)
-        common = {"dataset": dataset, "n_real": min(size, len(ref))}
-        _, exact_dist = m.search(qry, 1, backend="exact")
-        kinds = list(backends) if backends else default_backends(size, log)
-        for kind in (["exact"] + [k for k in kinds if k != "exact"]) if "exact" in kinds else kinds:
-            records.extend(backend_records(m, kind, qry, exact_dist, threads, repeats, log, **common))
-            m.forget_backends()  # free the backend before the next one is built
-        if size <= LOOP_STEP_MAX_PLACES:
-            records.extend(loop_step_records(model, ref, size, repeats, log))
-        if memory and size == max(int(s) for s in sizes):
-            records.append(_open_record(m, qry, log))
-        del m
+        with tempfile.TemporaryDirectory(prefix="hbvpr-mapsearch-") as tmp:
+            on_disk = size > DISK_MAP_PLACES
+            if on_disk and log:
+                log(f"map N={size}: writing it to a temporary map file in {tmp} (searched memory-mapped)")
+            t0 = time.perf_counter()
+            m = disk_map(ref, size, Path(tmp)) if on_disk else padded_map(ref, size)
+            common = {"dataset": dataset, "n_real": min(size, len(ref)), "on_disk": on_disk}
+            if on_disk and log:
+                log(f"map N={size}: written and opened in {time.perf_counter() - t0:.0f} s")
+            _, exact_dist = m.search(qry, 1, backend="exact")
+            kinds = list(backends) if backends else default_backends(size, log)
+            for kind in (["exact"] + [k for k in kinds if k != "exact"]) if "exact" in kinds else kinds:
+                records.extend(backend_records(m, kind, qry, exact_dist, threads, repeats, log, **common))
+                m.forget_backends()  # free the backend before the next one is built
+            if size <= LOOP_STEP_MAX_PLACES:
+                records.extend(loop_step_records(model, ref, size, repeats, log))
+            if memory and size == max(int(s) for s in sizes):
+                records.append(_open_record(m, qry, log, m.path if on_disk else None))
+            del m
     return records
 
 
-def _open_record(m, qry, log=None) -> dict:
+def _open_record(m, qry, log=None, path: Path | None = None) -> dict:
+    """Return the ``map-open`` record: a fresh process opens the map saved at ``path`` (None: saved here first)."""
     size = len(m)
     with tempfile.TemporaryDirectory(prefix="hbvpr-mapsearch-") as tmp:
-        path = Path(tmp) / "big.hbmap"
-        m.save(path)
+        if path is None:
+            path = Path(tmp) / "big.hbmap"
+            m.save(path)
         mem = opened_rss_mb(path, qry[0])
     rec = {"backend": "map-open", "map_size": size, "threads": 1, "codes_mb": size * m.code_bytes / 2**20, **mem}
     if log:
