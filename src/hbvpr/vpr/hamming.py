@@ -248,7 +248,7 @@ def _topk_chunks_nibble(queries, qsplit, codes, block, out_d, out_i):
                     check = first
                     while v < n_vec:
                         end = min(n_vec, check, v + MAX_RUN)
-                        tile_hamming(qsplit, t, codes, i, v, end, sums, 8)
+                        tile_hamming(qsplit, t, codes, i, v, end, sums, NIBBLE_TILE)
                         v = end
                         if v == check:
                             check += NIBBLE_STEP_VECS
