@@ -114,6 +114,39 @@ def test_stop_filter_and_padding(ties):
     assert dist[0, 3:].tolist() == [N_BITS + 1] * 2
 
 
+def test_start_and_stop_filter(ties):
+    b, codes = ties
+    ids, dist = b.search(codes[[100, 5]], 30, start=95, stop=150)
+    want_i, want_d = reference(codes[95:150], codes[[100, 5]], 30)
+    np.testing.assert_array_equal(ids, want_i + 95)
+    np.testing.assert_array_equal(dist, want_d)
+
+
+@pytest.mark.parametrize("page", [64, 400, 16384])
+def test_whole_rows_are_read_in_pages_of_ids(ties, monkeypatch, page):
+    """``RemoteMapView.hamming_row`` past Milvus's top-k cap: pages of ids (the cap made small here) equal the exact row."""
+    from hbvpr.maps.backends import milvus
+    from hbvpr.maps.backends.remote_view import RemoteMapView
+    from hbvpr.maps.map import Map
+
+    b, codes = ties
+    monkeypatch.setattr(milvus, "MAX_TOPK", page)
+    local = Map(dict(IDENTITY), N_BITS)
+    local.add_codes(codes)
+    view = RemoteMapView(local, b, growing=True)
+    extra = np.random.default_rng(3).integers(0, 256, (5, W), np.uint8)
+    local.add_codes(extra)  # places a run adds after the published ones: scanned locally
+    everything = np.concatenate([codes, extra])
+    for q in (codes[100], codes[7] ^ 1, extra[2]):
+        want = np.bitwise_count(everything ^ q).sum(1)
+        np.testing.assert_array_equal(view.hamming_row(q), want)
+        np.testing.assert_array_equal(view.hamming_row(q, stop=150), want[:150])  # a partial last page
+    calls = []
+    monkeypatch.setattr(b, "search", lambda *a, **kw: calls.append(kw) or MilvusBackend.search(b, *a, **kw))
+    view.hamming_row(codes[0])
+    assert [(c["start"], c["stop"]) for c in calls] == [(a, min(400, a + page)) for a in range(0, 400, page)]
+
+
 def test_meta_stats_and_handle(ties, tmp_path):
     b, codes = ties
     assert b.meta([5, 399]) == [{"path": "place_5.png", "x": 5.0}, {"path": "place_399.png", "x": 399.0}]

@@ -20,6 +20,15 @@ faiss's kernels.)
   ``ABANDON_WORDS_ONE``); when every query of the tile
   already has a partial distance >= its k-th best, the place cannot enter any list and the rest of its
   code is skipped. The word loops vectorize (LLVM lowers ctpop on AVX2 to nibble-table ``vpshufb``).
+- :func:`topk` with 8 or more queries on an AVX2 build (``topk_kernel``: the ``nibble`` kernel): tiles
+  of ``NIBBLE_TILE`` = 8 queries against each place by ``hamming_nibble.tile_hamming`` (the queries'
+  nibbles split once per call, a place's 256 bits split once per tile, 8 byte accumulators in
+  registers: two XORs, two ``vpshufb`` and two byte adds per (query, 256 bits)); the first abandoning
+  check of a tile comes after the vector where uniform codes would pass its worst k-th best plus
+  1/``NIBBLE_MARGIN`` (vector ``(worst + worst // 16) // 128 + 1``), then every ``NIBBLE_STEP_VECS`` vectors;
+  the queries left over (Q mod 8) go as above. Same visiting order and insertion rule, so the same
+  result (ids, distances, tie order) as the generic kernel. Batch 1 stays on the generic scan (it is
+  memory-bound).
 - top-R selection over short codes (twostage's stages) is in :mod:`hbvpr.vpr.hamming_topr` (same
   popcount).
 - :func:`hamming_rows`: the dense [Q, n] distances (query tiles as above).

@@ -259,11 +259,11 @@ class MilvusBackend:
             self._call("insert", self.client.insert, self.collection, rows)
 
     def search(self, query_bits: np.ndarray, k: int, params: SearchParams | None = None,
-               stop: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+               stop: int | None = None, start: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """Return (ids int64 [q, k], hamming int64 [q, k]) of queries uint8 [q, n_bits / 8], (hamming, id) order.
 
-        ``stop``: only places with id < stop are candidates (None: all). Ties at the k-th distance: see
-        the module docstring.
+        Only places with ``start <= id < stop`` are candidates (stop None: no upper bound). Ties at the
+        k-th distance: see the module docstring.
         """
         queries, k = check_codes(query_bits, self.n_bits, "queries"), check_k(k)
         if k > MAX_TOPK:
@@ -280,7 +280,7 @@ class MilvusBackend:
                 hits += self._call("search", self.client.search, self.collection,
                                    data=[queries[i].tobytes() for i in pending[a : a + SEARCH_QUERIES]], limit=limit,
                                    anns_field="code", search_params=search_params, consistency_level=CONSISTENCY,
-                                   filter="" if stop is None else f"id < {int(stop)}")
+                                   filter=_id_filter(int(start), stop))
             still = []
             for i, row in zip(pending, hits):
                 got_ids[i] = np.asarray([h["id"] for h in row], np.int64)
@@ -356,6 +356,12 @@ def publish(m, backend: MilvusBackend, replace: bool = False) -> dict:
 
     backend.build_blocks(blocks())
     return {**backend.stats(), "places": len(m)}
+
+
+def _id_filter(start: int, stop: int | None) -> str:
+    """Return the Milvus boolean expression for ``start <= id < stop`` ("" for every id)."""
+    parts = ([f"id >= {start}"] if start > 0 else []) + ([f"id < {int(stop)}"] if stop is not None else [])
+    return " and ".join(parts)
 
 
 def _complete(dist: np.ndarray, k: int, limit: int) -> bool:

@@ -8,8 +8,10 @@ exactly (``vpr.hamming.hamming_row`` / ``topk``); every other attribute is the l
 - ``search_bits``: the remote top-k merged with the local top-k by (hamming, id): exact when the backend
   is (Milvus ``flat``).
 - ``hamming_row``: whole rows (the sequence score and contrast normalisation need every place): the
-  remote part is one search with ``k = n_remote``, so at most ``MAX_TOPK`` published places; an
-  approximate backend that misses a place there is an HbvprError, never a silently wrong row.
+  remote part is read in pages of at most ``MAX_TOPK`` (Milvus's top-k cap) consecutive ids, one search
+  per page with ``k`` = the page's size and the filter ``a <= id < b``, so any number of published
+  places; an approximate backend that misses a place of a page is an HbvprError, never a silently
+  wrong row.
 - ``meta``: metadata rows of published places come from the collection (fetched in batches, cached).
 
 ``growing=True`` (loop, calibrate): the local map must hold the published places (same count), so the
@@ -83,21 +85,21 @@ class RemoteMapView:
 
     def hamming_row(self, query_bits: np.ndarray, stop: int | None = None, out=None) -> np.ndarray:
         """Return int32 [stop]: Hamming distances of one packed query to places [0, stop) (module docstring)."""
-        from .milvus import MAX_TOPK
+        from . import milvus
 
         stop = len(self) if stop is None else min(int(stop), len(self))
         out = np.empty(stop, np.int32) if out is None else out[:stop]
         remote = min(stop, self.n_remote)
-        if remote > MAX_TOPK:
-            raise HbvprError(f"{self.backend.where()}: whole similarity rows (loop, calibrate, --sequence) are read "
-                             f"as one search of k = {remote} places, more than Milvus's limit {MAX_TOPK}")
-        if remote > 0:
-            ids, dist = self.backend.search(np.asarray(query_bits, np.uint8)[None, :], remote,
-                                            stop=remote if remote < self.n_remote else None)
-            if int((ids[0] >= 0).sum()) != remote or len(np.unique(ids[0])) != remote:
-                raise HbvprError(f"{self.backend.where()} returned {int((ids[0] >= 0).sum())} of the {remote} places "
-                                 "below the row's end (an approximate index, or places missing from the collection)")
-            out[ids[0]] = dist[0]
+        query = np.asarray(query_bits, np.uint8)[None, :]
+        for a in range(0, remote, milvus.MAX_TOPK):  # pages of ids: Milvus returns at most MAX_TOPK per search
+            b = min(remote, a + milvus.MAX_TOPK)
+            ids, dist = self.backend.search(query, b - a, start=a, stop=b)
+            found = ids[0] >= 0
+            got = ids[0][found]
+            if len(got) != b - a or len(np.unique(got)) != b - a or got.min() < a or got.max() >= b:
+                raise HbvprError(f"{self.backend.where()} returned {len(got)} of the {b - a} places with ids {a}-{b - 1} "
+                                 "(an approximate index, or places missing from the collection)")
+            out[got] = dist[0][found]
         with numba_threads(self._map.threads):
             for first, block in self._local_blocks(self.n_remote, stop):
                 hamming_row(query_bits, block, out[first : first + len(block)])
