@@ -147,6 +147,24 @@ def test_whole_rows_are_read_in_pages_of_ids(ties, monkeypatch, page):
     assert [(c["start"], c["stop"]) for c in calls] == [(a, min(400, a + page)) for a in range(0, 400, page)]
 
 
+@pytest.mark.slow
+def test_whole_rows_past_the_real_top_k_cap(milvus_server):
+    """20,000 published places (Milvus caps a search at 16,384 hits): two pages give the exact row."""
+    from hbvpr.maps.backends.remote_view import RemoteMapView
+    from hbvpr.maps.map import Map
+
+    rng = np.random.default_rng(4)
+    codes = rng.integers(0, 256, (20000, W), dtype=np.uint8)
+    codes[18000:18005] = codes[3]  # ties across the page boundary
+    b = MilvusBackend(N_BITS, uri=milvus_server.uri, collection="test_rows_20k", identity=dict(IDENTITY))
+    b.build(codes, np.arange(len(codes)))
+    local = Map(dict(IDENTITY), N_BITS)
+    local.add_codes(codes)
+    view = RemoteMapView(local, b)
+    for q in (codes[3], codes[19999] ^ 5):
+        np.testing.assert_array_equal(view.hamming_row(q), np.bitwise_count(codes ^ q).sum(1))
+
+
 def test_meta_stats_and_handle(ties, tmp_path):
     b, codes = ties
     assert b.meta([5, 399]) == [{"path": "place_5.png", "x": 5.0}, {"path": "place_399.png", "x": 399.0}]
