@@ -27,11 +27,12 @@ from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
+from ..engine.kernels.popcount_avx2 import TABLES
 from ..engine.kernels.simd import _counted_loop
 
 MAX_RUN = 31  # vectors of 256 bits per byte-accumulator run: a byte gains <= 8 per vector, 31 * 8 < 256
 LO_MASK = 0x0F0F0F0F0F0F0F0F
-_NIBBLE_POPC = [bin(i).count("1") for i in range(16)] * 2
+_NIBBLE_POPC = [int(v) for v in TABLES[0]]  # popcount(i & 15) for the 32 bytes of a vpshufb table
 
 _I8, _I16, _I64 = ir.IntType(8), ir.IntType(16), ir.IntType(64)
 _VB = ir.VectorType(_I8, 32)
