@@ -28,7 +28,7 @@ def test_map_search_records(sample_dir, models_dir):
     assert {(r["backend"], r["map_size"], r["threads"]) for r in timed} == {
         (b, n, t) for b in ("map-exact", "map-faiss-hnsw") for n in (200, 3000) for t in (1, 2)}
     for r in timed:
-        assert r["median_ms"] > 0 and r["repeats"] == 3 and r["batch"] in (1, 64)
+        assert r["median_ms"] > 0 and r["batch"] in (1, 64) and r["repeats"] == (3 if r["batch"] == 1 else 5)
         if r["backend"] == "map-faiss-hnsw":
             assert 0.95 <= r["recall_at_1"] <= 1.0
         else:

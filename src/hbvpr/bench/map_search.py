@@ -6,7 +6,7 @@ places; queries are real descriptors of the other traversal. Per backend (``maps
 backend is built (``build_s`` wall seconds, ``build_cpu_s`` process CPU seconds, on the largest thread
 count) and, per thread count, timed
 with one query at a time (``batch`` 1, k = 1, ``repeats`` queries: median and p90 ms) and with 64 queries
-in one call (``batch`` 64: ms per query = call time / 64, median over the calls); ``median_ms`` is wall
+in one call (``batch`` 64: ms per query = call time / 64, median over max(5, repeats / 5) calls); ``median_ms`` is wall
 time, ``median_cpu_ms`` the process's CPU time (all threads; on a shared machine the steadier figure at
 one thread). Records are named
 ``map-<backend>`` with ``map_size``, ``threads``, ``batch``, ``build_s``, ``recall_at_1`` (the fraction of
@@ -200,6 +200,7 @@ DEFAULT_BACKENDS = ("exact", "twostage", "faiss-ivf", "faiss-hnsw")
 BUILD_S_PER_PLACE = {"faiss-hnsw": 1.1e-3, "faiss-ivf": 1e-4, "twostage": 5e-6, "exact": 0.0}  # 1 thread, here
 MAX_DEFAULT_BUILD_S = 600.0
 BATCH = 64
+BATCH_CALLS_MIN = 5  # timed calls of BATCH queries: max(5, repeats / 5) (a median of 3 calls was one busy moment)
 RERANK_CURVE = (16, 64, 256, 1024, 4096)  # twostage R at the default C
 CANDIDATES_CURVE = (2048, 4096, 8192, 16384, 32768)  # twostage C at the default R
 
@@ -236,7 +237,7 @@ def _time_batch(m, kind: str, qry: np.ndarray, repeats: int) -> tuple[list[float
     batch = np.ascontiguousarray(np.resize(qry, (BATCH, qry.shape[1])))
     m.search(batch[:4], 1, backend=kind)
     times, cpu = [], []
-    for _ in range(max(3, repeats // 10)):
+    for _ in range(max(BATCH_CALLS_MIN, repeats // 5)):
         t0, c0 = time.perf_counter(), time.process_time()
         m.search(batch, 1, backend=kind)
         times.append((time.perf_counter() - t0) * 1e3 / BATCH)
