@@ -124,7 +124,7 @@ def test_start_and_stop_filter(ties):
 
 @pytest.mark.parametrize("page", [64, 400, 16384])
 def test_whole_rows_are_read_in_pages_of_ids(ties, monkeypatch, page):
-    """``RemoteMapView.hamming_row`` past Milvus's top-k cap: pages of ids (the cap made small here) equal the exact row."""
+    """``RemoteMapView.hamming_row`` past Milvus's top-k cap (made small here): pages of ids give the exact row."""
     from hbvpr.maps.backends import milvus
     from hbvpr.maps.backends.remote_view import RemoteMapView
     from hbvpr.maps.map import Map
@@ -145,6 +145,25 @@ def test_whole_rows_are_read_in_pages_of_ids(ties, monkeypatch, page):
     monkeypatch.setattr(b, "search", lambda *a, **kw: calls.append(kw) or MilvusBackend.search(b, *a, **kw))
     view.hamming_row(codes[0])
     assert [(c["start"], c["stop"]) for c in calls] == [(a, min(400, a + page)) for a in range(0, 400, page)]
+
+
+def test_a_page_that_comes_back_short_is_an_error(ties, monkeypatch):
+    from hbvpr.maps.backends.remote_view import RemoteMapView
+    from hbvpr.maps.map import Map
+
+    b, codes = ties
+    local = Map(dict(IDENTITY), N_BITS)
+    local.add_codes(codes)
+    view = RemoteMapView(local, b)
+
+    def drops_one(*args, **kwargs):  # as an approximate index would: one place of the page missing
+        ids, dist = MilvusBackend.search(b, *args, **kwargs)
+        ids[:, -1], dist[:, -1] = -1, N_BITS + 1
+        return ids, dist
+
+    monkeypatch.setattr(b, "search", drops_one)
+    with pytest.raises(HbvprError, match="returned 399 of the 400 places with ids 0-399"):
+        view.hamming_row(codes[0])
 
 
 @pytest.mark.slow

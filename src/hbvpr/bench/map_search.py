@@ -16,7 +16,8 @@ memory after building) with its parts ``rss_anon_mb`` (the process's own memory)
 (pages of memory-mapped files), and ``on_disk``: maps of more than ``DISK_MAP_PLACES`` places are
 written to a temporary ``.hbmap`` (``disk_map``: generated through a memory-mapped scratch file) and
 searched from it memory-mapped, as a map opened with ``Map.open`` is (10,000,000 places: 11.5 GB of
-codes on disk, twice that free space needed while it is written; only the page cache holds them). ``map-twostage`` also carries ``rerank_curve`` and ``candidates_curve``:
+codes on disk, twice that free space needed while it is written; only the page cache holds them).
+``map-twostage`` also carries ``rerank_curve`` and ``candidates_curve``:
 recall@1 and median ms at batch 1 for several re-rank depths R (at the default C) and head-scan depths C
 (at the default R). Without ``--map-backends`` the default list is run, leaving out
 builds estimated (``BUILD_S_PER_PLACE``) to take over ``MAX_DEFAULT_BUILD_S`` (logged as skipped).
@@ -117,7 +118,7 @@ def _set_codes(m, codes: np.ndarray) -> None:
 
 
 def _rss_mb(field: str = "VmRSS") -> float:
-    """Return a resident-memory field of /proc/self/status in MiB: VmRSS (all), RssAnon (own), RssFile (mapped files)."""
+    """Return a field of /proc/self/status in MiB: VmRSS (resident), RssAnon (own memory), RssFile (mapped files)."""
     try:
         with open("/proc/self/status") as fh:
             for line in fh:
@@ -262,8 +263,10 @@ def backend_records(m, kind: str, qry: np.ndarray, exact_dist: np.ndarray, threa
         backend = m.search_backend(kind)
     build_s, build_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     recall = _recall(m, kind, qry, exact_dist)
-    extra = {"build_s": build_s, "build_cpu_s": build_cpu_s, "recall_at_1": recall, "memory_mb": backend.stats()["memory_bytes"] / 2**20,
-             "rss_mb": _rss_mb(), "rss_anon_mb": _rss_mb("RssAnon"), "rss_file_mb": _rss_mb("RssFile"), "params": backend.stats().get("params", {}), **common}
+    extra = {"build_s": build_s, "build_cpu_s": build_cpu_s, "recall_at_1": recall,
+             "memory_mb": backend.stats()["memory_bytes"] / 2**20, "rss_mb": _rss_mb(),
+             "rss_anon_mb": _rss_mb("RssAnon"), "rss_file_mb": _rss_mb("RssFile"),
+             "params": backend.stats().get("params", {}), **common}
     out = []
     for t in threads:
         m.threads = int(t)

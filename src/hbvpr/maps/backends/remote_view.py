@@ -97,8 +97,8 @@ class RemoteMapView:
             found = ids[0] >= 0
             got = ids[0][found]
             if len(got) != b - a or len(np.unique(got)) != b - a or got.min() < a or got.max() >= b:
-                raise HbvprError(f"{self.backend.where()} returned {len(got)} of the {b - a} places with ids {a}-{b - 1} "
-                                 "(an approximate index, or places missing from the collection)")
+                raise HbvprError(f"{self.backend.where()} returned {len(got)} of the {b - a} places with ids "
+                                 f"{a}-{b - 1} (an approximate index, or places missing from the collection)")
             out[got] = dist[0][found]
         with numba_threads(self._map.threads):
             for first, block in self._local_blocks(self.n_remote, stop):
