@@ -210,7 +210,7 @@ def _rows(queries, codes, out):
 
 
 @njit(cache=True, inline="always")
-def _tile8_loses(sums, out_d, t, ch, k):
+def _tile_loses(sums, out_d, t, ch, k):
     """True when every query of the tile has a partial distance >= its k-th best (the place cannot enter)."""
     for j in range(NIBBLE_TILE):
         if sums[j] < out_d[t + j, ch, k - 1]:
@@ -261,7 +261,7 @@ def _topk_chunks_nibble(queries, qsplit, codes, block, out_d, out_i):
                         v = end
                         if v == check:
                             check += NIBBLE_STEP_VECS
-                            if v < n_vec and _tile8_loses(sums, out_d, t, ch, k):
+                            if v < n_vec and _tile_loses(sums, out_d, t, ch, k):
                                 lost = True  # its partial distances lose: skip the rest of its code
                                 break
                     if not lost:
