@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from numba import config as numba_config
 from naive import hamming as naive_hamming
 
 from hbvpr.engine.kernels.isa import build_isa
@@ -130,7 +131,8 @@ def test_nibble_kernel_threads_duplicates_and_k_over_n():
 
 def test_topk_kernel_choice_and_bad_kernel():
     assert hamming.topk_kernel(1, 144) == "generic"  # one query: memory-bound, the generic scan
-    assert hamming.topk_kernel(64, 144) == ("nibble" if build_isa() == "avx2" else "generic")
+    jit = not numba_config.DISABLE_JIT  # the pure-Python twin is for coverage, never the default
+    assert hamming.topk_kernel(64, 144) == ("nibble" if build_isa() == "avx2" and jit else "generic")
     assert hamming.topk_kernel(64, 3) == "generic"
     with pytest.raises(HbvprError, match="unknown kernel"):
         hamming.topk(np.zeros((1, 8), np.uint8), np.zeros((2, 8), np.uint8), 1, kernel="fast")
