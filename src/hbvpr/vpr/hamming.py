@@ -159,15 +159,21 @@ def _topk_rest(queries, codes, a, e, t, ch, out_d, out_i):
         for i in range(a, e):
             d0, d1, d2, d3 = _dist4(queries, t, codes, i, out_d[t, ch, k - 1], out_d[t + 1, ch, k - 1],
                                     out_d[t + 2, ch, k - 1], out_d[t + 3, ch, k - 1])
-            _insert(out_d, out_i, t, ch, d0, i)
-            _insert(out_d, out_i, t + 1, ch, d1, i)
-            _insert(out_d, out_i, t + 2, ch, d2, i)
-            _insert(out_d, out_i, t + 3, ch, d3, i)
+            if d0 < out_d[t, ch, k - 1]:  # compared here: a call passes arrays (reference counts), rarely taken
+                _insert(out_d, out_i, t, ch, d0, i)
+            if d1 < out_d[t + 1, ch, k - 1]:
+                _insert(out_d, out_i, t + 1, ch, d1, i)
+            if d2 < out_d[t + 2, ch, k - 1]:
+                _insert(out_d, out_i, t + 2, ch, d2, i)
+            if d3 < out_d[t + 3, ch, k - 1]:
+                _insert(out_d, out_i, t + 3, ch, d3, i)
         t += QUERY_TILE
     for qi in range(t, n_q):
         q = queries[qi]
         for i in range(a, e):
-            _insert(out_d, out_i, qi, ch, _dist_below(q, codes, i, out_d[qi, ch, k - 1]), i)
+            d = _dist_below(q, codes, i, out_d[qi, ch, k - 1])
+            if d < out_d[qi, ch, k - 1]:
+                _insert(out_d, out_i, qi, ch, d, i)
 
 
 @njit(parallel=True, cache=True)
@@ -270,7 +276,8 @@ def _topk_chunks_nibble(queries, qsplit, codes, block, out_d, out_i):
                             for j in range(NIBBLE_TILE):
                                 sums[j] += _popcount64(queries[t + j, w] ^ c)
                     for j in range(NIBBLE_TILE):
-                        _insert(out_d, out_i, t + j, ch, sums[j], i)
+                        if sums[j] < out_d[t + j, ch, k - 1]:
+                            _insert(out_d, out_i, t + j, ch, sums[j], i)
                 t += NIBBLE_TILE
             _topk_rest(queries, codes, a, e, t, ch, out_d, out_i)
 
