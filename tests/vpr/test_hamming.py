@@ -138,6 +138,18 @@ def test_topk_kernel_choice_and_bad_kernel():
         hamming.topk(np.zeros((1, 8), np.uint8), np.zeros((2, 8), np.uint8), 1, kernel="fast")
 
 
+def test_other_builds_use_the_generic_kernel(monkeypatch):
+    """On aarch64 (and generic x86) builds the default is the generic scan; asking for nibble is a clear error."""
+    monkeypatch.setattr(hamming, "build_isa", lambda: "neon")
+    assert hamming.topk_kernel(64, 144) == "generic"
+    codes = np.random.default_rng(0).integers(0, 256, (50, 64), dtype=np.uint8)
+    d, i = hamming.topk(codes[:9], codes, 2)
+    assert i[:, 0].tolist() == list(range(9)) and (d[:, 0] == 0).all()
+    if not numba_config.DISABLE_JIT:
+        with pytest.raises(HbvprError, match="needs an AVX2 build, this one is neon"):
+            hamming.topk(codes[:9], codes, 2, kernel="nibble")
+
+
 def test_split_queries_nibbles():
     words = np.array([[0x0123456789ABCDEF, 1, 2, 0xF0, 7]], np.uint64)
     s = hamming_nibble.split_queries(words)
