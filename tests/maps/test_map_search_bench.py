@@ -103,3 +103,19 @@ def test_large_maps_are_benchmarked_from_disk(tmp_path, monkeypatch):
         assert r["recall_at_1"] == 1.0 and r["rss_anon_mb"] > 0 and r["rss_file_mb"] >= 0
     (opened,) = [r for r in records if r["backend"] == "map-open"]
     assert opened["map_size"] == 3000 and opened["after_query_rss_mb"] > opened["opened_rss_mb"] > 0
+
+
+def test_disk_map_needs_room_for_the_codes_twice(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    import numpy as np
+
+    from hbvpr.bench.map_search import disk_map
+    from hbvpr.errors import HbvprError
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda path: usage(10 << 30, 0, 1 << 30))  # 1 GiB free
+    with pytest.raises(HbvprError, match=r"needs 2\.2 GiB free there, 1\.0 GiB are \(set TMPDIR"):
+        disk_map(np.zeros((3, 1152), np.uint8), 1_000_000, tmp_path)
+    assert list(tmp_path.iterdir()) == []  # nothing written

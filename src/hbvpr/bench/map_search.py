@@ -84,8 +84,15 @@ def disk_map(real: np.ndarray, size: int, folder: Path, seed: int = 0):
     The codes are generated into a memory-mapped scratch file (deleted after the save), so neither step
     holds them in the process's own memory: at 10,000,000 places (11.5 GB) only the page cache does.
     """
+    import shutil
+
     from ..maps.map import Map
 
+    need = 2 * size * real.shape[1] + (64 << 20)  # the scratch codes and the map file, side by side
+    free = shutil.disk_usage(folder).free
+    if free < need:  # a memory map that runs out of disk would kill the process (SIGBUS), not raise
+        raise HbvprError(f"--map-search {size}: the map is written to {folder} and needs {need / 2**30:.1f} GiB "
+                         f"free there, {free / 2**30:.1f} GiB are (set TMPDIR to a larger disk)")
     scratch = folder / "codes.raw"
     codes = np.memmap(scratch, np.uint8, "w+", shape=(size, real.shape[1]))
     padded_codes(real, size, seed, out=codes)
