@@ -9,7 +9,7 @@ loaded from L1), two lookups and two byte adds into a byte accumulator held in a
 are folded into 64-bit sums (``vpsadbw``) once per run of at most ``MAX_RUN`` vectors (a byte gains at
 most 8 per vector: 31 x 8 < 256) -- the points where ``hamming.topk`` checks for early abandoning.
 (Mula, Kurz and Lemire, "Faster Population Counts Using AVX2 Instructions"; the engine's convolution
-kernels use the same lookups, ``engine.kernels.popcount_avx2``.)
+kernels use the same lookups, ``engine.kernels.popcount_table``.)
 
 - ``tile_hamming(qsplit, t, codes, i, v0, v1, sums, tile)``: for j < ``tile`` (a literal int),
   ``sums[j] += sum_{v0 <= v < v1} popcount(q_(t+j)[4v : 4v+4] ^ codes[i, 4v : 4v+4])`` (words), with
@@ -27,7 +27,7 @@ from numba.core import cgutils
 from numba.core import config as numba_config
 from numba.extending import intrinsic
 
-from ..engine.kernels.popcount_avx2 import TABLES
+from ..engine.kernels.popcount_table import TABLES
 from ..engine.kernels.simd import _counted_loop
 
 MAX_RUN = 31  # vectors of 256 bits per byte-accumulator run: a byte gains <= 8 per vector, 31 * 8 < 256
