@@ -191,6 +191,15 @@ def test_tiny_run_rows_are_consistent(tiny_run):
     assert set(data["machine"]["ceilings_gmacs"]) == {"float_mul_add", "float_fma", "binary_popcount", "binary_amx",
                                                       "binary_popcount_lanes", "binary_popcount_bytes",
                                                       "binary_popcount_hs", "binary_popcount_table"}
+    runs = data["machine"]["ceilings_gmacs_runs"]  # calibrated before and after the timing; the higher kept
+    for key, best in data["machine"]["ceilings_gmacs"].items():
+        vals = [runs[w][key] for w in ("start", "end") if runs[w][key] is not None]
+        assert best == (max(vals) if vals else None), key
+    for r in data["results"]:  # the fractions are against the kept ceilings
+        for s in r.get("roofline") or []:
+            if s["fraction"] is not None:
+                assert s["ceiling_gmacs"] == data["machine"]["ceilings_gmacs"][s["ceiling"]]
+                assert s["fraction"] == pytest.approx(s["gmacs"] / s["ceiling_gmacs"])
     json.dumps(data, allow_nan=False)
 
 

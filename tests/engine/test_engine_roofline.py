@@ -113,3 +113,19 @@ def test_float_ceilings_are_peaks_that_a_register_blocked_kernel_does_not_beat()
     kernel_gmacs = _best_gmacs(lambda: block(x, bases, w, acc, reps), reps * 33 * PIX * VECS * LANES)
     c = calibrate(seconds_each=0.002)
     assert kernel_gmacs < 1.15 * c["float_fma"], (kernel_gmacs, c)  # best of 5 each, thread time; shared machine
+
+
+def test_best_of_keeps_each_ceilings_peak_and_refit_recomputes_fractions():
+    from hbvpr.engine.roofline import best_of, refit
+
+    start = {"float_fma": 40.0, "binary_popcount": 500.0, "binary_amx": None}
+    end = {"float_fma": 52.0, "binary_popcount": 480.0, "binary_amx": None}
+    best = best_of(start, end)
+    assert best == {"float_fma": 52.0, "binary_popcount": 500.0, "binary_amx": None}
+    rows = [{"ceiling": "float_fma", "gmacs": 41.6, "ceiling_gmacs": 40.0, "fraction": 1.04},
+            {"ceiling": "binary_popcount", "gmacs": 400.0, "ceiling_gmacs": 500.0, "fraction": 0.8},
+            {"ceiling": None, "gmacs": None, "ceiling_gmacs": None, "fraction": None}]
+    refit(rows, best)
+    assert [r["ceiling_gmacs"] for r in rows] == [52.0, 500.0, None]
+    assert rows[0]["fraction"] == pytest.approx(0.8) and rows[1]["fraction"] == pytest.approx(0.8)
+    assert rows[2]["fraction"] is None

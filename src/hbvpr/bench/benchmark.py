@@ -73,12 +73,29 @@ def run_benchmark(models=None, config: BenchmarkConfig | None = None, *, log: Lo
     for group, together in _rounds(runners, [(t, b) for t in threads for b in batches]):
         _time_round(group, together, config, energy, result, log)
     _finish(result, runners, config.cold_start)
-    if "ceilings_gmacs" in result.machine:  # implausible ceilings: warnings in notes (JSON and report)
-        from ..engine.roofline import ceiling_warnings
-
-        rows = [(r["model"], r["threads"], r["roofline"]) for r in result.results if r.get("roofline")]
-        result.notes.extend(ceiling_warnings(result.machine["ceilings_gmacs"], rows, result.machine.get("isa")))
+    if "ceilings_gmacs" in result.machine:
+        _recalibrate(result)
     return result
+
+
+def _recalibrate(result: BenchmarkResult) -> None:
+    """Calibrate the ceilings again after the timing, keep the higher of each, refit the roofline rows, warn.
+
+    ``machine.ceilings_gmacs`` becomes the per-ceiling maximum of the two calibrations (``roofline.best_of``;
+    both are kept in ``ceilings_gmacs_runs``); implausible fractions become warnings in notes (JSON, report).
+    """
+    from ..engine.roofline import best_of, calibrate, ceiling_warnings, refit
+
+    start = result.machine["ceilings_gmacs"]
+    end = calibrate()
+    best = best_of(start, end)
+    result.machine["ceilings_gmacs"] = best
+    result.machine["ceilings_gmacs_runs"] = {"start": start, "end": end}
+    for r in result.results:
+        if r.get("roofline"):
+            refit(r["roofline"], best)
+    rows = [(r["model"], r["threads"], r["roofline"]) for r in result.results if r.get("roofline")]
+    result.notes.extend(ceiling_warnings(best, rows, result.machine.get("isa")))
 
 
 def _settings_json(config: BenchmarkConfig, sources: list[str], threads: list[int], batches: list[int]) -> dict:

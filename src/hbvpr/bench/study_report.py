@@ -219,8 +219,8 @@ def write_report(result, out_dir: Path) -> Path:
         *roofline_lines(result),
         "",
         "MACs counted from the graph (float for the first layer's conv, binary for the bconvs: one XNOR-popcount "
-        "bit or one +-1 int8 product); ceilings: this CPU's arithmetic peaks on one thread, timed at start-up by "
-        "register-only loops with enough independent chains to fill every port (`engine/roofline.py`), so a "
+        "bit or one +-1 int8 product); ceilings: this CPU's arithmetic peaks on one thread, timed before and after "
+        "the benchmark (the higher of the two kept) by register-only loops with enough independent chains to fill every port (`engine/roofline.py`), so a "
         "fraction says how far a step's arithmetic is from the CPU's limit; memory and layout work inside a "
         "fused step (sign-packing, the 1x1 bconv of HB-DS's first step) count against it.",
         "",

@@ -161,8 +161,29 @@ def _ceilings_cached() -> tuple:
 
 
 def ceilings() -> dict:
-    """``calibrate()``, measured once per process (the benchmark's start-up calibration)."""
+    """``calibrate()``, measured once per process (the benchmark's start-up calibration; ``best_of`` merges its end one)."""
     return dict(_ceilings_cached())
+
+
+def best_of(*runs: dict) -> dict:
+    """Return per ceiling the highest of several ``calibrate()`` results (None where all are None).
+
+    A ceiling is a peak: another process or a busy host during one calibration only lowers it, so the
+    benchmark calibrates before and after its timing and keeps the higher value of each.
+    """
+    out = {}
+    for key in runs[0]:
+        vals = [r[key] for r in runs if r.get(key) is not None]
+        out[key] = max(vals) if vals else None
+    return out
+
+
+def refit(rows: list[dict], ceilings_gmacs: dict) -> None:
+    """Set each ``roofline_rows`` row's ceiling_gmacs and fraction from ceilings_gmacs (in place)."""
+    for row in rows:
+        ceil = ceilings_gmacs.get(row["ceiling"]) if row["ceiling"] else None
+        row["ceiling_gmacs"] = ceil
+        row["fraction"] = row["gmacs"] / ceil if row["gmacs"] and ceil else None
 
 
 def _op_macs(op, shape_in, shape_out) -> tuple[int, int]:
