@@ -98,7 +98,6 @@ def conv2d(xpad, weights_t, bias, stride_h, stride_w, fused, out):
                 out[n, oy, ox, o] = acc[ox, o] + bias[o]
 
 
-
 def build(k, job):
     """Return the run() of a ``variants.Conv2dJob``: one FMA per tap for ``products_exact`` weights."""
     fused = products_exact(job.weights)

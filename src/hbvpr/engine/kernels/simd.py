@@ -48,9 +48,9 @@ _I32 = ir.IntType(32)
 _VI = ir.VectorType(_I32, LANES)
 
 
-def _literal_mode(t):
+def _literal_flag(t):
     if isinstance(t, (types.IntegerLiteral, types.BooleanLiteral)):
-        return int(t.literal_value)
+        return bool(t.literal_value)
     return None
 
 
@@ -69,9 +69,9 @@ def _vec_ptr(builder, base, index):
     return builder.bitcast(builder.gep(base, [index]), _VF.as_pointer())
 
 
-def _mac(builder, acc, x, w, mode: int):
-    """acc + x*w with one rounding (mode 1: an FMA) or two (mode 0: a multiply, then an add; never contracted)."""
-    if mode == 1:
+def _mac(builder, acc, x, w, fused: bool):
+    """acc + x*w with one rounding (fused) or two (a multiply, then an add; never contracted)."""
+    if fused:
         fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(_VF, [_VF] * 3), "llvm.fma.v16f32")
         return builder.call(fn, [x, w, acc])
     return builder.fadd(acc, builder.fmul(x, w))
@@ -113,9 +113,9 @@ def _counted_loop(builder, n, carried, body, name):
 def conv_taps(typingctx, x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fused, pix, vecs):
     """Add n_rows x kk taps of ``pix`` pixels x ``vecs`` vectors to acc in registers (module docstring).
 
-    fused (0 or 1: ``_mac``), pix, vecs: literal ints; bases int64 [pix] the pixels' patch starts in x.
+    fused, pix, vecs: literal ints; bases int64 [pix] the pixels' patch starts in x.
     """
-    flag, n_pix, n_vec = _literal_mode(fused), _literal_int(pix), _literal_int(vecs)
+    flag, n_pix, n_vec = _literal_flag(fused), _literal_int(pix), _literal_int(vecs)
     if None in (flag, n_pix, n_vec) or not (_is_f32_array(x, 1) and _is_f32_array(w, 2) and _is_f32_array(acc, 2)):
         return None
     if not (isinstance(bases, types.Array) and bases.dtype == types.int64 and bases.ndim == 1):

@@ -84,12 +84,16 @@ class _FaissBackend(LocalBackend):
         self.build_s = time.perf_counter() - t0
 
     def add(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
-        """Insert codes uint8 [n, n_bits / 8] under ids int64 [n]."""
+        """Insert codes uint8 [n, n_bits / 8] under ids int64 [n] (the first call builds the index)."""
         codes_bits = check_codes(codes_bits, self.n_bits)
         ids = check_ids(ids, len(codes_bits))
         if self.index is None:
             self.build(codes_bits, ids)
             return
+        self._add_checked(codes_bits, ids)
+
+    def _add_checked(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
+        """Insert checked codes into the built index (the subclass's own placement: IVF lists)."""
         with omp_threads(self.threads):
             for s in range(0, len(codes_bits), ADD_BLOCK):
                 self.index.add(np.ascontiguousarray(codes_bits[s : s + ADD_BLOCK]))
@@ -209,13 +213,8 @@ class FaissIVFBackend(_FaissBackend):
         self._centroids = centroids
         return index
 
-    def add(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
-        """Insert codes uint8 [n, n_bits / 8] under ids int64 [n] into their nearest lists."""
-        codes_bits = check_codes(codes_bits, self.n_bits)
-        ids = check_ids(ids, len(codes_bits))
-        if self.index is None:
-            self.build(codes_bits, ids)
-            return
+    def _add_checked(self, codes_bits: np.ndarray, ids: np.ndarray) -> None:
+        """Insert checked codes into their nearest lists (the one Hamming kernel assigns them)."""
         faiss = _faiss()
         centroids = self._quantizer_codes()
         for s in range(0, len(codes_bits), ADD_BLOCK):
