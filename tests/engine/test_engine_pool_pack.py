@@ -58,3 +58,37 @@ def test_pack_tile_sets_bit_b_iff_value_is_at_most_minus_flt_min():
     for ch in range(36):
         want[ch // 32] |= (acc[ch] <= -FLT_MIN).astype(np.uint32) << np.uint32(ch % 32)
     assert np.array_equal(bits.view(np.uint32), want)
+
+
+def test_monotone_threshold_hand_worked():
+    mt = epilogue.monotone_threshold
+    assert mt(np.array([0, 0, 1, 1], bool)) == (1, 2)  # [j >= 2]
+    assert mt(np.array([1, 1, 0], bool)) == (-1, -1)  # [j <= 1] = [-j >= -1]
+    assert mt(np.array([0, 0, 0], bool)) == (1, 3)  # never
+    assert mt(np.array([1, 1, 1], bool)) == (1, 0)  # always
+    assert mt(np.array([0, 1, 0], bool)) is None
+
+
+def test_pooled_sign_thresholds_reproduce_the_float_epilogue():
+    """Hand-worked: T(q) = clamp(2q, 0, 10) * m + b, then [* scale] [+ shift], bit = [v <= -FLT_MIN]."""
+    from hbvpr.engine.kernels.params import out_transform
+
+    mult = np.array([1.0, -1.0, 0.0, 1.0, 2.0], np.float32)
+    bias = np.array([-5.5, 3.5, -1.0, -5.5, -1e-39], np.float32)
+    tr = out_transform(mult, bias, 0, 10)
+    dst = np.zeros((1, 1, 1, 1), np.int32)
+    no_bn = epilogue.pooled_sign_thresholds(tr, make_epilogue(dst=dst), 8)
+    # ch0: 2q - 5.5 < 0 iff q <= 2; ch1: 3.5 - 2q < 0 iff q >= 2; ch2: always -1; ch3 as ch0;
+    # ch4: 4q - 1e-39: q = 0 gives a negative subnormal (flushed: +0, bit 0), so [q >= 8] never
+    assert no_bn.tolist() == [[-1, 1, 1, -1, 1], [-2, 2, 0, -2, 8]]
+    scale = np.array([1, 1, 1, -1, 1], np.float32)
+    shift = np.array([0, 0, 2, 0, 0], np.float32)
+    bn = epilogue.pooled_sign_thresholds(tr, make_epilogue(scale, shift, dst=dst), 8)
+    # ch2: -1 + 2 = 1 never negative; ch3: -(2q - 5.5) < 0 iff q >= 3 (q = 2.75 is not an integer)
+    assert bn.tolist() == [[-1, 1, 1, 1, 1], [-2, 2, 8, 3, 8]]
+    for sthr, ep in ((no_bn, make_epilogue(dst=dst)), (bn, make_epilogue(scale, shift, dst=dst))):
+        for q in range(8):  # the thresholds against the float chain itself, q by q
+            ys = np.empty((2, 5, 1), np.float32)
+            epilogue.signs_of_q(tr.mult, tr.bias, tr.q, ep.scale, ep.shift, ep.mode.do_mul, ep.mode.do_add,
+                                np.array([q]), ys)
+            assert np.array_equal(ys[1, :, 0] > 0, sthr[0] * q >= sthr[1])

@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit, prange
 
 from .bconv import _transform_popc, minmax_quad, pool_quad_result
-from .epilogue import finish_row
+from .epilogue import finish_row, pooled_sign_thresholds, threshold_pixel
 from .jit import JIT, bind, pkernel
 from .params import EpMode, NibbleBufs, QMap, out_transform
 from .popcount_table import TABLES, TABLES2, block_filter, nibble_bytes, nibble_image, pair_image, pair_popc, table_popc
@@ -103,10 +103,12 @@ def bconv_tab(xpad, geom, bufs, filt_b, tr, out):
 
 
 @pkernel
-def bconv_pool_tab(xpad, geom, bufs, filt_b, tr, pool, ep):
+def bconv_pool_tab(xpad, geom, bufs, filt_b, tr, pool, ep, sthr):
     """Fused binary conv -> max-pool -> ``Epilogue`` (``bconv.bconv_pool``'s contract) on table lookups.
 
     bufs: the ``params.NibbleBufs`` scratch (each image's nibble and pair images, written here first).
+    sthr int32 [2, O] (``epilogue.pooled_sign_thresholds``): a quantizing epilogue as integer thresholds
+    on the pooled popcounts (``threshold_pixel``); [2, 0]: the float epilogue (``finish_row``).
     """
     n_img = xpad.shape[0]
     wp, per_px = xpad.shape[2], 8 * xpad.shape[3]
@@ -126,6 +128,7 @@ def bconv_pool_tab(xpad, geom, bufs, filt_b, tr, pool, ep):
         res_row = np.empty((pool.ow, o_ch), np.float32)
         cells = np.empty(fh * fw + PIX, np.int64)  # the window's patches' nibble offsets
         pair_bases = np.empty(2, np.int64)
+        v = np.empty(o_ch, np.int32)
         for px in range(pool.ow):
             n_cells = 0  # the window's conv pixels inside the conv output
             for fy in range(fh):
@@ -140,8 +143,12 @@ def bconv_pool_tab(xpad, geom, bufs, filt_b, tr, pool, ep):
                     cells[k] = cells[g]
                 _popc_quad(bufs, n, cells[g:g + PIX], geom.stride_w * per_px, pair_bases, rows, filt_b, acc)
                 minmax_quad(acc, g == 0, lohi[0], lohi[1])
-            pool_quad_result(lohi[0], lohi[1], mult, bias, take_min, qm, res_row[px])
-        finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
+            if sthr.shape[1]:
+                threshold_pixel(lohi[0], lohi[1], take_min, sthr, v, dst, n, py + dst_top, px + dst_left)
+            else:
+                pool_quad_result(lohi[0], lohi[1], mult, bias, take_min, qm, res_row[px])
+        if not sthr.shape[1]:
+            finish_row(res_row, pool.ow, scale, shift, out, dst, mode, n, py)
 
 
 def build(k, job):
@@ -152,4 +159,6 @@ def build(k, job):
     bufs = NibbleBufs(np.empty((n_img, size), np.uint16), np.empty((n_img, size), np.uint16), TABLES, TABLES2)
     if job.pool is None:
         return bind(k.bconv_tab, job.x, job.geom, bufs, filt_b, tr, job.out)
-    return bind(k.bconv_pool_tab, job.x, job.geom, bufs, filt_b, tr, job.pool, job.ep)
+    sthr = pooled_sign_thresholds(tr, job.ep, 32 * job.filt.shape[0] + 1) if job.ep.mode.do_quant else None
+    return bind(k.bconv_pool_tab, job.x, job.geom, bufs, filt_b, tr, job.pool, job.ep,
+                np.zeros((2, 0), np.int32) if sthr is None else sthr)

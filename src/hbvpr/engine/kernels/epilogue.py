@@ -14,7 +14,7 @@ from numba import njit, prange
 
 from .jit import FLT_LOWEST, FLT_MIN, JIT, ftz, pkernel
 from .params import EpMode
-from .masks import sign_mask32
+from .masks import ge_mask16, sign_mask32
 
 
 @njit(inline="always", **JIT)
@@ -80,6 +80,77 @@ def transform_q(mult, bias, qm, o, q):
     v = qm.x_lo if v < qm.x_lo else v
     v = qm.x_hi if v > qm.x_hi else v
     return v * mult[o] + bias[o]
+
+
+@njit(**JIT)
+def signs_of_q(mult, bias, qm, scale, shift, do_mul, do_add, qs, out):
+    """out[0, o, j] = y = transform_q(o, qs[j]) and out[1, o, j] = [bn(y) <= -FLT_MIN] (1.0 / 0.0).
+
+    bn = ``scale_shift_pixel``'s ftz, [ftz(v*scale)], [ftz(v+shift)]; mult/bias/qm an ``OutTransform``'s,
+    qs int64 [J], out float32 [2, O, J]: the exact float chain from an integer to its stored sign bit.
+    """
+    for o in range(mult.shape[0]):
+        for j in range(qs.shape[0]):
+            y = transform_q(mult, bias, qm, o, qs[j])
+            v = ftz(y)
+            if do_mul:
+                v = ftz(v * scale[o])
+            if do_add:
+                v = ftz(v + shift[o])
+            out[0, o, j] = y
+            out[1, o, j] = np.float32(1.0) if v <= -FLT_MIN else np.float32(0.0)
+
+
+def monotone_threshold(bits: np.ndarray):
+    """Return (1, t) if bits bool [J] = [j >= t], (-1, t) if bits = [-j >= t], or None (not monotone in j).
+
+    t = the first set index (J if none) or minus the last set index (1 if none).
+    """
+    on = np.flatnonzero(bits)
+    if np.all(bits[1:] >= bits[:-1]):
+        return 1, int(on[0]) if len(on) else len(bits)
+    if np.all(bits[1:] <= bits[:-1]):
+        return -1, -int(on[-1])
+    return None
+
+
+def pooled_sign_thresholds(tr, ep, n_q: int):
+    """Return int32 [2, O] (sgn, thr) for ``threshold_pixel``, or None where a channel's sign is not monotone.
+
+    The pooled popcount q = pick(lo, hi, take_min) of ``tr`` (an ``OutTransform``) becomes, through
+    ``transform_q`` and the ``Epilogue`` ep's batch norm and sign (``signs_of_q``), the stored bit
+    [sgn * q >= thr] for every q in 0 .. n_q-1 (checked here, all of them): the float epilogue tabulated
+    once per plan.
+    """
+    mult, bias, _, qm = tr
+    o_ch = mult.shape[0]
+    q = np.arange(n_q)
+    ys = np.empty((2, o_ch, n_q), np.float32)
+    signs_of_q(mult, bias, qm, ep.scale, ep.shift, ep.mode.do_mul, ep.mode.do_add, q, ys)
+    out = np.empty((2, o_ch), np.int32)
+    for o in range(o_ch):
+        s = ys[1, o] > 0
+        st = monotone_threshold(s)
+        if st is None or not np.array_equal(s, st[0] * q >= st[1]):
+            return None
+        out[:, o] = st
+    return out
+
+
+@njit(inline="always", **JIT)
+def threshold_pixel(lo, hi, take_min, sthr, v, dst, n, y, x):
+    """Pack one window's pooled signs into dst int32 [n, y, x, :]: bit o = [sgn[o] * pick(lo, hi, take_min)[o] >= thr[o]].
+
+    lo/hi int32 [O] the window's popcount min/max (O a multiple of 32, as the table variant requires),
+    sthr int32 [2, O] (sgn row, thr row: ``pooled_sign_thresholds``), v int32 [O] scratch; 16 channels per
+    vector compare (``masks.ge_mask16``).
+    """
+    o_ch = lo.shape[0]
+    for o in range(o_ch):
+        v[o] = sthr[0, o] * pick(lo[o], hi[o], take_min[o])
+    for wd in range(o_ch // 32):
+        m = ge_mask16(v, 32 * wd, sthr, o_ch + 32 * wd) | (ge_mask16(v, 32 * wd + 16, sthr, o_ch + 32 * wd + 16) << 16)
+        dst[n, y, x, wd] = np.int32(m)
 
 
 @njit(inline="always", **JIT)

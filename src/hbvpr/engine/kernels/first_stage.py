@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit, prange
 
 from .depthwise import DW_TILE, dw_any_tile, pack_tile
-from .epilogue import transform_q
+from .epilogue import monotone_threshold, signs_of_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import split_row
 from .params import QMap, SignTables
@@ -26,25 +26,6 @@ from .popcount_table import TABLES, filter_nibbles, table_ge_words
 from .masks import ge_mask16, popc_ge_mask16, popc_ge_words
 
 TABLE_BITS = 4  # a last word of at most this many channels is folded into the thresholds (2^4 rows)
-
-
-@njit(**JIT)
-def _signs_of_p(mult, bias, x_lo, x_hi, scale, shift, do_mul, do_add, n_p, out):
-    """out[o, p] = y[o, p] and the sign [bn(y) <= -FLT_MIN] for p = 0 .. n_p-1: the pool step's float chain.
-
-    y = transform_q(clamp(2p, x_lo, x_hi)) (q_scale 1), bn = ftz, [ftz(v*scale)], [ftz(v+shift)].
-    """
-    qm = QMap(np.float32(x_lo), np.float32(x_hi), np.float32(1), np.float32(0))
-    for o in range(mult.shape[0]):
-        for p in range(n_p):
-            y = transform_q(mult, bias, qm, o, 2 * p)
-            v = ftz(y)
-            if do_mul:
-                v = ftz(v * scale[o])
-            if do_add:
-                v = ftz(v + shift[o])
-            out[0, o, p] = y
-            out[1, o, p] = np.float32(1.0) if v <= -FLT_MIN else np.float32(0.0)
 
 
 def sign_thresholds(filt: np.ndarray, channels: int, mult, bias, x_lo: int, x_hi: int, scale, shift):
@@ -59,11 +40,11 @@ def sign_thresholds(filt: np.ndarray, channels: int, mult, bias, x_lo: int, x_hi
     words, o_ch = filt.shape
     n_bits = 32 * words
     f32 = np.float32
-    one = np.ones(1, f32)
     ys = np.empty((2, o_ch, n_bits + 1), f32)
-    _signs_of_p(np.ascontiguousarray(mult, f32), np.ascontiguousarray(bias, f32), x_lo, x_hi,
-                one if scale is None else scale, one if shift is None else shift, scale is not None,
-                shift is not None, n_bits + 1, ys)
+    one = np.ones(1, f32)
+    signs_of_q(np.ascontiguousarray(mult, f32), np.ascontiguousarray(bias, f32),
+               QMap(f32(x_lo), f32(x_hi), f32(1), f32(0)), one if scale is None else scale,
+               one if shift is None else shift, scale is not None, shift is not None, 2 * np.arange(n_bits + 1), ys)
     filt2 = filt.astype(np.int64) & 0xFFFFFFFF
     t = np.empty(o_ch, np.int64)
     inv_bits = np.zeros(o_ch, bool)
@@ -73,15 +54,15 @@ def sign_thresholds(filt: np.ndarray, channels: int, mult, bias, x_lo: int, x_hi
         inv = len(on) > 0 and len(off) > 0 and y[on[0]] < y[off[0]]  # s non-increasing in y: pool = AND
         c = s ^ inv
         p = np.arange(n_bits + 1)
-        if np.all(c[1:] >= c[:-1]):  # c = [p >= t]
-            nz = np.flatnonzero(c)
-            t[o] = nz[0] if len(nz) else n_bits + 1
-        elif np.all(c[1:] <= c[:-1]):  # c = [p <= t0] = [W - p >= W - t0]: complement the filter column
-            t[o] = n_bits - np.flatnonzero(c)[-1]
+        st = monotone_threshold(c)
+        if st is None:  # pragma: no cover - impossible (monotone chain); a guard for the plan
+            raise AssertionError(f"first stage: sign of channel {o} is not monotone in the popcount")
+        if st[0] == 1:  # c = [p >= t]
+            t[o] = st[1]
+        else:  # c = [p <= t0] = [W - p >= W - t0]: complement the filter column
+            t[o] = n_bits + st[1]
             filt2[:, o] ^= 0xFFFFFFFF
             p = n_bits - p
-        else:  # pragma: no cover - impossible (monotone chain); a guard for the plan
-            raise AssertionError(f"first stage: sign of channel {o} is not monotone in the popcount")
         if not np.array_equal(c, p >= t[o]):  # pragma: no cover - the same guard
             raise AssertionError(f"first stage: threshold of channel {o} does not reproduce its signs")
         inv_bits[o] = inv
