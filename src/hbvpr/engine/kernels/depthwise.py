@@ -80,19 +80,17 @@ def dw_any_tile(planes, n, l0, dw, acc):
             acc[oc, li] = b
     for c in range(c_in):
         flat = planes[n, c].reshape(sh * sw * plane)
-        m0 = 0
-        while m0 < dw.mult:
-            left = dw.mult - m0
-            n_out = (12 if left >= 12 and DW_OUTS >= 12 else 8 if left >= 8 and DW_OUTS >= 8 else 6 if left >= 6
-                     else 4 if left >= 4 else 2 if left >= 2 else 1)
-            col0 = c * dw.mult + m0
-            li0 = 0
-            while li0 + DW_VECS * LANES <= tile:
-                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, DW_VECS == 2)
-                li0 += DW_VECS * LANES
-            if li0 < tile:
-                _dw_block(flat, l0 + li0, tap_off, w, col0, acc, li0, n_out, False)
-            m0 += n_out
+        li0 = 0
+        while li0 < tile:  # positions outer, outputs inner: a block's input vectors are still in L1 for the next
+            two = li0 + DW_VECS * LANES <= tile and DW_VECS == 2
+            m0 = 0
+            while m0 < dw.mult:
+                left = dw.mult - m0
+                n_out = (12 if left >= 12 and DW_OUTS >= 12 else 8 if left >= 8 and DW_OUTS >= 8 else 6 if left >= 6
+                         else 4 if left >= 4 else 2 if left >= 2 else 1)
+                _dw_block(flat, l0 + li0, tap_off, w, c * dw.mult + m0, acc, li0, n_out, two)
+                m0 += n_out
+            li0 += 2 * LANES if two else LANES
 
 
 @pkernel
