@@ -20,7 +20,7 @@ from numba import njit, prange
 from .depthwise import DW_TILE, dw_any_tile, pack_tile
 from .epilogue import monotone_threshold, signs_of_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
-from .layout import split_row
+from .layout import flat_planes, split_row
 from .params import QMap, SignTables
 from .popcount_table import TABLES, filter_nibbles, table_ge_words
 from .masks import ge_mask16, popc_ge_mask16, popc_ge_words
@@ -235,8 +235,9 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst, tab
     row_len = dw.row_len
     n_pos = min(oh, uh) * row_len
     n_tiles, tile_len = tile_split(n_pos)
+    xf, pf, dims = flat_planes(x, planes)
     for t in prange(n_img * h):
-        split_row(x, t // h, t % h, pad_top, pad_left, row_len, planes)
+        split_row(xf, t // h, t % h, pad_top, pad_left, row_len, pf, dims)
     for t in prange(n_img * n_tiles):
         n = t // n_tiles
         l0 = (t % n_tiles) * tile_len

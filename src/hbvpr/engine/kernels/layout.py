@@ -14,6 +14,7 @@ from numba.core import config as numba_config
 from numba.extending import intrinsic
 
 from .jit import JIT, pkernel
+from .simd import WIDE
 
 _F32 = ir.FloatType()
 _VF16 = ir.VectorType(_F32, 16)
@@ -120,6 +121,83 @@ def split_rgb16(typingctx, src, so, n_px, dst, do, ch_stride, rx_stride):
     return sig, codegen
 
 
+_VF8 = ir.VectorType(_F32, 8)
+_MASK8 = ir.VectorType(ir.IntType(32), 8)
+
+
+def _shuffle8(builder, a, b, idx):
+    return builder.shuffle_vector(a, b, ir.Constant(_MASK8, [int(i) for i in idx]))
+
+
+def _transpose8(builder, rows):
+    """Return the 8 columns of the 8 x 8 matrix whose rows are rows (<8 x float>): unpack, shufps, lane swap."""
+    t = []
+    for r in range(0, 8, 2):  # unpcklps / unpckhps of row pairs
+        t.append(_shuffle8(builder, rows[r], rows[r + 1], [0, 8, 1, 9, 4, 12, 5, 13]))
+        t.append(_shuffle8(builder, rows[r], rows[r + 1], [2, 10, 3, 11, 6, 14, 7, 15]))
+    u = []
+    for g in (0, 4):  # shufps 0x44 / 0xEE: rows 0-3 (g 0) and 4-7 (g 4) of columns c, c+4 per lane
+        for h in (0, 1):
+            u.append(_shuffle8(builder, t[g + h], t[g + 2 + h], [0, 1, 8, 9, 4, 5, 12, 13]))
+            u.append(_shuffle8(builder, t[g + h], t[g + 2 + h], [2, 3, 10, 11, 6, 7, 14, 15]))
+    cols = [None] * 8
+    for c in range(4):  # vperm2f128: column c from the low lanes, c + 4 from the high ones
+        cols[c] = _shuffle8(builder, u[c], u[4 + c], [0, 1, 2, 3, 8, 9, 10, 11])
+        cols[c + 4] = _shuffle8(builder, u[c], u[4 + c], [4, 5, 6, 7, 12, 13, 14, 15])
+    return cols
+
+
+def _transpose8x4(builder, pairs):
+    """Return the 4 columns of the 8 x 4 matrix held as 4 <8 x float> (rows 2m | 2m+1 of pairs[m]) in row order."""
+    p = []
+    for m in (0, 2):
+        p.append(_shuffle8(builder, pairs[m], pairs[m + 1], [0, 8, 1, 9, 4, 12, 5, 13]))
+        p.append(_shuffle8(builder, pairs[m], pairs[m + 1], [2, 10, 3, 11, 6, 14, 7, 15]))
+    cols = []
+    for h in (0, 1):
+        for sel in ([0, 1, 8, 9, 4, 5, 12, 13], [2, 3, 10, 11, 6, 7, 14, 15]):
+            q = _shuffle8(builder, p[h], p[2 + h], sel)  # lane 0: rows 0 2 4 6, lane 1: rows 1 3 5 7
+            cols.append(_shuffle8(builder, q, q, [0, 4, 1, 5, 2, 6, 3, 7]))
+    return cols
+
+
+@intrinsic
+def split_rgb8(typingctx, src, so, dst, do, ch_stride, rx_stride):
+    """dst.flat[do + ch*ch_stride + rx*rx_stride + j] = src.flat[so + 12j + 3rx + ch], j < 8, rx < 4, ch < 3.
+
+    ``split_rgb16`` for AVX2 and NEON register files: 32 pixels (96 floats, 12 loads of 8) as an 8 x 12
+    matrix (row j = pixels 4j .. 4j+3) transposed in registers (an 8 x 8 and an 8 x 4 part: 44 shuffles,
+    no spills), 12 stores of 8. Whole blocks only; float32 C arrays, indices kept in range by the caller.
+    """
+    ok = all(isinstance(a, types.Array) and a.layout == "C" and a.dtype == types.float32 for a in (src, dst))
+    if not (ok and all(isinstance(v, types.Integer) for v in (so, do, ch_stride, rx_stride))):
+        return None
+    sig = types.void(src, so, dst, do, ch_stride, rx_stride)
+
+    def codegen(context, builder, signature, args):
+        sa, so_, da, do_, chs, rxs = args
+        i64 = ir.IntType(64)
+        s_ptr = builder.gep(context.make_array(signature.args[0])(context, builder, sa).data, [_i64(builder, so_)])
+        d_ptr = builder.gep(context.make_array(signature.args[2])(context, builder, da).data, [_i64(builder, do_)])
+        vptr = _VF8.as_pointer()
+        v = [builder.load(builder.bitcast(builder.gep(s_ptr, [ir.Constant(i64, 8 * k)]), vptr), align=4)
+             for k in range(12)]
+        rows, pairs = [], []
+        for m in range(4):  # rows 2m, 2m+1 = floats 24m .. 24m+23 = v[3m], v[3m+1], v[3m+2]
+            rows.append(v[3 * m])
+            rows.append(_shuffle8(builder, v[3 * m + 1], v[3 * m + 2], [4, 5, 6, 7, 8, 9, 10, 11]))
+            pairs.append(_shuffle8(builder, v[3 * m + 1], v[3 * m + 2], [0, 1, 2, 3, 12, 13, 14, 15]))
+        cols = _transpose8(builder, rows) + _transpose8x4(builder, pairs)  # column k = 3rx + ch
+        for k, col in enumerate(cols):
+            rx, ch = divmod(k, 3)
+            off = builder.add(builder.mul(_i64(builder, chs), ir.Constant(i64, ch)),
+                              builder.mul(_i64(builder, rxs), ir.Constant(i64, rx)))
+            builder.store(col, builder.bitcast(builder.gep(d_ptr, [off]), vptr), align=4)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISABLE_JIT=1)
 
     def split_rgb16(src, so, n_px, dst, do, ch_stride, rx_stride):  # noqa: F811
@@ -131,25 +209,49 @@ if numba_config.DISABLE_JIT:  # pure-Python twin (coverage runs with NUMBA_DISAB
                 o = do + ch * ch_stride + rx * rx_stride
                 d[o:o + n_j] = s[so + 3 * rx + ch:so + 3 * rx + ch + 12 * n_j:12]
 
+    def split_rgb8(src, so, dst, do, ch_stride, rx_stride):  # noqa: F811
+        """dst.flat[do + ch*ch_stride + rx*rx_stride + j] = src.flat[so + 12j + 3rx + ch], j < 8."""
+        s, d = src.reshape(-1), dst.reshape(-1)
+        for ch in range(3):
+            for rx in range(4):
+                o = do + ch * ch_stride + rx * rx_stride
+                d[o:o + 8] = s[so + 3 * rx + ch:so + 3 * rx + ch + 96:12]
+
 
 @njit(**JIT)
-def split_row(x, n, iy, pad_top, pad_left, row_len, out):
-    """Write input row iy of image n into the phase planes out [N, C, sh, sw, P] (``phase_planes``' formula).
+def split_row(xf, n, iy, pad_top, pad_left, row_len, outf, dims):
+    """Write input row iy of image n into the phase planes (``phase_planes``' formula), on flat arrays.
 
+    xf the input float32 [N, H, W, C] and outf the planes [N, C, sh, sw, P], both flattened once by the
+    caller (two reshapes per row cost more than a row's copies on Zen 3); dims = (H, W, C, sh, sw, P).
     Row iy is padded row yp = iy + pad_top = i*sh + ry; its (column phase rx, channel) streams are
     stride-(sw*C) reads of the contiguous row, written to contiguous runs of plane row i.
     """
-    w, c = x.shape[2], x.shape[3]
-    stride_h, stride_w, plane = out.shape[2], out.shape[3], out.shape[4]
+    h, w, c, stride_h, stride_w, plane = dims
     yp = iy + pad_top
     ry = yp % stride_h
-    base = (yp // stride_h) * row_len
-    src = x[n, iy].reshape(w * c)  # (column, channel) order
-    if c == 3 and stride_w == 4 and pad_left == 0:  # the paper's RGB input at column stride 4: 16 columns
-        flat = out.reshape(out.size)  # of all 12 streams per register block (split_rgb16)
-        first = ((n * c * stride_h + ry) * stride_w) * plane + base  # flat index of stream (0, 0), column 0
-        for px in range(0, w, 64):
-            split_rgb16(src, 3 * px, min(64, w - px), flat, first + px // 4, stride_h * stride_w * plane, plane)
+    s_row = (n * h + iy) * w * c  # the row's flat offset, (column, channel) order
+    ch_stride = stride_h * stride_w * plane
+    first = ((n * c * stride_h + ry) * stride_w) * plane + (yp // stride_h) * row_len  # stream (0, 0), column 0
+    if c == 3 and stride_w == 4 and pad_left == 0:  # the paper's RGB input at column stride 4: in registers
+        if WIDE:  # AVX-512: 16 columns of the 12 streams per block, the row's last with masked loads and stores
+            for px in range(0, w, 64):
+                split_rgb16(xf, s_row + 3 * px, min(64, w - px), outf, first + px // 4, ch_stride, plane)
+            return
+        # AVX2 / NEON: 8 columns per block, whole blocks only (a masked block took 3x a whole one's time on
+        # Zen 3: AMD's masked stores); the last block ends within 3 pixels of the row's end, overlapping the
+        # one before (the same values written twice), and the last 0-3 pixels (a row under 32: all) are copied
+        covered = 0
+        for px in range(0, w - 31, 32):
+            split_rgb8(xf, s_row + 3 * px, outf, first + px // 4, ch_stride, plane)
+            covered = px + 32
+        if 32 <= w != covered:
+            px = (w - 32) // 4 * 4
+            split_rgb8(xf, s_row + 3 * px, outf, first + px // 4, ch_stride, plane)
+            covered = px + 32
+        for k in range(covered, w):  # pixel k is column k // 4 of stream (ch, k % 4)
+            for ch in range(3):
+                outf[first + ch * ch_stride + (k % 4) * plane + k // 4] = xf[s_row + 3 * k + ch]
         return
     step = np.uint64(stride_w * c)
     for rx in range(stride_w):
@@ -160,11 +262,17 @@ def split_row(x, n, iy, pad_top, pad_left, row_len, out):
             continue
         n_j = np.uint64(j_hi - j_lo + 1)
         for ch in range(c):
-            dst = out[n, ch, ry, rx]
-            d0 = np.uint64(base + j_lo)  # >= 0: unsigned indices, no wraparound checks
-            s0 = np.uint64((j_lo * stride_w + rx - pad_left) * c + ch)
+            d0 = np.uint64(first + ch * ch_stride + rx * plane + j_lo)  # >= 0: unsigned, no wraparound checks
+            s0 = np.uint64(s_row + (j_lo * stride_w + rx - pad_left) * c + ch)
             for jj in range(n_j):
-                dst[d0 + jj] = src[s0 + jj * step]
+                outf[d0 + jj] = xf[s0 + jj * step]
+
+
+@njit(**JIT)
+def flat_planes(x, out):
+    """Return (x flat, out flat, dims) for ``split_row``: x [N,H,W,C], out [N, C, sh, sw, P] C arrays."""
+    dims = (x.shape[1], x.shape[2], x.shape[3], out.shape[2], out.shape[3], out.shape[4])
+    return x.reshape(x.size), out.reshape(out.size), dims
 
 
 @pkernel
@@ -178,8 +286,9 @@ def phase_planes(x, pad_top, pad_left, stride_h, stride_w, row_len, out):
     one contiguous run over the flat output index. stride_h/stride_w must equal out's axes 2 and 3.
     """
     n_img, h = x.shape[0], x.shape[1]
+    xf, outf, dims = flat_planes(x, out)
     for t in prange(n_img * h):
-        split_row(x, t // h, t % h, pad_top, pad_left, row_len, out)
+        split_row(xf, t // h, t % h, pad_top, pad_left, row_len, outf, dims)
 
 
 @pkernel
