@@ -30,7 +30,7 @@ PIX = 4  # pixels per register block
 WIDE_CH = 64  # channels of the main register block
 
 
-@njit(**JIT)
+@njit(inline="always", **JIT)
 def _popc_quad(bufs, n, bases, step, pair_bases, rows, filt_b, acc):
     """acc uint16 [4, O] = popcounts of image n's 4 patches at nibble offsets bases[:4] against every channel.
 

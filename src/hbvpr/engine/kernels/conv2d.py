@@ -73,11 +73,11 @@ def conv2d(xpad, weights_t, bias, stride_h, stride_w, fused, out):
         raise ValueError("conv2d: weights not padded to whole blocks, or the output does not fit the input")
     w_flat = weights_t.reshape(kh * kk, o_pad)
     pix_stride = stride_w * ci
+    img = xpad.reshape(xpad.size)  # flat once (a reshape per row is a C call)
     for t in prange(n_img * oh):
         n = t // oh
         oy = t % oh
-        img = xpad[n].reshape(hp * wp * ci)
-        row0 = oy * stride_h * wp * ci
+        row0 = (n * hp + oy * stride_h) * wp * ci
         acc = np.zeros((ow + PIX, o_pad), np.float32)
         bases = np.empty(PIX, np.int64)
         for ox0 in range(0, ow, PIX):
