@@ -3,9 +3,10 @@ the -FLT_MIN boundary): both are written branch-free or through a scratch row (n
 AMD), which must not change a bit."""
 
 import numpy as np
+import pytest
 
 from hbvpr.engine.kernels import depthwise, epilogue
-from hbvpr.engine.kernels.params import Pool, epilogue as make_epilogue
+from hbvpr.engine.kernels.params import Depthwise, Pool, epilogue as make_epilogue
 
 FLT_MIN = np.float32(np.finfo(np.float32).tiny)
 
@@ -49,15 +50,36 @@ def test_float_max_pool_matches_std_max_bitwise_on_special_values():
         assert np.array_equal(out.view(np.uint32), _std_max_pool(x, pool).view(np.uint32))
 
 
-def test_pack_tile_sets_bit_b_iff_value_is_at_most_minus_flt_min():
-    rng = np.random.default_rng(4)
-    acc = _special_values(rng, (36, 64))
-    bits = np.full((2, 64), -1, np.int32)
-    depthwise.pack_tile(acc, bits)
-    want = np.zeros((2, 64), np.uint32)
-    for ch in range(36):
+def _packed_signs(acc):
+    """bits uint32 [ceil(C/32), T]: bit c % 32 of word c // 32 = [acc[c] <= -FLT_MIN] (numpy)."""
+    want = np.zeros(((acc.shape[0] + 31) // 32, acc.shape[1]), np.uint32)
+    for ch in range(acc.shape[0]):
         want[ch // 32] |= (acc[ch] <= -FLT_MIN).astype(np.uint32) << np.uint32(ch % 32)
-    assert np.array_equal(bits.view(np.uint32), want)
+    return want
+
+
+@pytest.mark.parametrize("k,stride,mult", [(1, 1, 12), (5, 2, 5), (3, 1, 1)])
+def test_depthwise_tile_signs_are_the_signs_of_its_sums(k, stride, mult):
+    """dw_any_tile into an int32 tile packs in registers what its float tile holds (1x1, weight 1, bias 0:
+    the sums are the special values themselves: NaN, infinities, signed zeros, subnormals, -FLT_MIN)."""
+    rng = np.random.default_rng(k)
+    tile, row_len = 64, 16
+    plane = tile + (k - 1) // stride * row_len + (k - 1) // stride + 16
+    planes = _special_values(rng, (1, 3, stride, stride, plane))
+    if k == 1:
+        w, bias = np.ones((1, 1, 3 * mult), np.float32), np.zeros(3 * mult, np.float32)
+    else:
+        w, bias = rng.standard_normal((k, k, 3 * mult)).astype(np.float32), _special_values(rng, (3 * mult,))
+    dw = Depthwise(w, bias, stride, stride, mult, row_len)
+    acc = np.empty((3 * mult, tile), np.float32)
+    depthwise.dw_any_tile(planes, 0, 0, dw, acc)
+    if k == 1:  # 0 + x * 1 = x (+0 for -0)
+        x = planes[0, :, 0, 0, :tile]
+        want = np.repeat(x, mult, axis=0) + np.float32(0)
+        assert np.array_equal(acc.view(np.uint32), want.view(np.uint32))
+    bits = np.zeros(((3 * mult + 31) // 32, tile), np.int32)
+    depthwise.dw_any_tile(planes, 0, 0, dw, bits)
+    assert np.array_equal(bits.view(np.uint32), _packed_signs(acc))
 
 
 def test_monotone_threshold_hand_worked():

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .jit import FLT_MIN, JIT, pkernel
+from .jit import JIT, pkernel
 from .simd import LANES, WIDE, dw_taps
 
 DW_TILE = 512  # flat output positions per depthwise tile (a multiple of 64)
@@ -24,60 +24,57 @@ DW_VECS = 2 if WIDE else 1  # 16-position vectors per register block
 
 
 @njit(inline="always", **JIT)
-def _dw_block(flat, pos, tap_off, w, col0, acc, li0, n_out, two):
+def _dw_block(flat, pos, tap_off, w, bias, col0, out, li0, n_out, two):
     """``simd.dw_taps`` for n_out (12, 8, 6, 4, 2 or 1) outputs x 2 (``two``) or 1 vectors (literal sizes)."""
     if two:
         if n_out == 12:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 12, 2)
         elif n_out == 8:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 8, 2)
         elif n_out == 6:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 6, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 6, 2)
         elif n_out == 4:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 4, 2)
         elif n_out == 2:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 2, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 2, 2)
         else:
-            dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 1, 2)
+            dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 1, 2)
     elif n_out == 12:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 12, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 12, 1)
     elif n_out == 8:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 8, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 8, 1)
     elif n_out == 6:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 6, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 6, 1)
     elif n_out == 4:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 4, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 4, 1)
     elif n_out == 2:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 2, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 2, 1)
     else:
-        dw_taps(flat, pos, tap_off, w, col0, acc, col0, li0, 1, 1)
+        dw_taps(flat, pos, tap_off, w, bias, col0, out, li0, 1, 1)
 
 
 @njit(**JIT)
-def dw_any_tile(planes, n, l0, dw, acc):
-    """Depthwise conv of flat output positions l0 .. l0+T into acc [C*M, T] (``Depthwise`` dw).
+def dw_any_tile(planes, n, l0, dw, out):
+    """Depthwise conv of flat output positions l0 .. l0+T into out (``Depthwise`` dw).
 
     planes [N, C, sh, sw, P] (``layout.phase_planes`` or ``layout.split_row``, the whole image);
     flat position L = oy*row_len + ox, T a multiple of 16. For each output channel oc (reading
-    c = oc // M): acc = bias; for ky: for kx: acc = f32(acc + f32(x*w)). Register blocks of up to 12
-    outputs of one input channel x 32 positions (``simd.dw_taps``): each input vector load serves 12
-    outputs, the sums stay in registers over all KH*KW taps. Positions with ox >= OW are computed and
-    ignored by the caller.
+    c = oc // M): s = bias; for ky: for kx: s = f32(s + f32(x*w)). out float32 [C*M, T]: the sums;
+    out int32 [ceil(C*M/32), T], zeroed by the caller: their sign bits, bit oc % 32 of word oc // 32 =
+    [s <= -FLT_MIN] (``simd.dw_taps``). Register blocks of up to 12 outputs of one input channel x 32
+    positions: each input vector load serves 12 outputs, the sums stay in registers over all KH*KW
+    taps. Positions with ox >= OW are computed and ignored by the caller.
     """
     kh, kw, cm = dw.weights.shape
     c_in, sh, sw, plane = planes.shape[1], planes.shape[2], planes.shape[3], planes.shape[4]
     w = dw.weights.reshape(kh * kw, cm)
-    tile = acc.shape[1]
+    tile = out.shape[1]
     if tile % 16 or l0 + tile + (kh - 1) // sh * dw.row_len + (kw - 1) // sw > plane:
         raise ValueError("dw_any_tile: tile not a multiple of 16 or beyond the planes")  # simd reads unchecked
     tap_off = np.empty(kh * kw, np.int64)  # tap (ky, kx) reads plane (ky % sh, kx % sw) shifted by rows/columns
     for ky in range(kh):
         for kx in range(kw):
             tap_off[ky * kw + kx] = ((ky % sh) * sw + kx % sw) * plane + (ky // sh) * dw.row_len + kx // sw
-    for oc in range(cm):
-        b = dw.bias[oc]
-        for li in range(tile):
-            acc[oc, li] = b
     for c in range(c_in):
         flat = planes[n, c].reshape(sh * sw * plane)
         li0 = 0
@@ -88,7 +85,7 @@ def dw_any_tile(planes, n, l0, dw, acc):
                 left = dw.mult - m0
                 n_out = (12 if left >= 12 and DW_OUTS >= 12 else 8 if left >= 8 and DW_OUTS >= 8 else 6 if left >= 6
                          else 4 if left >= 4 else 2 if left >= 2 else 1)
-                _dw_block(flat, l0 + li0, tap_off, w, c * dw.mult + m0, acc, li0, n_out, two)
+                _dw_block(flat, l0 + li0, tap_off, w, dw.bias, c * dw.mult + m0, out, li0, n_out, two)
                 m0 += n_out
             li0 += 2 * LANES if two else LANES
 
@@ -112,24 +109,6 @@ def depthwise(planes, dw, out):
                     out[n, oy, ox, oc] = acc[oc, li]
 
 
-@njit(**JIT)
-def pack_tile(acc, bits):
-    """Pack the signs of acc float32 [C, T] into bits int32 [ceil(C/32), T] (vectorized across T).
-
-    Branch-free (bits |= [v <= -FLT_MIN] << b): a conditional OR becomes a masked store, slow on AMD.
-    """
-    c, tile = acc.shape
-    for wd in range(bits.shape[0]):
-        out = bits[wd]
-        for li in range(tile):
-            out[li] = 0
-        for b in range(min(32, c - wd * 32)):
-            sh = np.int32(b)
-            row = acc[wd * 32 + b]
-            for li in range(tile):
-                out[li] |= np.int32(row[li] <= -FLT_MIN) << sh
-
-
 @pkernel
 def depthwise_quantize(planes, dw, oh, ow, dst, dst_top, dst_left):
     """Depthwise conv [OH, OW] (``Depthwise`` dw) then sign-pack into dst int32 [N, *, *, ceil(C*M/32)] at the offset."""
@@ -141,10 +120,8 @@ def depthwise_quantize(planes, dw, oh, ow, dst, dst_top, dst_left):
     for t in prange(n_img * n_tiles):
         n = t // n_tiles
         l0 = (t % n_tiles) * DW_TILE
-        acc = np.empty((cm, DW_TILE), np.float32)
-        bits = np.empty((words, DW_TILE), np.int32)
-        dw_any_tile(planes, n, l0, dw, acc)
-        pack_tile(acc, bits)
+        bits = np.zeros((words, DW_TILE), np.int32)
+        dw_any_tile(planes, n, l0, dw, bits)
         oy = l0 // row_len
         ox = l0 % row_len
         for li in range(DW_TILE):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from .depthwise import DW_TILE, dw_any_tile, pack_tile
+from .depthwise import DW_TILE, dw_any_tile
 from .epilogue import monotone_threshold, signs_of_q
 from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
 from .layout import flat_planes, split_row
@@ -242,9 +242,7 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst, tab
         n = t // n_tiles
         l0 = (t % n_tiles) * tile_len
         tile = min(tile_len, (n_pos - l0 + 15) // 16 * 16)  # the last tile: only what is left
-        acc = np.empty((cm, tile), np.float32)
-        bits = np.empty((words, tile), np.int32)
+        bits = np.zeros((words, tile), np.int32)
         popc = np.empty(filt.shape[1], np.int32)
-        dw_any_tile(planes, n, l0, dw, acc)
-        pack_tile(acc, bits)
+        dw_any_tile(planes, n, l0, dw, bits)  # the depthwise's sign bits, packed in registers
         tile_signs(bits, l0, row_len, filt, thr, popc, dst, n, tabs)

@@ -32,6 +32,7 @@ from numba.core import config as numba_config
 from numba.extending import intrinsic
 
 from .isa import register_file
+from .jit import FLT_MIN
 
 LANES = 16  # float32 lanes per vector (AVX-512; LLVM splits them in two on AVX2)
 
@@ -164,56 +165,76 @@ def conv_taps(typingctx, x, bases, row_stride, n_rows, w, kk, c0, acc, ox0, fuse
 
 
 @intrinsic
-def dw_taps(typingctx, planes, pos, tap_off, w, col0, acc, row0, li0, outs, vecs):
-    """Depthwise taps in registers: acc[row0 + m, li0 + 16k + l] = f32 sum, in tap order, of
-    planes[pos + tap_off[t] + 16k + l] * w[t, col0 + m], starting from acc's current value.
+def dw_taps(typingctx, planes, pos, tap_off, w, bias, col0, out, li0, outs, vecs):
+    """Depthwise taps in registers: for output channel c = col0 + m, s = f32 sum, in tap order, from bias[c]
+    of planes[pos + tap_off[t] + 16k + l] * w[t, c]; stored into out.
 
     For m < ``outs`` output channels (of one input channel) x k < ``vecs`` vectors of 16 consecutive
-    flat positions (literal ints); every step acc = f32(acc + f32(x*w)) (a multiply, then an add).
+    flat positions (literal ints); every step s = f32(s + f32(x*w)) (a multiply, then an add).
     planes float32 [*] (one input channel's phase planes, flat), tap_off int64 [T], w float32 [T, CM],
-    acc float32 [CM, tile]. Each tap loads ``vecs`` input vectors (each serves ``outs`` outputs) and
-    broadcasts ``outs`` weights (each serves ``vecs`` vectors); the outs x vecs sums stay in registers.
+    bias float32 [CM]. out float32 [CM, tile]: out[c, li0 + 16k + l] = s; out int32 [words, tile]: the
+    sign bit is ORed in, out[c // 32, li0 + 16k + l] |= [s <= -FLT_MIN] << (c % 32) (NaN: 0; the first
+    stage packs its signs here, no float tile). Each tap loads ``vecs`` input vectors (each serves
+    ``outs`` outputs) and broadcasts ``outs`` weights (each serves ``vecs`` vectors); the outs x vecs sums
+    stay in registers.
     """
     n_out, n_vec = _literal_int(outs), _literal_int(vecs)
-    if None in (n_out, n_vec) or not (_is_f32_array(planes, 1) and _is_f32_array(w, 2) and _is_f32_array(acc, 2)):
+    if None in (n_out, n_vec) or not (_is_f32_array(planes, 1) and _is_f32_array(w, 2) and _is_f32_array(bias, 1)):
+        return None
+    signs = isinstance(out, types.Array) and out.dtype == types.int32 and out.ndim == 2 and out.layout == "C"
+    if not (signs or _is_f32_array(out, 2)):
         return None
     if not (isinstance(tap_off, types.Array) and tap_off.dtype == types.int64 and tap_off.ndim == 1):
         return None
     i64 = types.int64
-    sig = types.none(planes, i64, tap_off, w, i64, acc, i64, i64, outs, vecs)
+    sig = types.none(planes, i64, tap_off, w, bias, i64, out, i64, outs, vecs)
 
     def codegen(context, builder, signature, args):
-        p_a = context.make_array(signature.args[0])(context, builder, args[0])
-        t_a = context.make_array(signature.args[2])(context, builder, args[2])
-        w_a = context.make_array(signature.args[3])(context, builder, args[3])
-        acc_a = context.make_array(signature.args[5])(context, builder, args[5])
-        pos, col0, row0, li0 = args[1], args[4], args[6], args[7]
+        p_a, t_a, w_a, b_a, o_a = (context.make_array(signature.args[k])(context, builder, args[k])
+                                   for k in (0, 2, 3, 4, 6))
+        pos, col0, li0 = args[1], args[5], args[7]
         n_taps = cgutils.unpack_tuple(builder, t_a.shape, 1)[0]
         w_stride = cgutils.unpack_tuple(builder, w_a.shape, 2)[1]
-        acc_stride = cgutils.unpack_tuple(builder, acc_a.shape, 2)[1]
+        o_stride = cgutils.unpack_tuple(builder, o_a.shape, 2)[1]
         const = lambda v: ir.Constant(_I64, v)  # noqa: E731
-        acc_ptrs = [_vec_ptr(builder, acc_a.data, builder.add(builder.mul(builder.add(row0, const(m)), acc_stride),
-                                                             builder.add(li0, const(LANES * k))))
-                    for m in range(n_out) for k in range(n_vec)]
-        init = [builder.load(ptr, align=4) for ptr in acc_ptrs]
+        init = [_splat(builder, builder.load(builder.gep(b_a.data, [builder.add(col0, const(m))]), align=4))
+                for m in range(n_out) for _ in range(n_vec)]
 
         def tap(t, accs):
             at = builder.add(pos, builder.load(builder.gep(t_a.data, [t])))
             xs = [builder.load(_vec_ptr(builder, p_a.data, builder.add(at, const(LANES * k))), align=4)
                   for k in range(n_vec)]
             w_row = builder.add(builder.mul(t, w_stride), col0)
-            out = []
+            new = []
             for m in range(n_out):
                 wv = _splat(builder, builder.load(builder.gep(w_a.data, [builder.add(w_row, const(m))]), align=4))
-                out += [_mac(builder, accs[m * n_vec + k], xs[k], wv, False) for k in range(n_vec)]
-            return out
+                new += [_mac(builder, accs[m * n_vec + k], xs[k], wv, False) for k in range(n_vec)]
+            return new
 
         finals = _counted_loop(builder, n_taps, init, tap, "dw_taps")
-        for ptr, final in zip(acc_ptrs, finals):
-            builder.store(final, ptr, align=4)
+        for m in range(n_out):
+            c = builder.add(col0, const(m))
+            row = builder.sdiv(c, const(32)) if signs else c
+            for k in range(n_vec):
+                at = builder.add(builder.mul(row, o_stride), builder.add(li0, const(LANES * k)))
+                final = finals[m * n_vec + k]
+                if not signs:
+                    builder.store(final, _vec_ptr(builder, o_a.data, at), align=4)
+                    continue
+                ptr = builder.bitcast(builder.gep(o_a.data, [at]), _VI.as_pointer())
+                neg = builder.fcmp_ordered("<=", final, ir.Constant(_VF, [float(-FLT_MIN)] * LANES))
+                bit = builder.shl(builder.zext(neg, _VI), _splat_i32(builder, builder.trunc(builder.srem(c, const(32)), _I32)))
+                builder.store(builder.or_(builder.load(ptr, align=4), bit), ptr, align=4)
         return context.get_dummy_value()
 
     return sig, codegen
+
+
+def _splat_i32(builder, x):
+    """Broadcast int32 x to all lanes."""
+    undef = ir.Constant(_VI, ir.Undefined)
+    v = builder.insert_element(undef, x, ir.Constant(_I32, 0))
+    return builder.shuffle_vector(v, undef, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
 
 
 if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISABLE_JIT=1), same order
@@ -234,15 +255,19 @@ if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISA
                         a = a + np.float32(xv) * wv
             acc[ox0 + p, ch] = a
 
-    def dw_taps(planes, pos, tap_off, w, col0, acc, row0, li0, outs, vecs):  # noqa: F811
+    def dw_taps(planes, pos, tap_off, w, bias, col0, out, li0, outs, vecs):  # noqa: F811
         """Python twin of the ``dw_taps`` intrinsic."""
         n = vecs * LANES
         for m in range(outs):
-            a = acc[row0 + m, li0:li0 + n].copy()
+            c = col0 + m
+            a = np.full(n, bias[c], np.float32)
             for t in range(tap_off.shape[0]):
                 at = pos + tap_off[t]
-                a = a + planes[at:at + n] * w[t, col0 + m]
-            acc[row0 + m, li0:li0 + n] = a
+                a = a + planes[at:at + n] * w[t, c]
+            if out.dtype == np.int32:
+                out[c // 32, li0:li0 + n] |= (a <= -FLT_MIN).astype(np.int32) << np.int32(c % 32)
+            else:
+                out[c, li0:li0 + n] = a
 
 
 __all__ = ["LANES", "WIDE", "conv_taps", "dw_taps"]
