@@ -113,7 +113,6 @@ def depthwise(planes, dw, out):
 def depthwise_quantize(planes, dw, oh, ow, dst, dst_top, dst_left):
     """Depthwise conv [OH, OW] (``Depthwise`` dw) then sign-pack into dst int32 [N, *, *, ceil(C*M/32)] at the offset."""
     n_img = planes.shape[0]
-    cm = dw.weights.shape[2]
     row_len = dw.row_len
     words = dst.shape[3]
     n_tiles = (oh * row_len + DW_TILE - 1) // DW_TILE

@@ -19,7 +19,7 @@ from numba import njit, prange
 
 from .depthwise import DW_TILE, dw_any_tile
 from .epilogue import monotone_threshold, signs_of_q
-from .jit import FLT_MIN, JIT, ftz, pkernel, popcount
+from .jit import JIT, pkernel, popcount
 from .layout import flat_planes, split_row
 from .params import QMap, SignTables
 from .popcount_table import TABLES, filter_nibbles, table_ge_words
@@ -229,7 +229,6 @@ def depthwise_bconv1x1(x, pad_top, pad_left, dw, oh, filt, thr, planes, dst, tab
     avx2-table variant's ``SignTables`` (``tile_signs``).
     """
     n_img, h = x.shape[0], x.shape[1]
-    cm = dw.weights.shape[2]
     words = filt.shape[0]
     uh = dst.shape[1]
     row_len = dw.row_len

@@ -59,11 +59,11 @@ def _literal_int(t):
     return t.literal_value if isinstance(t, types.IntegerLiteral) else None
 
 
-def _splat(builder, x):
-    """Broadcast float x to all lanes."""
-    undef = ir.Constant(_VF, ir.Undefined)
+def _splat(builder, x, vtype=_VF):
+    """Broadcast scalar x (float, or int32 for an int32 vtype) to all lanes of vtype."""
+    undef = ir.Constant(vtype, ir.Undefined)
     v = builder.insert_element(undef, x, ir.Constant(ir.IntType(32), 0))
-    return builder.shuffle_vector(v, undef, ir.Constant(ir.VectorType(ir.IntType(32), LANES), [0] * LANES))
+    return builder.shuffle_vector(v, undef, ir.Constant(ir.VectorType(ir.IntType(32), vtype.count), [0] * vtype.count))
 
 
 def _vec_ptr(builder, base, index):
@@ -223,18 +223,11 @@ def dw_taps(typingctx, planes, pos, tap_off, w, bias, col0, out, li0, outs, vecs
                     continue
                 ptr = builder.bitcast(builder.gep(o_a.data, [at]), _VI.as_pointer())
                 neg = builder.fcmp_ordered("<=", final, ir.Constant(_VF, [float(-FLT_MIN)] * LANES))
-                bit = builder.shl(builder.zext(neg, _VI), _splat_i32(builder, builder.trunc(builder.srem(c, const(32)), _I32)))
+                bit = builder.shl(builder.zext(neg, _VI), _splat(builder, builder.trunc(builder.srem(c, const(32)), _I32), _VI))
                 builder.store(builder.or_(builder.load(ptr, align=4), bit), ptr, align=4)
         return context.get_dummy_value()
 
     return sig, codegen
-
-
-def _splat_i32(builder, x):
-    """Broadcast int32 x to all lanes."""
-    undef = ir.Constant(_VI, ir.Undefined)
-    v = builder.insert_element(undef, x, ir.Constant(_I32, 0))
-    return builder.shuffle_vector(v, undef, ir.Constant(ir.VectorType(_I32, LANES), [0] * LANES))
 
 
 if numba_config.DISABLE_JIT:  # pure-Python twins (coverage runs with NUMBA_DISABLE_JIT=1), same order
